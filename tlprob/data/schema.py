@@ -1,0 +1,439 @@
+"""The canonical tracks schema: columns, units, sign conventions and validation.
+
+A *tracks table* has one row per trip and time step. A *trip* is one pass of one vehicle through
+the intersection; a *vehicle* (the car and its driver) may make many trips; a *run* is one recording
+session (one SUMO simulation, or one logging campaign) sharing a clock and a signal timeline.
+
+Units are SI and stated once, in :data:`TRACK_COLUMNS`:
+
+================  =========  ==========================================================================
+column            unit       meaning
+================  =========  ==========================================================================
+trip_id           --         integer id of the trip, unique in the table (required)
+time              s          time in the run's clock (required)
+d                 m          distance along the path to the stop line of the trip's signal; > 0 while
+                             approaching, < 0 after crossing (required)
+v                 m/s        speed, >= 0 (required)
+fv_present        --         a front vehicle (FV) is detected (required, true/false or 1/0)
+fv_range          m          gap to the FV, > 0; empty when fv_present is false (required)
+fv_range_rate     m/s        d(fv_range)/dt = FV speed - HV speed; empty when absent (required)
+tl_phase          --         phase of the trip's signal: G, Y, R, NO_DATA or UNKNOWN (required)
+tl_elapsed        s          time since the current phase began, >= 0; empty for NO_DATA/UNKNOWN
+tod               h          time of day in hours since midnight, [0, 24) (required)
+a                 m/s²       longitudinal acceleration (optional; IMU)
+run_id            --         recording session (optional, default 0)
+vehicle_id        --         the car/driver making the trip (optional, default trip_id)
+signal_group      --         the signal group (approach) that controls the trip (optional, "main")
+fv_id             --         id of the detected FV, -1 when absent (optional)
+<q>_true          as <q>     noise-free truth beside the measurement <q> (simulated data only)
+================  =========  ==========================================================================
+
+Validation (:func:`validate_tracks`) refuses a table that breaks a rule with one
+:class:`tlprob.DataError` naming file, row, column and rule. Exact duplicate rows are the only rows
+dropped on purpose; they are counted in the returned :class:`LoadReport`.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+import pandas as pd
+
+from tlprob.errors import DataError
+
+log = logging.getLogger(__name__)
+
+
+class Phase(IntEnum):
+    """Traffic-light phase of one signal group, as an int8 code.
+
+    ``NO_DATA`` (no V2I message) is kept apart from ``UNKNOWN`` (a message that says the state is
+    unknown, e.g. dark or flashing), as trajdata's ``TrafficLightStatus`` does.
+    """
+
+    G = 0
+    Y = 1
+    R = 2
+    NO_DATA = 3
+    UNKNOWN = 4
+
+    @classmethod
+    def known(cls) -> tuple["Phase", ...]:
+        """The phases that carry timing information (G, Y, R)."""
+        return (cls.G, cls.Y, cls.R)
+
+
+PHASE_CODES: dict[str, Phase] = {p.name: p for p in Phase}
+
+
+@dataclass(frozen=True)
+class Column:
+    """One column of the canonical schema."""
+
+    name: str
+    kind: str  # "int", "float", "bool", "phase", "str"
+    unit: str
+    required: bool
+    description: str
+
+
+TRACK_COLUMNS: tuple[Column, ...] = (
+    Column("trip_id", "int", "", True, "trip id, unique in the table"),
+    Column("time", "float", "s", True, "time in the run's clock"),
+    Column("d", "float", "m", True, "distance to the stop line, > 0 approaching, < 0 after crossing"),
+    Column("v", "float", "m/s", True, "speed, >= 0"),
+    Column("fv_present", "bool", "", True, "a front vehicle is detected"),
+    Column("fv_range", "float", "m", True, "gap to the front vehicle, > 0; empty when absent"),
+    Column("fv_range_rate", "float", "m/s", True, "FV speed minus HV speed; empty when absent"),
+    Column("tl_phase", "phase", "", True, "phase of the trip's signal: G, Y, R, NO_DATA, UNKNOWN"),
+    Column("tl_elapsed", "float", "s", True, "time since the phase began, >= 0; empty without data"),
+    Column("tod", "float", "h", True, "time of day, hours since midnight in [0, 24)"),
+    Column("a", "float", "m/s²", False, "longitudinal acceleration"),
+    Column("run_id", "int", "", False, "recording session; default 0"),
+    Column("vehicle_id", "int", "", False, "car/driver making the trip; default trip_id"),
+    Column("signal_group", "str", "", False, "signal group controlling the trip; default 'main'"),
+    Column("fv_id", "int", "", False, "id of the front vehicle, -1 when absent"),
+)
+
+#: Length of a passenger car, m: the simulator's vehicles, and the length assumed for a front
+#: vehicle when its position is derived from radar range (``fv_d = d - fv_range - length``).
+NOMINAL_VEHICLE_LENGTH = 4.5
+
+#: Measured quantities that may carry a noise-free ``<name>_true`` twin in simulated data.
+TRUTH_QUANTITIES: tuple[str, ...] = ("d", "v", "a", "fv_range", "fv_range_rate")
+
+_TRUTH_UNITS = {"d": "m", "v": "m/s", "a": "m/s²", "fv_range": "m", "fv_range_rate": "m/s"}
+
+#: Every column the schema knows, the ``<q>_true`` truth twins included.
+COLUMNS_BY_NAME: dict[str, Column] = {c.name: c for c in TRACK_COLUMNS} | {
+    f"{q}_true": Column(f"{q}_true", "float", _TRUTH_UNITS[q], False, f"noise-free truth of {q}")
+    for q in TRUTH_QUANTITIES
+}
+
+#: Physical bounds (inclusive lower, inclusive upper) checked on every finite value.
+BOUNDS: dict[str, tuple[float, float]] = {
+    "d": (-5000.0, 5000.0),
+    "v": (0.0, 70.0),
+    "a": (-15.0, 15.0),
+    "fv_range": (0.0, 500.0),
+    "fv_range_rate": (-70.0, 70.0),
+    "tl_elapsed": (0.0, 86400.0),
+    "tod": (0.0, 24.0),
+}
+
+#: Kinematic consistency: over a trip, distance travelled per second must match the speed within
+#: this factor; km/h (3.6), mph (2.237) and feet (3.281) all fall outside it.
+UNIT_RATIO_TOLERANCE = 1.3
+#: A trip (or FV segment) must move at least this far, m, before the unit check is trusted.
+UNIT_CHECK_MIN_TRAVEL = 20.0
+
+
+@dataclass
+class LoadReport:
+    """What a loader read, kept and dropped on purpose (with the reason for each drop)."""
+
+    source: str
+    rows_read: int = 0
+    dropped: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def rows_kept(self) -> int:
+        return self.rows_read - sum(self.dropped.values())
+
+    def drop(self, reason: str, count: int) -> None:
+        if count:
+            self.dropped[reason] = self.dropped.get(reason, 0) + int(count)
+
+    def __str__(self) -> str:
+        parts = ", ".join(f"{n} {reason}" for reason, n in self.dropped.items()) or "none"
+        return f"{self.source}: read {self.rows_read} rows, kept {self.rows_kept}; dropped: {parts}"
+
+
+class _Where:
+    """Turns a positional row index into the file row/line an error should name."""
+
+    def __init__(self, source: str, row_numbers: np.ndarray, csv: bool):
+        self.source, self.row_numbers, self.csv = source, row_numbers, csv
+
+    def error(self, rule: str, detail: str, pos: int | None = None, column: str | None = None) -> DataError:
+        row = None if pos is None else int(self.row_numbers[pos])
+        line = row + 2 if (self.csv and row is not None) else None
+        return DataError(rule, detail, source=self.source, row=row, column=column, line=line)
+
+
+def _first(mask: np.ndarray) -> int | None:
+    idx = np.flatnonzero(mask)
+    return int(idx[0]) if idx.size else None
+
+
+def _to_float(raw: pd.Series, name: str, where: _Where) -> np.ndarray:
+    if pd.api.types.is_numeric_dtype(raw.dtype) and not pd.api.types.is_bool_dtype(raw.dtype):
+        values = raw.to_numpy(dtype=np.float64, na_value=np.nan)
+    else:
+        values = pd.to_numeric(raw, errors="coerce").to_numpy(dtype=np.float64, na_value=np.nan)
+        text = raw.astype(str).str.strip().str.lower()
+        given = raw.notna().to_numpy() & ~text.isin(["", "nan", "none", "null", "<na>"]).to_numpy()
+        bad = _first(given & np.isnan(values))
+        if bad is not None:
+            raise where.error("not_numeric", f"{raw.iloc[bad]!r} is not a number", bad, name)
+    bad = _first(np.isinf(values))
+    if bad is not None:
+        raise where.error("out_of_range", f"{values[bad]} is not finite", bad, name)
+    return values
+
+
+def _to_int(raw: pd.Series, name: str, where: _Where) -> np.ndarray:
+    if pd.api.types.is_integer_dtype(raw.dtype) and not raw.isna().any():
+        return raw.to_numpy(np.int64)
+    values = _to_float(raw, name, where)
+    bad = _first(np.isnan(values))
+    if bad is not None:
+        raise where.error("nan", "an id must not be empty", bad, name)
+    bad = _first(values != np.round(values))
+    if bad is not None:
+        raise where.error("not_numeric", f"{values[bad]} is not an integer id", bad, name)
+    bad = _first(np.abs(values) > 2.0**53)
+    if bad is not None:
+        raise where.error("out_of_range", f"id {values[bad]:.0f} is too large (|id| <= 2**53)", bad, name)
+    return values.astype(np.int64)
+
+
+def _to_category(raw: pd.Series, name: str, where: _Where) -> pd.Categorical:
+    """Text labels (stripped) as a categorical; empty labels are refused."""
+    cat = raw.astype("category") if not isinstance(raw.dtype, pd.CategoricalDtype) else raw
+    labels = pd.Index(cat.cat.categories.astype(str)).str.strip()
+    codes = cat.cat.codes.to_numpy()
+    bad = _first((codes < 0) | (labels.to_numpy()[codes] == ""))
+    if bad is not None:
+        raise where.error("nan", f"{name} must not be empty", bad, name)
+    return pd.Categorical.from_codes(codes, categories=labels) if labels.is_unique else pd.Categorical(labels.to_numpy()[codes])
+
+
+_TRUE = {"true", "1", "1.0", "t", "yes"}
+_FALSE = {"false", "0", "0.0", "f", "no"}
+
+
+def _to_bool(raw: pd.Series, name: str, where: _Where) -> np.ndarray:
+    if raw.dtype == bool:
+        return raw.to_numpy()
+    text = raw.astype(str).str.strip().str.lower()
+    ok = text.isin(_TRUE | _FALSE).to_numpy()
+    bad = _first(~ok)
+    if bad is not None:
+        raise where.error("not_boolean", f"{raw.iloc[bad]!r} is not true/false/1/0", bad, name)
+    return text.isin(_TRUE).to_numpy()
+
+
+def _to_phase(raw: pd.Series, name: str, where: _Where) -> np.ndarray:
+    """Phase names (G, Y, R, NO_DATA, UNKNOWN; any case) or, in typed files, their int8 codes."""
+    if pd.api.types.is_integer_dtype(raw.dtype):
+        codes = raw.to_numpy()
+        bad = _first(~np.isin(codes, [int(p) for p in Phase]))
+        if bad is not None:
+            raise where.error("unknown_phase", f"code {codes[bad]} is not one of "
+                              f"{', '.join(f'{int(p)}={p.name}' for p in Phase)}", bad, name)
+        return codes.astype(np.int8)
+    text = raw.astype(str).str.strip().str.upper()
+    codes = text.map({k: int(v) for k, v in PHASE_CODES.items()})
+    bad = _first(codes.isna().to_numpy())
+    if bad is not None:
+        raise where.error(
+            "unknown_phase", f"{raw.iloc[bad]!r} is not one of {', '.join(PHASE_CODES)}", bad, name
+        )
+    return codes.to_numpy(dtype=np.int8)
+
+
+def _kinematic_ratio(pos: np.ndarray, rate: np.ndarray, time: np.ndarray) -> float | None:
+    """Ratio of (distance moved) to (integrated rate) over one contiguous series; None if too little motion."""
+    dpos = np.diff(pos)
+    integrated = 0.5 * (rate[1:] + rate[:-1]) * np.diff(time)
+    travel = np.abs(integrated).sum()
+    if travel < UNIT_CHECK_MIN_TRAVEL or np.abs(dpos).sum() < UNIT_CHECK_MIN_TRAVEL:
+        return None
+    return float(np.dot(dpos, integrated) / np.dot(integrated, integrated))
+
+
+def _unit_verdict(ratio: float) -> str:
+    if ratio <= 0:
+        return " (the signs disagree)"
+    guesses = {3.6: "km/h", 1 / 3.6: "km/h", 2.237: "mph", 1 / 2.237: "mph", 3.281: "feet", 1 / 3.281: "feet"}
+    best = min(guesses, key=lambda g: abs(np.log(ratio / g)))
+    return f" (looks like {guesses[best]})" if abs(np.log(ratio / best)) < 0.15 else ""
+
+
+def validate_tracks(table: pd.DataFrame, source: str = "<table>", csv: bool = False) -> tuple[pd.DataFrame, LoadReport]:
+    """Check a raw tracks table against the schema and return it in canonical form.
+
+    Args:
+        table: the table as read; values may be strings (CSV) or typed (parquet).
+        source: file name or description used in error messages.
+        csv: whether ``source`` is a CSV file, so errors also name the file line.
+
+    Returns:
+        ``(tracks, report)``: the canonical table (columns of :data:`TRACK_COLUMNS` that apply, plus
+        ``<q>_true`` truth columns, sorted by run, trip and time, with a fresh index) and what was
+        dropped on purpose (exact duplicate rows).
+
+    Raises:
+        DataError: on the first row that breaks a rule.
+    """
+    report = LoadReport(source=source, rows_read=len(table))
+    where = _Where(source, np.arange(len(table)), csv)
+    missing = [c.name for c in TRACK_COLUMNS if c.required and c.name not in table.columns]
+    if missing:
+        raise where.error("missing_column", f"required column(s) {', '.join(missing)} not found "
+                          f"(columns present: {', '.join(map(str, table.columns))})", None, missing[0])
+
+    out: dict[str, np.ndarray] = {}
+    for name in table.columns:
+        spec = COLUMNS_BY_NAME.get(str(name))
+        if spec is None:
+            continue  # extra columns are carried along untouched below
+        raw = table[name]
+        if spec.kind == "float":
+            out[spec.name] = _to_float(raw, spec.name, where)
+        elif spec.kind == "int":
+            out[spec.name] = _to_int(raw, spec.name, where)
+        elif spec.kind == "bool":
+            out[spec.name] = _to_bool(raw, spec.name, where)
+        elif spec.kind == "phase":
+            out[spec.name] = _to_phase(raw, spec.name, where)
+        else:
+            out[spec.name] = _to_category(raw, spec.name, where)
+
+    n = len(table)
+    out.setdefault("run_id", np.zeros(n, dtype=np.int64))
+    out.setdefault("vehicle_id", out["trip_id"].copy())
+    out.setdefault("signal_group", pd.Categorical(np.full(n, "main")))
+
+    present = out["fv_present"]
+    for name in ("time", "d", "v", "tod") + (("a",) if "a" in out else ()):
+        bad = _first(np.isnan(out[name]))
+        if bad is not None:
+            raise where.error("nan", f"{name} must not be empty", bad, name)
+    for name in ("fv_range", "fv_range_rate"):
+        bad = _first(present & np.isnan(out[name]))
+        if bad is not None:
+            raise where.error("fv_inconsistent", f"{name} is empty but fv_present is true", bad, name)
+        bad = _first(~present & ~np.isnan(out[name]))
+        if bad is not None:
+            raise where.error("fv_inconsistent", f"{name}={out[name][bad]} given but fv_present is false", bad, name)
+    timed = np.isin(out["tl_phase"], [int(p) for p in Phase.known()])
+    bad = _first(timed & np.isnan(out["tl_elapsed"]))
+    if bad is not None:
+        raise where.error("nan", "tl_elapsed must be given when tl_phase is G, Y or R", bad, "tl_elapsed")
+    if "fv_id" in out:
+        bad = _first(present & (out["fv_id"] < 0))
+        if bad is not None:
+            raise where.error("fv_inconsistent", "fv_id must be >= 0 when fv_present is true", bad, "fv_id")
+
+    for name, (lo, hi) in BOUNDS.items():
+        for col in (name, f"{name}_true"):
+            if col not in out:
+                continue
+            x = out[col]
+            if col in ("v", "v_true"):
+                bad = _first(x < 0)
+                if bad is not None:
+                    raise where.error("negative_speed", f"speed {x[bad]} m/s is below 0", bad, col)
+            upper_ok = x < hi if name == "tod" else x <= hi
+            bad = _first(np.isfinite(x) & ~((x >= lo) & upper_ok))
+            if bad is not None:
+                interval = f"[{lo}, {hi})" if name == "tod" else f"[{lo}, {hi}]"
+                unit = COLUMNS_BY_NAME[col].unit
+                raise where.error("out_of_range", f"{x[bad]} {unit} is outside {interval}", bad, col)
+    for col in ("fv_range", "fv_range_true"):
+        if col in out:
+            bad = _first(out[col] <= 0)
+            if bad is not None:
+                raise where.error("out_of_range", f"range {out[col][bad]} m must be > 0", bad, col)
+
+    frame = pd.DataFrame(out)
+    extra = [c for c in table.columns if str(c) not in COLUMNS_BY_NAME]
+    for c in extra:
+        frame[str(c)] = table[c].to_numpy()
+
+    # Exact duplicate rows are dropped on purpose (and counted); any other repeated key is refused.
+    dup = _exact_duplicates(frame)
+    report.drop("exact duplicate row", int(dup.sum()))
+    where.row_numbers = where.row_numbers[~dup]
+    frame = frame.loc[~dup].reset_index(drop=True)
+
+    _check_time_order(frame, where)
+    _check_units(frame, where)
+
+    # Trip-level identity must be constant within a trip.
+    for col in ("run_id", "vehicle_id", "signal_group"):
+        varies = frame.groupby("trip_id", sort=False)[col].transform("nunique").to_numpy() > 1
+        bad = _first(varies)
+        if bad is not None:
+            raise where.error("conflicting_duplicate", f"{col} changes within trip {frame.trip_id[bad]}", bad, col)
+
+    frame = frame.sort_values(["run_id", "trip_id", "time"], kind="stable").reset_index(drop=True)
+    frame["tl_phase"] = frame["tl_phase"].astype(np.int8)
+    if report.dropped:
+        log.info("%s", report)
+    return frame, report
+
+
+def _exact_duplicates(frame: pd.DataFrame) -> np.ndarray:
+    """Rows that repeat an earlier row exactly; only rows sharing a (trip, time) key are compared."""
+    key = pd.MultiIndex.from_arrays([frame["trip_id"].to_numpy(), frame["time"].to_numpy()])
+    candidates = key.duplicated(keep=False)
+    dup = np.zeros(len(frame), dtype=bool)
+    if candidates.any():
+        dup[candidates] = frame.loc[candidates].duplicated(keep="first").to_numpy()
+    return dup
+
+
+def _check_time_order(frame: pd.DataFrame, where: _Where) -> None:
+    trip = frame["trip_id"].to_numpy()
+    time = frame["time"].to_numpy()
+    order = np.argsort(trip, kind="stable")  # file order kept within a trip
+    t_sorted, trip_sorted = time[order], trip[order]
+    same_trip = trip_sorted[1:] == trip_sorted[:-1]
+    step = np.diff(t_sorted)
+    repeat = _first(same_trip & (step == 0))
+    if repeat is not None:
+        pos = int(order[repeat + 1])
+        raise where.error("conflicting_duplicate", f"trip {trip[pos]} has two different rows at time {time[pos]} s",
+                          pos, "time")
+    back = _first(same_trip & (step < 0))
+    if back is not None:
+        pos = int(order[back + 1])
+        raise where.error("time_not_increasing", f"time goes back from {t_sorted[back]} to {time[pos]} s "
+                          f"in trip {trip[pos]}", pos, "time")
+
+
+def _check_units(frame: pd.DataFrame, where: _Where) -> None:
+    """Refuse trips whose distance and speed (or range and range rate) disagree by a unit factor."""
+    trips = frame.groupby("trip_id", sort=False).indices
+    d, v, t = frame["d"].to_numpy(), frame["v"].to_numpy(), frame["time"].to_numpy()
+    r, rr, present = frame["fv_range"].to_numpy(), frame["fv_range_rate"].to_numpy(), frame["fv_present"].to_numpy()
+    fv_id = frame["fv_id"].to_numpy() if "fv_id" in frame else None
+    for trip_id, idx in trips.items():
+        ratio = _kinematic_ratio(-d[idx], v[idx], t[idx])
+        if ratio is not None and not (1 / UNIT_RATIO_TOLERANCE <= ratio <= UNIT_RATIO_TOLERANCE):
+            raise where.error(
+                "mixed_units",
+                f"trip {trip_id}: distance d changes {ratio:.2f} times as fast as speed v says{_unit_verdict(ratio)}; "
+                "d must be in m and v in m/s",
+                int(idx[0]), "v",
+            )
+        # FV segments: contiguous rows with an FV present (and the same fv_id where given).
+        seg_key = present[idx].astype(np.int64) if fv_id is None else np.where(present[idx], fv_id[idx], -1)
+        breaks = np.flatnonzero(np.diff(seg_key) != 0) + 1
+        for seg in np.split(idx, breaks):
+            if not present[seg[0]] or len(seg) < 3:
+                continue
+            ratio = _kinematic_ratio(r[seg], rr[seg], t[seg])
+            if ratio is not None and not (1 / UNIT_RATIO_TOLERANCE <= ratio <= UNIT_RATIO_TOLERANCE):
+                raise where.error(
+                    "mixed_units",
+                    f"trip {trip_id}: fv_range changes {ratio:.2f} times as fast as fv_range_rate says"
+                    f"{_unit_verdict(ratio)}; fv_range must be in m and fv_range_rate in m/s",
+                    int(seg[0]), "fv_range_rate",
+                )

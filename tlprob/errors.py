@@ -1,0 +1,67 @@
+"""The one error type tlprob raises for bad input data.
+
+Every loader and validator raises :class:`DataError` when input breaks a documented rule, so users
+catch one type. Its message names the file, the row (and CSV line), the column and the rule broken.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+#: The rules a :class:`DataError` may name, with what each one means. The README's schema section
+#: documents the same list; ``tests/test_schema.py`` checks that every rule raised is listed here.
+RULES: dict[str, str] = {
+    "unreadable": "the file cannot be read or parsed as CSV/parquet",
+    "missing_column": "a required column is absent",
+    "not_numeric": "a numeric column holds a value that is not a number",
+    "nan": "a required value is missing (empty or NaN)",
+    "not_boolean": "a boolean column holds something other than true/false/1/0",
+    "time_not_increasing": "time does not strictly increase within a trip",
+    "conflicting_duplicate": "two rows share a trip and time but differ in value",
+    "negative_speed": "a speed is below 0 m/s",
+    "unknown_phase": "a traffic-light phase code is not one of the documented codes",
+    "out_of_range": "a value lies outside its physical range",
+    "fv_inconsistent": "front-vehicle columns disagree with fv_present",
+    "mixed_units": "a quantity is not in the documented SI unit (kinematic consistency check)",
+    "signal_overlap": "signal-timeline intervals of one group overlap or are unordered",
+    "signal_coverage": "the signal timeline does not cover the time asked for",
+    "too_short": "too little history to do what was asked",
+    "bad_model_file": "a model file is missing, corrupt, truncated or mismatched",
+}
+
+
+@dataclass(eq=False)
+class DataError(ValueError):
+    """Input data that breaks a documented rule.
+
+    Attributes:
+        rule: one of the keys of :data:`RULES`.
+        detail: a human-readable explanation, with the offending value where there is one.
+        source: the file (or a short description of the in-memory table) the data came from.
+        row: 0-based data row index in the table as read (``None`` when the whole table is at fault).
+        column: the column at fault (``None`` when no single column is).
+        line: for CSV files, the 1-based line number in the file (header is line 1).
+    """
+
+    rule: str
+    detail: str
+    source: str = "<table>"
+    row: int | None = None
+    column: str | None = None
+    line: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.rule not in RULES:
+            raise ValueError(f"DataError rule {self.rule!r} is not documented in tlprob.errors.RULES")
+        super().__init__(str(self))
+
+    def __str__(self) -> str:
+        where = [self.source]
+        if self.line is not None:
+            where.append(f"line {self.line}")
+        if self.row is not None:
+            where.append(f"row {self.row}")
+        if self.column is not None:
+            where.append(f"column {self.column!r}")
+        return f"{', '.join(where)}: {self.detail} [rule: {self.rule}]"
