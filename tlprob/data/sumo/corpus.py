@@ -1,0 +1,125 @@
+"""Generate a whole corpus: plan runs over the day, simulate them, add sensor noise, assemble.
+
+Every random draw descends from one seed through :class:`numpy.random.SeedSequence`, so the same
+:class:`CorpusSpec` gives the same corpus, bit for bit; any single run can be regenerated alone
+(:func:`regenerate_run`), which is how the test suite proves the shipped corpus reproducible.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from tlprob.data.io import Corpus
+from tlprob.data.noise import SensorNoise, add_sensor_noise
+from tlprob.data.schema import validate_tracks
+from tlprob.data.signals import SignalTimeline
+from tlprob.data.sumo.signal_plan import SignalPlan
+from tlprob.data.sumo.simulate import RunResult, RunSpec, SimulationConfig, simulate_run, simulate_runs
+
+GENERATOR_VERSION = 1
+#: Column order of generated tracks tables.
+TRACK_ORDER = ["trip_id", "run_id", "vehicle_id", "signal_group", "time", "tod", "d", "v", "a", "fv_present",
+               "fv_range", "fv_range_rate", "fv_id", "tl_phase", "tl_elapsed", "d_true", "v_true", "a_true",
+               "fv_range_true", "fv_range_rate_true"]
+
+
+@dataclass(frozen=True)
+class CorpusSpec:
+    """How a corpus is made.
+
+    Attributes:
+        seed: root of every random draw.
+        n_runs: number of simulation runs; run k starts in hour ``k * 24 / n_runs`` of the day
+            (plus a random offset), so the day is covered evenly.
+        duration: recorded departures per run, s.
+        warmup: unrecorded start-up per run, s.
+        actuated_share: probability that a run's signal is actuated rather than fixed-time.
+        cycles, yellows, all_reds: the signal-plan values runs draw from, s.
+        arterial_share: range of the arterial's share of green time.
+        simulation: network, drivers, demand and recording shared by all runs.
+        noise: the sensor-noise model.
+    """
+
+    seed: int = 20261214
+    n_runs: int = 24
+    duration: float = 720.0
+    warmup: float = 240.0
+    actuated_share: float = 0.25
+    cycles: tuple[float, ...] = (90.0, 95.0, 100.0, 105.0, 110.0)
+    yellows: tuple[float, ...] = (3.0, 3.5, 4.0)
+    all_reds: tuple[float, ...] = (1.0, 1.5, 2.0)
+    arterial_share: tuple[float, float] = (0.55, 0.65)
+    simulation: SimulationConfig = field(default_factory=SimulationConfig)
+    noise: SensorNoise = field(default_factory=SensorNoise)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["simulation"] = self.simulation.to_dict()
+        d["noise"] = self.noise.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CorpusSpec":
+        d = dict(d)
+        sim = SimulationConfig.from_dict(d.pop("simulation"))
+        noise = SensorNoise(**d.pop("noise"))
+        d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return cls(**d, simulation=sim, noise=noise)
+
+
+def plan_runs(spec: CorpusSpec) -> list[RunSpec]:
+    """The runs of a corpus: time of day, signal plan and seed of each, all drawn from ``spec.seed``."""
+    runs = []
+    for k, child in enumerate(np.random.SeedSequence(spec.seed).spawn(spec.n_runs)):
+        rng = np.random.default_rng(child)
+        slot = 24.0 / spec.n_runs
+        tod_start = (k * slot + rng.uniform(0.0, slot - (spec.warmup + spec.duration) / 3600.0)) % 24.0
+        plan = SignalPlan(
+            control="actuated" if rng.random() < spec.actuated_share else "fixed",
+            cycle=float(rng.choice(spec.cycles)), yellow=float(rng.choice(spec.yellows)),
+            all_red=float(rng.choice(spec.all_reds)),
+            arterial_share=round(float(rng.uniform(*spec.arterial_share)), 3),
+        )
+        runs.append(RunSpec(run_id=k, seed=int(rng.integers(2**31 - 1)), tod_start=round(float(tod_start), 4),
+                            warmup=spec.warmup, duration=spec.duration, plan=plan))
+    return runs
+
+
+def finish_run(result: RunResult, run: RunSpec, noise: SensorNoise) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Add sensor noise and the signal columns to one run's truth; returns ``(tracks, signals)``."""
+    rng = np.random.default_rng([run.seed, 1])
+    tracks = add_sensor_noise(result.tracks, noise, rng)
+    timeline = SignalTimeline.from_frame(result.signals)
+    phase = np.empty(len(tracks), dtype=np.int8)
+    elapsed = np.empty(len(tracks), dtype=np.float64)
+    for group, idx in tracks.groupby("signal_group", sort=True).indices.items():
+        phase[idx], elapsed[idx] = timeline.state_at(run.run_id, group, tracks["time"].to_numpy()[idx])
+    tracks["tl_phase"] = phase
+    tracks["tl_elapsed"] = elapsed
+    return tracks[TRACK_ORDER], result.signals
+
+
+def generate_corpus(spec: CorpusSpec = CorpusSpec(), workers: int = 2, progress: bool = True) -> Corpus:
+    """Simulate every run of ``spec`` and assemble the validated corpus (with its drivers and metadata)."""
+    runs = plan_runs(spec)
+    results = simulate_runs(runs, spec.simulation, workers=workers, progress=progress)
+    parts = [finish_run(res, run, spec.noise) for res, run in zip(results, runs)]
+    tracks = pd.concat([p[0] for p in parts], ignore_index=True)
+    signals = pd.concat([p[1] for p in parts], ignore_index=True)
+    tracks, report = validate_tracks(tracks, source="generated corpus")
+    drivers = pd.concat([r.drivers for r in results])
+    meta = {
+        "generator": "tlprob simulate", "generator_version": GENERATOR_VERSION, "spec": spec.to_dict(),
+        "runs": [r.to_dict() | {"info": res.info} for r, res in zip(runs, results)],
+    }
+    return Corpus(tracks=tracks, signals=SignalTimeline.from_frame(signals), meta=meta, report=report, drivers=drivers)
+
+
+def regenerate_run(meta: dict, run_id: int) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Re-simulate one run of a corpus from its metadata; returns ``(tracks, signals)`` as generated."""
+    spec = CorpusSpec.from_dict(meta["spec"])
+    run = next(RunSpec.from_dict({k: v for k, v in r.items() if k != "info"}) for r in meta["runs"] if r["run_id"] == run_id)
+    return finish_run(simulate_run(run, spec.simulation), run, spec.noise)

@@ -1,0 +1,283 @@
+"""Run SUMO through libsumo and record host-vehicle tracks at 10 Hz with their signal timeline.
+
+One *run* simulates the intersection from an empty network: ``warmup`` seconds unrecorded, then
+``duration`` seconds during which every departing vehicle is a recorded trip, then a drain until
+every recorded trip has left the recording zone (new vehicles keep arriving, unrecorded, so the last
+trips still see traffic). Per step and recorded vehicle inside ``record_from >= d >= record_to``:
+distance to its stop line, speed, acceleration, its leader within radar range (range, range rate,
+id) and its signal group. The signal timeline is read from the traffic light every step.
+
+libsumo holds one simulation per process, so :func:`simulate_runs` runs several in worker processes.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from tqdm.auto import tqdm
+
+from tlprob.data.schema import Phase
+from tlprob.data.sumo.demand import DemandProfile
+from tlprob.data.sumo.drivers import DriverPopulation, sample_drivers, vtype_xml
+from tlprob.data.sumo.network import APPROACHES, TLS_ID, IntersectionSpec, Network, _binary, build_network
+from tlprob.data.sumo.signal_plan import SignalPlan, write_program
+from tlprob.data.sumo.signal_response import SignalResponse
+
+#: SUMO step, s: recording at 10 Hz.
+SUMO_STEP = 0.1
+#: Trip ids are ``run_id * TRIP_ID_BASE + vehicle number``.
+TRIP_ID_BASE = 1_000_000
+_STATE_PHASE = {"G": Phase.G, "g": Phase.G, "y": Phase.Y, "Y": Phase.Y, "r": Phase.R, "u": Phase.R}
+
+
+@dataclass(frozen=True)
+class RecordingSpec:
+    """What is recorded and where.
+
+    Attributes:
+        record_from: start recording a trip once its distance to the stop line is below this, m.
+        record_to: stop recording once the trip is this far past the stop line (negative), m.
+        radar_range: front vehicles farther than this are not detected, m.
+        max_drain: longest time after the recording window to wait for recorded trips, s.
+    """
+
+    record_from: float = 250.0
+    record_to: float = -120.0
+    radar_range: float = 120.0
+    max_drain: float = 400.0
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One simulation run.
+
+    Attributes:
+        run_id: id of the run (also the high digits of its trip ids).
+        seed: seed of this run's random draws (demand, drivers) and of SUMO itself.
+        tod_start: time of day at the run clock's t = 0, h.
+        warmup: unrecorded start-up, s.
+        duration: window of departures that are recorded, s.
+        plan: the signal plan.
+    """
+
+    run_id: int
+    seed: int
+    tod_start: float
+    warmup: float
+    duration: float
+    plan: SignalPlan
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["plan"] = self.plan.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RunSpec":
+        return cls(**{**d, "plan": SignalPlan(**d["plan"])})
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """Everything a run shares with the other runs of a corpus."""
+
+    intersection: IntersectionSpec = field(default_factory=IntersectionSpec)
+    population: DriverPopulation = field(default_factory=DriverPopulation)
+    demand: DemandProfile = field(default_factory=DemandProfile)
+    recording: RecordingSpec = field(default_factory=RecordingSpec)
+
+    def to_dict(self) -> dict:
+        return {"intersection": asdict(self.intersection), "population": self.population.to_dict(),
+                "demand": self.demand.to_dict(), "recording": asdict(self.recording)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SimulationConfig":
+        pop = {k: tuple(v) if isinstance(v, list) else v for k, v in d["population"].items()}
+        demand = {k: tuple(v) if isinstance(v, list) else v for k, v in d["demand"].items()}
+        return cls(IntersectionSpec(**d["intersection"]), DriverPopulation(**pop), DemandProfile(**demand),
+                   RecordingSpec(**d["recording"]))
+
+
+@dataclass
+class RunResult:
+    """Noise-free tracks and the signal timeline of one run.
+
+    Attributes:
+        tracks: truth columns ``d_true, v_true, a_true, fv_range_true, fv_range_rate_true`` plus
+            ``trip_id, run_id, vehicle_id, signal_group, time, tod, fv_present, fv_id``.
+        signals: intervals with columns ``run_id, signal_group, start, end, phase`` (phase names).
+        drivers: the sampled parameters of every recorded trip (index trip_id).
+        info: counts (vehicles inserted, recorded, simulated seconds, ...).
+    """
+
+    tracks: pd.DataFrame
+    signals: pd.DataFrame
+    drivers: pd.DataFrame
+    info: dict
+
+
+def _routes_xml(network: Network, departures: list[tuple[float, str]], drivers: pd.DataFrame) -> str:
+    lines = ["<routes>"]
+    for a in APPROACHES:
+        lines.append(f'  <route id="r{a}" edges="{" ".join(network.route(a))}"/>')
+    for k, ((t, approach), (_, drv)) in enumerate(zip(departures, drivers.iterrows())):
+        lines.append(vtype_xml(f"t{k}", drv))
+        lines.append(f'  <vehicle id="{k}" type="t{k}" route="r{approach}" depart="{t:.1f}" '
+                     'departLane="free" departSpeed="max"/>')
+    lines.append("</routes>")
+    return "\n".join(lines) + "\n"
+
+
+def simulate_run(spec: RunSpec, config: SimulationConfig = SimulationConfig(), workdir: str | Path | None = None) -> RunResult:
+    """Simulate one run and return its noise-free tracks and signal timeline. Deterministic given ``spec``."""
+    import libsumo
+
+    with tempfile.TemporaryDirectory(prefix=f"tlprob_run{spec.run_id}_") as tmp:
+        work = Path(workdir or tmp)
+        network = build_network(config.intersection, work)
+        tls_file = write_program(spec.plan, network, work / "tls.add.xml")
+        rng = np.random.default_rng(spec.seed)
+        t_rec0, t_rec1 = spec.warmup, spec.warmup + spec.duration
+        t_stop = t_rec1 + config.recording.max_drain
+        departures = config.demand.arrivals(spec.tod_start, 0.0, t_stop, rng)
+        dep_tod = np.array([spec.tod_start + t / 3600.0 for t, _ in departures]) % 24.0
+        drivers = sample_drivers(config.population, dep_tod, config.intersection.speed_limit, rng)
+        (work / "routes.rou.xml").write_text(_routes_xml(network, departures, drivers))
+        recorded = {str(k) for k, (t, _) in enumerate(departures) if t_rec0 <= t < t_rec1}
+
+        cmd = [_binary("sumo"), "-n", str(network.net_file), "-r", str(work / "routes.rou.xml"),
+               "-a", str(tls_file), "--step-length", str(SUMO_STEP), "--seed", str(spec.seed % 2**31),
+               "--tls.yellow.min-decel", str(config.population.hardest_signal_braking), "--time-to-teleport", "-1", "--no-step-log", "true",
+               "--no-warnings", "true", "--duration-log.disable", "true", "--end", str(t_stop + 1.0)]
+        libsumo.start(cmd)
+        try:
+            rows, intervals, info = _record(libsumo, spec, config, network, recorded, drivers, t_rec1, t_stop)
+        finally:
+            libsumo.close()
+
+    tracks = pd.DataFrame(rows, columns=["vid", "time", "d_true", "v_true", "a_true", "fv_id",
+                                         "fv_range_true", "fv_range_rate_true"])
+    # SUMO's Euler step moves a vehicle by its *new* speed, x[n] = x[n-1] + v[n]·dt, which lags the
+    # trajectory its speeds describe by half a step. Record the position consistent with those
+    # speeds under the trapezoidal rule (the paper's eq. 7), x[n] - v[n]·dt/2, so that d' = -v and
+    # r' = r_dot hold exactly in the truth and a rollout of the true actions reproduces it.
+    tracks["d_true"] += 0.5 * SUMO_STEP * tracks["v_true"]
+    tracks["fv_range_true"] -= 0.5 * SUMO_STEP * tracks["fv_range_rate_true"]
+    vid = tracks.pop("vid").to_numpy()
+    base = spec.run_id * TRIP_ID_BASE
+    tracks.insert(0, "trip_id", base + vid)
+    tracks.insert(1, "run_id", spec.run_id)
+    tracks.insert(2, "vehicle_id", base + vid)
+    tracks.insert(3, "signal_group", np.array([departures[k][1] for k in vid], dtype=object))
+    tracks["tod"] = np.mod(spec.tod_start + tracks["time"] / 3600.0, 24.0)
+    tracks["fv_present"] = tracks["fv_id"] >= 0
+    tracks["fv_id"] = np.where(tracks["fv_present"], base + tracks["fv_id"], -1)
+    tracks = tracks.sort_values(["trip_id", "time"], kind="stable").reset_index(drop=True)
+    signals = pd.DataFrame(intervals, columns=["signal_group", "start", "end", "phase"])
+    signals.insert(0, "run_id", spec.run_id)
+    drv = drivers.iloc[sorted(int(k) for k in recorded)].copy()
+    drv.index = base + drv.index.to_numpy()
+    drv.index.name = "trip_id"
+    info |= {"run_id": spec.run_id, "vehicles_scheduled": len(departures), "trips_recorded": int(tracks.trip_id.nunique())}
+    return RunResult(tracks=tracks, signals=signals, drivers=drv, info=info)
+
+
+def _record(ls, spec, config, network, recorded, drivers, t_rec1, t_stop):
+    """The 10 Hz loop: step SUMO, read the signal and every recorded vehicle in the zone."""
+    rec = config.recording
+    v_get, tl = ls.vehicle, ls.trafficlight
+    min_gap = drivers["min_gap"].to_numpy()
+    response = SignalResponse(ls, {a: network.approach_edge(a) for a in APPROACHES}, drivers, config.population)
+    first_link = {a: network.links[a][0] for a in APPROACHES}
+    phase_now: dict[str, tuple[float, str]] = {}
+    intervals: list[tuple[str, float, float, str]] = []
+    line_odometer: dict[str, float] = {}
+    finished: set[str] = set()
+    rows: list[tuple] = []
+    never_inserted = set(recorded)
+    collisions: list[tuple] = []
+    teleports: list[tuple] = []
+    t = 0.0
+    while True:
+        ls.simulationStep()
+        t = round(ls.simulation.getTime(), 3)
+        collisions.extend(ls.simulation.getCollisions())
+        teleports.extend((t, v) for v in ls.simulation.getStartingTeleportIDList())
+        t_switch = round(t - SUMO_STEP, 3)  # the state read now has been in force since the step began
+        state = tl.getRedYellowGreenState(TLS_ID)
+        for a, i in first_link.items():
+            ph = _STATE_PHASE[state[i]].name
+            if a not in phase_now:
+                phase_now[a] = (t_switch, ph)
+            elif phase_now[a][1] != ph:
+                intervals.append((a, phase_now[a][0], t_switch, phase_now[a][1]))
+                phase_now[a] = (t_switch, ph)
+                response.phase_changed(a, ph, t)
+        response.step(t)
+        for vid in v_get.getIDList():
+            if vid not in recorded or vid in finished:
+                continue
+            never_inserted.discard(vid)
+            odo = v_get.getDistance(vid)
+            if vid not in line_odometer:
+                line_odometer[vid] = odo + network.approach_length - v_get.getLanePosition(vid)
+            d = line_odometer[vid] - odo
+            if d > rec.record_from:
+                continue
+            if d < rec.record_to:
+                finished.add(vid)
+                continue
+            speed = v_get.getSpeed(vid)
+            leader = v_get.getLeader(vid, rec.radar_range)
+            if leader is not None and leader[0]:
+                lid, gap = leader
+                rng_m = gap + min_gap[int(vid)]
+                row_fv = (int(lid), rng_m, v_get.getSpeed(lid) - speed) if 0 < rng_m <= rec.radar_range else (-1, math.nan, math.nan)
+            else:
+                row_fv = (-1, math.nan, math.nan)
+            rows.append((int(vid), t, d, speed, v_get.getAcceleration(vid)) + row_fv)
+        arrived = ls.simulation.getArrivedIDList()
+        finished.update(v for v in arrived if v in recorded)
+        if t >= t_rec1 and len(finished) >= len(recorded):
+            break
+        if t >= t_stop:
+            break
+    for a, (t0, ph) in phase_now.items():
+        intervals.append((a, t0, t, ph))
+    info = {"simulated_s": t, "trips_unfinished": len(recorded) - len(finished), "trips_never_inserted": len(never_inserted),
+            "collisions": len(collisions), "teleports": len(teleports)}
+    return rows, intervals, info
+
+
+def _worker(args):
+    spec, config = args
+    return simulate_run(spec, config)
+
+
+def simulate_runs(specs: list[RunSpec], config: SimulationConfig = SimulationConfig(), workers: int = 1,
+                  progress: bool = True) -> list[RunResult]:
+    """Simulate several runs (in ``workers`` processes) and return their results in ``specs`` order."""
+    jobs = [(s, config) for s in specs]
+    bar = tqdm(total=len(specs), desc="simulating runs", unit="run", disable=not progress)
+    results: list[RunResult] = []
+    try:
+        if workers <= 1:
+            for job in jobs:
+                results.append(_worker(job))
+                bar.update()
+                bar.set_postfix(trips=sum(r.info["trips_recorded"] for r in results))
+        else:
+            with mp.get_context("spawn").Pool(workers) as pool:
+                for res in pool.imap(_worker, jobs):
+                    results.append(res)
+                    bar.update()
+                    bar.set_postfix(trips=sum(r.info["trips_recorded"] for r in results))
+    finally:
+        bar.close()
+    return results
