@@ -1,0 +1,88 @@
+"""Yellow-onset events: who was where when the light turned yellow, and did they stop or pass.
+
+An event is one trip approaching its signal (``d > 0``) when that signal turns yellow, moving faster
+than ``min_speed``. Its outcome is *stop* if the vehicle comes to rest before it is ``overshoot``
+metres past the stop line (a short overshoot of the line still is a stop), *pass* if it gets farther
+first; events whose record ends before either are left out and counted. The time to the stop line
+``tts = d / v`` at onset is the classic dilemma-zone coordinate (Zegeer's Type I zone: 2.5-5.5 s).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from tlprob.data.io import Corpus
+from tlprob.data.schema import Phase
+
+#: Time-to-stop-line bins, s, of the dilemma-zone table.
+TTS_BINS = (1.5, 2.0, 3.0, 4.0, 6.0)
+TTS_BINS_FINE = (1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0, 6.0, 8.0)
+
+
+@dataclass(frozen=True)
+class EventSpec:
+    """Thresholds of :func:`yellow_onset_events` (SI units)."""
+
+    min_speed: float = 5.0
+    stop_speed: float = 0.1
+    overshoot: float = 4.5
+    max_sample_gap: float = 0.15
+
+
+def yellow_onset_events(corpus: Corpus, spec: EventSpec = EventSpec(), use_truth: bool = True) -> tuple[pd.DataFrame, int]:
+    """Every yellow-onset event of the corpus.
+
+    Args:
+        use_truth: read ``d_true``/``v_true`` where the corpus has them (simulated data), else the
+            measured ``d``/``v``.
+
+    Returns:
+        ``(events, undecided)``: one row per event with ``trip_id, run_id, signal_group, t_onset``
+        (s), ``d`` (m), ``v`` (m/s), ``tts`` (s), ``fv_present``, ``yellow`` (s, yellow duration) and
+        ``stop`` (bool); and the number of events left out because the record ended first.
+    """
+    tr = corpus.tracks
+    suffix = "_true" if use_truth and "d_true" in tr else ""
+    d_all, v_all = tr[f"d{suffix}"].to_numpy(), tr[f"v{suffix}"].to_numpy()
+    t_all, fv_all = tr["time"].to_numpy(), tr["fv_present"].to_numpy()
+    signals = corpus.signals.to_frame()
+    rows, undecided = [], 0
+    for (run, group), idx in tr.groupby(["run_id", "signal_group"], sort=True).indices.items():
+        s = signals[(signals.run_id == run) & (signals.signal_group == group)]
+        yellow = s[s.phase == Phase.Y.name]
+        onsets, durations = yellow["start"].to_numpy(), (yellow["end"] - yellow["start"]).to_numpy()
+        sub = tr.iloc[idx]
+        for trip_id, tidx in sub.groupby("trip_id", sort=False).indices.items():
+            rows_i = idx[tidx]
+            t = t_all[rows_i]
+            inside = np.flatnonzero((onsets >= t[0]) & (onsets <= t[-1]))
+            for j in inside:
+                i = int(np.searchsorted(t, onsets[j] - 1e-6))
+                if i >= len(t) or t[i] - onsets[j] > spec.max_sample_gap:
+                    continue
+                d, v = d_all[rows_i], v_all[rows_i]
+                if d[i] <= 0 or v[i] <= spec.min_speed:
+                    continue
+                rest = np.flatnonzero((v[i:] < spec.stop_speed) & (d[i:] > -spec.overshoot))
+                past = np.flatnonzero(d[i:] <= -spec.overshoot)
+                if rest.size == 0 and past.size == 0:
+                    undecided += 1
+                    continue
+                stop = rest.size > 0 and (past.size == 0 or rest[0] < past[0])
+                rows.append((trip_id, run, group, onsets[j], d[i], v[i], d[i] / v[i], bool(fv_all[rows_i][i]),
+                             durations[j], stop))
+    events = pd.DataFrame(rows, columns=["trip_id", "run_id", "signal_group", "t_onset", "d", "v", "tts",
+                                         "fv_present", "yellow", "stop"])
+    return events, undecided
+
+
+def stop_fraction_table(events: pd.DataFrame, bins: tuple[float, ...] = TTS_BINS) -> pd.DataFrame:
+    """Stop fraction and event count per time-to-stop-line bin ``[lo, hi)``."""
+    cut = pd.cut(events["tts"], list(bins), right=False)
+    table = events.groupby(cut, observed=False)["stop"].agg(stop_fraction="mean", events="size")
+    table.index = [f"{iv.left:g}-{iv.right:g} s" for iv in table.index]
+    table.index.name = "time to stop line"
+    return table
