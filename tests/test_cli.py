@@ -1,0 +1,63 @@
+"""The command line, end to end: simulate a small corpus, summarise it, refuse bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pandas as pd
+import pytest
+
+from tlprob.data import load_corpus
+
+
+def _tlprob(*args, check=True):
+    done = subprocess.run([sys.executable, "-m", "tlprob.cli", *args], capture_output=True, text=True, timeout=600)
+    if check and done.returncode != 0:
+        raise AssertionError(f"tlprob {' '.join(args)} failed ({done.returncode}):\n{done.stdout}\n{done.stderr}")
+    return done
+
+
+@pytest.fixture(scope="module")
+def small_corpus(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "corpus"
+    done = _tlprob("simulate", "--out", str(out), "--runs", "2", "--duration", "120", "--seed", "5", "--workers", "1")
+    return out, done.stdout
+
+
+def test_simulate_writes_a_loadable_corpus(small_corpus):
+    out, stdout = small_corpus
+    corpus = load_corpus(out)
+    assert set(corpus.tracks.run_id) == {0, 1} and corpus.tracks.trip_id.nunique() > 10
+    assert {"d", "d_true", "tl_phase", "tl_elapsed"} <= set(corpus.tracks.columns)
+    assert corpus.drivers is not None and set(corpus.drivers.index) == set(corpus.tracks.trip_id)
+    assert corpus.meta["spec"]["seed"] == 5 and len(corpus.meta["runs"]) == 2
+    assert "windows per scenario and split" in stdout and "dilemma zone" in stdout
+
+
+def test_simulate_is_deterministic(small_corpus, tmp_path):
+    out, _ = small_corpus
+    _tlprob("simulate", "--out", str(tmp_path / "again"), "--runs", "2", "--duration", "120", "--seed", "5",
+            "--workers", "2", "--quiet")
+    a, b = pd.read_parquet(out / "tracks.parquet"), pd.read_parquet(tmp_path / "again" / "tracks.parquet")
+    pd.testing.assert_frame_equal(a, b)
+
+
+def test_corpus_summary_json_and_plot(small_corpus, tmp_path):
+    out, _ = small_corpus
+    _tlprob("corpus", str(out), "--json", str(tmp_path / "s.json"), "--plot", str(tmp_path / "dz.png"))
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["runs"] == 2 and summary["trips"] > 10
+    assert (tmp_path / "dz.png").stat().st_size > 10_000
+
+
+def test_bad_input_exits_2_with_one_line(tmp_path):
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "tracks.csv").write_text("trip_id,time\n1,0.0\n")
+    (bad / "signals.csv").write_text("start,end,phase\n0,10,G\n")
+    done = _tlprob("corpus", str(bad), check=False)
+    assert done.returncode == 2
+    assert done.stderr.startswith("tlprob: error: ") and "[rule: missing_column]" in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1

@@ -1,0 +1,112 @@
+"""The embedded default corpus: size, scenarios, dilemma zone, noise model and reproducibility."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from tlprob.data.events import TTS_BINS, stop_fraction_table, yellow_onset_events
+from tlprob.data.noise import SensorNoise
+from tlprob.data.schema import validate_tracks
+from tlprob.data.sumo.corpus import regenerate_run
+from tlprob.data.windows import SCENARIOS
+
+
+def test_at_least_100k_windows_with_all_six_scenarios(corpus_windows):
+    short, long = corpus_windows
+    assert len(short) >= 100_000
+    labels = set(short.meta["scenario"]) | set(long.meta["scenario"])
+    assert set(SCENARIOS) <= labels
+    test = short.meta[short.meta.split == "test"].scenario.value_counts()
+    assert test["GY"] >= 150 and test["YR"] >= 150
+    assert (long.meta.split == "test").sum() >= 60 and (long.meta.scenario == "GYR").all()
+
+
+def test_splits_share_no_run_and_no_vehicle(corpus_windows):
+    meta = corpus_windows[0].meta
+    assert meta.groupby("run_id").split.nunique().max() == 1
+    assert meta.groupby("vehicle_id").split.nunique().max() == 1
+    assert set(meta.split) == {"train", "val", "test"}
+
+
+def test_departure_and_arrival_sublabels_exist(corpus_windows):
+    meta = corpus_windows[0].meta
+    assert meta.d0.sum() > 1000 and meta.a0.sum() > 1000
+    # departures happen on green (a few queued cars move up to the line during red)
+    assert meta.loc[meta.d0, "scenario"].isin(["G", "RG", "GY"]).mean() > 0.99
+
+
+def test_dilemma_zone_is_a_zone_not_a_cutoff(corpus):
+    events, undecided = yellow_onset_events(corpus)
+    table = stop_fraction_table(events, TTS_BINS)
+    frac, n = table["stop_fraction"], table["events"]
+    assert (n >= 30).all(), table
+    assert frac["1.5-2 s"] <= 0.20
+    assert 0.25 <= frac["2-3 s"] <= 0.75 and 0.25 <= frac["3-4 s"] <= 0.75
+    assert frac["4-6 s"] >= 0.80
+    assert frac.is_monotonic_increasing
+    assert undecided <= 0.02 * len(events)
+
+
+def test_measurement_noise_matches_the_documented_sigmas(corpus):
+    tr = corpus.tracks
+    noise = SensorNoise()
+    moving = tr["v_true"] > 1.0
+    for q in ("d", "a", "fv_range", "fv_range_rate"):
+        err = (tr[q] - tr[f"{q}_true"]).dropna()
+        assert abs(err.mean()) < 0.01 and err.std() == pytest.approx(noise.sigma(q), rel=0.03), q
+    err_v = (tr.loc[moving, "v"] - tr.loc[moving, "v_true"])
+    assert err_v.std() == pytest.approx(noise.v_sigma, rel=0.03) and (tr["v"] >= 0).all()
+
+
+def test_truth_is_physically_valid(corpus):
+    tr = corpus.tracks
+    dv = tr.groupby("trip_id")["v_true"].diff() / 0.1
+    assert dv.min() >= -9.01 and dv.max() <= 3.6  # emergency decel and the strongest accel
+    same = dv.notna()
+    np.testing.assert_allclose(tr.loc[same, "a_true"], dv[same], atol=2e-3)  # Euler: a[n] = (v[n] - v[n-1]) / dt
+    g = tr.groupby("trip_id")
+    ddist = -g["d_true"].diff()
+    assert ddist.min() >= -1e-3  # never moves backwards
+    # positions follow the speeds by the paper's trapezoidal rule (eq. 7), to float32 precision
+    trapezoid = 0.5 * (tr["v_true"] + g["v_true"].shift()) * 0.1
+    assert (ddist - trapezoid).abs().max() < 2e-4
+    assert g["time"].apply(lambda t: np.allclose(np.diff(t), 0.1)).all()
+    info = [run["info"] for run in corpus.meta["runs"]]
+    assert sum(i["collisions"] + i["teleports"] + i["trips_unfinished"] + i["trips_never_inserted"] for i in info) == 0
+
+
+def test_signal_plans_are_within_the_specified_ranges(corpus):
+    sig = corpus.signals.to_frame()
+    last = sig.groupby(["run_id", "signal_group"])["end"].transform("max") == sig["end"]  # cut off at the end of a run
+    sig = sig[~last]
+    dur = sig["end"] - sig["start"]
+    yellow = dur[sig.phase == "Y"]
+    assert yellow.between(2.99, 4.01).all()
+    for run in corpus.meta["runs"]:
+        plan = run["plan"]
+        assert 90 <= plan["cycle"] <= 120 and 3 <= plan["yellow"] <= 4 and 1 <= plan["all_red"] <= 2
+    controls = {r["plan"]["control"] for r in corpus.meta["runs"]}
+    assert controls == {"fixed", "actuated"}
+    demand = pd.Series({r["tod_start"]: r["info"]["trips_recorded"] for r in corpus.meta["runs"]})
+    assert demand[demand.index >= 16.0].iloc[:2].mean() > 5 * demand[demand.index < 4.0].mean()  # PM peak vs night
+
+
+def test_a_run_regenerates_identically(corpus):
+    run_id = 3  # a night run: seconds to simulate
+    tracks, signals = regenerate_run(corpus.meta, run_id)
+    regenerated, _ = validate_tracks(tracks)
+    shipped = corpus.tracks[corpus.tracks.run_id == run_id].reset_index(drop=True)
+    assert len(regenerated) == len(shipped) > 1000
+    for col in shipped.columns:
+        a, b = shipped[col].to_numpy(), regenerated[col].to_numpy()
+        if a.dtype.kind == "f" and col != "time":
+            b = b.astype(np.float32).astype(np.float64)  # the shipped file stores float32
+            assert np.array_equal(a, b, equal_nan=True), col
+        else:
+            assert np.array_equal(a, b), col
+    shipped_sig = corpus.signals.to_frame().query("run_id == @run_id").reset_index(drop=True)
+    from tlprob.data import SignalTimeline
+    regen_sig = SignalTimeline.from_frame(signals).to_frame()
+    pd.testing.assert_frame_equal(shipped_sig, regen_sig, check_dtype=False, check_categorical=False)
