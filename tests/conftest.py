@@ -43,3 +43,11 @@ def synthetic_tracks(n_trips: int = 3, steps: int = 120, dt: float = 0.1, seed: 
 @pytest.fixture
 def tracks_table():
     return synthetic_tracks()
+
+
+@pytest.fixture(scope="session")
+def tracked_corpus(corpus):
+    """The embedded corpus, filtered and smoothed with the default tracker."""
+    from tlprob.tracking import track
+
+    return track(corpus, progress=False)[0]

@@ -61,3 +61,12 @@ def test_bad_input_exits_2_with_one_line(tmp_path):
     assert done.returncode == 2
     assert done.stderr.startswith("tlprob: error: ") and "[rule: missing_column]" in done.stderr
     assert len(done.stderr.strip().splitlines()) == 1
+
+
+def test_track_writes_a_tracked_corpus(small_corpus, tmp_path):
+    out, _ = small_corpus
+    done = _tlprob("track", str(out), "--out", str(tmp_path / "tracked"), "--quiet")
+    assert "rts smoother" in done.stdout and "ego_dv" in done.stdout
+    tracked = load_corpus(tmp_path / "tracked")
+    assert {"d_est", "v_filt", "cov_filt_vv", "fv_range_est"} <= set(tracked.tracks.columns)
+    assert "tracker" in tracked.meta

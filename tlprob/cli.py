@@ -42,6 +42,27 @@ def _corpus(args: argparse.Namespace) -> int:
     return 0
 
 
+def _track(args: argparse.Namespace) -> int:
+    from tlprob.data import default_corpus, load_corpus
+    from tlprob.tracking import TrackerParams, estimate_params, track
+    from tlprob.tracking.assess import nees_test, rmse_table
+
+    corpus = load_corpus(args.path) if args.path else default_corpus()
+    params = TrackerParams()
+    if args.fit:
+        print(f"fitting tracker noise on {min(args.fit_trips, corpus.tracks.trip_id.nunique())} trips ...")
+        params = estimate_params(corpus.tracks, params, max_tracks=args.fit_trips, fit_measurement=not args.known_sensors)
+        print(json.dumps(params.to_dict(), indent=2))
+    tracked, report = track(corpus, params, progress=not args.quiet)
+    print(report)
+    if "d_true" in tracked.tracks:
+        print(rmse_table(tracked.tracks).round(4).to_string())
+        print(nees_test(tracked.tracks).round(3).to_string())
+    if args.out:
+        print(f"wrote {tracked.save(args.out)}")
+    return 0
+
+
 def _demo(args: argparse.Namespace) -> int:
     from tlprob.data import default_corpus
     from tlprob.data.summary import plot_dilemma, summarize
@@ -73,6 +94,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", help="write the dilemma-zone plot to this PNG")
     p.add_argument("--json", help="write the summary as JSON")
     p.set_defaults(func=_corpus)
+
+    p = sub.add_parser("track", help="Kalman-filter and RTS-smooth every trip and lead track of a corpus")
+    p.add_argument("path", nargs="?", help="corpus directory (default: the embedded corpus)")
+    p.add_argument("--out", help="write the tracked corpus (tracks with *_est, *_filt, cov_filt_* columns) here")
+    p.add_argument("--fit", action="store_true", help="first fit the noise parameters to this corpus (max likelihood)")
+    p.add_argument("--fit-trips", type=int, default=100, help="trips used by --fit (default 100)")
+    p.add_argument("--known-sensors", action="store_true", help="with --fit: keep the measurement sigmas, fit the process only")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_track)
 
     p = sub.add_parser("demo", help="the main job on the embedded corpus")
     p.add_argument("--out", default="out/demo", help="output directory (default out/demo)")

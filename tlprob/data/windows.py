@@ -29,7 +29,7 @@ from tlprob.data.io import Corpus
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH, Phase
 
 #: Input sources: which table columns feed the model, by the suffix of their names.
-SOURCES: dict[str, str] = {"measured": "", "truth": "_true", "tracked": "_est"}
+SOURCES: dict[str, str] = {"measured": "", "truth": "_true", "tracked": "_est", "filtered": "_filt"}
 #: Quantities that come in one column per source.
 STATE_QUANTITIES = ("d", "v", "fv_range", "fv_range_rate", "fv_d", "fv_v")
 #: The six scenarios of the paper's evaluation.
@@ -45,8 +45,9 @@ class WindowSpec:
     Attributes:
         grid: step, history length and horizons.
         stride: grid steps between the origins of consecutive windows of a trip.
-        source: which columns feed the model inputs: ``"measured"``, ``"truth"`` or ``"tracked"``
-            (the estimates ``<q>_est`` written by :mod:`tlprob.tracking`).
+        source: which columns feed the model inputs: ``"measured"``, ``"truth"``, ``"tracked"``
+            (the RTS-smoothed estimates ``<q>_est`` of :mod:`tlprob.tracking`) or ``"filtered"``
+            (its online estimates ``<q>_filt``, what a live tracker knows at each time).
         fv_length: length assumed for the front vehicle when deriving its position, m.
         max_gap: raw samples further apart than this, s, break a trip (no window spans a dropout).
         stop_speed: speeds below this count as standing, m/s (sub-labels d0 and a0).

@@ -1,0 +1,214 @@
+"""Process and measurement models of the ego and lead trackers (SI units, filterpy notation).
+
+**Ego** state ``x = [d, v, a]``: distance to the stop line (m), speed (m/s), acceleration (m/s²),
+with ``d' = -v`` (d shrinks while approaching). **Lead** state ``x = [r, ṙ, a_r]``: range (m),
+range rate (m/s) and relative acceleration ``a_r = a_FV - a_HV`` (m/s²), with ``r' = ṙ``.
+
+Both use the Singer model for the acceleration, a first-order Gauss-Markov process
+``a' = -a / tau + w`` with ``E[w(t) w(s)] = (2 sigma² / tau) δ(t - s)``: stationary standard
+deviation ``sigma`` and correlation time ``tau``, plus white noise of spectral density ``q²`` on the
+rate itself (``v' = a + u``), which carries the step-to-step jitter of real (and SUMO's) speed that
+a smooth acceleration cannot. Irregular steps and dropouts need nothing special:
+``F = expm(A·dt)`` and ``Q = ∫ F(s) G q Gᵀ F(s)ᵀ ds`` (Van Loan) for any ``dt``.
+
+The filter state is Gaussian and unconstrained; estimates handed out are projected onto what is
+physically possible (speed >= 0), which keeps the filter unbiased at standstill.
+
+Measurements are ``z = H x + e`` with diagonal ``R``: GPS position and Doppler speed and IMU
+acceleration for the ego, radar range and range rate for the lead. A GPS speed is a magnitude, so
+standing vehicles read ``max(0, v + e)``: readings at or below ``censor_speed`` are *censored*
+(``v + e <= censor_speed``) and enter through an equivalent Gaussian pseudo-measurement that
+matches the moments of the probit posterior (:func:`censored_pseudo_measurement`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from functools import lru_cache
+
+import numpy as np
+from scipy.linalg import expm
+from scipy.special import log_ndtr
+
+
+@dataclass(frozen=True)
+class TrackerParams:
+    """Noise and logic parameters of the trackers (SI units; sigmas are standard deviations).
+
+    The defaults are the corpus's documented sensor sigmas and the process parameters that
+    :func:`tlprob.tracking.estimate_params` (``fit_measurement=False``, 100 trips, seed 0) fits on
+    the train split of the embedded corpus: ``python benchmarks/bench_tracking.py --fit``.
+
+    Attributes:
+        d_sigma, v_sigma, a_sigma: GPS position (m), GPS speed (m/s), IMU acceleration (m/s²).
+        range_sigma, range_rate_sigma: radar range (m) and range rate (m/s).
+        ego_tau, ego_accel_sigma: Singer correlation time (s) and acceleration std (m/s²) of the HV.
+        ego_rate_noise: white noise on the HV's speed, m/s per √s.
+        lead_tau, lead_accel_sigma, lead_rate_noise: the same for the lead's range rate.
+        gate: a scalar innovation farther than ``gate`` standard deviations is an outlier, rejected;
+            but a speed or acceleration beyond the gate twice in a row is a manoeuvre, accepted.
+            (Braking onsets of the corpus's drivers give genuine 5-7 sigma acceleration innovations.)
+        reinit_after: that many consecutive rejected ego positions re-initialise the ego track.
+        lead_reinit_after: that many consecutive rejected ranges start a new lead track (a cut-in).
+        censor_speed: speed readings at or below this are censored (a standing vehicle), m/s.
+        init_accel_sigma: prior std of the acceleration of a new track, m/s².
+    """
+
+    d_sigma: float = 1.0
+    v_sigma: float = 0.10
+    a_sigma: float = 0.20
+    range_sigma: float = 0.30
+    range_rate_sigma: float = 0.15
+    ego_tau: float = 0.631
+    ego_accel_sigma: float = 1.102
+    ego_rate_noise: float = 0.0
+    lead_tau: float = 4.457
+    lead_accel_sigma: float = 1.018
+    lead_rate_noise: float = 0.276
+    gate: float = 8.0
+    reinit_after: int = 10
+    lead_reinit_after: int = 1
+    censor_speed: float = 0.005
+    init_accel_sigma: float = 1.5
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "censor_speed" or f.name.endswith("rate_noise"):
+                ok = np.isfinite(value) and value >= 0
+            elif f.name.endswith("reinit_after"):
+                ok = isinstance(value, int) and value >= 1
+            else:
+                ok = np.isfinite(value) and value > 0
+            if not ok:
+                raise ValueError(f"The {f.name!r} parameter of TrackerParams must be "
+                                 f"{'an int >= 1' if 'reinit' in f.name else '>= 0' if f.name == 'censor_speed' or 'rate_noise' in f.name else '> 0'}"
+                                 f". Got {value!r} instead.")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def ego(self) -> "Model":
+        return Model(sign=-1.0, tau=self.ego_tau, accel_sigma=self.ego_accel_sigma, rate_noise=self.ego_rate_noise,
+                     sigmas=(self.d_sigma, self.v_sigma, self.a_sigma), gate=self.gate, reinit_after=self.reinit_after,
+                     censor=self.censor_speed, init_accel_sigma=self.init_accel_sigma, nonnegative_rate=True)
+
+    def lead(self) -> "Model":
+        return Model(sign=1.0, tau=self.lead_tau, accel_sigma=self.lead_accel_sigma, rate_noise=self.lead_rate_noise,
+                     sigmas=(self.range_sigma, self.range_rate_sigma, np.inf), gate=self.gate,
+                     reinit_after=self.lead_reinit_after, censor=None, init_accel_sigma=self.init_accel_sigma,
+                     nonnegative_rate=False)
+
+
+@dataclass(frozen=True)
+class Model:
+    """One tracker's model: ``x = [p, p', a]`` with ``dp/dt = sign · v``.
+
+    Attributes:
+        sign: -1 for the ego (d shrinks as it drives), +1 for the lead range.
+        sigmas: measurement std of the three state components (``inf``: never measured).
+        censor: censoring threshold of the second component (ego speed), or ``None``.
+        nonnegative_rate: the second component is a speed: estimates handed out are clipped at 0.
+    """
+
+    sign: float
+    tau: float
+    accel_sigma: float
+    rate_noise: float
+    sigmas: tuple[float, float, float]
+    gate: float
+    reinit_after: int
+    censor: float | None
+    init_accel_sigma: float
+    nonnegative_rate: bool
+
+    def transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(F, Q)`` for a step of ``dt`` seconds (cached on ``dt`` rounded to 1 µs)."""
+        return _singer(round(float(dt), 6), self.sign, self.tau, self.accel_sigma, self.rate_noise)
+
+    def initial(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """State mean (3,) and covariance (3, 3) of a new track from a measurement ``z`` (NaN: missing)."""
+        x = np.where(np.isfinite(z), z, 0.0)
+        var = np.array([self.sigmas[0] ** 2, self.sigmas[1] ** 2, self.init_accel_sigma ** 2])
+        if np.isfinite(self.sigmas[2]) and np.isfinite(z[2]):
+            var[2] = self.sigmas[2] ** 2
+        if not np.isfinite(z[1]):
+            var[1] = 10.0 ** 2
+        return x, np.diag(var)
+
+
+@lru_cache(maxsize=4096)
+def _singer(dt: float, sign: float, tau: float, sigma: float, rate_noise: float) -> tuple[np.ndarray, np.ndarray]:
+    """``F, Q`` of the Singer model plus white rate noise for a step of ``dt`` seconds.
+
+    Van Loan's matrix exponential is exact and accurate while ``dt / tau`` is moderate; for long
+    steps (dropouts) its ``exp(+dt / tau)`` block overflows, and Singer's (1970) closed form, free
+    of cancellation there, is used instead.
+    """
+    if dt / tau <= 2.0:
+        F, Q = _van_loan(dt, sign, tau, sigma, rate_noise)
+    else:
+        F, Q = _singer_closed_form(dt, sign, tau, sigma, rate_noise)
+    Q = 0.5 * (Q + Q.T)
+    F.setflags(write=False)
+    Q.setflags(write=False)
+    return F, Q
+
+
+def _van_loan(dt, sign, tau, sigma, rate_noise):
+    A = np.array([[0.0, sign, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0 / tau]])
+    GqG = np.diag([0.0, rate_noise**2, 2.0 * sigma**2 / tau])
+    # expm([[-A, GqG'], [0, A']] dt) = [[., F^-1 Q], [0, F']]
+    M = np.zeros((6, 6))
+    M[:3, :3], M[:3, 3:], M[3:, 3:] = -A, GqG, A.T
+    E = expm(M * dt)
+    F = E[3:, 3:].T
+    return F, F @ E[:3, 3:]
+
+
+def _singer_closed_form(h, s, tau, sigma, rate_noise):
+    b = 1.0 / tau
+    E = np.exp(-b * h)
+    F = np.array([[1.0, s * h, s * (b * h - 1.0 + E) / b**2], [0.0, 1.0, (1.0 - E) / b], [0.0, 0.0, E]])
+    q = 2.0 * sigma**2 * b  # spectral density of the acceleration's driving noise
+    q11 = (1 - E**2 + 2 * b * h + 2 * b**3 * h**3 / 3 - 2 * b**2 * h**2 - 4 * b * h * E) / (2 * b**5)
+    q12 = (E**2 + 1 - 2 * E + 2 * b * h * E - 2 * b * h + b**2 * h**2) / (2 * b**4)
+    q13 = (1 - E**2 - 2 * b * h * E) / (2 * b**3)
+    q22 = (4 * E - 3 - E**2 + 2 * b * h) / (2 * b**3)
+    q23 = (E**2 + 1 - 2 * E) / (2 * b**2)
+    q33 = (1 - E**2) / (2 * b)
+    Q = q * np.array([[q11, s * q12, s * q13], [s * q12, q22, q23], [s * q13, q23, q33]])
+    r = rate_noise**2  # white noise on the rate: a random walk of the speed
+    Q += r * np.array([[h**3 / 3, s * h**2 / 2, 0.0], [s * h**2 / 2, h, 0.0], [0.0, 0.0, 0.0]])
+    return F, Q
+
+
+def censored_pseudo_measurement(mean: np.ndarray, var: np.ndarray, threshold: float, sigma: float
+                                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Equivalent Gaussian measurement of a censored reading ``v + e <= threshold``.
+
+    Moment matching of the posterior ``N(v; mean, var) · Φ((threshold - v) / sigma)`` (the probit
+    update of expectation propagation), turned into the ``(z, R)`` that a Kalman update needs to
+    produce the same posterior mean and variance of ``v``.
+
+    Args:
+        mean, var: prior mean (m/s) and variance ((m/s)²) of the speed, any shape.
+        threshold: censoring threshold, m/s.
+        sigma: speed measurement std, m/s.
+
+    Returns:
+        ``(z, R, informative)``: pseudo-measurement and its variance, and whether it carries
+        information (``False`` where the reading is no surprise and the update is skipped).
+    """
+    mean, var = np.asarray(mean, float), np.asarray(var, float)
+    scale = np.sqrt(var + sigma**2)
+    alpha = (threshold - mean) / scale
+    lam = np.exp(-0.5 * alpha**2 - 0.5 * np.log(2 * np.pi) - log_ndtr(alpha))  # φ(α) / Φ(α)
+    post_mean = mean - var * lam / scale
+    post_var = var - var**2 / scale**2 * lam * (alpha + lam)
+    post_var = np.maximum(post_var, 1e-12)
+    gain = 1.0 / post_var - 1.0 / var
+    informative = gain > 1e-9
+    R_finite = 1.0 / np.where(informative, gain, 1.0)
+    z = np.where(informative, R_finite * (post_mean / post_var - mean / var), 0.0)
+    return z, np.where(informative, R_finite, np.inf), informative
