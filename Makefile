@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: install demo test corpus bench clean
+.PHONY: install demo test corpus models bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,9 @@ test: $(STAMP)
 
 corpus: $(STAMP)
 	$(BIN)/tlprob simulate --out tlprob/assets/corpus
+
+models: $(STAMP)
+	$(BIN)/tlprob train --out tlprob/assets/models --work runs/train
 
 bench: $(STAMP)
 	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done

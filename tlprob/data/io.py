@@ -69,7 +69,7 @@ def load_signals(path: str | os.PathLike) -> SignalTimeline:
     return SignalTimeline.from_frame(table, source=str(path), csv=is_csv)
 
 
-def _atomic_write(path: Path, write) -> None:
+def atomic_write(path: Path, write) -> None:
     """Write through a temporary file in the same directory, then rename: never a half-written file."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -111,11 +111,11 @@ def save_tracks(tracks: pd.DataFrame, path: str | os.PathLike) -> None:
     if _format(path) == "csv":
         out = tracks.copy()
         out["tl_phase"] = [Phase(p).name for p in out["tl_phase"]]
-        _atomic_write(path, lambda tmp: out.to_csv(tmp, index=False))
+        atomic_write(path, lambda tmp: out.to_csv(tmp, index=False))
         return
     table = tracks_to_arrow(tracks)
     floats = [f.name for f in table.schema if pa.types.is_floating(f.type)]
-    _atomic_write(path, lambda tmp: pq.write_table(
+    atomic_write(path, lambda tmp: pq.write_table(
         table, tmp, compression="zstd", compression_level=19, use_byte_stream_split=floats,
         use_dictionary=[f.name for f in table.schema if not pa.types.is_floating(f.type)],
     ))
@@ -126,9 +126,9 @@ def save_signals(signals: SignalTimeline, path: str | os.PathLike) -> None:
     path = Path(path)
     frame = signals.to_frame()
     if _format(path) == "csv":
-        _atomic_write(path, lambda tmp: frame.to_csv(tmp, index=False))
+        atomic_write(path, lambda tmp: frame.to_csv(tmp, index=False))
     else:
-        _atomic_write(path, lambda tmp: pq.write_table(pa.Table.from_pandas(frame, preserve_index=False), tmp,
+        atomic_write(path, lambda tmp: pq.write_table(pa.Table.from_pandas(frame, preserve_index=False), tmp,
                                                         compression="zstd"))
 
 
@@ -167,8 +167,8 @@ class Corpus:
         save_signals(self.signals, directory / f"signals.{fmt}")
         if self.drivers is not None:
             table = pa.Table.from_pandas(self.drivers.reset_index(), preserve_index=False)
-            _atomic_write(directory / "drivers.parquet", lambda tmp: pq.write_table(table, tmp, compression="zstd"))
-        _atomic_write(directory / "meta.json", lambda tmp: Path(tmp).write_text(json.dumps(self.meta, indent=2)))
+            atomic_write(directory / "drivers.parquet", lambda tmp: pq.write_table(table, tmp, compression="zstd"))
+        atomic_write(directory / "meta.json", lambda tmp: Path(tmp).write_text(json.dumps(self.meta, indent=2)))
         return directory
 
 

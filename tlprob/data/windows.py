@@ -19,7 +19,7 @@ into connected components of shared run or vehicle, and whole components go to a
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -362,3 +362,34 @@ def assign_splits(tracks: pd.DataFrame, fractions: tuple[float, float, float] = 
         chosen[comp] = SPLITS[k]
         filled[k] += rows
     return trips["component"].map(chosen).rename("split")
+
+
+def windows_at(grid: Grid, spec: WindowSpec, trip_ids: np.ndarray, t0: np.ndarray, horizon_steps: int) -> tuple[Windows, np.ndarray]:
+    """Windows with their origin at given times (the first grid time at or after each ``t0``) of given trips.
+
+    Returns:
+        ``(windows, found)``: the windows that fit inside a segment (history and horizon), and a
+        boolean mask over the inputs saying which did.
+    """
+    H, F = spec.grid.history_steps, horizon_steps
+    time = grid.columns["time"]
+    segs = grid.trips.reset_index(drop=True)
+    by_trip = segs.groupby("trip_id").indices
+    starts, found, rows = [], np.zeros(len(t0), dtype=bool), []
+    for i, (trip, t) in enumerate(zip(trip_ids, t0)):
+        for s in by_trip.get(trip, []):
+            first, stop = int(segs.at[s, "first"]), int(segs.at[s, "stop"])
+            origin = first + int(np.searchsorted(time[first:stop], t - 1e-6))
+            if origin - (H - 1) >= first and origin + F < stop:
+                starts.append(origin - (H - 1))
+                rows.append(s)
+                found[i] = True
+                break
+    start = np.asarray(starts, dtype=np.int64)
+    trips = segs.iloc[rows]
+    origin = start + H - 1
+    meta = pd.DataFrame({"trip_id": trips["trip_id"].to_numpy(), "run_id": trips["run_id"].to_numpy(),
+                         "vehicle_id": trips["vehicle_id"].to_numpy(), "signal_group": trips["signal_group"].to_numpy(),
+                         "t0": time[origin] if len(origin) else np.empty(0),
+                         "scenario": _window_labels(grid.columns["tl_phase"], origin, F) if len(origin) else np.empty(0, object)})
+    return Windows(grid=grid, start=start, horizon_steps=F, spec=spec, meta=meta), found

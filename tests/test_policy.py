@@ -1,0 +1,197 @@
+"""Policy networks, the Pyro generative model, kinematics and model files."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from pyro import poutine
+from pyro.poutine.util import site_is_subsample
+
+from tlprob.data.schema import Phase
+from tlprob.errors import DataError
+from tlprob.inference.model import (A_MIN, RolloutInputs, TeacherBatch, kinematics, sequence_log_likelihood,
+                                    trajectory_model)
+from tlprob.policy.features import Normaliser, context_size
+from tlprob.policy.modelfile import load_policy, save_policy
+from tlprob.policy.networks import PolicyConfig, PolicyNet
+
+NORM = Normaliser(80.0, 80.0, 8.0, 7.5, 30.0, 25.0, -2.0, 6.0, 24.0, 17.0, -0.1, 1.1)
+
+
+def _net(variant="All", head="mdn", seed=0):
+    torch.manual_seed(seed)
+    return PolicyNet(PolicyConfig(variant=variant, head=head), NORM)
+
+
+def _batch(B=6, H=10, F=12, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    hist_v = 5 + 5 * torch.rand(B, H, generator=g)
+    hist_d = 120 - torch.cumsum(hist_v * 0.2, 1)
+    return TeacherBatch(hist_d, hist_v, 0.8 * torch.randn(B, F, generator=g), torch.rand(B, F, generator=g) > 0.4,
+                        hist_d[:, -1:] - 25 - torch.arange(F) * 1.0, torch.full((B, F), 6.0),
+                        torch.randint(0, 4, (B, F), generator=g), 30 * torch.rand(B, F, generator=g), 24 * torch.rand(B, generator=g))
+
+
+@pytest.mark.parametrize("variant, size", [("All", 10), ("NoFV", 7), ("NoTL", 5), ("NoFVTL", 2)])
+def test_context_variants_and_explicit_absence(variant, size):
+    assert context_size(variant) == size
+    ctx = NORM.context(variant, torch.tensor([True, False]), torch.tensor([30.0, float("nan")]),
+                       torch.tensor([-2.0, float("nan")]), torch.tensor([int(Phase.R), int(Phase.NO_DATA)]),
+                       torch.tensor([10.0, float("nan")]), torch.tensor([8.0, 8.0]))
+    assert ctx.shape == (2, size) and torch.isfinite(ctx).all()
+    if variant in ("All", "NoTL"):  # absent FV: the flag and zeros, not a gap that looks real
+        assert ctx[1, :3].tolist() == [0.0, 0.0, 0.0] and ctx[0, 0] == 1.0
+    if variant in ("All", "NoFV"):
+        tl = ctx[:, 3:8] if variant == "All" else ctx[:, :5]
+        assert tl[0].tolist()[:3] == [0.0, 0.0, 1.0] and tl[1].tolist() == [0.0, 0.0, 0.0, 0.0, 1.0]
+
+
+def test_step_by_step_lstm_equals_the_fused_one():
+    net = _net()
+    states = torch.randn(5, 14, 2)
+    out, (h, c) = net.encode(states)
+    _, hc = net.encode(states[:, :6])
+    for t in range(6, 14):
+        top, hc = net.step(states[:, t], hc)
+        torch.testing.assert_close(top, out[:, t], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(torch.stack(hc[1]), c, atol=1e-5, rtol=1e-5)
+
+
+def test_mixture_log_prob_is_stable_and_correct():
+    net = _net()
+    h, ctx = torch.randn(7, net.config.lstm_hidden) * 50, torch.randn(7, 10) * 50  # saturating inputs
+    a = torch.tensor([-9.0, -3.0, 0.0, 0.0, 1.0, 3.9, 20.0])
+    lp = net.log_prob(h, ctx, a)
+    assert torch.isfinite(lp).all()
+    torch.testing.assert_close(lp, net.distribution(h, ctx).log_prob(a), atol=1e-4, rtol=1e-5)
+    assert (net.head(h, ctx)["scale"] >= net.config.scale_floor).all()
+
+
+def test_pyro_log_likelihood_equals_the_training_objective():
+    net, batch = _net(), _batch()
+    trace = poutine.trace(trajectory_model).get_trace(net, batch.inputs(), batch.actions.shape[1], 0.2, actions=batch.actions)
+    sites = [n for n, s in trace.nodes.items() if s["type"] == "sample" and not site_is_subsample(s)]
+    assert sites == [f"a_{k}" for k in range(batch.actions.shape[1])] and all(trace.nodes[s]["is_observed"] for s in sites)
+    torch.testing.assert_close(trace.log_prob_sum(), sequence_log_likelihood(net, batch, 0.2).sum(), atol=1e-3, rtol=1e-5)
+
+
+def test_kinematics_follow_eq_6_7_keep_speed_nonnegative_and_bound_actions():
+    d, v, a = torch.tensor([50.0, 5.0, 5.0]), torch.tensor([10.0, 1.0, 3.0]), torch.tensor([-2.0, -9.0, -50.0])
+    d1, v1, a_eff = kinematics(d, v, a, 0.2)
+    torch.testing.assert_close(v1, torch.tensor([9.6, 0.0, 3.0 + A_MIN * 0.2]))
+    torch.testing.assert_close(d1, d - 0.5 * (v + v1) * 0.2)
+    torch.testing.assert_close(a_eff, torch.tensor([-2.0, -5.0, A_MIN]))
+
+
+def test_deterministic_rollout_equals_the_closed_form_of_eq_8():
+    """With a constant action the paper's eq. 8 sums to d_N = d_0 - v_0 T - a T²/2, v_N = v_0 + a T."""
+    net = _net(head="deterministic")
+    with torch.no_grad():
+        net.mlp[-1].weight.zero_()
+        net.mlp[-1].bias.fill_((-1.5 - NORM.a_mean) / NORM.a_std)  # f_d = -1.5 m/s² everywhere
+    b = _batch(B=2, F=20)
+    inputs = RolloutInputs(b.hist_d, b.hist_v, b.tl_phase, b.tl_elapsed, b.tod, torch.zeros(2, dtype=torch.bool))
+    out = trajectory_model(net, inputs, 20, 0.2)
+    T = 0.2 * torch.arange(1, 21)
+    d0, v0 = b.hist_d[:, -1:], b.hist_v[:, -1:]
+    v_expected = torch.clamp(v0 - 1.5 * T, min=0)
+    t_stop = v0 / 1.5
+    d_expected = torch.where(T < t_stop, d0 - v0 * T + 0.75 * T**2, d0 - v0 * t_stop + 0.75 * t_stop**2)
+    torch.testing.assert_close(out["v"], v_expected, atol=1e-4, rtol=1e-5)
+    # the step in which the vehicle comes to rest integrates the clamped speed by the trapezoid rule
+    assert torch.allclose(out["d"], d_expected, atol=0.05)
+    torch.testing.assert_close(out["d"][:, :8], d_expected[:, :8], atol=1e-4, rtol=1e-5)
+
+
+def test_particles_and_fv_rollout_shapes_and_physics():
+    net, fv = _net(), _net("NoFV", seed=1)
+    b = _batch(B=3, F=15)
+    inputs = RolloutInputs(b.hist_d, b.hist_v, b.tl_phase, b.tl_elapsed, b.tod, torch.tensor([True, False, True]),
+                           b.hist_d - 30, b.hist_v, x0_cov=torch.diag(torch.tensor([0.04, 0.01])).expand(3, 2, 2))
+    trace = poutine.trace(trajectory_model).get_trace(net, inputs, 15, 0.2, fv=fv, particles=50)
+    out = trace.nodes["_RETURN"]["value"]
+    assert out["d"].shape == out["fv_d"].shape == (50, 3, 15)
+    assert (out["v"] >= 0).all() and (out["a"] >= A_MIN - 1e-5).all()
+    assert trace.nodes["x0"]["value"].shape == (50, 3, 2) and trace.nodes["fv_a_0"]["value"].shape == (50, 3)
+    torch.manual_seed(3)
+    again = trajectory_model(net, inputs, 15, 0.2, fv=fv, particles=50)
+    torch.manual_seed(3)
+    torch.testing.assert_close(trajectory_model(net, inputs, 15, 0.2, fv=fv, particles=50)["d"], again["d"])
+
+
+def test_model_files_round_trip_and_refuse_bad_files(tmp_path):
+    net = _net("NoTL")
+    save_policy(net, tmp_path / "m", dt=0.2, fingerprint="abc", metrics={"val": 1.0})
+    back, meta = load_policy(tmp_path / "m")
+    h, ctx = torch.randn(4, net.config.lstm_hidden), torch.randn(4, 5)
+    torch.testing.assert_close(back.log_prob(h, ctx, torch.zeros(4)), net.log_prob(h, ctx, torch.zeros(4)))
+    assert meta["training_fingerprint"] == "abc" and meta["config"]["variant"] == "NoTL"
+
+    weights = (tmp_path / "m.safetensors").read_bytes()
+    (tmp_path / "m.safetensors").write_bytes(weights[: len(weights) // 2])  # truncated
+    with pytest.raises(DataError, match="rule: bad_model_file"):
+        load_policy(tmp_path / "m")
+    (tmp_path / "m.safetensors").write_bytes(weights[:-9] + b"\x00" * 9)  # corrupt
+    with pytest.raises(DataError, match="do not match the hash"):
+        load_policy(tmp_path / "m")
+    (tmp_path / "m.safetensors").write_bytes(weights)
+    meta_json = json.loads((tmp_path / "m.json").read_text())
+    meta_json["config"]["lstm_hidden"] = 7  # mismatched architecture
+    (tmp_path / "m.json").write_text(json.dumps(meta_json))
+    with pytest.raises(DataError, match="do not fit the architecture"):
+        load_policy(tmp_path / "m")
+    (tmp_path / "m.json").write_text("{not json")
+    with pytest.raises(DataError, match="not valid JSON"):
+        load_policy(tmp_path / "m")
+    with pytest.raises(DataError, match="model config not found"):
+        load_policy(tmp_path / "nothing")
+    import pickle
+
+    (tmp_path / "p.safetensors").write_bytes(pickle.dumps({"weight": np.zeros(3)}))  # a pickle is never loaded
+    meta_json = json.loads(json.dumps(meta))
+    import hashlib
+
+    meta_json["weights_sha256"] = hashlib.sha256((tmp_path / "p.safetensors").read_bytes()).hexdigest()
+    (tmp_path / "p.json").write_text(json.dumps(meta_json))
+    with pytest.raises(DataError, match="cannot read safetensors"):
+        load_policy(tmp_path / "p")
+
+
+def test_training_reduces_the_loss_and_resumes_identically(tmp_path):
+    from tlprob.inference.train import TrainConfig, train_policy
+
+    data = {"train": [_batch(B=300, F=8, seed=1), _batch(B=200, F=3, seed=3)], "val": [_batch(B=60, F=8, seed=2)]}
+    cfg = PolicyConfig(head="mdn", lstm_hidden=8, mlp_hidden=16)
+    full, state = train_policy(cfg, data, NORM, 0.2, tmp_path / "a", TrainConfig(epochs=4, batch_size=64, patience=10),
+                               progress=False, log_epochs=False)
+    losses = [h["train_loss"] for h in state["history"]]
+    assert losses[-1] < losses[0]
+    import shutil
+
+    cfg4 = TrainConfig(epochs=4, batch_size=64, patience=10)
+    train_policy(cfg, data, NORM, 0.2, tmp_path / "b", cfg4, progress=False, log_epochs=False)
+    shutil.rmtree(tmp_path / "b" / "epoch-3")  # as if killed during the last epoch
+    assert sorted(p.name for p in (tmp_path / "b").iterdir() if p.is_dir()) == ["epoch-2"]
+    resumed, _ = train_policy(cfg, data, NORM, 0.2, tmp_path / "b", cfg4, resume=True, progress=False, log_epochs=False)
+    for (k, a), b in zip(full.state_dict().items(), resumed.state_dict().values()):
+        torch.testing.assert_close(a, b, msg=k)
+
+
+def test_gaussian_mixture_matches_pyro_mixture_same_family():
+    import pyro.distributions as dist
+
+    from tlprob.policy.distributions import GaussianMixture
+
+    g = torch.Generator().manual_seed(0)
+    logits, loc, scale = torch.randn(4, 3, generator=g), torch.randn(4, 3, generator=g), 0.1 + torch.rand(4, 3, generator=g)
+    mine = GaussianMixture(logits, loc, scale)
+    ref = dist.MixtureSameFamily(dist.Categorical(logits=logits), dist.Normal(loc, scale))
+    x = torch.linspace(-3, 3, 7)[:, None].expand(7, 4)
+    torch.testing.assert_close(mine.log_prob(x), ref.log_prob(x))
+    torch.manual_seed(1)
+    draws = mine.sample((40000,))
+    torch.testing.assert_close(draws.mean(0), ref.mean, atol=0.02, rtol=0)
+    torch.testing.assert_close(draws.var(0), ref.variance, atol=0.03, rtol=0.05)

@@ -1,0 +1,1 @@
+"""Inference: the Pyro generative model, training, forecasting and conditioning on measurements."""

@@ -1,0 +1,243 @@
+"""The one generative model: actions from the human policy, states by the paper's kinematics.
+
+:func:`trajectory_model` is a Pyro model. At every step ``k`` the HV's action is a ``pyro.sample``
+site ``a_k`` drawn from the policy network (an MDN: the stochastic action prior; a deterministic
+policy: a point mass), the state advances by eq. 6-7 with the speed kept >= 0 and the action
+bounded, and, when measurements are given, ``obs_k`` scores the new state under the tracker's
+measurement model. The front vehicle (FV) is either known over the horizon (teacher forcing) or
+rolled out alongside with its own policy (the paper uses f_d^NoFV), as sites ``fv_a_k``.
+
+The same model serves training (actions observed: its log-likelihood is the training objective,
+:func:`sequence_log_likelihood` computes it vectorised and a test proves the two equal),
+forecasting (particles under ``pyro.plate("particles")``) and filtering (observations given).
+
+Shapes: B vehicles, P particles, H history samples, F steps; states inside are ``(P, B)`` (or
+``(B,)`` without particles); all quantities in SI units.
+"""
+
+from __future__ import annotations
+
+from contextlib import nullcontext
+from dataclasses import dataclass
+
+import pyro
+import pyro.distributions as dist
+import torch
+from pyro import poutine
+
+from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
+from tlprob.policy.features import variant_blocks
+from tlprob.policy.networks import PolicyNet
+
+#: Physical bounds of an action, m/s²: emergency braking and the strongest acceleration.
+A_MIN, A_MAX = -9.0, 4.0
+
+
+def kinematics(d: torch.Tensor, v: torch.Tensor, a: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One step of the paper's eq. 6-7, with ``d`` the distance *to* the stop line (it decreases).
+
+    ``a`` is bounded to [A_MIN, A_MAX] and the speed kept >= 0:
+    ``v' = max(0, v + a·dt)``, ``d' = d - (v + v')·dt/2``.
+
+    Returns:
+        ``(d', v', a_eff)`` with ``a_eff = (v' - v) / dt`` the action actually applied.
+    """
+    v_next = torch.clamp(v + torch.clamp(a, A_MIN, A_MAX) * dt, min=0.0)
+    return d - 0.5 * (v + v_next) * dt, v_next, (v_next - v) / dt
+
+
+def hv_context(net: PolicyNet, d, v, fv_present, fv_d, fv_v, tl_phase, tl_elapsed, tod, fv_length=NOMINAL_VEHICLE_LENGTH):
+    """Context features of the HV at one step from its state and the FV's (range = d - fv_d - length)."""
+    r = d - fv_d - fv_length
+    rr = fv_v - v
+    return net.normaliser.context(net.config.variant, fv_present, r, rr, tl_phase, tl_elapsed, tod)
+
+
+@dataclass
+class RolloutInputs:
+    """What a rollout of B vehicles starts from (tensors, SI units).
+
+    Attributes:
+        hist_d, hist_v: (B, H) HV history, oldest first; the last sample is the origin t0.
+        tl_phase, tl_elapsed: (B, F) signal phase (int codes) and elapsed time at t0 + k·dt, or
+            (P, B, F) with one signal future per particle (when V2I data is missing and switch times
+            are sampled).
+        tod: (B,) time of day, h.
+        fv_present: (B,) an FV at t0, or (B, F) per step when ``fv_future`` is given.
+        fv_hist_d, fv_hist_v: (B, H) the FV's own history (any values where absent).
+        fv_future: optional ``(fv_d, fv_v)`` (B, F) known FV states at t0 + k·dt (teacher forcing).
+        x0_cov: optional (B, 2, 2) covariance of ``[d, v]`` at t0 (the tracker's); the rollout then
+            starts from a draw of it (site ``x0``), shifting the whole history.
+    """
+
+    hist_d: torch.Tensor
+    hist_v: torch.Tensor
+    tl_phase: torch.Tensor
+    tl_elapsed: torch.Tensor
+    tod: torch.Tensor
+    fv_present: torch.Tensor
+    fv_hist_d: torch.Tensor | None = None
+    fv_hist_v: torch.Tensor | None = None
+    fv_future: tuple[torch.Tensor, torch.Tensor] | None = None
+    x0_cov: torch.Tensor | None = None
+
+    @property
+    def batch(self) -> int:
+        return self.hist_d.shape[0]
+
+
+def _start(net: PolicyNet, hist_d: torch.Tensor, hist_v: torch.Tensor, d0: torch.Tensor, v0: torch.Tensor, fused):
+    """LSTM state after the history: ``hist`` (B, H-1) read once per vehicle, then the origin state
+    ``d0, v0`` (..., B) (one per particle when the start is drawn) read by every particle."""
+    B, n = hist_d.shape
+    _, (h, c) = net.encode(net.normaliser.state(hist_d, hist_v))  # (2, B, H)
+    shape = d0.shape
+    lift = (2,) + (1,) * (len(shape) - 1) + (B, h.shape[-1])  # (2, [1,] B, H) broadcasts over particles
+    hc = (h.reshape(lift).expand((2,) + shape + h.shape[-1:]), c.reshape(lift).expand((2,) + shape + c.shape[-1:]))
+    return net.step(net.normaliser.state(d0, v0), hc, fused)
+
+
+def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float, fv: PolicyNet | None = None,
+                     actions: torch.Tensor | None = None, observations: torch.Tensor | None = None,
+                     obs_sigma: tuple[float, float] = (1.0, 0.1), particles: int | None = None,
+                     fv_length: float = NOMINAL_VEHICLE_LENGTH) -> dict[str, torch.Tensor]:
+    """The sequential generative model of HV (and FV) trajectories.
+
+    Args:
+        hv: the HV policy (any variant; MDN or deterministic head).
+        inputs: starting histories and the signal over the horizon.
+        steps: forecast steps F.
+        dt: step, s.
+        fv: policy rolling the FV out (needed when an FV is present and ``inputs.fv_future`` is None).
+        actions: (B, F) observed HV actions, m/s² (training / scoring); None to sample.
+        observations: (B, F, 2) measured ``[d, v]`` at t0 + (k+1)·dt, NaN where not measured.
+        obs_sigma: measurement standard deviations of d (m) and v (m/s).
+        particles: draw this many particles per vehicle (plate ``particles``, dim -2).
+
+    Returns:
+        ``d``, ``v`` (…, F) states at t0 + (k+1)·dt, ``a`` (…, F) applied actions, and, with an FV,
+        ``fv_d``, ``fv_v``; ``…`` is (P, B) with particles, else (B,).
+    """
+    B = inputs.batch
+    shape = (particles, B) if particles else (B,)
+    particle_plate = pyro.plate("particles", particles, dim=-2) if particles else nullcontext()
+    with pyro.plate("vehicles", B, dim=-1), particle_plate:
+        d, v = inputs.hist_d[:, -1].expand(shape), inputs.hist_v[:, -1].expand(shape)
+        if inputs.x0_cov is not None:  # start from a draw of the tracker's state distribution at t0
+            x0 = pyro.sample("x0", dist.MultivariateNormal(torch.zeros(B, 2), covariance_matrix=inputs.x0_cov))
+            d, v = d + x0[..., 0], torch.clamp(v + x0[..., 1], min=0.0)
+        fused = hv.fused_lstm()
+        h, hc = _start(hv, inputs.hist_d[:, :-1], inputs.hist_v[:, :-1], d, v, fused)
+        static = hv.normaliser.context_static(hv.config.variant, inputs.tl_phase, inputs.tl_elapsed, inputs.tod[:, None])
+        static = static.movedim(-2, 0)  # (F, [P,] B, C): step first
+
+        rolled_fv = inputs.fv_future is None and fv is not None and bool(inputs.fv_present.any())
+        if rolled_fv:
+            f_fused = fv.fused_lstm()
+            f_d, f_v = inputs.fv_hist_d[:, -1].expand(shape), inputs.fv_hist_v[:, -1].expand(shape)
+            fh, fhc = _start(fv, inputs.fv_hist_d[:, :-1], inputs.fv_hist_v[:, :-1], f_d, f_v, f_fused)
+            f_static = fv.normaliser.context_static(fv.config.variant, inputs.tl_phase, inputs.tl_elapsed,
+                                                    inputs.tod[:, None]).movedim(-2, 0)
+            f_none = fv.normaliser.context_fv(fv.config.variant, torch.zeros(shape, dtype=torch.bool), d, d)
+        uses_fv = variant_blocks(hv.config.variant)[0]
+        no_fv = d.new_zeros(shape + (3,))
+        out = {"d": [], "v": [], "a": [], "fv_d": [], "fv_v": []}
+        for k in pyro.markov(range(steps)):
+            ctx = static[k].expand(shape + static.shape[-1:])
+            if uses_fv:
+                if inputs.fv_future is not None:
+                    present = inputs.fv_present[..., k] if inputs.fv_present.dim() == 2 else inputs.fv_present
+                    f_d_k, f_v_k = inputs.fv_future[0][..., k], inputs.fv_future[1][..., k]
+                    fv_part = hv.normaliser.context_fv(hv.config.variant, present.expand(shape), d - f_d_k - fv_length, f_v_k - v)
+                elif rolled_fv:
+                    fv_part = hv.normaliser.context_fv(hv.config.variant, inputs.fv_present.expand(shape), d - f_d - fv_length, f_v - v)
+                else:
+                    fv_part = no_fv  # no front vehicle anywhere: the flag and zeros, the same every step
+                ctx = torch.cat([fv_part, ctx], -1)
+            a = pyro.sample(f"a_{k}", hv.distribution(h, ctx), obs=None if actions is None else actions[..., k])
+            if rolled_fv:
+                f_ctx = torch.cat([f_none, f_static[k].expand(shape + f_static.shape[-1:])], -1)
+                with poutine.mask(mask=inputs.fv_present):
+                    fa = pyro.sample(f"fv_a_{k}", fv.distribution(fh, f_ctx))
+                f_d, f_v, _ = kinematics(f_d, f_v, fa, dt)
+                fh, fhc = fv.step(fv.normaliser.state(f_d, f_v), fhc, f_fused)
+                out["fv_d"].append(f_d)
+                out["fv_v"].append(f_v)
+            d, v, a_eff = kinematics(d, v, a, dt)
+            if observations is not None:
+                z = observations[..., k, :]  # a component not measured is NaN and does not count
+                seen = torch.isfinite(z).expand(shape + (2,))
+                pyro.sample(f"obs_{k}", dist.Normal(torch.stack([d, v], -1), torch.tensor(obs_sigma)).mask(seen).to_event(1),
+                            obs=torch.nan_to_num(z))
+            h, hc = hv.step(hv.normaliser.state(d, v), hc, fused)
+            out["d"].append(d)
+            out["v"].append(v)
+            out["a"].append(a_eff)
+    return {k: torch.stack(v, -1) for k, v in out.items() if v}
+
+
+@dataclass
+class TeacherBatch:
+    """Training sequences (tensors): history, observed actions and the context over the horizon.
+
+    Attributes:
+        hist_d, hist_v: (B, H) HV history (m, m/s); actions: (B, F) a_k = (v_{k+1} - v_k)/dt, m/s².
+        fv_present, fv_d, fv_v: (B, F) the FV at t0 + k·dt from the data.
+        tl_phase, tl_elapsed: (B, F); tod: (B,).
+    """
+
+    hist_d: torch.Tensor
+    hist_v: torch.Tensor
+    actions: torch.Tensor
+    fv_present: torch.Tensor
+    fv_d: torch.Tensor
+    fv_v: torch.Tensor
+    tl_phase: torch.Tensor
+    tl_elapsed: torch.Tensor
+    tod: torch.Tensor
+
+    def inputs(self) -> RolloutInputs:
+        """The same sequences as rollout inputs with the FV known (teacher forcing)."""
+        return RolloutInputs(self.hist_d, self.hist_v, self.tl_phase, self.tl_elapsed, self.tod, self.fv_present,
+                             fv_future=(self.fv_d, self.fv_v))
+
+    def index(self, idx) -> "TeacherBatch":
+        return TeacherBatch(*(getattr(self, f)[idx] for f in self.__dataclass_fields__))
+
+
+def teacher_forced_outputs(net: PolicyNet, batch: TeacherBatch, dt: float, fv_length: float = NOMINAL_VEHICLE_LENGTH):
+    """LSTM outputs and contexts of every step of ``batch``, vectorised over steps.
+
+    The future states are integrated from the observed actions with :func:`kinematics`, exactly as
+    :func:`trajectory_model` does, so both score the same thing.
+
+    Returns:
+        ``(h, context)``: ``(B, F, H)`` and ``(B, F, C)``.
+    """
+    d, v = batch.hist_d[:, -1], batch.hist_v[:, -1]
+    ds, vs = [d], [v]
+    for k in range(batch.actions.shape[1] - 1):
+        d, v, _ = kinematics(d, v, batch.actions[:, k], dt)
+        ds.append(d)
+        vs.append(v)
+    fut_d, fut_v = torch.stack(ds, 1), torch.stack(vs, 1)  # (B, F): states at t0 + k·dt
+    seq_d = torch.cat([batch.hist_d[:, :-1], fut_d], 1)
+    seq_v = torch.cat([batch.hist_v[:, :-1], fut_v], 1)
+    out, _ = net.encode(net.normaliser.state(seq_d, seq_v))
+    H = batch.hist_d.shape[1]
+    h = out[:, H - 1:]
+    ctx = hv_context(net, fut_d, fut_v, batch.fv_present, batch.fv_d, batch.fv_v, batch.tl_phase, batch.tl_elapsed,
+                     batch.tod[:, None].expand_as(fut_d), fv_length)
+    return h, ctx
+
+
+def sequence_log_likelihood(net: PolicyNet, batch: TeacherBatch, dt: float) -> torch.Tensor:
+    """log p(a_0..a_{F-1} | history, context) per sequence, (B,): the MDN training objective (eq. 5)."""
+    h, ctx = teacher_forced_outputs(net, batch, dt)
+    return net.log_prob(h, ctx, batch.actions).sum(-1)
+
+
+def sequence_squared_error(net: PolicyNet, batch: TeacherBatch, dt: float) -> torch.Tensor:
+    """Sum over steps of (a_k - f_d)², (B,): the deterministic training objective (eq. 4)."""
+    h, ctx = teacher_forced_outputs(net, batch, dt)
+    return ((net.mean_action(h, ctx) - batch.actions) ** 2).sum(-1)

@@ -1,0 +1,269 @@
+"""Behaviour cloning of the policies (the paper's eq. 4 and 5), with checkpoints and resume.
+
+MDN policies maximise the log-likelihood of the observed actions under the generative model
+(:func:`tlprob.inference.model.sequence_log_likelihood`, equal to the Pyro model's, see the tests);
+deterministic policies minimise the squared error of the most probable action. Adam, gradient
+clipping, early stopping on the validation loss.
+
+Each epoch ends with a checkpoint directory written under a temporary name and renamed into place,
+so a killed run leaves only complete checkpoints; :func:`train_policy` with ``resume=True`` starts
+from the newest one. Every epoch's data order comes from ``(seed, epoch)``, so a resumed run
+continues exactly as the uninterrupted one would have.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from tqdm.auto import tqdm
+
+from tlprob.inference.model import TeacherBatch, sequence_log_likelihood, sequence_squared_error
+from tlprob.policy.features import Normaliser
+from tlprob.policy.modelfile import save_policy
+from tlprob.policy.networks import PolicyConfig, PolicyNet
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings.
+
+    Attributes:
+        epochs: at most this many passes over the training sequences.
+        batch_size: sequences per gradient step for the longest set; shorter sets take as many more
+            sequences as keeps the actions per step the same.
+        lr: Adam learning rate at the first epoch; it decays along a cosine to ``lr_min`` at the last.
+        lr_min: learning rate of the last epoch.
+        patience: stop after this many epochs without a better validation loss.
+        grad_clip: global gradient-norm clip.
+        seed: seed of the initialisation and of every epoch's data order.
+        max_train: use at most this many training sequences (a seeded subset; None: all).
+    """
+
+    epochs: int = 10
+    batch_size: int = 256
+    lr: float = 3e-3
+    lr_min: float = 1e-4
+    patience: int = 3
+    grad_clip: float = 5.0
+    seed: int = 0
+    max_train: int | None = None
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def loss_sum(net: PolicyNet, batch: TeacherBatch, dt: float) -> torch.Tensor:
+    """Sum over sequences and steps: NLL of the actions (MDN, nats; eq. 5) or squared error (MLP; eq. 4)."""
+    if net.config.head == "mdn":
+        return -sequence_log_likelihood(net, batch, dt).sum()
+    return sequence_squared_error(net, batch, dt).sum()
+
+
+@torch.no_grad()
+def evaluate(net: PolicyNet, batches: list[TeacherBatch], dt: float, chunk: int = 2048) -> float:
+    """Loss per action over every step of every sequence of ``batches``."""
+    net.eval()
+    total, steps = 0.0, 0
+    for batch in batches:
+        for lo in range(0, len(batch.actions), chunk):
+            part = batch.index(slice(lo, lo + chunk))
+            total += float(loss_sum(net, part, dt))
+            steps += part.actions.numel()
+    return total / steps
+
+
+def _checkpoints(directory: Path) -> list[Path]:
+    return sorted((p for p in directory.glob("epoch-*") if p.is_dir()), key=lambda p: int(p.name.split("-")[1]))
+
+
+def _save_checkpoint(directory: Path, epoch: int, net: PolicyNet, opt: torch.optim.Optimizer, state: dict) -> None:
+    tmp = directory / f".epoch-{epoch}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    tensors = {f"model.{k}": v.detach().contiguous() for k, v in net.state_dict().items()}
+    opt_state = opt.state_dict()
+    for i, s in opt_state["state"].items():
+        for k, v in s.items():
+            if torch.is_tensor(v):
+                tensors[f"opt.{i}.{k}"] = v.detach().contiguous()
+    save_file(tensors, tmp / "state.safetensors")
+    (tmp / "state.json").write_text(json.dumps(state | {"epoch": epoch, "param_groups": opt_state["param_groups"]}))
+    os.replace(tmp, directory / f"epoch-{epoch}")  # atomic: a checkpoint exists whole or not at all
+    for old in _checkpoints(directory)[:-2]:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _load_checkpoint(path: Path, net: PolicyNet, opt: torch.optim.Optimizer) -> dict:
+    tensors = load_file(path / "state.safetensors")
+    state = json.loads((path / "state.json").read_text())
+    net.load_state_dict({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")})
+    opt_state = {"state": {}, "param_groups": state["param_groups"]}
+    for key, v in tensors.items():
+        if key.startswith("opt."):
+            _, i, name = key.split(".", 2)
+            opt_state["state"].setdefault(int(i), {})[name] = v
+    opt.load_state_dict(opt_state)
+    return state
+
+
+def train_policy(config: PolicyConfig, data: dict[str, list[TeacherBatch]], normaliser: Normaliser, dt: float,
+                 work_dir: str | os.PathLike, train: TrainConfig = TrainConfig(), resume: bool = False,
+                 progress: bool = True, log_epochs: bool = True) -> tuple[PolicyNet, dict]:
+    """Train one policy; returns the best network (by validation loss) and the training history.
+
+    Args:
+        data: ``train`` and ``val`` teacher-forcing sequences (a list of sets of different lengths).
+        work_dir: where the checkpoints of this model go.
+        resume: continue from the newest checkpoint in ``work_dir`` if there is one.
+        progress: show a progress bar over the batches of each epoch.
+        log_epochs: print one line per epoch (losses, and ``*`` for a new best).
+    """
+    work = Path(work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(train.seed)
+    net = PolicyNet(config, normaliser)
+    opt = torch.optim.Adam(net.parameters(), lr=train.lr)
+    trainsets = list(data["train"])
+    if train.max_train is not None:
+        rng = np.random.default_rng(train.seed)
+        trainsets = [t.index(torch.as_tensor(np.sort(rng.choice(len(t.actions), min(train.max_train, len(t.actions)),
+                                                                 replace=False)))) for t in trainsets]
+    # every batch's loss is its sum over actions divided by one constant, so the gradient is that of
+    # the likelihood of all training sequences (long and short sets weighted by their actions)
+    scale = float(train.batch_size * max(t.actions.shape[1] for t in trainsets))  # actions in a full batch
+    state = {"history": [], "best_val": math.inf, "best_epoch": -1, "stale": 0, "best_state": None}
+    start = 0
+    if resume and _checkpoints(work):
+        latest = _checkpoints(work)[-1]
+        state = _load_checkpoint(latest, net, opt)
+        start = state["epoch"] + 1
+        if log_epochs:
+            tqdm.write(f"{config.name}: resuming after epoch {start} ({latest})")
+    best_tensors = load_file(work / "best.safetensors") if (resume and (work / "best.safetensors").is_file()) else None
+    for epoch in range(start, train.epochs):
+        if state["stale"] >= train.patience:
+            break
+        net.train()
+        for group in opt.param_groups:  # a cosine schedule, a function of the epoch alone (resume-safe)
+            group["lr"] = train.lr_min + 0.5 * (train.lr - train.lr_min) * (1 + math.cos(math.pi * epoch / max(train.epochs - 1, 1)))
+        rng = np.random.default_rng([train.seed, epoch])
+        plan = []
+        longest = max(t.actions.shape[1] for t in trainsets)
+        for s, t in enumerate(trainsets):
+            order = rng.permutation(len(t.actions))
+            size = train.batch_size * longest // t.actions.shape[1]
+            plan += [(s, order[lo:lo + size]) for lo in range(0, len(order), size)]
+        plan = [plan[i] for i in rng.permutation(len(plan))]
+        started = time.perf_counter()
+        losses = []
+        bar = tqdm(plan, desc=f"{config.name} epoch {epoch + 1}/{train.epochs}", unit="batch", disable=not progress, leave=False)
+        for s, idx in bar:
+            batch = trainsets[s].index(torch.as_tensor(idx))
+            loss = loss_sum(net, batch, dt) / scale
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), train.grad_clip)
+            opt.step()
+            losses.append(loss.item() * scale / batch.actions.numel())
+            bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
+        bar.close()
+        val = evaluate(net, data["val"], dt)
+        state["history"].append({"epoch": epoch, "train_loss": float(np.mean(losses)), "val_loss": val,
+                                 "seconds": time.perf_counter() - started})
+        if val < state["best_val"] - 1e-5:
+            state.update(best_val=val, best_epoch=epoch, stale=0)
+            best_tensors = {k: v.detach().clone().contiguous() for k, v in net.state_dict().items()}
+            save_file(best_tensors, work / ".best.tmp")
+            os.replace(work / ".best.tmp", work / "best.safetensors")
+        else:
+            state["stale"] += 1
+        _save_checkpoint(work, epoch, net, opt, state)
+        if log_epochs:
+            tqdm.write(f"{config.name}: epoch {epoch + 1} train {np.mean(losses):.4f} val {val:.4f}"
+                       f"{' *' if state['best_epoch'] == epoch else ''}")
+    if best_tensors is not None:
+        net.load_state_dict(best_tensors)
+    net.eval()
+    return net, state
+
+
+# ----------------------------------------------------------------------------- all eight models
+def _save_sequences(path: Path, data: dict[str, list[TeacherBatch]]) -> None:
+    tensors = {f"{split}.{i}.{f}": getattr(b, f).contiguous() for split, sets in data.items() for i, b in enumerate(sets)
+               for f in TeacherBatch.__dataclass_fields__}
+    save_file(tensors, str(path) + ".tmp")
+    os.replace(str(path) + ".tmp", path)
+
+
+def _load_sequences(path: Path) -> dict[str, list[TeacherBatch]]:
+    tensors = load_file(path)
+    keys = sorted({tuple(k.split(".")[:2]) for k in tensors})
+    out: dict[str, list[TeacherBatch]] = {}
+    for split, i in sorted(keys, key=lambda k: (k[0], int(k[1]))):
+        out.setdefault(split, []).append(TeacherBatch(**{f: tensors[f"{split}.{i}.{f}"] for f in TeacherBatch.__dataclass_fields__}))
+    return out
+
+
+def _train_job(args) -> dict:
+    config, work, out, dt, fp, train, resume = args
+    torch.set_num_threads(1)
+    data = _load_sequences(Path(work) / "sequences.safetensors")
+    normaliser = Normaliser(**json.loads((Path(work) / "normaliser.json").read_text()))
+    started = time.perf_counter()
+    net, state = train_policy(config, data, normaliser, dt, Path(work) / config.name, train, resume=resume, progress=False)
+    seconds = time.perf_counter() - started
+    metrics = {"best_val_loss": state["best_val"], "best_epoch": state["best_epoch"], "epochs_run": len(state["history"]),
+               "history": state["history"], "train_seconds_this_run": seconds, "train": train.to_dict()}
+    save_policy(net, Path(out) / config.name, dt, fp, metrics)
+    return {"model": config.name, "seconds": seconds, "best_val_loss": state["best_val"], "epochs": len(state["history"])}
+
+
+def train_all(tracked, out_dir: str | os.PathLike, configs: list[PolicyConfig], work_dir: str | os.PathLike,
+              train: TrainConfig = TrainConfig(), sequences=None, resume: bool = False, workers: int = 2,
+              progress: bool = True) -> list[dict]:
+    """Train ``configs`` (e.g. all variants x heads) on a tracked corpus, ``workers`` at a time.
+
+    Sequences and the normaliser are prepared once and shared through ``work_dir`` (safetensors and
+    JSON); each model trains in its own process on one thread and is written to
+    ``out_dir/<name>.{safetensors,json}``.
+    """
+    import multiprocessing as mp
+
+    from tlprob.inference.data import SequenceSpec, fingerprint, fit_normaliser, training_sequences
+
+    spec = sequences or SequenceSpec()
+    work, out = Path(work_dir), Path(out_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
+    fp = fingerprint(tracked, spec)
+    stamp = work / "sequences.json"
+    if not (resume and stamp.is_file() and json.loads(stamp.read_text()).get("fingerprint") == fp):
+        data = training_sequences(tracked, spec)
+        _save_sequences(work / "sequences.safetensors", data)
+        (work / "normaliser.json").write_text(json.dumps(fit_normaliser(data["train"][0]).to_dict()))
+        stamp.write_text(json.dumps({"fingerprint": fp, "spec": asdict(spec),
+                                     "sizes": {k: [len(b.actions) for b in v] for k, v in data.items()}}, default=str))
+    jobs = [(c, str(work), str(out), spec.grid.dt, fp, train, resume) for c in configs]
+    bar = tqdm(total=len(jobs), desc="training policies", unit="model", disable=not progress)
+    results = []
+    if workers <= 1:
+        for job in jobs:
+            results.append(_train_job(job))
+            bar.update()
+    else:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            for res in pool.imap_unordered(_train_job, jobs):
+                results.append(res)
+                bar.update()
+                bar.set_postfix(last=res["model"])
+    bar.close()
+    return sorted(results, key=lambda r: r["model"])
