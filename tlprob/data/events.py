@@ -24,10 +24,14 @@ TTS_BINS_FINE = (1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0, 6.0, 8.0)
 
 @dataclass(frozen=True)
 class EventSpec:
-    """Thresholds of :func:`yellow_onset_events` (SI units)."""
+    """Thresholds of :func:`yellow_onset_events` and of forecast modes (SI units).
+
+    ``stop_speed`` is 0.5 m/s so that particles, whose speeds jitter around zero when they stand,
+    are classified like the data.
+    """
 
     min_speed: float = 5.0
-    stop_speed: float = 0.1
+    stop_speed: float = 0.5
     overshoot: float = 4.5
     max_sample_gap: float = 0.15
 

@@ -1,0 +1,95 @@
+"""Forecast speed on one core, measured side by side in one run; writes ``benchmarks/results/forecast.json``.
+
+Run: ``.venv/bin/python benchmarks/bench_forecast.py``. Cases (the issue's targets in brackets):
+
+* 1000 particles x 25 steps (5 s) for one vehicle, mode probabilities included  [<= 30 ms]
+* 1000 particles x 75 steps (15 s, GYR)                                           [<= 100 ms]
+* one deterministic 5 s forecast                                                  [<= 2 ms]
+* a batch of 1000 vehicles x 5 s deterministic                                    [<= 50 ms]
+* the paper's way: a naive loop over particles, each step re-encoding the particle's last 2 s
+  with the LSTM at batch size 1 (the paper reports 5-10 s for 1000 rollouts on a laptop).
+
+All run the shipped MDN/deterministic ``All`` policies (no front vehicle: one-vehicle timings).
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from tlprob.inference.forecaster import Forecaster, ForecastRequest
+from tlprob.inference.model import kinematics
+
+
+def median_ms(fn, repeats: int) -> float:
+    fn()
+    fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times) * 1000)
+
+
+def naive_paper_loop(net, request, particles: int, steps: int, dt: float) -> np.ndarray:
+    """One particle at a time, one step at a time, re-encoding the last 2 s window each step."""
+    H = request.d_hist.shape[1]
+    out = np.empty((particles, steps))
+    with torch.inference_mode():
+        static = net.normaliser.context_static(net.config.variant, torch.as_tensor(request.tl_phase[:, :steps]),
+                                               torch.as_tensor(request.tl_elapsed[:, :steps], dtype=torch.float32),
+                                               torch.as_tensor(request.tod[:, None], dtype=torch.float32))
+        fv_none = torch.zeros(1, 3)
+        for p in range(particles):
+            d = torch.as_tensor(request.d_hist[:1], dtype=torch.float32)
+            v = torch.as_tensor(request.v_hist[:1], dtype=torch.float32)
+            for k in range(steps):
+                seq, _ = net.encode(net.normaliser.state(d[:, -H:], v[:, -H:]))
+                ctx = torch.cat([fv_none, static[:, k]], -1)
+                a = net.distribution(seq[:, -1], ctx).sample()
+                d_new, v_new, _ = kinematics(d[:, -1], v[:, -1], a, dt)
+                d, v = torch.cat([d, d_new[:, None]], 1), torch.cat([v, v_new[:, None]], 1)
+                out[p, k] = float(d_new)
+    return out
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    f = Forecaster()
+    dt = f.grid.dt
+    d = 45 + 15 * dt * np.arange(9, -1, -1)
+    v = np.full(10, 15.0)
+    phase = np.zeros((1, 75), np.int64)
+    elapsed = 20 + dt * np.arange(75)[None]
+    one = ForecastRequest.from_arrays(d, v, 8.0, x0_cov=np.diag([0.02, 0.003]), tl_phase=phase, tl_elapsed=elapsed)
+    many = ForecastRequest.from_arrays(np.repeat(d[None], 1000, 0), np.repeat(v[None], 1000, 0), np.full(1000, 8.0),
+                                       tl_phase=np.repeat(phase, 1000, 0), tl_elapsed=np.repeat(elapsed, 1000, 0))
+    results = {
+        "particles_1000_x_5s_with_modes_ms": median_ms(lambda: f.forecast(one, n_particles=1000).modes(), 30),
+        "particles_1000_x_15s_ms": median_ms(lambda: f.forecast(one, horizon=15.0, n_particles=1000), 10),
+        "deterministic_1_x_5s_ms": median_ms(lambda: f.most_probable(one), 200),
+        "deterministic_1_x_5s_pyro_model_ms": median_ms(lambda: f.most_probable(one, compiled=False), 50),
+        "deterministic_1000_x_5s_ms": median_ms(lambda: f.most_probable(many), 20),
+    }
+    mdn = f._net("mdn", "All")
+    started = time.perf_counter()
+    naive_paper_loop(mdn, one, 1000, 25, dt)
+    results["naive_paper_loop_1000_x_5s_ms"] = (time.perf_counter() - started) * 1000
+    results["speedup_over_naive_loop"] = results["naive_paper_loop_1000_x_5s_ms"] / results["particles_1000_x_5s_with_modes_ms"]
+    out = {"machine": platform.processor() or platform.machine(), "torch_threads": 1,
+           "targets_ms": {"particles_1000_x_5s_with_modes_ms": 30, "particles_1000_x_15s_ms": 100,
+                          "deterministic_1_x_5s_ms": 2, "deterministic_1000_x_5s_ms": 50},
+           "results": {k: round(v, 3) for k, v in results.items()}}
+    path = Path(__file__).parent / "results" / "forecast.json"
+    path.write_text(json.dumps(out, indent=2))
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,187 @@
+"""The result of a forecast: particles, their summaries, pass/stop modes, densities and plots.
+
+Particles are arrays ``(vehicle, particle, time)``; ``time`` is seconds after the origin t0
+(``dt, 2·dt, .., T``). :meth:`Forecast.dataset` gives them as an xarray Dataset with exactly those
+dims; :meth:`Forecast.to_inference_data` as ArviZ ``InferenceData`` (``posterior_predictive``,
+``chain`` = 1, ``draw`` = particle) so ArviZ's summaries and HDIs work on them.
+
+Pass/stop modes (:meth:`Forecast.modes`), defined as for observed yellow-onset events
+(:class:`tlprob.data.events.EventSpec`): a particle *stops* if it comes to rest before it is
+``overshoot`` metres past the stop line (a short overshoot is still a stop), *passes* if it gets
+farther first, and is *undecided* if neither happens within the horizon. A pass whose crossing of
+the line falls in a red is a red-light violation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from tlprob.data.events import EventSpec
+from tlprob.data.schema import Phase
+
+_EVENTS = EventSpec()
+#: Smallest kernel bandwidth of the density estimates: metres for d, m/s for v.
+BANDWIDTH_FLOOR = {"d": 0.05, "v": 0.05}
+
+
+@dataclass
+class Forecast:
+    """Forecast trajectories of B vehicles (SI units).
+
+    Attributes:
+        times: (F,) seconds after t0.
+        d, v, a: (B, P, F) distance to the stop line, speed, applied acceleration; P = 1 for a
+            deterministic forecast.
+        d0, v0: (B,) the origin state (mean).
+        tl_phase: (B, F) or (B, P, F) signal phases used over the horizon (int codes).
+        signal_status: (B,) where the signal future came from (see :mod:`signal_future`).
+        fv_d, fv_v: (B, P, F) the rolled-out front vehicle (NaN where there is none), or None.
+        meta: models, seed, particles, whether deterministic.
+    """
+
+    times: np.ndarray
+    d: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    d0: np.ndarray
+    v0: np.ndarray
+    tl_phase: np.ndarray
+    signal_status: np.ndarray
+    fv_d: np.ndarray | None = None
+    fv_v: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def n_vehicles(self) -> int:
+        return self.d.shape[0]
+
+    @property
+    def n_particles(self) -> int:
+        return self.d.shape[1]
+
+    # ------------------------------------------------------------------ views
+    def dataset(self):
+        """Particles as an xarray Dataset with dims ``(vehicle, particle, time)``."""
+        import xarray as xr
+
+        coords = {"vehicle": np.arange(self.n_vehicles), "particle": np.arange(self.n_particles), "time": self.times}
+        data = {"d": (("vehicle", "particle", "time"), self.d, {"units": "m", "long_name": "distance to stop line"}),
+                "v": (("vehicle", "particle", "time"), self.v, {"units": "m/s", "long_name": "speed"}),
+                "a": (("vehicle", "particle", "time"), self.a, {"units": "m/s^2", "long_name": "acceleration"})}
+        if self.fv_d is not None:
+            data["fv_d"] = (("vehicle", "particle", "time"), self.fv_d, {"units": "m"})
+            data["fv_v"] = (("vehicle", "particle", "time"), self.fv_v, {"units": "m/s"})
+        attrs = {k: str(v) for k, v in self.meta.items()}
+        return xr.Dataset(data, coords=coords, attrs=attrs | {"time_units": "s after t0"})
+
+    def to_inference_data(self):
+        """ArviZ InferenceData: ``posterior_predictive`` d, v, a with dims (chain=1, draw=particle, vehicle, time)."""
+        import arviz as az
+
+        move = lambda x: np.moveaxis(x, 1, 0)[None]  # (1, P, B, F)
+        return az.from_dict(posterior_predictive={"d": move(self.d), "v": move(self.v), "a": move(self.a)},
+                            coords={"vehicle": np.arange(self.n_vehicles), "time": self.times},
+                            dims={k: ["vehicle", "time"] for k in ("d", "v", "a")})
+
+    def mean(self, var: str = "d") -> np.ndarray:
+        return getattr(self, var).mean(axis=1)
+
+    def quantiles(self, q, var: str = "d") -> np.ndarray:
+        """Quantiles ``(len(q), B, F)`` of ``var`` over particles."""
+        return np.quantile(getattr(self, var), np.atleast_1d(q), axis=1)
+
+    def hdi(self, prob: float = 0.9, var: str = "d") -> np.ndarray:
+        """Highest-density intervals (B, F, 2) of ``var`` (ArviZ, per vehicle and time)."""
+        import arviz as az
+
+        x = getattr(self, var)  # (B, P, F)
+        return np.stack([az.hdi(x[b][None], hdi_prob=prob) for b in range(self.n_vehicles)])  # (1, P, F) per vehicle
+
+    # ------------------------------------------------------------------ densities
+    def bandwidth(self, var: str) -> np.ndarray:
+        """Gaussian-kernel bandwidths (B, F): Silverman's rule, floored (stopped vehicles are not delta peaks)."""
+        x = getattr(self, var)
+        sd = x.std(axis=1)
+        iqr = np.subtract(*np.quantile(x, [0.75, 0.25], axis=1))
+        h = 0.9 * np.minimum(sd, iqr / 1.34 + 1e-12) * self.n_particles ** (-0.2)
+        return np.maximum(np.where(h > 0, h, sd), BANDWIDTH_FLOOR[var])
+
+    def log_density(self, var: str, values: np.ndarray) -> np.ndarray:
+        """Kernel density estimate of the marginal of ``var`` at each time, evaluated at ``values`` (B, F)."""
+        x = getattr(self, var)  # (B, P, F)
+        h = self.bandwidth(var)[:, None, :]
+        z = (values[:, None, :] - x) / h
+        from scipy.special import logsumexp
+
+        return logsumexp(-0.5 * z * z, axis=1) - np.log(self.n_particles * h[:, 0] * np.sqrt(2 * np.pi))
+
+    # ------------------------------------------------------------------ modes
+    def outcomes(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per particle (B, P): outcome code (1 pass, 0 stop, -1 undecided) and whether a pass ran a red."""
+        d, v = self.d, self.v
+        F = d.shape[-1]
+        past = d <= -_EVENTS.overshoot
+        rest = (v < _EVENTS.stop_speed) & ~past
+        first_past = np.where(past.any(-1), past.argmax(-1), F)
+        first_rest = np.where(rest.any(-1), rest.argmax(-1), F)
+        outcome = np.where(first_past < first_rest, 1, np.where(first_rest < first_past, 0, -1))
+        phase = self.tl_phase if self.tl_phase.ndim == 3 else np.broadcast_to(self.tl_phase[:, None, :], d.shape)
+        crossed = d <= 0.0
+        k = np.clip(np.where(crossed.any(-1), crossed.argmax(-1), F - 1), 0, F - 1)
+        red = np.take_along_axis(phase, k[..., None], axis=-1)[..., 0] == int(Phase.R)
+        return outcome, (outcome == 1) & red
+
+    def modes(self) -> pd.DataFrame:
+        """Per vehicle: probabilities of pass, stop, undecided and the red-light-violation rate.
+
+        Vehicles already past the line at t0 (``approaching`` False) trivially pass.
+        """
+        outcome, red = self.outcomes()
+        return pd.DataFrame({"approaching": self.d0 > 0, "p_pass": (outcome == 1).mean(1), "p_stop": (outcome == 0).mean(1),
+                             "p_undecided": (outcome == -1).mean(1), "red_violation_rate": red.mean(1)})
+
+    def mode_mean(self, mode: str, var: str = "d") -> np.ndarray:
+        """Mean trajectory (B, F) of the particles in ``mode`` (``pass``, ``stop``, ``undecided``); NaN if none."""
+        code = {"pass": 1, "stop": 0, "undecided": -1}[mode]
+        outcome, _ = self.outcomes()
+        x = getattr(self, var)
+        w = (outcome == code)[..., None]
+        with np.errstate(invalid="ignore"):
+            return (x * w).sum(1) / w.sum(1)
+
+    # ------------------------------------------------------------------ plots
+    def plot(self, vehicle: int = 0, path=None, truth: tuple[np.ndarray, np.ndarray] | None = None, title: str | None = None):
+        """Fan chart of d and v (50/80/95% bands), the mean trajectory of each mode and their probabilities."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        modes = self.modes().iloc[vehicle]
+        fig, axes = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+        for ax, var, unit in zip(axes, ("d", "v"), ("m", "m/s")):
+            x = getattr(self, var)[vehicle]
+            for lo, alpha in ((0.025, 0.15), (0.1, 0.25), (0.25, 0.35)):
+                q = np.quantile(x, [lo, 1 - lo], axis=0)
+                ax.fill_between(self.times, q[0], q[1], color="tab:blue", alpha=alpha, lw=0,
+                                label=f"{round(100 * (1 - 2 * lo))}% band")
+            for mode, color in (("pass", "tab:green"), ("stop", "tab:red")):
+                p = modes[f"p_{mode}"]
+                if p > 0:
+                    ax.plot(self.times, self.mode_mean(mode, var)[vehicle], color=color, lw=2, label=f"{mode} (p={p:.2f})")
+            if truth is not None:
+                ax.plot(self.times, truth[0 if var == "d" else 1], "k--", lw=1.5, label="observed")
+            ax.set_ylabel(f"{var}, {unit}")
+            ax.grid(alpha=0.3)
+        axes[0].axhline(0, color="k", lw=0.8)
+        axes[0].legend(fontsize=7, loc="best")
+        axes[1].set_xlabel("time after t0, s")
+        fig.suptitle(title or f"forecast of vehicle {vehicle} ({self.n_particles} particles, signal: {self.signal_status[vehicle]})")
+        fig.tight_layout()
+        if path is not None:
+            fig.savefig(path, dpi=120)
+            plt.close(fig)
+        return fig

@@ -1,0 +1,368 @@
+"""The forecaster: the user's entry point, a thin layer over the one generative model.
+
+>>> from tlprob import Forecaster
+>>> forecaster = Forecaster()                       # the shipped models
+>>> # request = forecaster.request_from_tracks(tracks, signals)   # canonical tables, or
+>>> # request = ForecastRequest.from_arrays(...)                  # arrays
+>>> # result = forecaster.forecast(request, horizon=5.0, n_particles=1000, seed=0)
+
+A :class:`ForecastRequest` holds, for B vehicles, the 2 s history of ``[d, v]`` (estimates of the
+tracker), the tracker's covariance of ``[d, v]`` at t0, the front vehicle's own history, the time of
+day and either the signal over the horizon or where to read it (run, signal group, t0).
+:meth:`Forecaster.forecast` draws particles from :func:`trajectory_model` under a particle plate
+(the MDN policy), :meth:`Forecaster.most_probable` rolls the deterministic policy out through the
+same model; :meth:`Forecaster.condition` weights particles by new measurements (the model's
+observation sites), resamples and re-forecasts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyro
+import torch
+from pyro import poutine
+from pyro.poutine.util import site_is_subsample
+
+from tlprob.config import DEFAULT_GRID, TimeGrid
+from tlprob.data.signals import SignalTimeline
+from tlprob.errors import DataError
+from tlprob.inference.fast import deterministic_rollout
+from tlprob.inference.forecast import Forecast
+from tlprob.inference.model import RolloutInputs, trajectory_model
+from tlprob.inference.signal_future import FALLBACKS, signal_future
+from tlprob.policy.features import VARIANTS
+from tlprob.policy.modelfile import load_policy
+from tlprob.tracking.models import TrackerParams
+
+
+@dataclass
+class ForecastRequest:
+    """What to forecast, for B vehicles (numpy arrays, SI units).
+
+    Attributes:
+        d_hist, v_hist: (B, H) distance to the stop line and speed over the last 2 s, oldest first.
+        tod: (B,) time of day, h.
+        fv_present: (B,) a front vehicle at t0.
+        fv_d_hist, fv_v_hist: (B, H) its front bumper's distance to the line and its speed (NaN
+            where it was not seen: filled assuming constant speed).
+        x0_cov: (B, 2, 2) covariance of ``[d, v]`` at t0, or None (start from the point estimate).
+        run_id, signal_group, t0: where to read the signal timeline (t0 in the run's clock, s).
+        tl_phase, tl_elapsed: (B, F) or longer: the signal over the horizon given directly.
+    """
+
+    d_hist: np.ndarray
+    v_hist: np.ndarray
+    tod: np.ndarray
+    fv_present: np.ndarray
+    fv_d_hist: np.ndarray
+    fv_v_hist: np.ndarray
+    x0_cov: np.ndarray | None = None
+    run_id: np.ndarray | None = None
+    signal_group: np.ndarray | None = None
+    t0: np.ndarray | None = None
+    tl_phase: np.ndarray | None = None
+    tl_elapsed: np.ndarray | None = None
+
+    @property
+    def batch(self) -> int:
+        return len(self.d_hist)
+
+    def take(self, index) -> "ForecastRequest":
+        """The request of the vehicles ``index`` (slice, integer or boolean array)."""
+        from dataclasses import fields
+
+        pick = lambda x: None if x is None else x[index]
+        return ForecastRequest(**{f.name: pick(getattr(self, f.name)) for f in fields(self)})
+
+    @classmethod
+    def from_arrays(cls, d_hist, v_hist, tod, fv_d_hist=None, fv_v_hist=None, x0_cov=None, grid: TimeGrid = DEFAULT_GRID,
+                    **where) -> "ForecastRequest":
+        """Validate arrays (one vehicle's 1-d histories or a batch's 2-d) into a request.
+
+        Raises:
+            DataError: history shorter than ``grid.history_steps`` (rule ``too_short``), NaN or
+                infinite values, negative speeds, or a covariance that is not positive definite.
+        """
+        d = np.atleast_2d(np.asarray(d_hist, float))
+        v = np.atleast_2d(np.asarray(v_hist, float))
+        H = grid.history_steps
+        if d.shape != v.shape:
+            raise DataError("out_of_range", f"d_hist {d.shape} and v_hist {v.shape} differ in shape", source="forecast request")
+        if d.shape[1] < H:
+            raise DataError("too_short", f"a forecast needs {H} history samples ({grid.history_s:.1f} s at {grid.dt} s); "
+                            f"got {d.shape[1]}", source="forecast request", column="d_hist")
+        d, v = d[:, -H:], v[:, -H:]
+        for name, x in (("d_hist", d), ("v_hist", v)):
+            if not np.isfinite(x).all():
+                raise DataError("nan", f"{name} has NaN or infinite values", source="forecast request", column=name)
+        if (v < 0).any():
+            raise DataError("negative_speed", "v_hist has speeds below 0 m/s", source="forecast request", column="v_hist")
+        B = len(d)
+        tod = np.broadcast_to(np.asarray(tod, float), (B,)).copy()
+        if fv_d_hist is None:
+            fv_d, fv_v, present = np.zeros((B, H)), np.zeros((B, H)), np.zeros(B, bool)  # never read (masked)
+        else:
+            fv_d = np.atleast_2d(np.asarray(fv_d_hist, float))[:, -H:]
+            fv_v = np.atleast_2d(np.asarray(fv_v_hist, float))[:, -H:]
+            present = np.isfinite(fv_d[:, -1]) & np.isfinite(fv_v[:, -1])
+            fv_d, fv_v = _backfill(fv_d, fv_v, grid.dt)
+        if x0_cov is not None:
+            x0_cov = np.broadcast_to(np.asarray(x0_cov, float), (B, 2, 2)).copy()
+            if not (np.isfinite(x0_cov).all() and (np.linalg.eigvalsh(x0_cov) > 0).all()):
+                raise DataError("out_of_range", "x0_cov must be finite and positive definite", source="forecast request",
+                                column="x0_cov")
+        extra = {k: (None if val is None else np.asarray(val)) for k, val in where.items()}
+        return cls(d, v, tod, present, fv_d, fv_v, x0_cov, **extra)
+
+    @classmethod
+    def from_windows(cls, windows, index: np.ndarray, with_signal: bool = True) -> "ForecastRequest":
+        """Requests for corpus windows (evaluation): history of the windows' input source, the
+        tracker's covariance at t0 where the corpus has it, and the signal from the window itself."""
+        H = windows.history_steps
+        x = windows.inputs(index)
+        cov = None
+        if "cov_filt_dd" in windows.grid.columns:
+            c = windows.take(["cov_filt_dd", "cov_filt_dv", "cov_filt_vv"], index)
+            cov = np.stack([np.stack([c["cov_filt_dd"][:, H - 1], c["cov_filt_dv"][:, H - 1]], -1),
+                            np.stack([c["cov_filt_dv"][:, H - 1], c["cov_filt_vv"][:, H - 1]], -1)], -2)
+        present = x["fv_present"][:, H - 1]
+        fv_d = np.where(x["fv_present"][:, :H], x["fv_d"][:, :H], np.nan)
+        fv_v = np.where(x["fv_present"][:, :H], x["fv_v"][:, :H], np.nan)
+        meta = windows.meta.iloc[index]
+        signal = {"tl_phase": x["tl_phase"][:, H - 1:], "tl_elapsed": x["tl_elapsed"][:, H - 1:]} if with_signal else {}
+        req = cls.from_arrays(x["d"][:, :H], x["v"][:, :H], x["tod"][:, H - 1], np.where(present[:, None], fv_d, np.nan),
+                              np.where(present[:, None], fv_v, np.nan), cov, grid=windows.spec.grid,
+                              run_id=meta["run_id"].to_numpy(), signal_group=meta["signal_group"].astype(str).to_numpy(),
+                              t0=meta["t0"].to_numpy(), **signal)
+        return req
+
+
+def _backfill(fv_d: np.ndarray, fv_v: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Fill the samples before an FV was first seen by constant-speed extrapolation backwards."""
+    fv_d, fv_v = fv_d.copy(), fv_v.copy()
+    for b in range(len(fv_d)):
+        seen = np.flatnonzero(np.isfinite(fv_d[b]) & np.isfinite(fv_v[b]))
+        if seen.size == 0:
+            fv_d[b], fv_v[b] = 0.0, 0.0  # no FV: never read (masked)
+            continue
+        first = seen[0]
+        k = np.arange(first)
+        fv_v[b, :first] = fv_v[b, first]
+        fv_d[b, :first] = fv_d[b, first] + fv_v[b, first] * (first - k) * dt
+        bad = ~(np.isfinite(fv_d[b]) & np.isfinite(fv_v[b]))
+        fv_d[b, bad], fv_v[b, bad] = np.interp(np.flatnonzero(bad), seen, fv_d[b, seen]), np.interp(np.flatnonzero(bad), seen, fv_v[b, seen])
+    return fv_d, fv_v
+
+
+#: Deterministic forecasts of fewer vehicles than this run the compiled kernel (overhead-bound), more
+#: the vectorised Pyro model (compute-bound).
+COMPILED_BELOW = 64
+
+
+class Forecaster:
+    """Forecasts of human-driven vehicles near a signalized intersection.
+
+    Args:
+        models_dir: directory of model files (default: the ones shipped with tlprob).
+        variant: context variant of the HV policies (All, NoFV, NoTL, NoFVTL).
+        fv_variant: variant of the policies that roll the front vehicle out (the paper: NoFV).
+        fallback: what to do when the signal timeline does not cover the horizon (see
+            :mod:`tlprob.inference.signal_future`): ``"sample"``, ``"hold"`` or ``"error"``.
+        grid: time grid (must match the models').
+        tracker: measurement model used by :meth:`condition` and :meth:`request_from_tracks`.
+    """
+
+    def __init__(self, models_dir: str | Path | None = None, variant: str = "All", fv_variant: str = "NoFV",
+                 fallback: str = "sample", grid: TimeGrid = DEFAULT_GRID, tracker: TrackerParams = TrackerParams()):
+        if variant not in VARIANTS or fv_variant not in VARIANTS:
+            raise ValueError(f"The 'variant' and 'fv_variant' parameters of Forecaster must be in {VARIANTS}. "
+                             f"Got {variant!r}, {fv_variant!r} instead.")
+        if fallback not in FALLBACKS:
+            raise ValueError(f"The 'fallback' parameter of Forecaster must be one of {FALLBACKS}. Got {fallback!r} instead.")
+        self.models_dir, self.variant, self.fv_variant = models_dir, variant, fv_variant
+        self.fallback, self.grid, self.tracker = fallback, grid, tracker
+        self._nets: dict[str, torch.nn.Module] = {}
+        self._packed: dict = {}
+
+    # ------------------------------------------------------------------ models
+    def _net(self, head: str, variant: str):
+        key = f"{head}_{variant}"
+        if key not in self._nets:
+            from tlprob.policy import default_models_dir
+
+            net, meta = load_policy(Path(self.models_dir or default_models_dir()) / key)
+            if abs(meta["dt"] - self.grid.dt) > 1e-9:
+                raise DataError("bad_model_file", f"model step {meta['dt']} s does not match the grid's {self.grid.dt} s",
+                                source=key)
+            for p in net.parameters():
+                p.requires_grad_(False)
+            self._nets[key] = net
+        return self._nets[key]
+
+    # ------------------------------------------------------------------ inputs
+    def _inputs(self, request: ForecastRequest, signals: SignalTimeline | None, steps: int, particles: int | None,
+                rng: np.random.Generator) -> tuple[RolloutInputs, np.ndarray, np.ndarray]:
+        if request.tl_phase is not None and request.tl_phase.shape[-1] >= steps:
+            phase, elapsed = request.tl_phase[..., :steps], request.tl_elapsed[..., :steps]
+            status = np.full(request.batch, "given", dtype=object)
+        elif signals is not None and request.t0 is not None:
+            future = signal_future(signals, request.run_id if request.run_id is not None else np.zeros(request.batch),
+                                   request.signal_group if request.signal_group is not None else np.full(request.batch, "main"),
+                                   request.t0, steps, self.grid.dt, self.fallback, particles, rng)
+            phase, elapsed, status = future.phase, future.elapsed, future.status
+        else:
+            raise DataError("signal_coverage", "the request gives no signal over the horizon: pass tl_phase/tl_elapsed "
+                            "or a signal timeline with run_id, signal_group and t0", source="forecast request")
+        t = lambda x, dtype=torch.float32: torch.as_tensor(np.ascontiguousarray(x), dtype=dtype)
+        inputs = RolloutInputs(
+            hist_d=t(request.d_hist), hist_v=t(request.v_hist), tl_phase=t(phase, torch.long), tl_elapsed=t(np.nan_to_num(elapsed)),
+            tod=t(request.tod), fv_present=t(request.fv_present, torch.bool), fv_hist_d=t(request.fv_d_hist),
+            fv_hist_v=t(request.fv_v_hist), x0_cov=None if request.x0_cov is None else t(request.x0_cov))
+        return inputs, phase, status
+
+    # ------------------------------------------------------------------ forecasts
+    def forecast(self, request: ForecastRequest, signals: SignalTimeline | None = None, horizon: float = 5.0,
+                 n_particles: int = 1000, seed: int = 0) -> Forecast:
+        """Particles from the probabilistic (MDN) model: ``n_particles`` per vehicle over ``horizon`` s.
+
+        Same ``seed``, same particles.
+        """
+        if not (isinstance(n_particles, int) and n_particles >= 1):
+            raise ValueError(f"The 'n_particles' parameter of forecast must be an int >= 1. Got {n_particles!r} instead.")
+        return self._run(request, signals, horizon, "mdn", n_particles, seed)
+
+    def most_probable(self, request: ForecastRequest, signals: SignalTimeline | None = None, horizon: float = 5.0,
+                      compiled: bool | None = None) -> Forecast:
+        """The most probable trajectory of the deterministic policy f_d (the paper's forecast).
+
+        ``compiled`` evaluates the model with the numba kernel of :mod:`tlprob.inference.fast` (the
+        same trajectories, tested; about 6x faster for a few vehicles), ``False`` runs the Pyro model
+        (faster for large batches); by default the kernel serves batches of fewer than 64 vehicles.
+        """
+        compiled = request.batch < COMPILED_BELOW if compiled is None else compiled
+        return self._run(request, signals, horizon, "det", None, 0, compiled=compiled)
+
+    def _run(self, request, signals, horizon, head, particles, seed, condition: dict | None = None, trace: bool = False,
+             prepared: tuple | None = None, compiled: bool = False):
+        steps = self.grid.steps_for(horizon)
+        if prepared is None:
+            inputs, phase, status = self._inputs(request, signals, steps, particles, np.random.default_rng(seed))
+        else:
+            inputs, phase, status = prepared
+        if head == "det":
+            inputs = replace(inputs, x0_cov=None)
+        hv, fv = self._net(head, self.variant), self._net(head, self.fv_variant)
+        torch.manual_seed(seed)
+        model = trajectory_model if condition is None else poutine.condition(trajectory_model, data=condition)
+        with torch.inference_mode(), pyro.validation_enabled(False):
+            if compiled and head == "det":
+                out = {k: torch.as_tensor(x) for k, x in deterministic_rollout(hv, fv, inputs, steps, self.grid.dt,
+                                                                                cache=self._packed).items()}
+            elif trace:
+                tr = poutine.trace(model).get_trace(hv, inputs, steps, self.grid.dt, fv=fv, particles=particles)
+                out = tr.nodes["_RETURN"]["value"]
+            else:
+                out = model(hv, inputs, steps, self.grid.dt, fv=fv, particles=particles)
+        to_np = lambda x: (x.unsqueeze(0) if particles is None else x).movedim(0, 1).numpy()  # (B, P, F)
+        phase_out = np.moveaxis(phase, 0, 1) if phase.ndim == 3 else phase
+        has_fv = "fv_d" in out
+        fv_mask = request.fv_present[:, None, None]
+        result = Forecast(
+            times=self.grid.dt * np.arange(1, steps + 1), d=to_np(out["d"]), v=to_np(out["v"]), a=to_np(out["a"]),
+            d0=request.d_hist[:, -1].copy(), v0=request.v_hist[:, -1].copy(), tl_phase=phase_out, signal_status=status,
+            fv_d=np.where(fv_mask, to_np(out["fv_d"]), np.nan) if has_fv else None,
+            fv_v=np.where(fv_mask, to_np(out["fv_v"]), np.nan) if has_fv else None,
+            meta={"model": f"{head}_{self.variant}", "fv_model": f"{head}_{self.fv_variant}", "seed": seed,
+                  "particles": particles or 1, "deterministic": head == "det", "horizon_s": horizon})
+        return (result, tr, (inputs, phase, status)) if trace else result
+
+    # ------------------------------------------------------------------ conditioning
+    def condition(self, request: ForecastRequest, observations: np.ndarray, signals: SignalTimeline | None = None,
+                  horizon: float = 5.0, n_particles: int = 1000, seed: int = 0) -> tuple[Forecast, np.ndarray]:
+        """Forecast again given noisy measurements of ``[d, v]`` made after t0.
+
+        Particles are drawn from the model, weighted by the likelihood of ``observations`` under the
+        model's observation sites (the tracker's measurement model), resampled, and their futures
+        after the last measurement drawn afresh from the model conditioned on the resampled past
+        (importance resampling on the same model).
+
+        Args:
+            observations: (B, F, 2) measured ``[d, v]`` at t0 + (k+1)·dt, NaN where not measured.
+
+        Returns:
+            ``(forecast, ess)``: the conditioned forecast and the effective sample size (B,) of the weights.
+        """
+        steps = self.grid.steps_for(horizon)
+        obs = np.asarray(observations, float)
+        if obs.shape != (request.batch, steps, 2):
+            raise ValueError(f"observations must be (B, F, 2) = ({request.batch}, {steps}, 2); got {obs.shape}")
+        prior, tr, prepared = self._run(request, signals, horizon, "mdn", n_particles, seed, trace=True)
+        inputs = prepared[0]
+        hv, fv = self._net("mdn", self.variant), self._net("mdn", self.fv_variant)
+        obs_t = torch.as_tensor(obs, dtype=torch.float32)
+        sigma = (self.tracker.d_sigma, self.tracker.v_sigma)
+        with torch.inference_mode(), pyro.validation_enabled(False):
+            scored = poutine.trace(poutine.replay(trajectory_model, trace=tr)).get_trace(
+                hv, inputs, steps, self.grid.dt, fv=fv, particles=n_particles, observations=obs_t, obs_sigma=sigma)
+            scored.compute_log_prob()
+            logw = sum(site["log_prob"] for name, site in scored.nodes.items() if name.startswith("obs_"))  # (P, B)
+        logw = logw - logw.max(0, keepdim=True).values
+        w = torch.exp(logw)
+        w = w / w.sum(0, keepdim=True)
+        ess = (1.0 / (w**2).sum(0)).numpy()
+        idx = _systematic_resample(w.numpy(), np.random.default_rng([seed, 1]))  # (P, B)
+        seen = np.flatnonzero(np.isfinite(obs).any(-1).any(0))  # steps with any measured component
+        last = int(seen.max()) if seen.size else -1
+        gather = lambda x: torch.as_tensor(np.take_along_axis(x.numpy(), idx, axis=0))
+        data = {}
+        for name, site in tr.nodes.items():
+            if site["type"] != "sample" or site_is_subsample(site):
+                continue
+            k = int(name.rsplit("_", 1)[1]) if name.rsplit("_", 1)[-1].isdigit() else -1
+            if name == "x0" or k <= last:
+                value = site["value"]
+                data[name] = torch.as_tensor(np.take_along_axis(value.numpy(), idx[..., None], axis=0)) if value.dim() == 3 else gather(value)
+        inputs, phase, status = prepared
+        if inputs.tl_phase.dim() == 3:  # sampled signal futures travel with their particles
+            phase = np.take_along_axis(phase, idx[..., None], axis=0)
+            inputs = replace(inputs, tl_phase=torch.as_tensor(phase, dtype=torch.long),
+                             tl_elapsed=torch.as_tensor(np.take_along_axis(inputs.tl_elapsed.numpy(), idx[..., None], axis=0)))
+        posterior = self._run(request, signals, horizon, "mdn", n_particles, seed + 1, condition=data,
+                              prepared=(inputs, phase, status))
+        posterior.meta |= {"conditioned_on_steps": int(last + 1), "ess": ess.tolist()}
+        return posterior, ess
+
+    # ------------------------------------------------------------------ tables
+    def request_from_tracks(self, tracks: pd.DataFrame, signals: SignalTimeline | None = None, t0: float | None = None,
+                            trip_id=None) -> ForecastRequest:
+        """A request for each trip of a canonical tracks table (or only ``trip_id``), at time ``t0``
+        (default: each trip's last sample).
+
+        The trip's measurements up to t0 are filtered and smoothed by the tracker (only the past: what
+        is known at t0; see :mod:`tlprob.inference.history`); the history is read on the model grid and
+        the covariance of ``[d, v]`` at t0 is the filter's. ``signals`` is not read here: pass it to
+        :meth:`forecast`.
+        """
+        from tlprob.inference.history import requests_from_tracks
+
+        tr = tracks if trip_id is None else tracks[tracks["trip_id"] == trip_id]
+        if t0 is not None:
+            tr = tr[tr["time"] <= t0 + 1e-9]
+        if tr.empty:
+            raise DataError("too_short", "no measurements up to t0" if t0 is not None else f"no trip {trip_id}", source="tracks")
+        last = tr.groupby("trip_id", sort=True)["time"].max()
+        origins = last.to_numpy() if t0 is None else np.full(len(last), float(t0))
+        return requests_from_tracks(tr, last.index.to_numpy(), origins, self.grid, self.tracker)
+
+
+def _systematic_resample(w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Systematic resampling of weights (P, B) (columns sum to 1) -> ancestor indices (P, B)."""
+    P, B = w.shape
+    u = (rng.random(B) + np.arange(P)[:, None]) / P
+    cdf = np.cumsum(w, 0)
+    cdf[-1] = 1.0
+    return np.stack([np.searchsorted(cdf[:, b], u[:, b]) for b in range(B)], 1)

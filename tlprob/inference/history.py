@@ -1,0 +1,89 @@
+"""Forecast requests from measured tracks: what an on-board tracker knows at the forecast origin t0.
+
+For every (trip, t0) the trip's raw measurements up to t0 (at most ``lookback`` seconds of them) are
+filtered and smoothed by the Kalman tracker -- the smoother only ever sees the past -- and the 2 s
+history is read on the model grid. The covariance of ``[d, v]`` at t0 is the filter's. All requests
+are tracked at once by the batch engine of :func:`tlprob.tracking.track_corpus`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from tlprob.config import DEFAULT_GRID, TimeGrid
+from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
+from tlprob.errors import DataError
+from tlprob.inference.forecaster import ForecastRequest
+from tlprob.tracking import TrackerParams, track_corpus
+
+#: The measured columns the tracker reads (the rest of a tracks table is never looked at).
+MEASURED = ["time", "d", "v", "a", "fv_present", "fv_range", "fv_range_rate", "fv_id"]
+
+
+def requests_from_tracks(tracks: pd.DataFrame, trip_ids, t0, grid: TimeGrid = DEFAULT_GRID,
+                         params: TrackerParams = TrackerParams(), lookback: float | None = None) -> ForecastRequest:
+    """One request per ``(trip_ids[i], t0[i])`` from a canonical tracks table.
+
+    Args:
+        tracks: canonical tracks table (measured columns; ``run_id``/``signal_group`` where present).
+        trip_ids, t0: (B,) the trips and their forecast origins, s in the run's clock.
+        lookback: seconds of measurements before t0 the tracker may use (``None``: the whole trip up to t0).
+
+    Raises:
+        DataError: an unknown trip (``nan``), or less than the grid's history before t0 (``too_short``).
+    """
+    trip_ids, t0 = np.asarray(trip_ids), np.asarray(t0, float)
+    H, dt = grid.history_steps, grid.dt
+    if not (tracks["trip_id"].is_monotonic_increasing and tracks.groupby("trip_id")["time"].is_monotonic_increasing.all()):
+        tracks = tracks.sort_values(["trip_id", "time"], kind="stable").reset_index(drop=True)
+    trip, time = tracks["trip_id"].to_numpy(), tracks["time"].to_numpy()
+    bounds = pd.Series(np.arange(len(tracks))).groupby(trip).agg(["min", "max"])
+    unknown = ~np.isin(trip_ids, bounds.index.to_numpy())
+    if unknown.any():
+        raise DataError("nan", f"no measurements of trip {trip_ids[unknown][0]}", source="tracks", column="trip_id")
+    lo_row, hi_row = bounds.loc[trip_ids, "min"].to_numpy(), bounds.loc[trip_ids, "max"].to_numpy() + 1
+    grid_t = t0[:, None] - dt * np.arange(H - 1, -1, -1)[None, :]
+    rows, owner = [], []
+    for w, (a, b, t) in enumerate(zip(lo_row, hi_row, t0)):
+        tt = time[a:b]
+        if tt[0] > grid_t[w, 0] + 1e-6:
+            raise DataError("too_short", f"trip {trip_ids[w]} has {max(t - tt[0], 0.0):.2f} s of data before t0 = {t:.2f} s; "
+                            f"a forecast needs {grid.history_s:.1f} s", source="tracks", column="time")
+        keep = a + np.flatnonzero((tt <= t + 1e-6) & ((tt >= t - lookback - 1e-6) if lookback is not None else True))
+        rows.append(keep)
+        owner.append(np.full(len(keep), w))
+    rows, owner = np.concatenate(rows), np.concatenate(owner)
+    prefix = tracks[[c for c in MEASURED if c in tracks]].iloc[rows].reset_index(drop=True)
+    prefix.insert(0, "trip_id", owner)
+    tracked, _ = track_corpus(prefix, params, progress=False)
+
+    B = len(trip_ids)
+    d, v = np.empty((B, H)), np.empty((B, H))
+    fv_d, fv_v = np.full((B, H), np.nan), np.full((B, H), np.nan)
+    cov = np.empty((B, 2, 2))
+    starts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
+    ends = np.r_[starts[1:], len(owner)]
+    tt = tracked["time"].to_numpy()
+    de, ve = tracked["d_est"].to_numpy(), tracked["v_est"].to_numpy()
+    re, rre, pres = tracked["fv_range_est"].to_numpy(), tracked["fv_range_rate_est"].to_numpy(), tracked["fv_present"].to_numpy()
+    cdd, cdv, cvv = (tracked[c].to_numpy() for c in ("cov_filt_dd", "cov_filt_dv", "cov_filt_vv"))
+    for w, (a, b) in enumerate(zip(starts, ends)):
+        t = tt[a:b]
+        d[w] = np.interp(grid_t[w], t, de[a:b])
+        v[w] = np.maximum(np.interp(grid_t[w], t, ve[a:b]), 0.0)
+        present = np.interp(grid_t[w], t, pres[a:b].astype(float)) > 0.999
+        if present.any():
+            r = np.interp(grid_t[w], t, np.nan_to_num(re[a:b]))
+            rr = np.interp(grid_t[w], t, np.nan_to_num(rre[a:b]))
+            fv_d[w] = np.where(present, d[w] - r - NOMINAL_VEHICLE_LENGTH, np.nan)
+            fv_v[w] = np.where(present, v[w] + rr, np.nan)
+        cov[w] = [[cdd[b - 1], cdv[b - 1]], [cdv[b - 1], cvv[b - 1]]]
+    tod_all = tracks["tod"].to_numpy(float)
+    tod = np.array([np.interp(t, time[a:b], tod_all[a:b]) for a, b, t in zip(lo_row, hi_row, t0)])
+    where = {}
+    if "run_id" in tracks:
+        where["run_id"] = tracks["run_id"].to_numpy()[lo_row]
+    if "signal_group" in tracks:
+        where["signal_group"] = tracks["signal_group"].astype(str).to_numpy()[lo_row]
+    return ForecastRequest.from_arrays(d, v, tod, fv_d, fv_v, cov, grid=grid, t0=t0, **where)
