@@ -63,14 +63,122 @@ def _track(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    from tlprob.data import default_corpus, load_corpus
+    from tlprob.inference.train import TrainConfig, train_all
+    from tlprob.policy.networks import PolicyConfig
+    from tlprob.tracking import track
+
+    corpus = load_corpus(args.corpus) if args.corpus else default_corpus()
+    heads = {"det": "deterministic", "mdn": "mdn"}
+    configs = [PolicyConfig(variant=v, head=heads[h]) for h in args.heads for v in args.variants]
+    started = time.perf_counter()
+    tracked, report = track(corpus, progress=not args.quiet)
+    print(report)
+    train = TrainConfig(epochs=args.epochs, seed=args.seed, max_train=args.max_train)
+    results = train_all(tracked, args.out, configs, args.work, train, resume=args.resume, workers=args.workers,
+                        progress=not args.quiet)
+    for r in results:
+        print(f"{r['model']}: best validation loss {r['best_val_loss']:.4f} after {r['epochs']} epochs, {r['seconds']:.0f} s")
+    print(f"trained {len(results)} models into {args.out} in {time.perf_counter() - started:.0f} s (wall, tracking included)")
+    return 0
+
+
+def _forecast(args: argparse.Namespace) -> int:
+    from tlprob.data import load_signals, load_tracks
+    from tlprob.inference.forecaster import Forecaster
+
+    tracks, report = load_tracks(args.tracks)
+    signals = load_signals(args.signals) if args.signals else None
+    trip = args.trip if args.trip is not None else int(tracks["trip_id"].iloc[0])
+    if trip not in set(tracks["trip_id"]):
+        raise SystemExit(f"tlprob: error: trip {trip} is not in {args.tracks}")
+    forecaster = Forecaster(models_dir=args.models, variant=args.variant, fallback=args.fallback)
+    request = forecaster.request_from_tracks(tracks, signals, t0=args.t0, trip_id=trip)
+    if args.deterministic:
+        result = forecaster.most_probable(request, signals, horizon=args.horizon)
+    else:
+        result = forecaster.forecast(request, signals, horizon=args.horizon, n_particles=args.particles, seed=args.seed)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.suffix == ".parquet":
+        ds = result.dataset().to_dataframe().reset_index()
+        ds.to_parquet(out, index=False)
+    else:
+        result.dataset().to_netcdf(out, engine="h5netcdf")
+    modes = result.modes().iloc[0]
+    print(f"trip {trip} at t0={request.t0[0]:.1f} s: d={request.d_hist[0, -1]:.1f} m, v={request.v_hist[0, -1]:.1f} m/s, "
+          f"signal {result.signal_status[0]}")
+    print(f"P(pass)={modes.p_pass:.3f} P(stop)={modes.p_stop:.3f} P(undecided)={modes.p_undecided:.3f} "
+          f"red-light violations {modes.red_violation_rate:.3f}")
+    print(f"wrote {out}")
+    if args.plot:
+        result.plot(0, args.plot, title=f"trip {trip}, {result.meta['model']}")
+        print(f"wrote {args.plot}")
+    return 0
+
+
+def _evaluation(args: argparse.Namespace):
+    from tlprob.data import default_corpus, load_corpus
+    from tlprob.evaluation.evaluate import EvaluationConfig, run_evaluation
+
+    corpus = load_corpus(args.corpus) if args.corpus else default_corpus()
+    config = EvaluationConfig(max_point_windows=args.max_windows, prob_windows=args.prob_windows, particles=args.particles,
+                              seed=args.seed)
+    return run_evaluation(corpus, args.models, config, progress=not args.quiet)
+
+
+def _print_evaluation(ev) -> None:
+    from tlprob.evaluation.evaluate import passstop_scores, pooled_coverage
+
+    for var, table in ev.tables.items():
+        print(f"\n{var} errors (MAE, TWAE, ADN) per scenario and model:")
+        print(table.round(3).to_string())
+    print("\nprobabilistic scores:")
+    print(ev.probabilistic.round(3).to_string(index=False))
+    pooled = pooled_coverage(ev.coverage)
+    worst = pooled.sub(pooled.index.get_level_values("level"), axis=0).abs().max(axis=1).unstack("level")
+    print("\nlargest |coverage - nominal| over horizon steps:")
+    print(worst.round(3).to_string())
+    print("\npass/stop at yellow onset (test):")
+    print(passstop_scores(ev.passstop).round(4).to_string())
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    ev = _evaluation(args)
+    _print_evaluation(ev)
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        ev.point_errors.to_parquet(out / "point_errors.parquet", index=False)
+        ev.coverage.to_parquet(out / "coverage.parquet", index=False)
+        ev.passstop.to_parquet(out / "passstop.parquet", index=False)
+        ev.probabilistic.to_csv(out / "probabilistic.csv", index=False)
+        print(f"wrote {out}")
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from tlprob.evaluation.report import write_report
+
+    ev = _evaluation(args)
+    _print_evaluation(ev)
+    print(f"wrote {write_report(ev, args.out)}")
+    return 0
+
+
 def _demo(args: argparse.Namespace) -> int:
     from tlprob.data import default_corpus
     from tlprob.data.summary import plot_dilemma, summarize
+    from tlprob.evaluation.report import write_report
 
     out = Path(args.out)
     summary = summarize(default_corpus())
     print(summary.to_text())
     print(f"wrote {plot_dilemma(summary, out / 'dilemma_zone.png')}")
+    ev = _evaluation(args)
+    _print_evaluation(ev)
+    print(f"wrote {write_report(ev, out, title='tlprob demo: evaluation on the embedded corpus')}")
     return 0
 
 
@@ -104,7 +212,58 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_track)
 
-    p = sub.add_parser("demo", help="the main job on the embedded corpus")
+    p = sub.add_parser("train", help="train the policy models (variants x heads) by behaviour cloning")
+    p.add_argument("--corpus", help="corpus directory (default: the embedded corpus)")
+    p.add_argument("--out", default="tlprob/assets/models", help="where the model files go (default: the shipped ones)")
+    p.add_argument("--work", default="runs/train", help="checkpoints and prepared sequences (default runs/train)")
+    p.add_argument("--variants", nargs="+", default=["All", "NoFV", "NoTL", "NoFVTL"], choices=["All", "NoFV", "NoTL", "NoFVTL"])
+    p.add_argument("--heads", nargs="+", default=["det", "mdn"], choices=["det", "mdn"])
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--max-train", type=int, help="use at most this many training sequences")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2, help="models trained in parallel, one thread each (default 2)")
+    p.add_argument("--resume", action="store_true", help="continue from the checkpoints in --work")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_train)
+
+    p = sub.add_parser("forecast", help="forecast a trip from a canonical tracks file (CSV/parquet)")
+    p.add_argument("tracks", help="tracks table (canonical schema)")
+    p.add_argument("--signals", help="signal timeline (SPaT) of the trip's run")
+    p.add_argument("--trip", type=int, help="trip_id to forecast (default: the first)")
+    p.add_argument("--t0", type=float, help="forecast origin in the run's clock, s (default: the trip's last sample)")
+    p.add_argument("--horizon", type=float, default=5.0, help="s (default 5)")
+    p.add_argument("--particles", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--deterministic", action="store_true", help="the most probable trajectory (f_d) instead of particles")
+    p.add_argument("--variant", default="All", choices=["All", "NoFV", "NoTL", "NoFVTL"])
+    p.add_argument("--fallback", default="sample", choices=["sample", "hold", "error"],
+                   help="when the signal timeline does not cover the horizon (default: sample switch times)")
+    p.add_argument("--models", help="model directory (default: the shipped models)")
+    p.add_argument("--out", required=True, help="forecast file: .nc (netCDF) or .parquet")
+    p.add_argument("--plot", help="fan chart PNG")
+    p.set_defaults(func=_forecast)
+
+    def evaluation_options(p, max_windows=3000, prob_windows=300, particles=200):
+        p.add_argument("--corpus", help="corpus directory (default: the embedded corpus)")
+        p.add_argument("--models", help="model directory (default: the shipped models)")
+        p.add_argument("--max-windows", type=int, default=max_windows, help="point-forecast windows per scenario")
+        p.add_argument("--prob-windows", type=int, default=prob_windows, help="particle-forecast windows per scenario")
+        p.add_argument("--particles", type=int, default=particles)
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+    p = sub.add_parser("evaluate", help="the paper's ablation, baselines, calibration and pass/stop scores on the test split")
+    evaluation_options(p)
+    p.add_argument("--out", help="write the per-window errors, coverage and pass/stop tables here")
+    p.set_defaults(func=_evaluate)
+
+    p = sub.add_parser("report", help="evaluate and write a self-contained HTML report and its JSON")
+    evaluation_options(p)
+    p.add_argument("--out", default="out/report", help="output directory (default out/report)")
+    p.set_defaults(func=_report)
+
+    p = sub.add_parser("demo", help="the main job on the embedded corpus: summary, evaluation and report")
+    evaluation_options(p, max_windows=2000, prob_windows=300, particles=200)
     p.add_argument("--out", default="out/demo", help="output directory (default out/demo)")
     p.set_defaults(func=_demo)
     return parser

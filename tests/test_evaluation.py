@@ -1,0 +1,152 @@
+"""Evaluation: metrics against hand-computed values, baselines, recalibration, and the report in a browser."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from tlprob import ForecastRequest
+from tlprob.data.schema import Phase
+from tlprob.evaluation.baselines import IDM, ConstantAcceleration, ConstantVelocity, IDMParams, fit_idm
+from tlprob.evaluation.calibration import LogisticStopModel, Recalibrator, apply_platt, fit_platt
+from tlprob.evaluation.metrics import (adn, auc, brier, central_interval_coverage, crps, energy_score,
+                                       expected_calibration_error, mae, pit, twae)
+
+
+def test_paper_metrics_by_hand():
+    times = np.array([0.2, 0.4, 0.6, 0.8])
+    pred, truth = np.array([[1.0, 2.0, 3.0, 4.0]]), np.array([[1.0, 1.0, 1.0, 1.0]])
+    err = np.array([0.0, 1.0, 2.0, 3.0])
+    assert mae(pred, truth)[0] == pytest.approx(1.5)
+    assert twae(pred, truth, times)[0] == pytest.approx((0.4 * 1 + 0.6 * 2 + 0.8 * 3) / 2.0)  # later steps weigh more
+    assert adn(pred, truth)[0] == pytest.approx(3.0)
+    assert twae(pred, truth, times)[0] > mae(pred, truth)[0]
+    assert mae(np.abs(err)[None], np.zeros((1, 4)))[0] == pytest.approx(err.mean())
+
+
+def test_crps_and_energy_score_of_gaussian_ensembles():
+    rng = np.random.default_rng(0)
+    samples = rng.standard_normal((2, 4000, 3))
+    truth = np.zeros((2, 3))
+    # CRPS of N(0, 1) at its mean: 2φ(0) - 1/sqrt(pi) = 0.2337
+    np.testing.assert_allclose(crps(samples, truth), 2 / np.sqrt(2 * np.pi) - 1 / np.sqrt(np.pi), atol=0.01)
+    assert energy_score(samples, truth).shape == (2,) and energy_score(samples, truth + 3.0)[0] > energy_score(samples, truth)[0]
+
+
+def test_coverage_and_pit_of_a_calibrated_forecast():
+    rng = np.random.default_rng(1)
+    samples, truth = rng.standard_normal((3000, 400, 2)), rng.standard_normal((3000, 2))
+    for level, hit in central_interval_coverage(samples, truth).items():
+        assert hit.mean() == pytest.approx(level, abs=0.02)
+    hist = np.histogram(pit(samples, truth), bins=10, range=(0, 1))[0] / truth.size
+    np.testing.assert_allclose(hist, 0.1, atol=0.015)
+
+
+def test_probability_scores_by_hand():
+    p, y = np.array([0.9, 0.8, 0.3, 0.1]), np.array([1, 1, 0, 1])
+    assert brier(p, y) == pytest.approx(np.mean([0.01, 0.04, 0.09, 0.81]))
+    assert auc(p, y) == pytest.approx(2 / 3)  # positives 0.9, 0.8, 0.1 against the negative 0.3
+    assert expected_calibration_error(np.full(10, 0.7), np.r_[np.ones(7), np.zeros(3)]) == pytest.approx(0.0)
+    assert expected_calibration_error(np.full(4, 0.9), np.zeros(4)) == pytest.approx(0.9)
+
+
+def test_recalibration_fixes_an_overconfident_forecast():
+    rng = np.random.default_rng(2)
+    make = lambda n: (rng.standard_normal((n, 200, 4)) * 0.5, rng.standard_normal((n, 4)))  # twice too narrow
+    r = Recalibrator.fit(*make(4000))
+    samples, truth = make(4000)
+    assert (central_interval_coverage(samples, truth)[0.9].mean(0) < 0.7).all()
+    assert np.allclose(r.scale, 2.0, rtol=0.15)
+    for level in (0.5, 0.8, 0.9, 0.95):
+        lo, hi = r.interval(samples, level)
+        assert ((truth >= lo) & (truth <= hi)).mean(0) == pytest.approx(np.full(4, level), abs=0.02)
+
+
+def test_logistic_stop_model_and_platt_scaling():
+    rng = np.random.default_rng(3)
+    tts, v = rng.uniform(1, 6, 3000), rng.uniform(8, 18, 3000)
+    stop = rng.random(3000) < 1 / (1 + np.exp(-(2.0 * (tts - 3.0))))
+    model = LogisticStopModel.fit(tts, v, stop)
+    assert model.w[1] == pytest.approx(2.0, rel=0.15) and abs(model.w[2]) < 0.1
+    p = model.predict(tts, v)
+    ab = fit_platt(np.clip(p**2, 1e-3, 1), stop)  # a distorted forecast is mapped back
+    assert expected_calibration_error(apply_platt(p**2, ab), stop) < 0.03
+
+
+def _request(d0, v0, phase, F=25):
+    d = d0 + v0 * 0.2 * np.arange(9, -1, -1)
+    return ForecastRequest.from_arrays(d, np.full(10, v0), 8.0, tl_phase=phase, tl_elapsed=np.zeros_like(phase, float))
+
+
+def test_constant_velocity_and_acceleration_baselines():
+    phase = np.zeros((1, 25), np.int64)
+    cv = ConstantVelocity().most_probable(_request(100.0, 10.0, phase))
+    np.testing.assert_allclose(cv.d[0, 0], 100.0 - 10.0 * 0.2 * np.arange(1, 26), atol=1e-9)
+    v = np.linspace(12.0, 10.2, 10)  # decelerating at 1 m/s²
+    req = ForecastRequest.from_arrays(100 - np.cumsum(v * 0.2), v, 8.0, tl_phase=phase, tl_elapsed=np.zeros((1, 25)))
+    ca = ConstantAcceleration().most_probable(req)
+    np.testing.assert_allclose(ca.v[0, 0], np.maximum(10.2 - 1.0 * 0.2 * np.arange(1, 26), 0), atol=1e-9)
+
+
+def test_idm_stops_for_red_and_goes_on_green():
+    red = np.full((1, 75), int(Phase.R))
+    stop = IDM().most_probable(_request(60.0, 14.0, red), horizon=15.0)
+    assert stop.d[0, 0, -1] > 0.0 and stop.v[0, 0, -1] < 0.3  # at rest before the line
+    green = IDM().most_probable(_request(60.0, 14.0, np.zeros((1, 75), np.int64)), horizon=15.0)
+    assert green.d[0, 0, -1] < -100.0
+    yellow_close = np.full((1, 25), int(Phase.Y))
+    assert IDM(IDMParams(b_yellow=3.0)).most_probable(_request(15.0, 15.0, yellow_close)).d[0, 0, -1] < -30  # too close: goes
+
+
+def test_fit_idm_lowers_the_error():
+    phase = np.full((4, 25), int(Phase.R))
+    d0, v0 = np.array([40.0, 60.0, 80.0, 100.0]), np.array([12.0, 14.0, 15.0, 16.0])
+    req = ForecastRequest.from_arrays(d0[:, None] + v0[:, None] * 0.2 * np.arange(9, -1, -1), np.repeat(v0[:, None], 10, 1),
+                                      np.full(4, 8.0), tl_phase=phase, tl_elapsed=np.zeros((4, 25)))
+    truth = IDM(IDMParams(v0=15.0, T=1.5, s0=3.0, a_max=1.2, b=3.0)).most_probable(req).d[:, 0]
+    start = IDMParams()
+    fitted = fit_idm(req, truth, 5.0, start=start)
+    loss = lambda p: np.abs(IDM(p).most_probable(req).d[:, 0] - truth).mean()
+    assert loss(fitted) < 0.3 * loss(start)
+
+
+@pytest.fixture(scope="module")
+def small_evaluation(corpus):
+    from tlprob.evaluation.evaluate import EvaluationConfig, run_evaluation
+
+    config = EvaluationConfig(max_point_windows=40, prob_windows=12, particles=60, idm_windows=50)
+    return run_evaluation(corpus, config=config, progress=False)
+
+
+def test_evaluation_tables_cover_every_scenario_and_model(small_evaluation):
+    ev = small_evaluation
+    for var in ("position", "velocity"):
+        t = ev.tables[var]
+        assert list(t.index) == ["G", "R", "GY", "YR", "RG", "GYR"]
+        assert {"All", "NoFV", "NoTL", "NoFVTL", "CV", "CA", "IDM"} <= set(t.columns.get_level_values("model"))
+        assert (t.to_numpy() >= 0).all()
+    assert set(ev.coverage["stage"]) == {"raw", "recalibrated"}
+    assert ev.passstop["stop"].isin([True, False]).all() and ev.passstop["p_model"].dropna().between(0, 1).all()
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian's chromium is not installed (.ci/run installs it)")
+def test_report_renders_in_headless_chromium_with_every_figure(small_evaluation, tmp_path):
+    import json
+
+    from tlprob.evaluation.report import write_report
+
+    path = write_report(small_evaluation, tmp_path)
+    payload = json.loads((tmp_path / "report.json").read_text())
+    figures = payload["figures"]
+    assert {"adn_boxplots", "coverage", "pit", "reliability"} <= set(figures) and all(f["data"] for f in figures.values())
+    done = subprocess.run(["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                           "--disable-component-update", "--disable-sync", "--no-first-run", f"--user-data-dir={tmp_path / 'profile'}",
+                           "--virtual-time-budget=5000", "--dump-dom", path.resolve().as_uri()],
+                          capture_output=True, text=True, timeout=120)
+    dom = done.stdout
+    assert 'data-images-ok="true"' in dom, done.stderr[-2000:]
+    assert f'data-images="{len(figures)}"' in dom
+    assert dom.count("<table") >= 6

@@ -1,0 +1,1 @@
+"""Evaluation: the paper's metrics and ablation, baselines, calibration, pass/stop scores and the report."""

@@ -1,0 +1,110 @@
+"""Recalibration of the particle forecasts and of the pass/stop probability.
+
+*Trajectory intervals* (:class:`Recalibrator`), per variable and horizon step, fitted on
+validation windows:
+
+1. a *spread factor* ``s_k`` about the particle median (``x' = m + s_k (x - m)``), the factor that
+   brings the coverage of the 50/80/90/95% central intervals closest to nominal on average -- a
+   dispersion temperature that also rescales the whole particle cloud, so CRPS and NLL can be
+   recomputed after recalibration;
+2. *conformal margins* ``δ_{L,k}`` (split-conformal, Romano et al. 2019): the central interval of
+   level L of the rescaled particles is widened (or narrowed) by the ``⌈(n+1)L⌉/n`` quantile of
+   the validation nonconformity ``max(lo - y, y - hi)``, which makes it cover L on exchangeable data.
+
+*Pass/stop*: Platt scaling of the logit of P(stop), fitted on validation events.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import minimize
+from scipy.special import expit, logit
+
+LEVELS = (0.5, 0.8, 0.9, 0.95)
+SCALES = np.exp(np.linspace(np.log(0.3), np.log(5.0), 57))
+
+
+def _bounds(samples: np.ndarray, levels) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Median (B, F) and central-interval quantiles (L, B, F) of the particles (B, P, F)."""
+    q = np.quantile(samples, [0.5] + [(1 - l) / 2 for l in levels] + [(1 + l) / 2 for l in levels], axis=1)
+    n = len(levels)
+    return q[0], q[1:1 + n], q[1 + n:]
+
+
+@dataclass
+class Recalibrator:
+    """Spread factors (F,) and conformal margins {level: (F,)} of one variable."""
+
+    scale: np.ndarray
+    margins: dict
+
+    @classmethod
+    def fit(cls, samples: np.ndarray, truth: np.ndarray, levels=LEVELS) -> "Recalibrator":
+        """Fit on validation particles (B, P, F) and truth (B, F)."""
+        med, lo, hi = _bounds(samples, levels)
+        lv = np.asarray(levels)[:, None]
+        best = np.ones(truth.shape[1])
+        err_best = np.full(truth.shape[1], np.inf)
+        for s in SCALES:
+            cover = ((truth >= med + s * (lo - med)) & (truth <= med + s * (hi - med))).mean(1)  # (L, F)
+            err = np.abs(cover - lv).mean(0)
+            better = err < err_best
+            best, err_best = np.where(better, s, best), np.where(better, err, err_best)
+        n = len(truth)
+        margins = {}
+        for i, level in enumerate(levels):
+            score = np.maximum(med + best * (lo[i] - med) - truth, truth - (med + best * (hi[i] - med)))
+            rank = min(1.0, np.ceil((n + 1) * level) / n)
+            margins[level] = np.quantile(score, rank, axis=0, method="higher")
+        return cls(best, margins)
+
+    def apply(self, samples: np.ndarray) -> np.ndarray:
+        """Rescaled particles (B, P, F)."""
+        med = np.median(samples, axis=1, keepdims=True)
+        return med + self.scale[None, None, :] * (samples - med)
+
+    def interval(self, samples: np.ndarray, level: float) -> tuple[np.ndarray, np.ndarray]:
+        """The recalibrated central interval of ``level`` (B, F) each, from raw particles."""
+        med, lo, hi = _bounds(samples, (level,))
+        s, delta = self.scale[None, :], self.margins[level][None, :]
+        return med + s * (lo[0] - med) - delta, med + s * (hi[0] - med) + delta
+
+
+def fit_platt(prob: np.ndarray, outcome: np.ndarray) -> tuple[float, float]:
+    """Platt scaling ``p' = expit(a·logit(p) + b)``, fitted by maximum likelihood."""
+    z = logit(np.clip(prob, 1e-4, 1 - 1e-4))
+    y = np.asarray(outcome, float)
+
+    def nll(ab):
+        p = np.clip(expit(ab[0] * z + ab[1]), 1e-9, 1 - 1e-9)
+        return -np.mean(y * np.log(p) + (1 - y) * np.log(1 - p))
+
+    a, b = minimize(nll, [1.0, 0.0], method="Nelder-Mead").x
+    return float(a), float(b)
+
+
+def apply_platt(prob: np.ndarray, ab: tuple[float, float]) -> np.ndarray:
+    return expit(ab[0] * logit(np.clip(prob, 1e-4, 1 - 1e-4)) + ab[1])
+
+
+@dataclass
+class LogisticStopModel:
+    """The dilemma-zone standard: ``P(stop) = expit(w0 + w1·tts + w2·v)`` at yellow onset."""
+
+    w: np.ndarray
+
+    @classmethod
+    def fit(cls, tts: np.ndarray, v: np.ndarray, stop: np.ndarray, l2: float = 1e-3) -> "LogisticStopModel":
+        X = np.column_stack([np.ones(len(tts)), tts, v])
+        y = np.asarray(stop, float)
+
+        def nll(w):
+            z = X @ w
+            return np.mean(np.logaddexp(0, z) - y * z) + l2 * np.sum(w[1:] ** 2)
+
+        return cls(minimize(nll, np.zeros(3), method="BFGS").x)
+
+    def predict(self, tts: np.ndarray, v: np.ndarray) -> np.ndarray:
+        return expit(self.w[0] + self.w[1] * np.asarray(tts) + self.w[2] * np.asarray(v))

@@ -1,0 +1,259 @@
+"""The whole evaluation: the paper's ablation, the baselines, probabilistic scores, calibration and
+pass/stop decisions, on the test split (validation for recalibration, training for fitted baselines).
+
+:func:`run_evaluation` returns an :class:`Evaluation` holding every table and the data of every
+figure; :mod:`tlprob.evaluation.report` renders it as HTML.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import pandas as pd
+from tqdm.auto import tqdm
+
+from tlprob.data.events import yellow_onset_events
+from tlprob.data.io import Corpus
+from tlprob.data.summary import default_windows
+from tlprob.data.windows import SCENARIOS, WindowSpec, windows_at
+from tlprob.evaluation.ablation import EvaluationSet, ablation_tables, evaluation_sets, point_errors
+from tlprob.evaluation.baselines import IDM, ConstantAcceleration, ConstantVelocity, fit_idm
+from tlprob.evaluation.calibration import LEVELS, LogisticStopModel, Recalibrator, apply_platt, fit_platt
+from tlprob.evaluation.inputs import causal_requests
+from tlprob.evaluation.metrics import auc, brier, central_interval_coverage, crps, energy_score, expected_calibration_error, pit
+from tlprob.inference.forecaster import Forecaster
+from tlprob.policy.features import VARIANTS
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """What to evaluate.
+
+    Attributes:
+        stride: evaluate every ``stride``-th grid origin of each trip (5 = one window per second).
+        max_point_windows: at most this many windows per scenario for the point forecasts.
+        prob_windows: windows per scenario for the particle forecasts of ``mdn_All`` (test, and as many
+            from val to recalibrate on); a third of it for ``mdn_NoFV``.
+        particles: particles per window.
+        idm_windows: training windows the IDM is fitted on.
+        passstop_horizon: forecast horizon of the pass/stop decision at yellow onset, s.
+        max_tts: pass/stop is scored on yellow-onset events at most this many seconds from the line.
+        seed: every subsample and draw.
+    """
+
+    stride: int = 5
+    max_point_windows: int | None = 3000
+    prob_windows: int = 300
+    particles: int = 200
+    idm_windows: int = 600
+    passstop_horizon: float = 8.0
+    max_tts: float = 6.0
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Evaluation:
+    """Everything measured (tables are DataFrames; ``figures`` holds the data behind every figure)."""
+
+    config: EvaluationConfig
+    counts: pd.DataFrame
+    point_errors: pd.DataFrame
+    tables: dict[str, pd.DataFrame]
+    probabilistic: pd.DataFrame
+    coverage: pd.DataFrame
+    passstop: pd.DataFrame
+    idm_params: dict
+    figures: dict = field(default_factory=dict)
+    examples: dict = field(default_factory=dict)
+
+
+def _particles(forecaster: Forecaster, es: EvaluationSet, index: np.ndarray, particles: int, seed: int, chunk: int = 40):
+    parts_d, parts_v = [], []
+    for lo in range(0, len(index), chunk):
+        fc = forecaster.forecast(es.request.take(index[lo:lo + chunk]), horizon=es.horizon, n_particles=particles, seed=seed + lo)
+        parts_d.append(fc.d)
+        parts_v.append(fc.v)
+    return np.concatenate(parts_d), np.concatenate(parts_v)
+
+
+def _prob_scores(d, v, es: EvaluationSet, index) -> dict:
+    truth = {"d": es.truth_d[index], "v": es.truth_v[index]}
+    out = {}
+    from tlprob.inference.forecast import Forecast
+
+    fc = Forecast(times=np.arange(1, d.shape[-1] + 1) * 0.2, d=d, v=v, a=np.zeros_like(d), d0=d[:, 0, 0], v0=v[:, 0, 0],
+                  tl_phase=np.zeros(d.shape[::2], np.int8), signal_status=np.array([]))
+    for var in ("d", "v"):
+        x = d if var == "d" else v
+        out[f"nll_{var}"] = -fc.log_density(var, truth[var])  # (B, F)
+        out[f"crps_{var}"] = crps(x, truth[var])
+        out[f"es_{var}"] = energy_score(x, truth[var])
+        out[f"pit_{var}"] = pit(x, truth[var])
+        for level, hit in central_interval_coverage(x, truth[var], LEVELS).items():
+            out[f"cover_{var}_{level}"] = hit
+    return out
+
+
+def run_evaluation(corpus: Corpus, models_dir=None, config: EvaluationConfig = EvaluationConfig(), progress: bool = True) -> Evaluation:
+    """Evaluate the models in ``models_dir`` (default: the shipped ones) on ``corpus``."""
+    rng = np.random.default_rng(config.seed)
+    short, long = default_windows(corpus)
+    bar = tqdm(total=6, desc="evaluating", unit="stage", disable=not progress)
+
+    # 1. evaluation windows (causal histories) of the test and validation splits
+    test = evaluation_sets(corpus.tracks, short, long, "test", config.stride, config.max_point_windows, config.seed)
+    val = evaluation_sets(corpus.tracks, short, long, "val", config.stride, config.prob_windows, config.seed + 1)
+    counts = pd.DataFrame({"test windows": {s: len(e.index) for s, e in test.items()}})
+    bar.update()
+
+    # 2. the IDM fitted on training windows (all scenarios, 5 s)
+    train = evaluation_sets(corpus.tracks, short, long, "train", config.stride, config.idm_windows // 5, config.seed + 2)
+    fit_set = [e for s, e in train.items() if s != "GYR"]
+    from tlprob.inference.forecaster import ForecastRequest
+
+    cat = lambda name: np.concatenate([getattr(e.request, name) for e in fit_set])
+    fit_request = ForecastRequest(cat("d_hist"), cat("v_hist"), cat("tod"), cat("fv_present"), cat("fv_d_hist"), cat("fv_v_hist"),
+                                  tl_phase=cat("tl_phase"), tl_elapsed=cat("tl_elapsed"))
+    idm_params = fit_idm(fit_request, np.concatenate([e.truth_d for e in fit_set]), horizon=5.0)
+    bar.update()
+
+    # 3. point forecasts: the paper's four deterministic variants and the baselines
+    models = {v: Forecaster(models_dir, variant=v) for v in VARIANTS}
+    models |= {"CV": ConstantVelocity(), "CA": ConstantAcceleration(), "IDM": IDM(idm_params)}
+    errors = point_errors(models, test)
+    tables = ablation_tables(errors)
+    bar.update()
+
+    # 4. particle forecasts of the MDN models, recalibrated on validation (per horizon, pooled over scenarios)
+    prob_rows, cover_rows, pit_store = [], [], {}
+    for variant in ("All", "NoFV"):
+        forecaster = Forecaster(models_dir, variant=variant)
+        n = config.prob_windows if variant == "All" else max(1, config.prob_windows // 3)
+        draws = {}
+        for split_name, sets in (("test", test), ("val", val)):
+            for scenario, es in sets.items():
+                idx = np.sort(rng.choice(len(es.index), min(n, len(es.index)), replace=False))
+                draws[(split_name, scenario)] = (idx, *_particles(forecaster, es, idx, config.particles, config.seed))
+        for group in (tuple(s for s in SCENARIOS if s != "GYR"), ("GYR",)):
+            fit = [(val[s], *draws[("val", s)]) for s in group if ("val", s) in draws]
+            if not fit:
+                continue
+            recal = {"d": Recalibrator.fit(np.concatenate([d for _, _, d, _ in fit]),
+                                           np.concatenate([e.truth_d[idx] for e, idx, _, _ in fit])),
+                     "v": Recalibrator.fit(np.concatenate([v for _, _, _, v in fit]),
+                                           np.concatenate([e.truth_v[idx] for e, idx, _, _ in fit]))}
+            for scenario in group:
+                if ("test", scenario) not in draws:
+                    continue
+                es = test[scenario]
+                idx, d, v = draws[("test", scenario)]
+                stages = {"raw": (d, v), "recalibrated": (recal["d"].apply(d), recal["v"].apply(v))}
+                for stage, (dd, vv) in stages.items():
+                    sc = _prob_scores(dd, vv, es, idx)
+                    prob_rows.append({"model": f"mdn_{variant}", "scenario": scenario, "stage": stage, "windows": len(idx),
+                                      **{k: float(np.mean(sc[k])) for k in ("nll_d", "nll_v", "crps_d", "crps_v", "es_d", "es_v")}})
+                    for var, raw in (("d", d), ("v", v)):
+                        truth = (es.truth_d if var == "d" else es.truth_v)[idx]
+                        pit_store[(variant, scenario, stage, var)] = sc[f"pit_{var}"]
+                        for level in LEVELS:
+                            if stage == "raw":
+                                hit = sc[f"cover_{var}_{level}"]
+                            else:
+                                lo, hi = recal[var].interval(raw, level)
+                                hit = (truth >= lo) & (truth <= hi)
+                            cover_rows.append(pd.DataFrame({"model": f"mdn_{variant}", "scenario": scenario, "stage": stage,
+                                                            "variable": var, "level": level, "step": np.arange(1, hit.shape[1] + 1),
+                                                            "hits": hit.sum(0), "n": len(hit)}))
+    probabilistic = pd.DataFrame(prob_rows)
+    coverage = pd.concat(cover_rows, ignore_index=True)
+    coverage["coverage"] = coverage["hits"] / coverage["n"]
+    bar.update()
+
+    # 5. pass/stop at yellow onset: the MDN forecast against the logistic dilemma-zone model
+    passstop = _pass_stop(corpus, short, models_dir, config)
+    bar.update()
+
+    # 6. examples for the report (the paper's Fig. 6: RG, YR, GYR) and figure data
+    examples = {}
+    for scenario in ("RG", "YR", "GYR"):
+        if scenario in test:
+            es = test[scenario]
+            adn = errors[(errors.scenario == scenario) & (errors.model == "All") & (errors.variable == "position") & (errors.metric == "ADN")]
+            k = int(np.argsort(adn["value"].to_numpy())[len(adn) // 2])  # the median case
+            examples[scenario] = {"index": k, "truth_d": es.truth_d[k], "truth_v": es.truth_v[k], "horizon": es.horizon,
+                                  "forecasts": {name: model.most_probable(es.request.take(slice(k, k + 1)), horizon=es.horizon)
+                                                for name, model in models.items() if name in ("All", "NoFV", "NoTL", "IDM")},
+                                  "particles": Forecaster(models_dir).forecast(es.request.take(slice(k, k + 1)), horizon=es.horizon,
+                                                                                n_particles=500, seed=config.seed)}
+    bar.update()
+    bar.close()
+    figures = {"pit": {f"{a}/{b}/{c}/{d}": x for (a, b, c, d), x in pit_store.items()}}
+    return Evaluation(config, counts, errors, tables, probabilistic, coverage, passstop, idm_params.to_dict(), figures, examples)
+
+
+def _pass_stop(corpus: Corpus, short, models_dir, config: EvaluationConfig) -> pd.DataFrame:
+    """P(stop) at every yellow-onset event of each split within ``max_tts`` of the line, from the MDN
+    forecast and from the logistic model.
+
+    The forecast starts at the first grid time at or after onset, from the causal history, over
+    ``passstop_horizon`` seconds; P(stop) is the share of particles that have not passed the line by
+    then (any driver within ``max_tts`` of the line who goes has passed it by then). Returns one row per
+    event with ``split, tts, v, stop`` (observed), ``p_model``, ``p_logistic`` and ``p_model_recalibrated``
+    (Platt scaling fitted on validation events). Events whose record ends before the horizon are
+    left out and counted in ``attrs["left_out"]``.
+    """
+    events, _ = yellow_onset_events(corpus)
+    events = events[events["tts"] <= config.max_tts].reset_index(drop=True)
+    split = events["trip_id"].map(short.meta.drop_duplicates("trip_id").set_index("trip_id")["split"])
+    events = events.assign(split=split.to_numpy())
+    spec = WindowSpec()
+    steps = spec.grid.steps_for(config.passstop_horizon)
+    forecaster = Forecaster(models_dir)
+    rows, left_out = [], {}
+    for name in ("train", "val", "test"):
+        ev = events[events.split == name].reset_index(drop=True)
+        windows, found = windows_at(short.grid, spec, ev["trip_id"].to_numpy(), ev["t_onset"].to_numpy(), steps)
+        left_out[name] = int((~found).sum())  # recorded less than the horizon beyond onset (near-line passers)
+        ev = ev[found].reset_index(drop=True)
+        if name == "train":
+            rows.append(ev.assign(p_model=np.nan))
+            continue
+        request = causal_requests(corpus.tracks, windows, np.arange(len(windows)))
+        probs = [1.0 - forecaster.forecast(request.take(slice(lo, lo + 40)), horizon=config.passstop_horizon,
+                                           n_particles=config.particles, seed=config.seed + lo).modes()["p_pass"].to_numpy()
+                 for lo in range(0, len(ev), 40)]
+        rows.append(ev.assign(p_model=np.concatenate(probs) if probs else np.empty(0)))
+    table = pd.concat(rows, ignore_index=True)
+    train = table[table.split == "train"]
+    logistic = LogisticStopModel.fit(train["tts"].to_numpy(), train["v"].to_numpy(), train["stop"].to_numpy())
+    table["p_logistic"] = logistic.predict(table["tts"], table["v"])
+    val = table[table.split == "val"]
+    platt = fit_platt(val["p_model"].to_numpy(), val["stop"].to_numpy())
+    table["p_model_recalibrated"] = np.where(table.split == "train", np.nan, apply_platt(table["p_model"].fillna(0.5).to_numpy(), platt))
+    table.attrs["logistic_weights"] = logistic.w.tolist()
+    table.attrs["platt"] = platt
+    table.attrs["left_out"] = left_out
+    return table
+
+
+def passstop_scores(table: pd.DataFrame, split: str = "test") -> pd.DataFrame:
+    """Brier, ECE, AUC of each P(stop) column on ``split``."""
+    t = table[table.split == split]
+    y = t["stop"].to_numpy()
+    rows = {}
+    for col, label in (("p_model", "MDN forecast"), ("p_model_recalibrated", "MDN forecast, recalibrated"), ("p_logistic", "logistic (tts, v)")):
+        p = t[col].to_numpy()
+        rows[label] = {"events": len(t), "brier": brier(p, y), "ece": expected_calibration_error(p, y), "auc": auc(p, y)}
+    return pd.DataFrame(rows).T
+
+
+def pooled_coverage(coverage: pd.DataFrame, model: str = "mdn_All") -> pd.DataFrame:
+    """Coverage per horizon step pooled over the 5 s scenarios (``5 s``) and for GYR (``15 s``): rows
+    (horizon, stage, variable, level), columns steps."""
+    c = coverage[coverage.model == model].assign(horizon=np.where(coverage.loc[coverage.model == model, "scenario"] == "GYR", "15 s", "5 s"))
+    g = c.groupby(["horizon", "stage", "variable", "level", "step"])[["hits", "n"]].sum()
+    return (g["hits"] / g["n"]).unstack("step")

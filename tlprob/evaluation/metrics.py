@@ -1,0 +1,100 @@
+"""Forecast metrics as pure functions ``(forecast, truth) -> array``, gathered in :data:`METRICS`.
+
+Shapes: ``pred`` (B, F) point forecasts or ``samples`` (B, P, F) particles; ``truth`` (B, F);
+``times`` (F,) seconds after t0. The paper's metrics (eq. 10-12) are per window:
+
+* MAE  = Σ_k |x̂_k - x_k| / N
+* TWAE = Σ_k t_k |x̂_k - x_k| / Σ_k t_k
+* ADN  = |x̂_N - x_N|
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def mae(pred: np.ndarray, truth: np.ndarray, times: np.ndarray | None = None) -> np.ndarray:
+    """Mean absolute error over the horizon (eq. 10), per window (B,)."""
+    return np.abs(pred - truth).mean(-1)
+
+
+def twae(pred: np.ndarray, truth: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """Time-weighted absolute error (eq. 11): later steps weigh more, per window (B,)."""
+    return (np.abs(pred - truth) * times).sum(-1) / times.sum()
+
+
+def adn(pred: np.ndarray, truth: np.ndarray, times: np.ndarray | None = None) -> np.ndarray:
+    """Absolute deviation at the end of the horizon (eq. 12), per window (B,)."""
+    return np.abs(pred[..., -1] - truth[..., -1])
+
+
+#: The paper's point-forecast metrics, by name.
+METRICS = {"MAE": mae, "TWAE": twae, "ADN": adn}
+
+
+def crps(samples: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Continuous ranked probability score per window and step (B, F), from particles (scoringrules, numba)."""
+    import scoringrules as sr
+
+    return np.asarray(sr.crps_ensemble(truth, np.moveaxis(samples, 1, -1), backend="numba"))
+
+
+def energy_score(samples: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Energy score of whole trajectories per window (B,) (scoringrules, numba; the multivariate CRPS)."""
+    import scoringrules as sr
+
+    return np.asarray(sr.es_ensemble(truth, samples, backend="numba"))
+
+
+def central_interval_coverage(samples: np.ndarray, truth: np.ndarray, levels=(0.5, 0.8, 0.9, 0.95)) -> dict[float, np.ndarray]:
+    """Whether the truth lies in each central interval of the particles, per window and step: {level: (B, F) bool}."""
+    out = {}
+    for level in levels:
+        lo, hi = np.quantile(samples, [(1 - level) / 2, (1 + level) / 2], axis=1)
+        out[level] = (truth >= lo) & (truth <= hi)
+    return out
+
+
+def pit(samples: np.ndarray, truth: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+    """Probability integral transform of the truth under the particle distribution (B, F), ties randomised."""
+    rng = rng or np.random.default_rng(0)
+    below = (samples < truth[:, None, :]).mean(1)
+    equal = (samples == truth[:, None, :]).mean(1)
+    return below + equal * rng.random(below.shape)
+
+
+def brier(prob: np.ndarray, outcome: np.ndarray) -> float:
+    """Mean squared error of predicted probabilities against 0/1 outcomes."""
+    return float(np.mean((np.asarray(prob, float) - np.asarray(outcome, float)) ** 2))
+
+
+def expected_calibration_error(prob: np.ndarray, outcome: np.ndarray, bins: int = 10) -> float:
+    """ECE: the event-weighted mean |observed frequency - mean predicted probability| over equal-width bins."""
+    prob, outcome = np.asarray(prob, float), np.asarray(outcome, float)
+    idx = np.clip((prob * bins).astype(int), 0, bins - 1)
+    total = 0.0
+    for b in range(bins):
+        m = idx == b
+        if m.any():
+            total += m.sum() * abs(outcome[m].mean() - prob[m].mean())
+    return float(total / len(prob))
+
+
+def reliability(prob: np.ndarray, outcome: np.ndarray, bins: int = 10):
+    """Per bin: mean predicted probability, observed frequency and count (for a reliability diagram)."""
+    prob, outcome = np.asarray(prob, float), np.asarray(outcome, float)
+    idx = np.clip((prob * bins).astype(int), 0, bins - 1)
+    rows = [(prob[idx == b].mean(), outcome[idx == b].mean(), int((idx == b).sum())) for b in range(bins) if (idx == b).any()]
+    return np.array(rows).reshape(-1, 3)
+
+
+def auc(prob: np.ndarray, outcome: np.ndarray) -> float:
+    """Area under the ROC curve (the Mann-Whitney statistic), ties counted half."""
+    from scipy.stats import rankdata
+
+    prob, outcome = np.asarray(prob, float), np.asarray(outcome, bool)
+    n1, n0 = outcome.sum(), (~outcome).sum()
+    if n1 == 0 or n0 == 0:
+        return float("nan")
+    ranks = rankdata(prob)
+    return float((ranks[outcome].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
