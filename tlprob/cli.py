@@ -183,6 +183,11 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``tlprob`` argument parser.
+
+    One subcommand each for simulate, corpus, track, train, forecast, evaluate, report and demo; each sets
+    ``func``, the handler that :func:`main` calls with the parsed namespace.
+    """
     parser = argparse.ArgumentParser(prog="tlprob", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="log what loaders drop and why")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -270,6 +275,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the ``tlprob`` command line.
+
+    Args:
+        argv: the arguments after the program name; None reads ``sys.argv[1:]``.
+
+    Returns:
+        The exit status: the subcommand's (0 on success), or 2 after printing a :class:`DataError` to stderr.
+        Invalid arguments exit through argparse (``SystemExit``).
+    """
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:

@@ -40,9 +40,11 @@ class SensorNoise:
     resolution: float = 0.01
 
     def sigma(self, quantity: str) -> float:
+        """Standard deviation of the measurement ``quantity`` (``d``, ``v``, ``a``, ``fv_range``, ``fv_range_rate``), SI units."""
         return float(getattr(self, f"{quantity}_sigma"))
 
     def to_dict(self) -> dict:
+        """JSON-ready dict of the fields; ``SensorNoise(**d)`` is the inverse."""
         return asdict(self)
 
 

@@ -141,9 +141,11 @@ class LoadReport:
 
     @property
     def rows_kept(self) -> int:
+        """Rows read minus the rows dropped on purpose."""
         return self.rows_read - sum(self.dropped.values())
 
     def drop(self, reason: str, count: int) -> None:
+        """Record ``count`` rows dropped for ``reason`` (summed per reason; a zero count records nothing)."""
         if count:
             self.dropped[reason] = self.dropped.get(reason, 0) + int(count)
 

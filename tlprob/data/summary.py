@@ -37,6 +37,7 @@ class CorpusSummary:
     undecided: int
 
     def to_text(self) -> str:
+        """The summary as plain text: corpus size, windows per scenario and split, and both dilemma-zone tables."""
         lines = [f"{self.trips} trips, {self.rows} rows at 10 Hz, {self.runs} runs, {self.vehicle_hours:.1f} vehicle-hours",
                  "", "windows per scenario and split (GYR: 15 s windows, others 5 s):", self.windows.to_string(), "",
                  f"dilemma zone: {len(self.events)} yellow-onset events of vehicles > 5 m/s ({self.undecided} undecided left out)",
@@ -73,9 +74,6 @@ def summarize(corpus: Corpus) -> CorpusSummary:
 
 def plot_dilemma(summary: CorpusSummary, path: str | Path) -> Path:
     """Stop probability against time to the stop line at yellow onset, with the event counts."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     table = summary.dilemma_fine

@@ -231,6 +231,7 @@ class Windows:
 
     @property
     def history_steps(self) -> int:
+        """History samples H of each window, ending at the origin t0 inclusive (from the spec's grid)."""
         return self.spec.grid.history_steps
 
     @property

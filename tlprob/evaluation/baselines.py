@@ -60,6 +60,20 @@ class ConstantVelocity:
         self.grid = grid
 
     def most_probable(self, request: ForecastRequest, signals=None, horizon: float = 5.0) -> Forecast:
+        """Roll out the speed at t0 unchanged (acceleration 0) over ``horizon`` seconds.
+
+        Args:
+            request: the B vehicles; its ``tl_phase`` must cover the horizon (it is copied into the forecast).
+            signals: ignored; there for the interface of :meth:`Forecaster.most_probable`.
+            horizon: forecast horizon, s, a positive multiple of the grid step.
+
+        Returns:
+            A deterministic :class:`Forecast` with ``d``, ``v``, ``a`` of shape (B, 1, F).
+
+        Raises:
+            ValueError: ``request.tl_phase`` is missing or shorter than the horizon, or ``horizon`` is not a
+                multiple of the grid step.
+        """
         steps = self.grid.steps_for(horizon)
         d, v, a = _roll(request.d_hist[:, -1], request.v_hist[:, -1], lambda k, d, v: 0.0 * v, steps, self.grid.dt)
         return _forecast(request, d, v, a, _signal(request, steps), self.grid, self.name, horizon)
@@ -74,6 +88,11 @@ class ConstantAcceleration:
         self.grid = grid
 
     def most_probable(self, request: ForecastRequest, signals=None, horizon: float = 5.0) -> Forecast:
+        """Roll out the acceleration at t0, ``(v[-1] - v[-3]) / (2 dt)`` of the history (m/s², clipped to the
+        action bounds), over ``horizon`` seconds; the speed stays >= 0.
+
+        Arguments, result and errors as :meth:`ConstantVelocity.most_probable`.
+        """
         steps = self.grid.steps_for(horizon)
         a0 = (request.v_hist[:, -1] - request.v_hist[:, -3]) / (2 * self.grid.dt)
         d, v, a = _roll(request.d_hist[:, -1], request.v_hist[:, -1], lambda k, d, v: a0, steps, self.grid.dt)
@@ -94,6 +113,7 @@ class IDMParams:
     b_yellow: float = 3.5
 
     def to_dict(self) -> dict:
+        """JSON-ready dict of the six parameters (SI units); ``IDMParams(**d)`` is the inverse."""
         return asdict(self)
 
 
@@ -118,6 +138,13 @@ class IDM:
         return np.where(stop_for & (d > 0), d, np.inf)
 
     def most_probable(self, request: ForecastRequest, signals=None, horizon: float = 5.0) -> Forecast:
+        """IDM rollout over ``horizon`` seconds with the signal of ``request.tl_phase``.
+
+        The leader is the nearer of the front vehicle (where present at t0) and the virtual vehicle on the
+        line during red, or during yellow unless the driver was already too close to stop at t0
+        (``d0 < v0² / (2 b_yellow)``). The front vehicle is rolled out with the same IDM, its only leader the
+        line. Arguments, result and errors as :meth:`ConstantVelocity.most_probable`.
+        """
         steps = self.grid.steps_for(horizon)
         phase = _signal(request, steps)
         p, dt = self.params, self.grid.dt

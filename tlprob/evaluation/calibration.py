@@ -86,6 +86,10 @@ def fit_platt(prob: np.ndarray, outcome: np.ndarray) -> tuple[float, float]:
 
 
 def apply_platt(prob: np.ndarray, ab: tuple[float, float]) -> np.ndarray:
+    """Recalibrated probabilities ``expit(a·logit(p) + b)`` with ``ab = (a, b)`` from :func:`fit_platt`.
+
+    ``prob`` is clipped to [1e-4, 1 - 1e-4] first, as in the fit.
+    """
     return expit(ab[0] * logit(np.clip(prob, 1e-4, 1 - 1e-4)) + ab[1])
 
 
@@ -97,6 +101,14 @@ class LogisticStopModel:
 
     @classmethod
     def fit(cls, tts: np.ndarray, v: np.ndarray, stop: np.ndarray, l2: float = 1e-3) -> "LogisticStopModel":
+        """Fit the weights by L2-penalised maximum likelihood (BFGS).
+
+        Args:
+            tts: (N,) time to the stop line at yellow onset, d / v, s.
+            v: (N,) speed at yellow onset, m/s.
+            stop: (N,) whether the vehicle stopped (bool or 0/1).
+            l2: penalty on the squared slopes ``w1, w2`` (the intercept is not penalised).
+        """
         X = np.column_stack([np.ones(len(tts)), tts, v])
         y = np.asarray(stop, float)
 
@@ -107,4 +119,5 @@ class LogisticStopModel:
         return cls(minimize(nll, np.zeros(3), method="BFGS").x)
 
     def predict(self, tts: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """P(stop) for times to the stop line ``tts`` (s) and speeds ``v`` (m/s) at yellow onset, broadcast together."""
         return expit(self.w[0] + self.w[1] * np.asarray(tts) + self.w[2] * np.asarray(v))

@@ -52,6 +52,7 @@ class EvaluationConfig:
     seed: int = 0
 
     def to_dict(self) -> dict:
+        """JSON-ready dict of the fields."""
         return asdict(self)
 
 

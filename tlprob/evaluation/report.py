@@ -45,9 +45,6 @@ def _table(frame: pd.DataFrame, caption: str, best_min: bool = False, digits: in
 
 def build_figures(ev: Evaluation) -> dict:
     """Every figure as (title, PNG base64, data) -- the data is what the JSON holds."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     figs = {}

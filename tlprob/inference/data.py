@@ -36,6 +36,7 @@ class SequenceSpec:
     source: str = "tracked"
 
     def window_spec(self, stride: int) -> WindowSpec:
+        """The :class:`WindowSpec` of this spec's grid and source with ``stride`` grid steps between origins."""
         return WindowSpec(grid=self.grid, stride=stride, source=self.source)
 
 

@@ -56,10 +56,12 @@ class Forecast:
 
     @property
     def n_vehicles(self) -> int:
+        """B, the vehicles forecast."""
         return self.d.shape[0]
 
     @property
     def n_particles(self) -> int:
+        """P, the particles per vehicle (1 for a deterministic forecast)."""
         return self.d.shape[1]
 
     # ------------------------------------------------------------------ views
@@ -87,10 +89,11 @@ class Forecast:
                             dims={k: ["vehicle", "time"] for k in ("d", "v", "a")})
 
     def mean(self, var: str = "d") -> np.ndarray:
+        """Mean (B, F) of ``var`` (``d`` m, ``v`` m/s, ``a`` m/s²) over particles."""
         return getattr(self, var).mean(axis=1)
 
     def quantiles(self, q, var: str = "d") -> np.ndarray:
-        """Quantiles ``(len(q), B, F)`` of ``var`` over particles."""
+        """Quantiles ``(len(q), B, F)`` of ``var`` (``d`` m, ``v`` m/s, ``a`` m/s²) over particles; ``q`` in [0, 1]."""
         return np.quantile(getattr(self, var), np.atleast_1d(q), axis=1)
 
     def hdi(self, prob: float = 0.9, var: str = "d") -> np.ndarray:
@@ -153,34 +156,61 @@ class Forecast:
             return (x * w).sum(1) / w.sum(1)
 
     # ------------------------------------------------------------------ plots
-    def plot(self, vehicle: int = 0, path=None, truth: tuple[np.ndarray, np.ndarray] | None = None, title: str | None = None):
-        """Fan chart of d and v (50/80/95% bands), the mean trajectory of each mode and their probabilities."""
-        import matplotlib
+    def plot(self, vehicle: int = 0, path=None, truth: tuple[np.ndarray, np.ndarray] | None = None, title: str | None = None,
+             by_mode: bool = False, ax=None):
+        """Fan chart of d (m) and v (m/s) against time after t0 (s), with the mean trajectory of each mode
+        and its probability.
 
-        matplotlib.use("Agg")
+        Args:
+            vehicle: which vehicle of the batch.
+            path: write the figure to this file (PNG, SVG, ...) and close it.
+            truth: ``(d, v)`` observed over the horizon, drawn dashed.
+            by_mode: one fan per mode (pass green, stop red: 50% and 90% bands of that mode's particles)
+                instead of one fan over all particles (50/80/95% bands).
+            ax: two matplotlib axes (d, v) to draw into; a new figure if None.
+        """
         import matplotlib.pyplot as plt
 
         modes = self.modes().iloc[vehicle]
-        fig, axes = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
-        for ax, var, unit in zip(axes, ("d", "v"), ("m", "m/s")):
+        outcome, _ = self.outcomes()
+        if ax is None:
+            fig, axes = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+        else:
+            axes = ax
+            fig = axes[0].figure
+        colors = {"pass": "tab:green", "stop": "tab:red", "undecided": "tab:gray"}
+        for a, var, unit in zip(axes, ("d", "v"), ("m", "m/s")):
             x = getattr(self, var)[vehicle]
-            for lo, alpha in ((0.025, 0.15), (0.1, 0.25), (0.25, 0.35)):
-                q = np.quantile(x, [lo, 1 - lo], axis=0)
-                ax.fill_between(self.times, q[0], q[1], color="tab:blue", alpha=alpha, lw=0,
-                                label=f"{round(100 * (1 - 2 * lo))}% band")
-            for mode, color in (("pass", "tab:green"), ("stop", "tab:red")):
-                p = modes[f"p_{mode}"]
-                if p > 0:
-                    ax.plot(self.times, self.mode_mean(mode, var)[vehicle], color=color, lw=2, label=f"{mode} (p={p:.2f})")
+            if by_mode:
+                for mode, code in (("pass", 1), ("stop", 0), ("undecided", -1)):
+                    own = x[outcome[vehicle] == code]
+                    if len(own) < 2:
+                        continue
+                    for lo, alpha in ((0.05, 0.15), (0.25, 0.3)):
+                        q = np.quantile(own, [lo, 1 - lo], axis=0)
+                        a.fill_between(self.times, q[0], q[1], color=colors[mode], alpha=alpha, lw=0)
+                    a.plot(self.times, own.mean(0), color=colors[mode], lw=2, label=f"{mode} (p={modes[f'p_{mode}']:.2f})")
+            else:
+                for lo, alpha in ((0.025, 0.15), (0.1, 0.25), (0.25, 0.35)):
+                    q = np.quantile(x, [lo, 1 - lo], axis=0)
+                    a.fill_between(self.times, q[0], q[1], color="tab:blue", alpha=alpha, lw=0,
+                                   label=f"{round(100 * (1 - 2 * lo))}% band")
+                for mode in ("pass", "stop"):
+                    p = modes[f"p_{mode}"]
+                    if p > 0:
+                        a.plot(self.times, self.mode_mean(mode, var)[vehicle], color=colors[mode], lw=2, label=f"{mode} (p={p:.2f})")
             if truth is not None:
-                ax.plot(self.times, truth[0 if var == "d" else 1], "k--", lw=1.5, label="observed")
-            ax.set_ylabel(f"{var}, {unit}")
-            ax.grid(alpha=0.3)
+                a.plot(self.times, truth[0 if var == "d" else 1], "k--", lw=1.5, label="observed")
+            a.set_ylabel(f"{var}, {unit}")
+            a.grid(alpha=0.3)
         axes[0].axhline(0, color="k", lw=0.8)
         axes[0].legend(fontsize=7, loc="best")
         axes[1].set_xlabel("time after t0, s")
-        fig.suptitle(title or f"forecast of vehicle {vehicle} ({self.n_particles} particles, signal: {self.signal_status[vehicle]})")
-        fig.tight_layout()
+        bands = "per mode: 50/90% bands" if by_mode else "50/80/95% bands"
+        axes[0].set_title(title or f"vehicle {vehicle}: {self.n_particles} particles, {bands}, signal {self.signal_status[vehicle]}",
+                          fontsize=9)
+        if ax is None:
+            fig.tight_layout()
         if path is not None:
             fig.savefig(path, dpi=120)
             plt.close(fig)

@@ -69,6 +69,7 @@ class ForecastRequest:
 
     @property
     def batch(self) -> int:
+        """B, the vehicles in the request."""
         return len(self.d_hist)
 
     def take(self, index) -> "ForecastRequest":

@@ -83,6 +83,7 @@ class RolloutInputs:
 
     @property
     def batch(self) -> int:
+        """B, the vehicles rolled out."""
         return self.hist_d.shape[0]
 
 
@@ -202,6 +203,7 @@ class TeacherBatch:
                              fv_future=(self.fv_d, self.fv_v))
 
     def index(self, idx) -> "TeacherBatch":
+        """The sequences selected by ``idx`` (integer index, slice or boolean mask over B), every field alike."""
         return TeacherBatch(*(getattr(self, f)[idx] for f in self.__dataclass_fields__))
 
 

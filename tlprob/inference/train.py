@@ -58,6 +58,7 @@ class TrainConfig:
     max_train: int | None = None
 
     def to_dict(self) -> dict:
+        """JSON-ready dict of the fields."""
         return asdict(self)
 
 

@@ -27,13 +27,16 @@ class GaussianMixture(TorchDistribution):
 
     @property
     def weights(self) -> torch.Tensor:
+        """Mixture weights ``softmax(logits)``, ``(..., K)``."""
         return torch.softmax(self.logits, -1)
 
     @property
     def mean(self) -> torch.Tensor:
+        """Mixture mean ``Σ_k w_k loc_k``, of shape ``batch_shape``."""
         return (self.weights * self.loc).sum(-1)
 
     def log_prob(self, value: torch.Tensor) -> torch.Tensor:
+        """Log-density of ``value`` (broadcast against ``batch_shape``), log-sum-exp over the K components."""
         z = (value.unsqueeze(-1) - self.loc) / self.scale
         comp = -0.5 * z * z - torch.log(self.scale) - 0.5 * math.log(2 * math.pi)
         return torch.logsumexp(torch.log_softmax(self.logits, -1) + comp, -1)
@@ -49,6 +52,7 @@ class GaussianMixture(TorchDistribution):
         return loc + scale * torch.randn(shape, dtype=self.loc.dtype)
 
     def expand(self, batch_shape, _instance=None):
+        """The same mixture with its parameters expanded to ``batch_shape + (K,)``; ``_instance`` is ignored."""
         batch_shape = torch.Size(batch_shape)
         K = self.logits.shape[-1:]
         return GaussianMixture(self.logits.expand(batch_shape + K), self.loc.expand(batch_shape + K),

@@ -38,6 +38,7 @@ def variant_blocks(variant: str) -> tuple[bool, bool]:
 
 
 def context_size(variant: str) -> int:
+    """Number of context features C of ``variant``: FV 3, TL 5 (where used) plus TOD 2; ValueError if unknown."""
     uses_fv, uses_tl = variant_blocks(variant)
     return 3 * uses_fv + 5 * uses_tl + 2
 
@@ -76,6 +77,7 @@ class Normaliser:
         return cls(d_m, d_s, v_m, v_s, r_m, r_s, rr_m, rr_s, e_m, e_s, a_m, a_s)
 
     def to_dict(self) -> dict:
+        """JSON-ready dict of the means and standard deviations; ``Normaliser(**d)`` is the inverse."""
         return asdict(self)
 
     def state(self, d: torch.Tensor, v: torch.Tensor) -> torch.Tensor:

@@ -58,6 +58,7 @@ class PolicyConfig:
         return f"{'mdn' if self.head == 'mdn' else 'det'}_{self.variant}"
 
     def to_dict(self) -> dict:
+        """JSON-ready dict of the fields; ``PolicyConfig(**d)`` is the inverse."""
         return asdict(self)
 
 
@@ -185,4 +186,5 @@ class PolicyNet(nn.Module):
 
 
 def n_parameters(net: nn.Module) -> int:
+    """Number of scalar parameters of ``net`` (trainable or not)."""
     return sum(p.numel() for p in net.parameters())

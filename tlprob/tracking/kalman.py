@@ -181,6 +181,7 @@ class OnlineTracker:
 
     @property
     def time(self) -> float | None:
+        """Time of the last :meth:`update`, s; None before the first."""
         return self._t
 
     @property
@@ -190,14 +191,17 @@ class OnlineTracker:
 
     @property
     def ego_cov(self) -> np.ndarray | None:
+        """(3, 3) covariance of the filter's ``[d, v, a]`` (SI units, speed not clipped), a copy; None before the first update."""
         return None if self._ego_kf is None else self._ego_kf.P.copy()
 
     @property
     def lead_mean(self) -> np.ndarray | None:
+        """``[r, ṙ, a_r]`` of the current lead (m, m/s, m/s²), a copy; None while no front vehicle is detected."""
         return None if self._lead_kf is None else self._lead_kf.x[:, 0].copy()
 
     @property
     def lead_cov(self) -> np.ndarray | None:
+        """(3, 3) covariance of :attr:`lead_mean` (SI units), a copy; None while no front vehicle is detected."""
         return None if self._lead_kf is None else self._lead_kf.P.copy()
 
     def update(self, t: float, d: float | None = None, v: float | None = None, a: float | None = None,

@@ -86,14 +86,17 @@ class TrackerParams:
                                  f". Got {value!r} instead.")
 
     def to_dict(self) -> dict:
+        """JSON-ready dict of the fields; ``TrackerParams(**d)`` is the inverse."""
         return asdict(self)
 
     def ego(self) -> "Model":
+        """The ego tracker's :class:`Model`: ``[d, v, a]`` with ``d' = -v``; GPS/IMU sigmas, censored speed kept >= 0."""
         return Model(sign=-1.0, tau=self.ego_tau, accel_sigma=self.ego_accel_sigma, rate_noise=self.ego_rate_noise,
                      sigmas=(self.d_sigma, self.v_sigma, self.a_sigma), gate=self.gate, reinit_after=self.reinit_after,
                      censor=self.censor_speed, init_accel_sigma=self.init_accel_sigma, nonnegative_rate=True)
 
     def lead(self) -> "Model":
+        """The lead tracker's :class:`Model`: ``[r, ṙ, a_r]`` with ``r' = ṙ``; radar range and range rate, a_r unmeasured."""
         return Model(sign=1.0, tau=self.lead_tau, accel_sigma=self.lead_accel_sigma, rate_noise=self.lead_rate_noise,
                      sigmas=(self.range_sigma, self.range_rate_sigma, np.inf), gate=self.gate,
                      reinit_after=self.lead_reinit_after, censor=None, init_accel_sigma=self.init_accel_sigma,

@@ -56,6 +56,7 @@ class CorpusSpec:
     noise: SensorNoise = field(default_factory=SensorNoise)
 
     def to_dict(self) -> dict:
+        """JSON-ready dict of the fields, the simulation and noise configs nested; inverse of :meth:`from_dict`."""
         d = asdict(self)
         d["simulation"] = self.simulation.to_dict()
         d["noise"] = self.noise.to_dict()
@@ -63,6 +64,7 @@ class CorpusSpec:
 
     @classmethod
     def from_dict(cls, d: dict) -> "CorpusSpec":
+        """Rebuild a spec from :meth:`to_dict` output (JSON lists become tuples again)."""
         d = dict(d)
         sim = SimulationConfig.from_dict(d.pop("simulation"))
         noise = SensorNoise(**d.pop("noise"))

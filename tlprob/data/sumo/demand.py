@@ -53,4 +53,5 @@ class DemandProfile:
         return out
 
     def to_dict(self) -> dict:
+        """JSON-ready dict of the fields (flows in veh/h); read back by :meth:`SimulationConfig.from_dict`."""
         return asdict(self)

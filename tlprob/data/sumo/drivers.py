@@ -68,6 +68,7 @@ class DriverPopulation:
     hardest_signal_braking: float = 5.0
 
     def to_dict(self) -> dict:
+        """JSON-ready dict of the fields (SI units); read back by :meth:`SimulationConfig.from_dict`."""
         return asdict(self)
 
 

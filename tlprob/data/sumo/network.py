@@ -60,6 +60,7 @@ class Network:
 
     @staticmethod
     def approach_edge(approach: str) -> str:
+        """SUMO id of the incoming edge of ``approach`` (``"N"``, ``"E"``, ``"S"`` or ``"W"``), e.g. ``"N_in"``."""
         return f"{approach}_in"
 
     @staticmethod

@@ -45,17 +45,27 @@ class SignalPlan:
 
     @property
     def total_green(self) -> float:
+        """Green time of both phases per cycle, s: the cycle less two yellows and two all-red clearances."""
         return self.cycle - 2 * (self.yellow + self.all_red)
 
     @property
     def arterial_green(self) -> float:
+        """Green of the arterial (E-W) phase, s: ``arterial_share`` of :attr:`total_green`, rounded to 0.1 s.
+
+        Under actuated control this is the longest green the phase can extend to.
+        """
         return round(self.arterial_share * self.total_green, 1)
 
     @property
     def cross_green(self) -> float:
+        """Green of the cross-street (N-S) phase, s: the rest of :attr:`total_green`, rounded to 0.1 s.
+
+        Under actuated control this is the longest green the phase can extend to.
+        """
         return round(self.total_green - self.arterial_green, 1)
 
     def to_dict(self) -> dict:
+        """JSON-ready dict of the fields; ``SignalPlan(**d)`` is the inverse."""
         return asdict(self)
 
 

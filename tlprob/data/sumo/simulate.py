@@ -74,12 +74,14 @@ class RunSpec:
     plan: SignalPlan
 
     def to_dict(self) -> dict:
+        """JSON-ready dict of the fields, the plan as a nested dict; inverse of :meth:`from_dict`."""
         d = asdict(self)
         d["plan"] = self.plan.to_dict()
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "RunSpec":
+        """Rebuild a run from :meth:`to_dict` output."""
         return cls(**{**d, "plan": SignalPlan(**d["plan"])})
 
 
@@ -93,11 +95,13 @@ class SimulationConfig:
     recording: RecordingSpec = field(default_factory=RecordingSpec)
 
     def to_dict(self) -> dict:
+        """JSON-ready dict of the four nested configs; inverse of :meth:`from_dict`."""
         return {"intersection": asdict(self.intersection), "population": self.population.to_dict(),
                 "demand": self.demand.to_dict(), "recording": asdict(self.recording)}
 
     @classmethod
     def from_dict(cls, d: dict) -> "SimulationConfig":
+        """Rebuild the config from :meth:`to_dict` output (JSON lists become tuples again)."""
         pop = {k: tuple(v) if isinstance(v, list) else v for k, v in d["population"].items()}
         demand = {k: tuple(v) if isinstance(v, list) else v for k, v in d["demand"].items()}
         return cls(IntersectionSpec(**d["intersection"]), DriverPopulation(**pop), DemandProfile(**demand),
