@@ -51,7 +51,7 @@ def naive_paper_loop(net, request, particles: int, steps: int, dt: float) -> np.
             v = torch.as_tensor(request.v_hist[:1], dtype=torch.float32)
             for k in range(steps):
                 seq, _ = net.encode(net.normaliser.state(d[:, -H:], v[:, -H:]))
-                ctx = torch.cat([fv_none, static[:, k]], -1)
+                ctx = torch.cat([fv_none, net.normaliser.behind_line(net.config.variant, static[:, k], d[:, -1])], -1)
                 a = net.distribution(seq[:, -1], ctx).sample()
                 d_new, v_new, _ = kinematics(d[:, -1], v[:, -1], a, dt)
                 d, v = torch.cat([d, d_new[:, None]], 1), torch.cat([v, v_new[:, None]], 1)

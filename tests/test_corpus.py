@@ -9,7 +9,7 @@ import pytest
 from tlprob.data.events import TTS_BINS, stop_fraction_table, yellow_onset_events
 from tlprob.data.noise import SensorNoise
 from tlprob.data.schema import validate_tracks
-from tlprob.data.sumo.corpus import regenerate_run
+from tlprob.data.sumo.corpus import CorpusSpec, plan_runs, regenerate_run
 from tlprob.data.windows import SCENARIOS
 
 
@@ -110,3 +110,12 @@ def test_a_run_regenerates_identically(corpus):
     from tlprob.data import SignalTimeline
     regen_sig = SignalTimeline.from_frame(signals).to_frame()
     pd.testing.assert_frame_equal(shipped_sig, regen_sig, check_dtype=False, check_categorical=False)
+
+
+@pytest.mark.parametrize("n_runs", [1, 24, 96, 500])
+def test_any_number_of_runs_gets_a_plan_spread_over_the_day(n_runs):
+    runs = plan_runs(CorpusSpec(n_runs=n_runs))
+    tods = np.array([r.tod_start for r in runs])
+    assert len(runs) == n_runs and ((tods >= 0) & (tods < 24)).all()
+    assert len({r.seed for r in runs}) == n_runs
+    assert np.all(np.diff(tods[: n_runs // 2]) >= 0)  # in slot order over the first half of the day

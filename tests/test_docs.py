@@ -71,7 +71,7 @@ def test_readme_examples_run(tmp_path, monkeypatch):
     assert (tmp_path / "out" / "trip_notl.parquet").exists()
     modes, updated = namespace["modes"], namespace["updated"]
     assert 0.2 < modes.p_stop[0] < 0.8  # the worked example is a real dilemma
-    assert updated.modes().p_stop[0] > modes.p_stop[0]  # the driver was seen braking
+    assert updated.modes().p_stop[0] > modes.p_stop[0] + 0.05  # the driver was seen braking
 
 
 def test_dilemma_zone_notebook_runs_headless(tmp_path):

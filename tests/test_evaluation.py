@@ -126,7 +126,8 @@ def test_evaluation_tables_cover_every_scenario_and_model(small_evaluation):
     for var in ("position", "velocity"):
         t = ev.tables[var]
         assert list(t.index) == ["G", "R", "GY", "YR", "RG", "GYR"]
-        assert {"All", "NoFV", "NoTL", "NoFVTL", "CV", "CA", "IDM"} <= set(t.columns.get_level_values("model"))
+        models = {"All", "NoFV", "NoTL", "NoFVTL", "mdn_All", "mdn_NoFV", "mdn_NoTL", "mdn_NoFVTL", "CV", "CA", "IDM"}
+        assert models == set(t.columns.get_level_values("model"))
         assert (t.to_numpy() >= 0).all()
     assert set(ev.coverage["stage"]) == {"raw", "recalibrated"}
     assert ev.passstop["stop"].isin([True, False]).all() and ev.passstop["p_model"].dropna().between(0, 1).all()
@@ -150,3 +151,19 @@ def test_report_renders_in_headless_chromium_with_every_figure(small_evaluation,
     assert 'data-images-ok="true"' in dom, done.stderr[-2000:]
     assert f'data-images="{len(figures)}"' in dom
     assert dom.count("<table") >= 6
+
+
+def test_particle_median_is_the_per_step_median_of_the_particles():
+    from tlprob.evaluation.ablation import ParticleMedian
+    from tlprob.inference.forecaster import Forecaster
+
+    dt = 0.2
+    request = ForecastRequest.from_arrays(np.array([[60.0], [30.0], [-5.0]]) + 14 * dt * np.arange(9, -1, -1), np.full((3, 10), 14.0),
+                                          12.0, tl_phase=np.full((3, 25), int(Phase.Y)), tl_elapsed=np.tile(dt * np.arange(25), (3, 1)))
+    forecaster = Forecaster()
+    point = ParticleMedian(forecaster, particles=101, seed=3, chunk=2).most_probable(request, horizon=5.0)
+    assert point.d.shape == (3, 1, 25) and point.n_particles == 1
+    for lo in (0, 2):  # chunks of two vehicles, each with seed + its first index
+        full = forecaster.forecast(request.take(slice(lo, lo + 2)), horizon=5.0, n_particles=101, seed=3 + lo)
+        np.testing.assert_array_equal(point.d[lo:lo + 2, 0], np.median(full.d, axis=1))
+        np.testing.assert_array_equal(point.v[lo:lo + 2, 0], np.median(full.v, axis=1))

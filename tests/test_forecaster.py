@@ -62,10 +62,11 @@ def test_stopped_at_red_departs_when_v2i_says_green_in_0_35_s(forecaster):
 
 
 def test_yellow_onset_in_the_dilemma_zone_has_both_modes(forecaster):
+    """Over 8 s, the pass/stop horizon of the evaluation: a gentle stop from 15 m/s takes longer than 5 s."""
     d, v = _cruising(d0=45.0, v0=15.0)  # 3 s from the line when the yellow comes on
-    phase, elapsed = _signal([(Y, 0, 0.0), (R, 18, 0.0)])
+    phase, elapsed = _signal([(Y, 0, 0.0), (R, 18, 0.0)], F=40)
     req = ForecastRequest.from_arrays(d, v, 17.0, x0_cov=np.diag([0.02, 0.003]), tl_phase=phase, tl_elapsed=elapsed)
-    modes = forecaster.forecast(req, n_particles=1000, seed=0).modes().iloc[0]
+    modes = forecaster.forecast(req, horizon=8.0, n_particles=1000, seed=0).modes().iloc[0]
     assert modes.p_pass >= 0.1 and modes.p_stop >= 0.1, modes
     far = ForecastRequest.from_arrays(*_cruising(d0=120.0), 17.0, tl_phase=phase, tl_elapsed=elapsed)
     assert forecaster.forecast(far, n_particles=300, seed=0).modes().iloc[0].p_pass < 0.05  # 8 s away: no one runs it
@@ -155,3 +156,18 @@ def test_cli_forecast_writes_netcdf_and_a_fan_chart(corpus, tmp_path):
 
     ds = xr.open_dataset(tmp_path / "f.nc", engine="h5netcdf")
     assert ds["d"].shape == (1, 300, 25)
+
+
+def test_conditioning_on_a_long_window_of_precise_measurements_keeps_its_particles(forecaster, corpus):
+    """Sequential resampling: 2 s of GPS measurements of a braking driver (trip 8000433 of the corpus,
+    yellow at 633.0 s) do not collapse the particle set to a few ancestors, and the forecast turns to stop."""
+    trip = corpus.tracks[corpus.tracks.trip_id == 8000433]
+    req = forecaster.request_from_tracks(corpus.tracks, trip_id=8000433, t0=633.0)
+    prior = forecaster.forecast(req, corpus.signals, horizon=8.0, n_particles=1000, seed=0)
+    seen = 633.0 + prior.times[:10]
+    obs = np.full((1, prior.times.size, 2), np.nan)
+    obs[0, :10] = np.stack([np.interp(seen, trip.time, trip.d), np.interp(seen, trip.time, trip.v)], -1)
+    post, ess = forecaster.condition(req, obs, corpus.signals, horizon=8.0, n_particles=1000, seed=0)
+    assert ess[0] > 50  # of 1000: one-shot importance weights over these 20 measurements left about 2
+    assert post.modes().p_stop[0] > prior.modes().p_stop[0] + 0.05
+    np.testing.assert_allclose(post.mean("v")[0, 9], trip.v_true.to_numpy()[np.searchsorted(trip.time, seen[-1] - 1e-6)], atol=1.0)

@@ -35,18 +35,37 @@ def _batch(B=6, H=10, F=12, seed=0):
                         torch.randint(0, 4, (B, F), generator=g), 30 * torch.rand(B, F, generator=g), 24 * torch.rand(B, generator=g))
 
 
-@pytest.mark.parametrize("variant, size", [("All", 10), ("NoFV", 7), ("NoTL", 5), ("NoFVTL", 2)])
+@pytest.mark.parametrize("variant, size", [("All", 11), ("NoFV", 8), ("NoTL", 5), ("NoFVTL", 2)])
 def test_context_variants_and_explicit_absence(variant, size):
     assert context_size(variant) == size
-    ctx = NORM.context(variant, torch.tensor([True, False]), torch.tensor([30.0, float("nan")]),
-                       torch.tensor([-2.0, float("nan")]), torch.tensor([int(Phase.R), int(Phase.NO_DATA)]),
-                       torch.tensor([10.0, float("nan")]), torch.tensor([8.0, 8.0]))
-    assert ctx.shape == (2, size) and torch.isfinite(ctx).all()
+    red, no_data = int(Phase.R), int(Phase.NO_DATA)
+    nan = float("nan")
+    ctx = NORM.context(variant, torch.tensor([40.0, 25.0, -8.0, -2.0]), torch.tensor([True, False, False, False]),
+                       torch.tensor([30.0, nan, nan, nan]), torch.tensor([-2.0, nan, nan, nan]), torch.tensor([red, no_data, red, red]),
+                       torch.tensor([10.0, nan, 10.0, 10.0]), torch.tensor([8.0, 8.0, 8.0, 8.0]))
+    assert ctx.shape == (4, size) and torch.isfinite(ctx).all()
     if variant in ("All", "NoTL"):  # absent FV: the flag and zeros, not a gap that looks real
         assert ctx[1, :3].tolist() == [0.0, 0.0, 0.0] and ctx[0, 0] == 1.0
     if variant in ("All", "NoFV"):
-        tl = ctx[:, 3:8] if variant == "All" else ctx[:, :5]
-        assert tl[0].tolist()[:3] == [0.0, 0.0, 1.0] and tl[1].tolist() == [0.0, 0.0, 0.0, 0.0, 1.0]
+        tl = ctx[:, 3:9] if variant == "All" else ctx[:, :6]
+        assert tl[0].tolist()[:3] == [0.0, 0.0, 1.0] and tl[0, 5] == 0.0  # red ahead
+        assert tl[1].tolist() == [0.0, 0.0, 0.0, 0.0, 1.0, 0.0]  # no V2I data: the flag and zeros
+        assert tl[2].tolist() == [0.0, 0.0, 0.0, 0.0, 0.0, 1.0]  # past the line: the red is behind it
+        assert torch.equal(tl[3], tl[2])
+    assert torch.equal(ctx[:, -2:], ctx[:1, -2:].expand(4, 2))  # time of day
+
+
+def test_crossing_the_line_switches_the_signal_off_at_every_step_of_a_rollout():
+    """A rollout applies the behind-the-line encoding from the step its own state crosses the line."""
+    phase = torch.full((2, 6), int(Phase.R))
+    static = NORM.context_static("All", phase, torch.full((2, 6), 3.0), torch.full((2, 1), 8.0))
+    d = torch.tensor([[5.0, -6.0], [0.0, 0.1]])  # (particles, vehicles) at one step
+    out = NORM.behind_line("All", static[:, 0], d)
+    assert out.shape == (2, 2, 8)
+    assert out[0, 0, :6].tolist() == [0.0, 0.0, 1.0, out[0, 0, 3].item(), 0.0, 0.0]
+    assert out[0, 1, :6].tolist() == [0.0, 0.0, 0.0, 0.0, 0.0, 1.0] and out[1, 0, 5] == 1.0 and out[1, 1, 5] == 0.0
+    tod_only = NORM.context_static("NoTL", phase, torch.full((2, 6), 3.0), torch.full((2, 1), 8.0))[:, 0]
+    assert NORM.behind_line("NoTL", tod_only, d) is tod_only  # no TL block: nothing to switch off
 
 
 def test_step_by_step_lstm_equals_the_fused_one():
@@ -62,7 +81,7 @@ def test_step_by_step_lstm_equals_the_fused_one():
 
 def test_mixture_log_prob_is_stable_and_correct():
     net = _net()
-    h, ctx = torch.randn(7, net.config.lstm_hidden) * 50, torch.randn(7, 10) * 50  # saturating inputs
+    h, ctx = torch.randn(7, net.config.lstm_hidden) * 50, torch.randn(7, context_size("All")) * 50  # saturating inputs
     a = torch.tensor([-9.0, -3.0, 0.0, 0.0, 1.0, 3.9, 20.0])
     lp = net.log_prob(h, ctx, a)
     assert torch.isfinite(lp).all()
@@ -70,8 +89,10 @@ def test_mixture_log_prob_is_stable_and_correct():
     assert (net.head(h, ctx)["scale"] >= net.config.scale_floor).all()
 
 
-def test_pyro_log_likelihood_equals_the_training_objective():
+@pytest.mark.parametrize("d0", [110.0, 6.0])  # far from the line, and crossing it during the sequence
+def test_pyro_log_likelihood_equals_the_training_objective(d0):
     net, batch = _net(), _batch()
+    batch.hist_d = batch.hist_d - batch.hist_d[:, -1:] + d0
     trace = poutine.trace(trajectory_model).get_trace(net, batch.inputs(), batch.actions.shape[1], 0.2, actions=batch.actions)
     sites = [n for n, s in trace.nodes.items() if s["type"] == "sample" and not site_is_subsample(s)]
     assert sites == [f"a_{k}" for k in range(batch.actions.shape[1])] and all(trace.nodes[s]["is_observed"] for s in sites)

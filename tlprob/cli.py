@@ -124,7 +124,7 @@ def _evaluation(args: argparse.Namespace):
 
     corpus = load_corpus(args.corpus) if args.corpus else default_corpus()
     config = EvaluationConfig(max_point_windows=args.max_windows, prob_windows=args.prob_windows, particles=args.particles,
-                              seed=args.seed)
+                              median_particles=args.median_particles, seed=args.seed)
     return run_evaluation(corpus, args.models, config, progress=not args.quiet)
 
 
@@ -248,12 +248,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", help="fan chart PNG")
     p.set_defaults(func=_forecast)
 
-    def evaluation_options(p, max_windows=3000, prob_windows=300, particles=200):
+    def evaluation_options(p, max_windows=3000, prob_windows=300, particles=200, median_particles=100):
         p.add_argument("--corpus", help="corpus directory (default: the embedded corpus)")
         p.add_argument("--models", help="model directory (default: the shipped models)")
         p.add_argument("--max-windows", type=int, default=max_windows, help="point-forecast windows per scenario")
         p.add_argument("--prob-windows", type=int, default=prob_windows, help="particle-forecast windows per scenario")
-        p.add_argument("--particles", type=int, default=particles)
+        p.add_argument("--particles", type=int, default=particles, help="particles per probabilistic forecast")
+        p.add_argument("--median-particles", type=int, default=median_particles,
+                       help="particles of the MDN median point forecasts (mdn_<variant>)")
         p.add_argument("--seed", type=int, default=0)
         p.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -268,7 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_report)
 
     p = sub.add_parser("demo", help="the main job on the embedded corpus: summary, evaluation and report")
-    evaluation_options(p, max_windows=2000, prob_windows=300, particles=200)
+    evaluation_options(p, max_windows=1000, prob_windows=300, particles=200, median_particles=50)
     p.add_argument("--out", default="out/demo", help="output directory (default out/demo)")
     p.set_defaults(func=_demo)
     return parser

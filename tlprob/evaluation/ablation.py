@@ -3,11 +3,17 @@
 Every model forecasts the same evaluation windows from causal histories (:mod:`inputs`); errors of
 position (m) and velocity (m/s) against the noise-free truth are summarised per scenario with the
 paper's MAE, TWAE and ADN. Scenario GYR uses the 15 s windows, the others 5 s.
+
+Beside the paper's deterministic policies (f_d, named by their variant) the probabilistic ones give
+a point forecast too: :class:`ParticleMedian`, the per-step median of their particles (named
+``mdn_<variant>``). Where the future is bimodal (a yellow: stop or pass) the MSE-trained f_d learns
+the mean action, whose rollout is a hedge that neither stops nor passes; the median follows the
+more likely mode.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -60,6 +66,30 @@ def evaluation_sets(tracks: pd.DataFrame, short: Windows, long: Windows, split: 
         out[scenario] = EvaluationSet(scenario, windows, idx, causal_requests(tracks, windows, idx), truth["d"][:, H:],
                                       truth["v"][:, H:], windows.horizon_steps * windows.spec.grid.dt)
     return out
+
+
+@dataclass
+class ParticleMedian:
+    """Point forecasts from a probabilistic policy: the per-step median of ``particles`` particles of
+    ``forecaster.forecast`` (d in m, v in m/s, a in m/s²), behind the ``most_probable`` interface of
+    the other point forecasts."""
+
+    forecaster: object
+    particles: int = 100
+    seed: int = 0
+    chunk: int = 500
+
+    def most_probable(self, request: ForecastRequest, signals=None, horizon: float = 5.0):
+        """The median forecast of every vehicle of ``request``, a :class:`Forecast` with one particle."""
+        parts = []
+        for lo in range(0, request.batch, self.chunk):
+            f = self.forecaster.forecast(request.take(slice(lo, lo + self.chunk)), signals, horizon=horizon,
+                                         n_particles=self.particles, seed=self.seed + lo)
+            med = {k: np.median(getattr(f, k), axis=1, keepdims=True) for k in ("d", "v", "a")}
+            parts.append(replace(f, **med, tl_phase=f.tl_phase if f.tl_phase.ndim == 2 else f.tl_phase[:, 0], fv_d=None, fv_v=None))
+        cat = lambda name: np.concatenate([getattr(p, name) for p in parts])
+        return replace(parts[0], **{k: cat(k) for k in ("d", "v", "a", "d0", "v0", "tl_phase", "signal_status")},
+                       meta=parts[0].meta | {"point_forecast": f"median of {self.particles} particles"})
 
 
 def point_errors(models: dict, sets: dict[str, EvaluationSet]) -> pd.DataFrame:

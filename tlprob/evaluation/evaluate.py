@@ -17,7 +17,7 @@ from tlprob.data.events import yellow_onset_events
 from tlprob.data.io import Corpus
 from tlprob.data.summary import default_windows
 from tlprob.data.windows import SCENARIOS, WindowSpec, windows_at
-from tlprob.evaluation.ablation import EvaluationSet, ablation_tables, evaluation_sets, point_errors
+from tlprob.evaluation.ablation import EvaluationSet, ParticleMedian, ablation_tables, evaluation_sets, point_errors
 from tlprob.evaluation.baselines import IDM, ConstantAcceleration, ConstantVelocity, fit_idm
 from tlprob.evaluation.calibration import LEVELS, LogisticStopModel, Recalibrator, apply_platt, fit_platt
 from tlprob.evaluation.inputs import causal_requests
@@ -36,6 +36,7 @@ class EvaluationConfig:
         prob_windows: windows per scenario for the particle forecasts of ``mdn_All`` (test, and as many
             from val to recalibrate on); a third of it for ``mdn_NoFV``.
         particles: particles per window.
+        median_particles: particles of the MDN median point forecasts (``mdn_<variant>``).
         idm_windows: training windows the IDM is fitted on.
         passstop_horizon: forecast horizon of the pass/stop decision at yellow onset, s.
         max_tts: pass/stop is scored on yellow-onset events at most this many seconds from the line.
@@ -46,6 +47,7 @@ class EvaluationConfig:
     max_point_windows: int | None = 3000
     prob_windows: int = 300
     particles: int = 200
+    median_particles: int = 100
     idm_windows: int = 600
     passstop_horizon: float = 8.0
     max_tts: float = 6.0
@@ -122,8 +124,9 @@ def run_evaluation(corpus: Corpus, models_dir=None, config: EvaluationConfig = E
     idm_params = fit_idm(fit_request, np.concatenate([e.truth_d for e in fit_set]), horizon=5.0)
     bar.update()
 
-    # 3. point forecasts: the paper's four deterministic variants and the baselines
+    # 3. point forecasts: the paper's four deterministic variants, the MDN medians and the baselines
     models = {v: Forecaster(models_dir, variant=v) for v in VARIANTS}
+    models |= {f"mdn_{v}": ParticleMedian(models[v], config.median_particles, config.seed) for v in VARIANTS}
     models |= {"CV": ConstantVelocity(), "CA": ConstantAcceleration(), "IDM": IDM(idm_params)}
     errors = point_errors(models, test)
     tables = ablation_tables(errors)

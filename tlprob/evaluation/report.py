@@ -52,7 +52,7 @@ def build_figures(ev: Evaluation) -> dict:
     # ADN box plots (the paper's Fig. 7) with the IDM baseline
     adn = err[(err.variable == "position") & (err.metric == "ADN")]
     scen = [s for s in SCENARIOS if s in adn.scenario.unique()]
-    models = [m for m in (*PAPER_MODELS, "IDM") if m in adn.model.unique()]
+    models = [m for m in (*PAPER_MODELS, "mdn_All", "mdn_NoFV", "IDM") if m in adn.model.unique()]
     fig, axes = plt.subplots(1, len(scen), figsize=(3.0 * len(scen), 3.4))
     data = {}
     for ax, s in zip(np.atleast_1d(axes), scen):
@@ -101,8 +101,12 @@ def build_figures(ev: Evaluation) -> dict:
         for stage in ("raw", "recalibrated"):
             values = np.concatenate([ev.figures["pit"][f"All/{s}/{stage}/d"][:, step] for s in short
                                      if f"All/{s}/{stage}/d" in ev.figures["pit"]])
-            az.plot_ecdf(values, cdf=lambda x: np.clip(x, 0, 1), difference=True, confidence_bands=stage == "recalibrated",
-                         ax=ax, plot_kwargs={"label": stage, "ls": "-" if stage == "recalibrated" else ":"})
+            # a PIT is uniform on [0, 1] under calibration: its ECDF is checked on 101 points, the band
+            # simulated from that uniform (seeded, so that the report is reproducible)
+            az.plot_ecdf(values, eval_points=np.linspace(0.0, 1.0, 101), cdf=lambda x: np.clip(x, 0, 1), difference=True,
+                         confidence_bands=stage == "recalibrated", rvs=lambda n, random_state=None: random_state.uniform(size=n),
+                         random_state=np.random.default_rng(0), ax=ax,
+                         plot_kwargs={"label": stage, "ls": "-" if stage == "recalibrated" else ":"})
             pit_data[f"step {step + 1} {stage}"] = np.histogram(values, bins=10, range=(0, 1))[0].tolist()
         ax.set_title(f"PIT of d at {0.2 * (step + 1):.1f} s")
         ax.legend(fontsize=7)
@@ -151,8 +155,9 @@ def write_report(ev: Evaluation, out_dir: str | Path, title: str = "tlprob evalu
     out.mkdir(parents=True, exist_ok=True)
     figs = build_figures(ev)
     tables = {
-        "Position errors per scenario and variant, m (the paper's Table II; best in bold)": ev.tables["position"],
-        "Velocity errors per scenario and variant, m/s (the paper's Table III; best in bold)": ev.tables["velocity"],
+        "Position errors per scenario and model, m (the paper's Table II; best in bold). All, NoFV, NoTL, NoFVTL: the "
+        "deterministic policies f_d; mdn_*: per-step median of the MDN's particles; CV, CA, IDM: baselines": ev.tables["position"],
+        "Velocity errors per scenario and model, m/s (the paper's Table III; best in bold)": ev.tables["velocity"],
     }
     scores = passstop_scores(ev.passstop)
     prob = ev.probabilistic.set_index(["model", "scenario", "stage"]).drop(columns="windows")

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from tlprob.inference.model import A_MAX, A_MIN
-from tlprob.policy.features import variant_blocks
+from tlprob.policy.features import BEHIND_LINE, TL_FEATURES, variant_blocks
 from tlprob.policy.networks import PolicyNet
 
 
@@ -34,11 +34,12 @@ def pack(net: PolicyNet) -> tuple:
     n = net.normaliser
     norm = np.array([n.d_mean, n.d_std, n.v_mean, n.v_std, n.r_mean, n.r_std, n.rr_mean, n.rr_std, n.a_mean, n.a_std], np.float32)
     return (f32(w1[:2]), f32(w1[2:]), f32(b1), f32(w2[:H]), f32(w2[H:]), f32(b2), f32(l1[:H]), f32(l1[H:]), f32(lin[0].bias),
-            f32(lin[1].weight.T), f32(lin[1].bias), f32(lin[2].weight.T), f32(lin[2].bias), norm, variant_blocks(net.config.variant)[0])
+            f32(lin[1].weight.T), f32(lin[1].bias), f32(lin[2].weight.T), f32(lin[2].bias), norm, *variant_blocks(net.config.variant))
 
 
 _ONE = np.float32(1.0)
 _HALF = np.float32(0.5)
+_TL = TL_FEATURES
 
 
 @numba.njit(cache=True)
@@ -82,9 +83,20 @@ def _state(d, v, norm):
 
 
 @numba.njit(cache=True)
-def _rollout(w1x, w1h, b1, w2x, w2h, b2, l1h, l1c, c1, l2, c2, l3, c3, norm, uses_fv, h, c, d, v, static, present,
-             fw1x, fw1h, fb1, fw2x, fw2h, fb2, fl1h, fl1c, fc1, fl2, fc2, fl3, fc3, fnorm, fh, fc, fd, fv, fstatic, roll_fv,
-             dt, fv_length, a_min, a_max):
+def _behind_line(ctx, tl, d, behind):
+    """In place: the TL block of ``ctx`` (starting at column ``tl``) becomes the behind-the-line
+    encoding for the vehicles with ``d <= behind`` (``BEHIND_LINE``, passed in: a compiled global would
+    outlive a change of it in numba's cache; see :meth:`Normaliser.behind_line`)."""
+    for b in range(ctx.shape[0]):
+        if d[b] <= behind:
+            ctx[b, tl:tl + _TL - 1] = 0.0
+            ctx[b, tl + _TL - 1] = _ONE
+
+
+@numba.njit(cache=True)
+def _rollout(w1x, w1h, b1, w2x, w2h, b2, l1h, l1c, c1, l2, c2, l3, c3, norm, uses_fv, uses_tl, h, c, d, v, static, present,
+             fw1x, fw1h, fb1, fw2x, fw2h, fb2, fl1h, fl1c, fc1, fl2, fc2, fl3, fc3, fnorm, f_uses_tl, fh, fc, fd, fv, fstatic,
+             roll_fv, dt, fv_length, a_min, a_max, behind):
     B, F = static.shape[0], static.shape[1]
     n_fv = 3 if uses_fv else 0
     out_d, out_v, out_a = np.empty((B, F), np.float32), np.empty((B, F), np.float32), np.empty((B, F), np.float32)
@@ -94,6 +106,8 @@ def _rollout(w1x, w1h, b1, w2x, w2h, b2, l1h, l1c, c1, l2, c2, l3, c3, norm, use
     fh1, fh2, fc1_, fc2_ = fh[0].copy(), fh[1].copy(), fc[0].copy(), fc[1].copy()
     for k in range(F):
         ctx[:, n_fv:] = static[:, k]
+        if uses_tl:
+            _behind_line(ctx, n_fv, d, behind)
         if uses_fv:
             for b in range(B):
                 if present[b]:
@@ -106,7 +120,10 @@ def _rollout(w1x, w1h, b1, w2x, w2h, b2, l1h, l1c, c1, l2, c2, l3, c3, norm, use
                     ctx[b, 2] = 0.0
         a = _accel(h2, ctx, l1h, l1c, c1, l2, c2, l3, c3, norm)
         if roll_fv:
-            fa = _accel(fh2, np.ascontiguousarray(fstatic[:, k]), fl1h, fl1c, fc1, fl2, fc2, fl3, fc3, fnorm)
+            fctx = np.ascontiguousarray(fstatic[:, k]).copy()
+            if f_uses_tl:
+                _behind_line(fctx, 0, fd, behind)
+            fa = _accel(fh2, fctx, fl1h, fl1c, fc1, fl2, fc2, fl3, fc3, fnorm)
             fd, fv, _ = _advance(fd, fv, fa, dt, a_min, a_max)
             fh1, fc1_ = _lstm_layer(_state(fd, fv, fnorm), fh1, fc1_, fw1x, fw1h, fb1)
             fh2, fc2_ = _lstm_layer(fh1, fh2, fc2_, fw2x, fw2h, fb2)
@@ -133,6 +150,8 @@ def deterministic_rollout(hv: PolicyNet, fv: PolicyNet | None, inputs, steps: in
         roll_fv = fv is not None and bool(inputs.fv_present.any())
         if roll_fv:
             fpacked = cache.setdefault(id(fv), pack(fv))
+            if fpacked[-2]:
+                raise ValueError("the compiled rollout rolls the FV out with a policy that has no FV block (NoFV or NoFVTL)")
             _, (fh, fc) = fv.encode(fv.normaliser.state(inputs.fv_hist_d, inputs.fv_hist_v))
             fstatic = fv.normaliser.context_static(fv.config.variant, inputs.tl_phase[:, :steps], inputs.tl_elapsed[:, :steps],
                                                    inputs.tod[:, None]).numpy()
@@ -143,8 +162,9 @@ def deterministic_rollout(hv: PolicyNet, fv: PolicyNet | None, inputs, steps: in
     f32 = lambda x: np.ascontiguousarray(x, dtype=np.float32)
     d, v, a, fd, fvv = _rollout(*packed, f32(h.numpy()), f32(c.numpy()), f32(inputs.hist_d[:, -1].numpy()),
                                 f32(inputs.hist_v[:, -1].numpy()), f32(static), inputs.fv_present.numpy().astype(np.bool_),
-                                *fpacked[:-1], f32(fh.numpy()), f32(fc.numpy()), f32(fd0), f32(fv0), f32(fstatic), roll_fv,
-                                np.float32(dt), np.float32(fv_length), np.float32(A_MIN), np.float32(A_MAX))
+                                *fpacked[:-2], fpacked[-1], f32(fh.numpy()), f32(fc.numpy()), f32(fd0), f32(fv0), f32(fstatic), roll_fv,
+                                np.float32(dt), np.float32(fv_length), np.float32(A_MIN), np.float32(A_MAX),
+                                np.float32(BEHIND_LINE))
     out = {"d": d, "v": v, "a": a}
     if roll_fv:
         out |= {"fv_d": fd, "fv_v": fvv}

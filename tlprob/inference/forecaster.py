@@ -34,7 +34,7 @@ from tlprob.inference.fast import deterministic_rollout
 from tlprob.inference.forecast import Forecast
 from tlprob.inference.model import RolloutInputs, trajectory_model
 from tlprob.inference.signal_future import FALLBACKS, signal_future
-from tlprob.policy.features import VARIANTS
+from tlprob.policy.features import VARIANTS, variant_blocks
 from tlprob.policy.modelfile import load_policy
 from tlprob.tracking.models import TrackerParams
 
@@ -244,7 +244,8 @@ class Forecaster:
         same trajectories, tested; about 6x faster for a few vehicles), ``False`` runs the Pyro model
         (faster for large batches); by default the kernel serves batches of fewer than 64 vehicles.
         """
-        compiled = request.batch < COMPILED_BELOW if compiled is None else compiled
+        if compiled is None:
+            compiled = request.batch < COMPILED_BELOW and not variant_blocks(self.fv_variant)[0]
         return self._run(request, signals, horizon, "det", None, 0, compiled=compiled)
 
     def _run(self, request, signals, horizon, head, particles, seed, condition: dict | None = None, trace: bool = False,
@@ -257,7 +258,7 @@ class Forecaster:
         if head == "det":
             inputs = replace(inputs, x0_cov=None)
         hv, fv = self._net(head, self.variant), self._net(head, self.fv_variant)
-        torch.manual_seed(seed)
+        torch.default_generator.manual_seed(seed)  # the CPU stream only: torch.manual_seed also seeds lazy GPU state (0.2 ms)
         model = trajectory_model if condition is None else poutine.condition(trajectory_model, data=condition)
         with torch.inference_mode(), pyro.validation_enabled(False):
             if compiled and head == "det":
@@ -286,55 +287,51 @@ class Forecaster:
                   horizon: float = 5.0, n_particles: int = 1000, seed: int = 0) -> tuple[Forecast, np.ndarray]:
         """Forecast again given noisy measurements of ``[d, v]`` made after t0.
 
-        Particles are drawn from the model, weighted by the likelihood of ``observations`` under the
-        model's observation sites (the tracker's measurement model), resampled, and their futures
-        after the last measurement drawn afresh from the model conditioned on the resampled past
-        (importance resampling on the same model).
+        Sequential importance resampling on the model (a particle filter): the particles advance
+        step by step; at every step with a measurement they are weighted by its likelihood under the
+        model's observation site (the tracker's measurement model) and resampled, so the weights do
+        not degenerate over a long window of precise measurements. After the last measurement the
+        futures are drawn from the model conditioned on the resampled pasts.
 
         Args:
             observations: (B, F, 2) measured ``[d, v]`` at t0 + (k+1)·dt, NaN where not measured.
 
         Returns:
-            ``(forecast, ess)``: the conditioned forecast and the effective sample size (B,) of the weights.
+            ``(forecast, ess)``: the conditioned forecast and, per vehicle (B,), the smallest effective
+            sample size of the weights over the measured steps (``n_particles`` when nothing is measured).
         """
         steps = self.grid.steps_for(horizon)
         obs = np.asarray(observations, float)
         if obs.shape != (request.batch, steps, 2):
             raise ValueError(f"observations must be (B, F, 2) = ({request.batch}, {steps}, 2); got {obs.shape}")
-        prior, tr, prepared = self._run(request, signals, horizon, "mdn", n_particles, seed, trace=True)
-        inputs = prepared[0]
+        inputs, phase, status = self._inputs(request, signals, steps, n_particles, np.random.default_rng(seed))
         hv, fv = self._net("mdn", self.variant), self._net("mdn", self.fv_variant)
         obs_t = torch.as_tensor(obs, dtype=torch.float32)
         sigma = (self.tracker.d_sigma, self.tracker.v_sigma)
-        with torch.inference_mode(), pyro.validation_enabled(False):
-            scored = poutine.trace(poutine.replay(trajectory_model, trace=tr)).get_trace(
-                hv, inputs, steps, self.grid.dt, fv=fv, particles=n_particles, observations=obs_t, obs_sigma=sigma)
-            scored.compute_log_prob()
-            logw = sum(site["log_prob"] for name, site in scored.nodes.items() if name.startswith("obs_"))  # (P, B)
-        logw = logw - logw.max(0, keepdim=True).values
-        w = torch.exp(logw)
-        w = w / w.sum(0, keepdim=True)
-        ess = (1.0 / (w**2).sum(0)).numpy()
-        idx = _systematic_resample(w.numpy(), np.random.default_rng([seed, 1]))  # (P, B)
+        rng = np.random.default_rng([seed, 1])
         seen = np.flatnonzero(np.isfinite(obs).any(-1).any(0))  # steps with any measured component
-        last = int(seen.max()) if seen.size else -1
-        gather = lambda x: torch.as_tensor(np.take_along_axis(x.numpy(), idx, axis=0))
-        data = {}
-        for name, site in tr.nodes.items():
-            if site["type"] != "sample" or site_is_subsample(site):
-                continue
-            k = int(name.rsplit("_", 1)[1]) if name.rsplit("_", 1)[-1].isdigit() else -1
-            if name == "x0" or k <= last:
-                value = site["value"]
-                data[name] = torch.as_tensor(np.take_along_axis(value.numpy(), idx[..., None], axis=0)) if value.dim() == 3 else gather(value)
-        inputs, phase, status = prepared
-        if inputs.tl_phase.dim() == 3:  # sampled signal futures travel with their particles
-            phase = np.take_along_axis(phase, idx[..., None], axis=0)
-            inputs = replace(inputs, tl_phase=torch.as_tensor(phase, dtype=torch.long),
-                             tl_elapsed=torch.as_tensor(np.take_along_axis(inputs.tl_elapsed.numpy(), idx[..., None], axis=0)))
-        posterior = self._run(request, signals, horizon, "mdn", n_particles, seed + 1, condition=data,
+        data: dict[str, torch.Tensor] = {}
+        ess = np.full(request.batch, float(n_particles))
+        for i, k in enumerate(seen):
+            torch.default_generator.manual_seed(seed + 1 + i)
+            with torch.inference_mode(), pyro.validation_enabled(False):
+                tr = poutine.trace(poutine.condition(trajectory_model, data=data)).get_trace(
+                    hv, inputs, int(k) + 1, self.grid.dt, fv=fv, particles=n_particles, observations=obs_t[:, :k + 1], obs_sigma=sigma)
+                tr.compute_log_prob(site_filter=lambda name, site: name == f"obs_{k}")
+            logw = tr.nodes[f"obs_{k}"]["log_prob"]  # (P, B)
+            w = torch.softmax(logw, 0).numpy().astype(float)
+            ess = np.minimum(ess, 1.0 / (w**2).sum(0))
+            idx = _systematic_resample(w / w.sum(0, keepdims=True), rng)  # (P, B) ancestors
+            pick = lambda x: torch.as_tensor(np.take_along_axis(x.numpy(), idx.reshape(idx.shape + (1,) * (x.dim() - 2)), axis=0))
+            data = {name: pick(site["value"]) for name, site in tr.nodes.items()
+                    if site["type"] == "sample" and not site_is_subsample(site) and not name.startswith("obs_")}
+            if inputs.tl_phase.dim() == 3:  # sampled signal futures travel with their particles
+                phase = np.take_along_axis(phase, idx[..., None], axis=0)
+                inputs = replace(inputs, tl_phase=torch.as_tensor(phase, dtype=torch.long),
+                                 tl_elapsed=pick(inputs.tl_elapsed))
+        posterior = self._run(request, signals, horizon, "mdn", n_particles, seed + len(seen) + 1, condition=data,
                               prepared=(inputs, phase, status))
-        posterior.meta |= {"conditioned_on_steps": int(last + 1), "ess": ess.tolist()}
+        posterior.meta |= {"conditioned_on_steps": int(seen.max() + 1) if seen.size else 0, "ess": ess.tolist()}
         return posterior, ess
 
     # ------------------------------------------------------------------ tables

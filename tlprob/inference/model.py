@@ -26,7 +26,7 @@ import torch
 from pyro import poutine
 
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
-from tlprob.policy.features import variant_blocks
+from tlprob.policy.features import behind_line_mask, variant_blocks
 from tlprob.policy.networks import PolicyNet
 
 #: Physical bounds of an action, m/s²: emergency braking and the strongest acceleration.
@@ -50,7 +50,7 @@ def hv_context(net: PolicyNet, d, v, fv_present, fv_d, fv_v, tl_phase, tl_elapse
     """Context features of the HV at one step from its state and the FV's (range = d - fv_d - length)."""
     r = d - fv_d - fv_length
     rr = fv_v - v
-    return net.normaliser.context(net.config.variant, fv_present, r, rr, tl_phase, tl_elapsed, tod)
+    return net.normaliser.context(net.config.variant, d, fv_present, r, rr, tl_phase, tl_elapsed, tod)
 
 
 @dataclass
@@ -129,22 +129,31 @@ def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
             d, v = d + x0[..., 0], torch.clamp(v + x0[..., 1], min=0.0)
         fused = hv.fused_lstm()
         h, hc = _start(hv, inputs.hist_d[:, :-1], inputs.hist_v[:, :-1], d, v, fused)
+        # The context known in advance (TL, TOD: (F, [P,] B, C), step first) enters the head's first
+        # layer once for the whole horizon, as seen before and behind the stop line; each step picks one
+        # per particle and adds the FV block's share.
+        uses_fv, uses_tl = variant_blocks(hv.config.variant)
+        weights = hv.head_weights()
         static = hv.normaliser.context_static(hv.config.variant, inputs.tl_phase, inputs.tl_elapsed, inputs.tod[:, None])
-        static = static.movedim(-2, 0)  # (F, [P,] B, C): step first
+        static = static.movedim(-2, 0)
+        ahead = hv.project_context(static, first=3 * uses_fv)
+        behind = hv.project_context(hv.normaliser.behind_static(hv.config.variant, static), first=3 * uses_fv)
 
         rolled_fv = inputs.fv_future is None and fv is not None and bool(inputs.fv_present.any())
         if rolled_fv:
             f_fused = fv.fused_lstm()
             f_d, f_v = inputs.fv_hist_d[:, -1].expand(shape), inputs.fv_hist_v[:, -1].expand(shape)
             fh, fhc = _start(fv, inputs.fv_hist_d[:, :-1], inputs.fv_hist_v[:, :-1], f_d, f_v, f_fused)
+            # the FV's own front vehicle is unknown: its FV block is the flag and zeros, a zero share
+            f_uses_fv, f_uses_tl = variant_blocks(fv.config.variant)
+            f_weights = fv.head_weights()
             f_static = fv.normaliser.context_static(fv.config.variant, inputs.tl_phase, inputs.tl_elapsed,
                                                     inputs.tod[:, None]).movedim(-2, 0)
-            f_none = fv.normaliser.context_fv(fv.config.variant, torch.zeros(shape, dtype=torch.bool), d, d)
-        uses_fv = variant_blocks(hv.config.variant)[0]
-        no_fv = d.new_zeros(shape + (3,))
+            f_ahead = fv.project_context(f_static, first=3 * f_uses_fv)
+            f_behind = fv.project_context(fv.normaliser.behind_static(fv.config.variant, f_static), first=3 * f_uses_fv)
         out = {"d": [], "v": [], "a": [], "fv_d": [], "fv_v": []}
         for k in pyro.markov(range(steps)):
-            ctx = static[k].expand(shape + static.shape[-1:])
+            share = torch.where(behind_line_mask(d).unsqueeze(-1), behind[k], ahead[k]) if uses_tl else ahead[k]
             if uses_fv:
                 if inputs.fv_future is not None:
                     present = inputs.fv_present[..., k] if inputs.fv_present.dim() == 2 else inputs.fv_present
@@ -153,13 +162,15 @@ def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
                 elif rolled_fv:
                     fv_part = hv.normaliser.context_fv(hv.config.variant, inputs.fv_present.expand(shape), d - f_d - fv_length, f_v - v)
                 else:
-                    fv_part = no_fv  # no front vehicle anywhere: the flag and zeros, the same every step
-                ctx = torch.cat([fv_part, ctx], -1)
-            a = pyro.sample(f"a_{k}", hv.distribution(h, ctx), obs=None if actions is None else actions[..., k])
+                    fv_part = None  # no front vehicle anywhere: the flag and zeros, a zero share
+                if fv_part is not None:
+                    share = share + hv.project_context(fv_part, bias=False)
+            a = pyro.sample(f"a_{k}", hv.distribution(h, projected=share, weights=weights),
+                            obs=None if actions is None else actions[..., k])
             if rolled_fv:
-                f_ctx = torch.cat([f_none, f_static[k].expand(shape + f_static.shape[-1:])], -1)
+                f_share = torch.where(behind_line_mask(f_d).unsqueeze(-1), f_behind[k], f_ahead[k]) if f_uses_tl else f_ahead[k]
                 with poutine.mask(mask=inputs.fv_present):
-                    fa = pyro.sample(f"fv_a_{k}", fv.distribution(fh, f_ctx))
+                    fa = pyro.sample(f"fv_a_{k}", fv.distribution(fh, projected=f_share, weights=f_weights))
                 f_d, f_v, _ = kinematics(f_d, f_v, fa, dt)
                 fh, fhc = fv.step(fv.normaliser.state(f_d, f_v), fhc, f_fused)
                 out["fv_d"].append(f_d)

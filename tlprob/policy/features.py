@@ -7,12 +7,18 @@ The LSTM reads the HV state ``[d, v]`` (standardised). The context at each step 
 feature                      n   encoding
 ===========================  ==  =======================================================
 front vehicle (FV)           3   present flag; standardised range and range rate, 0 when absent
-traffic light (TL)           5   one-hot G/Y/R; standardised elapsed time (capped); no-data flag
+traffic light (TL)           6   one-hot G/Y/R; standardised elapsed time (capped); no-data flag;
+                                 behind-the-line flag
 time of day (TOD)            2   sin and cos of 2π·tod/24
 ===========================  ==  =======================================================
 
 An absent FV is the flag plus zeros, never a magic gap; a phase without V2I data is the flag plus
-zeros. Variants drop blocks: ``NoFV`` (TL, TOD), ``NoTL`` (FV, TOD), ``NoFVTL`` (TOD).
+zeros. Once the vehicle has crossed its stop line (``d <= BEHIND_LINE = 0``) the signal is behind it
+and no longer governs it: the TL block is then the behind-the-line flag plus zeros, whatever the
+phase. (A threshold 4.5 m past the line, the overshoot that still counts as a stop, was tried: the
+policies trained with it over-predicted stopping at 2-3 s from the line.) (Without
+it the policy must tell ``d = -2 m`` from ``d = +5 m`` through a standardised distance that differs
+by 0.07, and it learns to brake past the line in red.) Variants drop blocks: ``NoFV`` (TL, TOD), ``NoTL`` (FV, TOD), ``NoFVTL`` (TOD).
 The normaliser is fitted on training data and saved with the model.
 """
 
@@ -28,6 +34,15 @@ from tlprob.data.schema import Phase
 VARIANTS = ("All", "NoFV", "NoTL", "NoFVTL")
 #: Elapsed time in a phase is capped here before standardising, s.
 ELAPSED_CAP = 120.0
+#: Size of the TL block of the context: G, Y, R, elapsed, no-data flag, behind-the-line flag.
+TL_FEATURES = 6
+#: Distance to the stop line, m, at and below which a vehicle has crossed it (the signal is behind it).
+BEHIND_LINE = 0.0
+
+
+def behind_line_mask(d: torch.Tensor) -> torch.Tensor:
+    """Whether vehicles at distance ``d`` (m) to their stop line have crossed it (``d <= BEHIND_LINE``)."""
+    return d <= BEHIND_LINE
 
 
 def variant_blocks(variant: str) -> tuple[bool, bool]:
@@ -38,9 +53,9 @@ def variant_blocks(variant: str) -> tuple[bool, bool]:
 
 
 def context_size(variant: str) -> int:
-    """Number of context features C of ``variant``: FV 3, TL 5 (where used) plus TOD 2; ValueError if unknown."""
+    """Number of context features C of ``variant``: FV 3, TL 6 (where used) plus TOD 2; ValueError if unknown."""
     uses_fv, uses_tl = variant_blocks(variant)
-    return 3 * uses_fv + 5 * uses_tl + 2
+    return 3 * uses_fv + TL_FEATURES * uses_tl + 2
 
 
 @dataclass(frozen=True)
@@ -84,14 +99,15 @@ class Normaliser:
         """LSTM input ``(..., 2)`` from distance to the stop line (m) and speed (m/s)."""
         return torch.stack([(d - self.d_mean) / self.d_std, (v - self.v_mean) / self.v_std], dim=-1)
 
-    def context(self, variant: str, fv_present: torch.Tensor, fv_range: torch.Tensor, fv_range_rate: torch.Tensor,
-                tl_phase: torch.Tensor, tl_elapsed: torch.Tensor, tod: torch.Tensor) -> torch.Tensor:
-        """Context features ``(..., context_size(variant))``; inputs broadcast to one shape (phase as
-        int codes, NaN range/elapsed where absent or without data). The FV block comes first."""
-        fv_present, fv_range, fv_range_rate, tl_phase, tl_elapsed, tod = torch.broadcast_tensors(
-            fv_present, fv_range, fv_range_rate, tl_phase, tl_elapsed, tod)
-        return torch.cat([self.context_fv(variant, fv_present, fv_range, fv_range_rate),
-                          self.context_static(variant, tl_phase, tl_elapsed, tod)], dim=-1)
+    def context(self, variant: str, d: torch.Tensor, fv_present: torch.Tensor, fv_range: torch.Tensor,
+                fv_range_rate: torch.Tensor, tl_phase: torch.Tensor, tl_elapsed: torch.Tensor, tod: torch.Tensor) -> torch.Tensor:
+        """Context features ``(..., context_size(variant))`` of a vehicle at distance ``d`` (m) to its
+        stop line; inputs broadcast to one shape (phase as int codes, NaN range/elapsed where absent or
+        without data). The FV block comes first."""
+        d, fv_present, fv_range, fv_range_rate, tl_phase, tl_elapsed, tod = torch.broadcast_tensors(
+            d, fv_present, fv_range, fv_range_rate, tl_phase, tl_elapsed, tod)
+        static = self.behind_line(variant, self.context_static(variant, tl_phase, tl_elapsed, tod), d)
+        return torch.cat([self.context_fv(variant, fv_present, fv_range, fv_range_rate), static], dim=-1)
 
     def context_fv(self, variant: str, fv_present: torch.Tensor, fv_range: torch.Tensor, fv_range_rate: torch.Tensor) -> torch.Tensor:
         """The FV block of the context ``(..., 3)`` (``(..., 0)`` for variants without it)."""
@@ -104,8 +120,9 @@ class Normaliser:
         return torch.stack([p, r, rr], dim=-1)
 
     def context_static(self, variant: str, tl_phase: torch.Tensor, tl_elapsed: torch.Tensor, tod: torch.Tensor) -> torch.Tensor:
-        """The TL and TOD blocks ``(..., 5 + 2)`` or ``(..., 2)``: known in advance over a whole
-        forecast (through V2I), so a rollout computes them once, not at every step."""
+        """The TL and TOD blocks ``(..., 6 + 2)`` or ``(..., 2)`` of a vehicle still before its stop
+        line: known in advance over a whole forecast (through V2I), so a rollout computes them once and
+        applies :meth:`behind_line` at every step."""
         _, uses_tl = variant_blocks(variant)
         tl_phase, tl_elapsed, tod = torch.broadcast_tensors(tl_phase, tl_elapsed, tod)
         parts = []
@@ -114,7 +131,28 @@ class Normaliser:
             onehot = [(tl_phase == int(ph)).to(tl_elapsed.dtype) for ph in Phase.known()]
             el = torch.where(known, (torch.clamp(tl_elapsed, max=ELAPSED_CAP) - self.elapsed_mean) / self.elapsed_std,
                              torch.zeros_like(tl_elapsed))
-            parts += onehot + [el, (~known).to(tl_elapsed.dtype)]
+            parts += onehot + [el, (~known).to(tl_elapsed.dtype), torch.zeros_like(tl_elapsed)]
         angle = 2 * np.pi * tod / 24.0
         parts += [torch.sin(angle), torch.cos(angle)]
         return torch.stack(parts, dim=-1)
+
+    @staticmethod
+    def behind_static(variant: str, static: torch.Tensor) -> torch.Tensor:
+        """``static`` (:meth:`context_static`, ``(..., C)``) as seen from behind the stop line: the TL
+        block becomes zeros and the behind-the-line flag, the TOD block is kept."""
+        if not variant_blocks(variant)[1]:
+            return static
+        out = static.clone()
+        out[..., :TL_FEATURES - 1] = 0.0
+        out[..., TL_FEATURES - 1] = 1.0
+        return out
+
+    @classmethod
+    def behind_line(cls, variant: str, static: torch.Tensor, d: torch.Tensor, behind: torch.Tensor | None = None) -> torch.Tensor:
+        """``static`` with the behind-the-line encoding where ``d <= BEHIND_LINE`` (m): the vehicle has
+        crossed its stop line. ``d`` broadcasts against ``static``'s leading dimensions; ``behind`` is
+        :meth:`behind_static` of ``static`` when a rollout has it precomputed."""
+        if not variant_blocks(variant)[1]:
+            return static
+        behind = cls.behind_static(variant, static) if behind is None else behind
+        return torch.where(behind_line_mask(d).unsqueeze(-1), behind, static)

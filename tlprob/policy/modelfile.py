@@ -22,7 +22,8 @@ from tlprob.errors import DataError
 from tlprob.policy.features import Normaliser
 from tlprob.policy.networks import PolicyConfig, PolicyNet
 
-FORMAT_VERSION = 1
+#: Version 2: the TL block of the context has the behind-the-line flag (6 features instead of 5).
+FORMAT_VERSION = 2
 
 
 def _sha256(path: Path) -> str:

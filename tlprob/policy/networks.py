@@ -116,28 +116,50 @@ class PolicyNet(nn.Module):
         for layer, (W, b) in enumerate(fused or self.fused_lstm()):
             gates = torch.addmm(b, torch.cat([x, h_prev[layer]], -1).reshape(-1, W.shape[0]), W).reshape(x.shape[:-1] + (4 * H,))
             act = torch.sigmoid(gates)  # σ(i), σ(f), σ(2g), σ(o)
-            c = act[..., H:2 * H] * c_prev[layer] + act[..., :H] * (2.0 * act[..., 2 * H:3 * H] - 1.0)
-            h = act[..., 3 * H:] * (2.0 * torch.sigmoid(2.0 * c) - 1.0)
+            i = act[..., :H]  # c = f·c + i·tanh(g), tanh(g) = 2σ(2g) - 1
+            c = torch.addcmul(act[..., H:2 * H] * c_prev[layer], i, act[..., 2 * H:3 * H], value=2.0) - i
+            h = act[..., 3 * H:] * torch.tanh(c)
             hs.append(h)
             cs.append(c)
             x = h
         return x, (hs, cs)
 
     # ---------------------------------------------------------------- heads
-    def head(self, h: torch.Tensor, context: torch.Tensor) -> dict[str, torch.Tensor]:
+    def head(self, h: torch.Tensor, context: torch.Tensor | None = None, projected: torch.Tensor | None = None,
+             weights=None) -> dict[str, torch.Tensor]:
         """Head outputs in SI units from top-layer LSTM outputs ``(..., H)`` and context ``(..., C)``.
+
+        A rollout may pass ``projected`` instead of ``context``: the context's share of the first layer
+        (:meth:`project_context`, bias included), computed once for the parts known in advance, and
+        ``weights`` (:meth:`head_weights`) fetched once.
 
         Returns:
             MDN: ``logits``, ``loc`` (m/s²), ``scale`` (m/s²), each ``(..., K)``;
             deterministic: ``accel`` ``(...)``, m/s².
         """
-        (w1, b1), (w2, b2), (w3, b3) = self._head_weights()
-        z = F.silu(F.linear(F.silu(F.linear(torch.cat([h, context], dim=-1), w1, b1)), w2, b2))
+        (w1, b1), (w2, b2), (w3, b3) = weights or self._head_weights()
+        if projected is None:
+            z = F.linear(torch.cat([h, context], dim=-1), w1, b1)
+        else:
+            z = F.linear(h, w1[:, :self.config.lstm_hidden]) + projected
+        z = F.silu(F.linear(F.silu(z), w2, b2))
         out = F.linear(z, w3, b3)  # the output standardisation is folded into (w3, b3)
         if self.config.head == "deterministic":
             return {"accel": out[..., 0]}
         logits, loc, raw_scale = out.chunk(3, dim=-1)
         return {"logits": logits, "loc": loc, "scale": self.config.scale_floor + self.normaliser.a_std * F.softplus(raw_scale)}
+
+    def project_context(self, context: torch.Tensor, first: int = 0, bias: bool = True) -> torch.Tensor:
+        """The share ``(..., mlp_hidden)`` of context features ``first .. first + C`` (``context`` is
+        ``(..., C)``) in the head's first layer, with its bias if ``bias``: the sum of the shares of all
+        features (one bias) is what :meth:`head` takes as ``projected``."""
+        w1, b1 = self._head_weights()[0]
+        start = self.config.lstm_hidden + first
+        return F.linear(context, w1[:, start:start + context.shape[-1]], b1 if bias else None)
+
+    def head_weights(self):
+        """The head's layers ``((w1, b1), (w2, b2), (w3, b3))`` with the action de-standardisation folded in."""
+        return self._head_weights()
 
     def _head_weights(self):
         """The MLP's layers, the de-standardisation of the action ``a = a_mean + a_std·(W x + b)``
@@ -166,9 +188,11 @@ class PolicyNet(nn.Module):
             self._head_cache = (key, weights)
         return weights
 
-    def distribution(self, h: torch.Tensor, context: torch.Tensor) -> dist.Distribution:
-        """The action prior: a Gaussian mixture (MDN) or a point mass at the most probable action (MLP)."""
-        out = self.head(h, context)
+    def distribution(self, h: torch.Tensor, context: torch.Tensor | None = None, projected: torch.Tensor | None = None,
+                     weights=None) -> dist.Distribution:
+        """The action prior: a Gaussian mixture (MDN) or a point mass at the most probable action (MLP);
+        arguments as for :meth:`head`."""
+        out = self.head(h, context, projected, weights)
         if self.config.head == "deterministic":
             return dist.Delta(out["accel"])
         return GaussianMixture(out["logits"], out["loc"], out["scale"])

@@ -73,12 +73,18 @@ class CorpusSpec:
 
 
 def plan_runs(spec: CorpusSpec) -> list[RunSpec]:
-    """The runs of a corpus: time of day, signal plan and seed of each, all drawn from ``spec.seed``."""
+    """The runs of a corpus: time of day, signal plan and seed of each, all drawn from ``spec.seed``.
+
+    Run ``k`` starts at a random time in the ``k``-th of ``n_runs`` equal slots of the day such that it
+    ends within the slot; runs longer than their slot start at its beginning (they overlap in time
+    of day, which independent simulations may).
+    """
     runs = []
+    slot = 24.0 / spec.n_runs
+    jitter = max(0.0, slot - (spec.warmup + spec.duration) / 3600.0)  # h
     for k, child in enumerate(np.random.SeedSequence(spec.seed).spawn(spec.n_runs)):
         rng = np.random.default_rng(child)
-        slot = 24.0 / spec.n_runs
-        tod_start = (k * slot + rng.uniform(0.0, slot - (spec.warmup + spec.duration) / 3600.0)) % 24.0
+        tod_start = (k * slot + rng.uniform(0.0, jitter)) % 24.0
         plan = SignalPlan(
             control="actuated" if rng.random() < spec.actuated_share else "fixed",
             cycle=float(rng.choice(spec.cycles)), yellow=float(rng.choice(spec.yellows)),
