@@ -33,6 +33,12 @@ from tlprob.policy.networks import PolicyNet
 A_MIN, A_MAX = -9.0, 4.0
 
 
+def _advance(d: torch.Tensor, v: torch.Tensor, a: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(d', v')`` of :func:`kinematics`, without the applied action (a rollout derives all of them at once)."""
+    v_next = torch.clamp(v + torch.clamp(a, A_MIN, A_MAX) * dt, min=0.0)
+    return d - 0.5 * (v + v_next) * dt, v_next
+
+
 def kinematics(d: torch.Tensor, v: torch.Tensor, a: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One step of the paper's eq. 6-7, with ``d`` the distance *to* the stop line (it decreases).
 
@@ -42,8 +48,8 @@ def kinematics(d: torch.Tensor, v: torch.Tensor, a: torch.Tensor, dt: float) -> 
     Returns:
         ``(d', v', a_eff)`` with ``a_eff = (v' - v) / dt`` the action actually applied.
     """
-    v_next = torch.clamp(v + torch.clamp(a, A_MIN, A_MAX) * dt, min=0.0)
-    return d - 0.5 * (v + v_next) * dt, v_next, (v_next - v) / dt
+    d_next, v_next = _advance(d, v, a, dt)
+    return d_next, v_next, (v_next - v) / dt
 
 
 def hv_context(net: PolicyNet, d, v, fv_present, fv_d, fv_v, tl_phase, tl_elapsed, tod, fv_length=NOMINAL_VEHICLE_LENGTH):
@@ -95,7 +101,7 @@ def _start(net: PolicyNet, hist_d: torch.Tensor, hist_v: torch.Tensor, d0: torch
     shape = d0.shape
     lift = (2,) + (1,) * (len(shape) - 1) + (B, h.shape[-1])  # (2, [1,] B, H) broadcasts over particles
     hc = (h.reshape(lift).expand((2,) + shape + h.shape[-1:]), c.reshape(lift).expand((2,) + shape + c.shape[-1:]))
-    return net.step(net.normaliser.state(d0, v0), hc, fused)
+    return net.step(torch.stack([d0, v0], -1), hc, fused)
 
 
 def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float, fv: PolicyNet | None = None,
@@ -127,7 +133,8 @@ def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
         if inputs.x0_cov is not None:  # start from a draw of the tracker's state distribution at t0
             x0 = pyro.sample("x0", dist.MultivariateNormal(torch.zeros(B, 2), covariance_matrix=inputs.x0_cov))
             d, v = d + x0[..., 0], torch.clamp(v + x0[..., 1], min=0.0)
-        fused = hv.fused_lstm()
+        fused = hv.fused_lstm(raw_state=True)  # the LSTM reads [d, v] in SI units: no per-step normalisation
+        v_start = v
         h, hc = _start(hv, inputs.hist_d[:, :-1], inputs.hist_v[:, :-1], d, v, fused)
         # The context known in advance (TL, TOD: (F, [P,] B, C), step first) enters the head's first
         # layer once for the whole horizon, as seen before and behind the stop line; each step picks one
@@ -141,7 +148,7 @@ def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
 
         rolled_fv = inputs.fv_future is None and fv is not None and bool(inputs.fv_present.any())
         if rolled_fv:
-            f_fused = fv.fused_lstm()
+            f_fused = fv.fused_lstm(raw_state=True)
             f_d, f_v = inputs.fv_hist_d[:, -1].expand(shape), inputs.fv_hist_v[:, -1].expand(shape)
             fh, fhc = _start(fv, inputs.fv_hist_d[:, :-1], inputs.fv_hist_v[:, :-1], f_d, f_v, f_fused)
             # the FV's own front vehicle is unknown: its FV block is the flag and zeros, a zero share
@@ -151,7 +158,7 @@ def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
                                                     inputs.tod[:, None]).movedim(-2, 0)
             f_ahead = fv.project_context(f_static, first=3 * f_uses_fv)
             f_behind = fv.project_context(fv.normaliser.behind_static(fv.config.variant, f_static), first=3 * f_uses_fv)
-        out = {"d": [], "v": [], "a": [], "fv_d": [], "fv_v": []}
+        out = {"d": [], "v": [], "fv_d": [], "fv_v": []}
         for k in pyro.markov(range(steps)):
             share = torch.where(behind_line_mask(d).unsqueeze(-1), behind[k], ahead[k]) if uses_tl else ahead[k]
             if uses_fv:
@@ -171,21 +178,23 @@ def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
                 f_share = torch.where(behind_line_mask(f_d).unsqueeze(-1), f_behind[k], f_ahead[k]) if f_uses_tl else f_ahead[k]
                 with poutine.mask(mask=inputs.fv_present):
                     fa = pyro.sample(f"fv_a_{k}", fv.distribution(fh, projected=f_share, weights=f_weights))
-                f_d, f_v, _ = kinematics(f_d, f_v, fa, dt)
-                fh, fhc = fv.step(fv.normaliser.state(f_d, f_v), fhc, f_fused)
+                f_d, f_v = _advance(f_d, f_v, fa, dt)
+                fh, fhc = fv.step(torch.stack([f_d, f_v], -1), fhc, f_fused)
                 out["fv_d"].append(f_d)
                 out["fv_v"].append(f_v)
-            d, v, a_eff = kinematics(d, v, a, dt)
+            d, v = _advance(d, v, a, dt)
             if observations is not None:
                 z = observations[..., k, :]  # a component not measured is NaN and does not count
                 seen = torch.isfinite(z).expand(shape + (2,))
                 pyro.sample(f"obs_{k}", dist.Normal(torch.stack([d, v], -1), torch.tensor(obs_sigma)).mask(seen).to_event(1),
                             obs=torch.nan_to_num(z))
-            h, hc = hv.step(hv.normaliser.state(d, v), hc, fused)
+            h, hc = hv.step(torch.stack([d, v], -1), hc, fused)
             out["d"].append(d)
             out["v"].append(v)
-            out["a"].append(a_eff)
-    return {k: torch.stack(v, -1) for k, v in out.items() if v}
+    result = {k: torch.stack(x, -1) for k, x in out.items() if x}
+    # the actions applied, (v' - v) / dt of every step (kinematics' a_eff), all at once
+    result["a"] = torch.diff(result["v"], dim=-1, prepend=v_start.unsqueeze(-1)) / dt
+    return result
 
 
 @dataclass

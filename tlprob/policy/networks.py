@@ -89,15 +89,22 @@ class PolicyNet(nn.Module):
         """
         return self.lstm(states)
 
-    def fused_lstm(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    def fused_lstm(self, raw_state: bool = False) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Per layer ``(W, b)`` with ``W = [W_ih, W_hh]ᵀ`` and ``b = b_ih + b_hh``, the cell-gate block
         doubled: one matrix product and one sigmoid per layer and step, since ``tanh(x) = 2σ(2x) - 1``.
-        Compute once per rollout and pass to :meth:`step`."""
+        Compute once per rollout and pass to :meth:`step`. With ``raw_state`` the first layer reads
+        ``[d (m), v (m/s)]`` as they are: the state normalisation is folded into its weights."""
         H = self.config.lstm_hidden
         scale = torch.ones(4 * H)
         scale[2 * H:3 * H] = 2.0
-        return [(torch.cat([getattr(self.lstm, f"weight_ih_l{k}"), getattr(self.lstm, f"weight_hh_l{k}")], 1).T * scale,
-                 (getattr(self.lstm, f"bias_ih_l{k}") + getattr(self.lstm, f"bias_hh_l{k}")) * scale) for k in range(2)]
+        layers = [(torch.cat([getattr(self.lstm, f"weight_ih_l{k}"), getattr(self.lstm, f"weight_hh_l{k}")], 1).T * scale,
+                   (getattr(self.lstm, f"bias_ih_l{k}") + getattr(self.lstm, f"bias_hh_l{k}")) * scale) for k in range(2)]
+        if raw_state:
+            n = self.normaliser
+            W, b = layers[0]
+            std, mean = torch.tensor([[n.d_std], [n.v_std]]), torch.tensor([[n.d_mean], [n.v_mean]])
+            layers[0] = (torch.cat([W[:2] / std, W[2:]]), b - (W[:2] * mean / std).sum(0))
+        return layers
 
     def step(self, state: torch.Tensor, hc, fused: list[tuple[torch.Tensor, torch.Tensor]] | None = None):
         """Advance the LSTM by one normalised state ``(..., 2)``; ``hc`` is ``(h, c)``, each indexable by
