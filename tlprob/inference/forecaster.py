@@ -248,7 +248,7 @@ class Forecaster:
             compiled = request.batch < COMPILED_BELOW and not variant_blocks(self.fv_variant)[0]
         return self._run(request, signals, horizon, "det", None, 0, compiled=compiled)
 
-    def _run(self, request, signals, horizon, head, particles, seed, condition: dict | None = None, trace: bool = False,
+    def _run(self, request, signals, horizon, head, particles, seed, condition: dict | None = None,
              prepared: tuple | None = None, compiled: bool = False):
         steps = self.grid.steps_for(horizon)
         if prepared is None:
@@ -264,9 +264,6 @@ class Forecaster:
             if compiled and head == "det":
                 out = {k: torch.as_tensor(x) for k, x in deterministic_rollout(hv, fv, inputs, steps, self.grid.dt,
                                                                                 cache=self._packed).items()}
-            elif trace:
-                tr = poutine.trace(model).get_trace(hv, inputs, steps, self.grid.dt, fv=fv, particles=particles)
-                out = tr.nodes["_RETURN"]["value"]
             else:
                 out = model(hv, inputs, steps, self.grid.dt, fv=fv, particles=particles)
         to_np = lambda x: (x.unsqueeze(0) if particles is None else x).movedim(0, 1).numpy()  # (B, P, F)
@@ -280,7 +277,7 @@ class Forecaster:
             fv_v=np.where(fv_mask, to_np(out["fv_v"]), np.nan) if has_fv else None,
             meta={"model": f"{head}_{self.variant}", "fv_model": f"{head}_{self.fv_variant}", "seed": seed,
                   "particles": particles or 1, "deterministic": head == "det", "horizon_s": horizon})
-        return (result, tr, (inputs, phase, status)) if trace else result
+        return result
 
     # ------------------------------------------------------------------ conditioning
     def condition(self, request: ForecastRequest, observations: np.ndarray, signals: SignalTimeline | None = None,
@@ -319,9 +316,9 @@ class Forecaster:
                     hv, inputs, int(k) + 1, self.grid.dt, fv=fv, particles=n_particles, observations=obs_t[:, :k + 1], obs_sigma=sigma)
                 tr.compute_log_prob(site_filter=lambda name, site: name == f"obs_{k}")
             logw = tr.nodes[f"obs_{k}"]["log_prob"]  # (P, B)
-            w = torch.softmax(logw, 0).numpy().astype(float)
+            w = torch.softmax(logw.double(), 0).numpy()
             ess = np.minimum(ess, 1.0 / (w**2).sum(0))
-            idx = _systematic_resample(w / w.sum(0, keepdims=True), rng)  # (P, B) ancestors
+            idx = _systematic_resample(w, rng)  # (P, B) ancestors
             pick = lambda x: torch.as_tensor(np.take_along_axis(x.numpy(), idx.reshape(idx.shape + (1,) * (x.dim() - 2)), axis=0))
             data = {name: pick(site["value"]) for name, site in tr.nodes.items()
                     if site["type"] == "sample" and not site_is_subsample(site) and not name.startswith("obs_")}

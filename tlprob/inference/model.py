@@ -26,7 +26,7 @@ import torch
 from pyro import poutine
 
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
-from tlprob.policy.features import behind_line_mask, variant_blocks
+from tlprob.policy.features import select_behind_line, variant_blocks
 from tlprob.policy.networks import PolicyNet
 
 #: Physical bounds of an action, m/s²: emergency braking and the strongest acceleration.
@@ -160,7 +160,7 @@ def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
             f_behind = fv.project_context(fv.normaliser.behind_static(fv.config.variant, f_static), first=3 * f_uses_fv)
         out = {"d": [], "v": [], "fv_d": [], "fv_v": []}
         for k in pyro.markov(range(steps)):
-            share = torch.where(behind_line_mask(d).unsqueeze(-1), behind[k], ahead[k]) if uses_tl else ahead[k]
+            share = select_behind_line(d, behind[k], ahead[k]) if uses_tl else ahead[k]
             if uses_fv:
                 if inputs.fv_future is not None:
                     present = inputs.fv_present[..., k] if inputs.fv_present.dim() == 2 else inputs.fv_present
@@ -171,11 +171,11 @@ def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
                 else:
                     fv_part = None  # no front vehicle anywhere: the flag and zeros, a zero share
                 if fv_part is not None:
-                    share = share + hv.project_context(fv_part, bias=False)
+                    share = share + hv.project_context(fv_part, bias=False, weights=weights)
             a = pyro.sample(f"a_{k}", hv.distribution(h, projected=share, weights=weights),
                             obs=None if actions is None else actions[..., k])
             if rolled_fv:
-                f_share = torch.where(behind_line_mask(f_d).unsqueeze(-1), f_behind[k], f_ahead[k]) if f_uses_tl else f_ahead[k]
+                f_share = select_behind_line(f_d, f_behind[k], f_ahead[k]) if f_uses_tl else f_ahead[k]
                 with poutine.mask(mask=inputs.fv_present):
                     fa = pyro.sample(f"fv_a_{k}", fv.distribution(fh, projected=f_share, weights=f_weights))
                 f_d, f_v = _advance(f_d, f_v, fa, dt)

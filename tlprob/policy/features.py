@@ -15,10 +15,10 @@ time of day (TOD)            2   sin and cos of 2π·tod/24
 An absent FV is the flag plus zeros, never a magic gap; a phase without V2I data is the flag plus
 zeros. Once the vehicle has crossed its stop line (``d <= BEHIND_LINE = 0``) the signal is behind it
 and no longer governs it: the TL block is then the behind-the-line flag plus zeros, whatever the
-phase. (A threshold 4.5 m past the line, the overshoot that still counts as a stop, was tried: the
-policies trained with it over-predicted stopping at 2-3 s from the line.) (Without
-it the policy must tell ``d = -2 m`` from ``d = +5 m`` through a standardised distance that differs
-by 0.07, and it learns to brake past the line in red.) Variants drop blocks: ``NoFV`` (TL, TOD), ``NoTL`` (FV, TOD), ``NoFVTL`` (TOD).
+phase. Without the flag the policy must tell ``d = -2 m`` from ``d = +5 m`` through a standardised
+distance that differs by 0.07, and it learns to brake past the line in red. (A threshold 4.5 m past
+the line, the overshoot that still counts as a stop, was tried: the policies trained with it
+over-predicted stopping at 2-3 s from the line.) Variants drop blocks: ``NoFV`` (TL, TOD), ``NoTL`` (FV, TOD), ``NoFVTL`` (TOD).
 The normaliser is fitted on training data and saved with the model.
 """
 
@@ -40,9 +40,10 @@ TL_FEATURES = 6
 BEHIND_LINE = 0.0
 
 
-def behind_line_mask(d: torch.Tensor) -> torch.Tensor:
-    """Whether vehicles at distance ``d`` (m) to their stop line have crossed it (``d <= BEHIND_LINE``)."""
-    return d <= BEHIND_LINE
+def select_behind_line(d: torch.Tensor, behind: torch.Tensor, ahead: torch.Tensor) -> torch.Tensor:
+    """Per vehicle, ``behind`` where it has crossed its stop line (``d <= BEHIND_LINE``, m) and ``ahead``
+    elsewhere; the two ``(..., C)`` alternatives broadcast against ``d``'s shape plus the feature dimension."""
+    return torch.where((d <= BEHIND_LINE).unsqueeze(-1), behind, ahead)
 
 
 def variant_blocks(variant: str) -> tuple[bool, bool]:
@@ -148,11 +149,9 @@ class Normaliser:
         return out
 
     @classmethod
-    def behind_line(cls, variant: str, static: torch.Tensor, d: torch.Tensor, behind: torch.Tensor | None = None) -> torch.Tensor:
+    def behind_line(cls, variant: str, static: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
         """``static`` with the behind-the-line encoding where ``d <= BEHIND_LINE`` (m): the vehicle has
-        crossed its stop line. ``d`` broadcasts against ``static``'s leading dimensions; ``behind`` is
-        :meth:`behind_static` of ``static`` when a rollout has it precomputed."""
+        crossed its stop line. ``d`` broadcasts against ``static``'s leading dimensions."""
         if not variant_blocks(variant)[1]:
             return static
-        behind = cls.behind_static(variant, static) if behind is None else behind
-        return torch.where(behind_line_mask(d).unsqueeze(-1), behind, static)
+        return select_behind_line(d, cls.behind_static(variant, static), static)

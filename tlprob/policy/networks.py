@@ -156,11 +156,12 @@ class PolicyNet(nn.Module):
         logits, loc, raw_scale = out.chunk(3, dim=-1)
         return {"logits": logits, "loc": loc, "scale": self.config.scale_floor + self.normaliser.a_std * F.softplus(raw_scale)}
 
-    def project_context(self, context: torch.Tensor, first: int = 0, bias: bool = True) -> torch.Tensor:
+    def project_context(self, context: torch.Tensor, first: int = 0, bias: bool = True, weights=None) -> torch.Tensor:
         """The share ``(..., mlp_hidden)`` of context features ``first .. first + C`` (``context`` is
         ``(..., C)``) in the head's first layer, with its bias if ``bias``: the sum of the shares of all
-        features (one bias) is what :meth:`head` takes as ``projected``."""
-        w1, b1 = self._head_weights()[0]
+        features (one bias) is what :meth:`head` takes as ``projected``. ``weights``: :meth:`head_weights`,
+        when a rollout has them at hand."""
+        w1, b1 = (weights or self._head_weights())[0]
         start = self.config.lstm_hidden + first
         return F.linear(context, w1[:, start:start + context.shape[-1]], b1 if bias else None)
 
