@@ -1,4 +1,5 @@
-"""The policies on the test split: one-step NLL and MSE per variant and scenario, multimodality in the
+"""The policies on the test split: one-step NLL and MSE per variant and scenario (every step of each
+window, teacher-forced: :func:`tlprob.inference.scoring.one_step_scores`), multimodality in the
 dilemma zone, and training time. Writes ``benchmarks/results/policy.json``.
 
 Run: ``.venv/bin/python benchmarks/bench_policy.py [--models DIR]`` (default: the shipped models).
@@ -44,9 +45,11 @@ def main() -> None:
     table = one_step_table(models, short, long)
     nll = table["nll"][[f"mdn_{v}" for v in VARIANTS]]
     mse = table["mse"][[f"det_{v}" for v in VARIANTS]]
+    mse_mdn = table["mse"][[f"mdn_{v}" for v in VARIANTS]]  # of the MDN's mean action, for comparison
     checks = {"nll_mdn": tl_aware_wins(nll, "mdn"), "mse_det": tl_aware_wins(mse, "det")}
     out = {
         "one_step_nll_mdn": nll.round(4).to_dict(orient="index"), "one_step_mse_det": mse.round(4).to_dict(orient="index"),
+        "one_step_mse_mdn_mean": mse_mdn.round(4).to_dict(orient="index"),
         "windows": table["n"].iloc[:, 0].astype(int).to_dict() if table["n"].ndim > 1 else table["n"].astype(int).to_dict(),
         "tl_aware_beats_non_tl": checks,
         "dilemma_mdn_All": dilemma_mixtures(models["mdn_All"], short), "dilemma_mdn_NoFV": dilemma_mixtures(models["mdn_NoFV"], short),
@@ -58,6 +61,7 @@ def main() -> None:
     path.write_text(json.dumps(out, indent=2))
     print("one-step NLL (MDN, nats):\n", nll.round(3).to_string())
     print("one-step MSE (deterministic, (m/s²)²):\n", mse.round(4).to_string())
+    print("one-step MSE (MDN mean action, (m/s²)²):\n", mse_mdn.round(4).to_string())
     print(json.dumps({k: out[k] for k in ("tl_aware_beats_non_tl", "dilemma_mdn_All", "dilemma_mdn_NoFV", "training_seconds_total_single_process")}, indent=2))
 
 

@@ -216,3 +216,32 @@ def test_gaussian_mixture_matches_pyro_mixture_same_family():
     draws = mine.sample((40000,))
     torch.testing.assert_close(draws.mean(0), ref.mean, atol=0.02, rtol=0)
     torch.testing.assert_close(draws.var(0), ref.variance, atol=0.03, rtol=0.05)
+
+
+def test_one_step_scores_are_the_per_step_training_losses_and_see_the_signal(tracked_corpus):
+    """The one-step table scores every step of a window (teacher forcing); on the shipped models the
+    signal-aware MDN predicts the next action better than the signal-blind one where the light changes."""
+    from tlprob.inference.data import teacher_batch
+    from tlprob.inference.model import sequence_squared_error
+    from tlprob.inference.scoring import one_step_scores, one_step_table
+    from tlprob.data.summary import default_windows
+    from tlprob.data.windows import WindowSpec
+    from tlprob.policy import default_models_dir
+
+    short, long = default_windows(tracked_corpus, WindowSpec(source="tracked"))  # what the models were trained on
+    models = {name: load_policy(default_models_dir() / name)[0] for name in ("mdn_All", "mdn_NoTL", "det_All")}
+    idx = np.flatnonzero((short.meta["split"] == "test").to_numpy())[:7]
+    scores = one_step_scores(models["mdn_All"], short, idx)
+    batch = teacher_batch(short, idx)
+    steps = batch.actions.shape[1]
+    np.testing.assert_allclose(scores["nll"], -sequence_log_likelihood(models["mdn_All"], batch, short.spec.grid.dt).detach().numpy() / steps, rtol=1e-5)
+    det = one_step_scores(models["det_All"], short, idx)
+    assert det["nll"].isna().all()
+    np.testing.assert_allclose(det["se"], sequence_squared_error(models["det_All"], batch, short.spec.grid.dt).detach().numpy() / steps, rtol=1e-5)
+
+    table = one_step_table(models, short, long)
+    assert list(table.index) == ["G", "R", "GY", "YR", "RG", "GYR"]
+    for scenario in ("YR", "RG", "GYR"):
+        assert table.loc[scenario, ("nll", "mdn_All")] < table.loc[scenario, ("nll", "mdn_NoTL")] - 0.03
+    every = np.flatnonzero(((short.meta["split"] == "test") & (short.meta["scenario"] == "YR")).to_numpy())
+    assert table.loc["YR", ("n", "")] == pytest.approx(len(every) / 5, rel=0.05)  # one window origin per second

@@ -9,26 +9,31 @@ import torch
 from tlprob.data.schema import Phase
 from tlprob.data.windows import SCENARIOS, SOURCES, Windows
 from tlprob.inference.data import teacher_batch
-from tlprob.inference.model import teacher_forced_outputs
+from tlprob.inference.model import sequence_log_likelihood, sequence_squared_error, teacher_forced_outputs
 from tlprob.policy.networks import PolicyNet
 
 
 @torch.no_grad()
-def one_step_scores(net: PolicyNet, windows: Windows, index: np.ndarray, chunk: int = 4096) -> pd.DataFrame:
-    """Per window: NLL of the next action a_0 (MDN heads; nats) and squared error of the most probable /
-    mean action ((m/s²)²), from the 2 s history and the context at t0."""
+def one_step_scores(net: PolicyNet, windows: Windows, index: np.ndarray, chunk: int = 2048) -> pd.DataFrame:
+    """Per window: mean over its steps of the one-step-ahead NLL of the next action (MDN heads; nats) and
+    squared error of the most probable / mean action ((m/s²)²).
+
+    Each step's prediction reads the *true* history and context up to that step (teacher forcing: the
+    behaviour-cloning view, no rollout). Scoring every step of the window, not only its first action,
+    is what makes the scenario matter: a GY window is green at t0, its yellow comes later.
+    """
     nll, se = [], []
+    dt = windows.spec.grid.dt
     for lo in range(0, len(index), chunk):
         batch = teacher_batch(windows, index[lo:lo + chunk])
-        first = _first_step(batch)
-        h, ctx = teacher_forced_outputs(net, first, windows.spec.grid.dt)
-        a = first.actions
-        se.append(((net.mean_action(h, ctx) - a) ** 2)[:, 0].numpy())
-        nll.append((-net.log_prob(h, ctx, a))[:, 0].numpy() if net.config.head == "mdn" else np.full(len(a), np.nan))
+        steps = batch.actions.shape[1]
+        se.append(sequence_squared_error(net, batch, dt).numpy() / steps)
+        nll.append(-sequence_log_likelihood(net, batch, dt).numpy() / steps if net.config.head == "mdn" else np.full(len(batch.actions), np.nan))
     return pd.DataFrame({"nll": np.concatenate(nll), "se": np.concatenate(se)})
 
 
 def _first_step(batch):
+    """The batch cut to its first step: the next action a_0 from the history and the context at t0."""
     from tlprob.inference.model import TeacherBatch
 
     cut = lambda x: x[:, :1]
@@ -36,10 +41,13 @@ def _first_step(batch):
                         cut(batch.fv_v), cut(batch.tl_phase), cut(batch.tl_elapsed), batch.tod)
 
 
-def one_step_table(models: dict[str, PolicyNet], short: Windows, long: Windows, split: str = "test") -> pd.DataFrame:
-    """Mean one-step NLL (MDN models) and MSE (all) per scenario on ``split``.
+def one_step_table(models: dict[str, PolicyNet], short: Windows, long: Windows, split: str = "test",
+                   stride: int = 5) -> pd.DataFrame:
+    """Mean one-step NLL (MDN models) and MSE (all) per scenario on ``split`` (:func:`one_step_scores`).
 
-    Scenarios G, R, GY, YR, RG come from the 5 s windows, GYR from the 15 s windows, as in the paper.
+    Scenarios G, R, GY, YR, RG come from the 5 s windows, GYR from the 15 s windows, as in the paper;
+    every ``stride``-th window origin of each trip (5 = one per second: windows that start 0.2 s apart
+    share nearly all their steps).
 
     Returns:
         index = scenario (plus ``all``), columns = ``(metric, model)``; ``n`` holds the window counts.
@@ -49,6 +57,7 @@ def one_step_table(models: dict[str, PolicyNet], short: Windows, long: Windows, 
         meta = windows.meta
         for scenario in labels:
             idx = np.flatnonzero(((meta["split"] == split) & (meta["scenario"] == scenario)).to_numpy())
+            idx = idx[(meta["t0"].to_numpy()[idx] / windows.spec.grid.dt).round().astype(int) % stride == 0]
             row = {("n", ""): len(idx)}
             for model, net in models.items():
                 scores = one_step_scores(net, windows, idx)
