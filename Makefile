@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: install demo test corpus models bench clean
+.PHONY: install demo test corpus models calibrated-report bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -28,6 +28,13 @@ corpus: $(STAMP)
 
 models: $(STAMP)
 	$(BIN)/tlprob train --out tlprob/assets/models --work runs/train
+
+# An independent 192-run corpus (seed 7, about 8 min) to recalibrate on and to score on beside the test split
+runs/calibration/meta.json: | $(STAMP)
+	$(BIN)/tlprob simulate --out runs/calibration --runs 192 --seed 7
+
+calibrated-report: $(STAMP) runs/calibration/meta.json
+	$(BIN)/tlprob report --calibration-corpus runs/calibration --prob-windows 1500 --out out/report-calibrated
 
 bench: $(STAMP)
 	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done

@@ -167,3 +167,29 @@ def test_particle_median_is_the_per_step_median_of_the_particles():
         full = forecaster.forecast(request.take(slice(lo, lo + 2)), horizon=5.0, n_particles=101, seed=3 + lo)
         np.testing.assert_array_equal(point.d[lo:lo + 2, 0], np.median(full.d, axis=1))
         np.testing.assert_array_equal(point.v[lo:lo + 2, 0], np.median(full.v, axis=1))
+
+
+def test_evaluation_with_an_independent_calibration_corpus_scores_its_test_split(corpus, tmp_path):
+    """``run_evaluation(..., calibration=C)`` fits the recalibration on C's training split and scores C's
+    test split beside the corpus's; the report shows both."""
+    from tlprob.data.sumo.corpus import CorpusSpec, generate_corpus
+    from tlprob.evaluation.evaluate import EvaluationConfig, evaluated_splits, passstop_scores, run_evaluation, worst_coverage_deviation
+    from tlprob.evaluation.report import write_report
+
+    calibration = generate_corpus(CorpusSpec(seed=11, n_runs=8, duration=240.0), workers=1, progress=False)
+    config = EvaluationConfig(max_point_windows=20, prob_windows=10, particles=50, median_particles=20, idm_windows=50)
+    ev = run_evaluation(corpus, config=config, progress=False, calibration=calibration)
+    assert evaluated_splits(ev) == ["test", "calibration test"]
+    assert set(ev.probabilistic["split"]) == {"test", "calibration test"}
+    for split in ("test", "calibration test"):
+        worst = worst_coverage_deviation(ev.coverage, split=split)
+        assert worst.notna().all().all() and (worst.to_numpy() <= 1).all()
+    ps = ev.passstop
+    assert {"val", "test", "calibration train", "calibration test"} <= set(ps["split"])
+    forecast = ps["split"] != "train"
+    assert ps.loc[forecast, "p_model"].between(0, 1).all() and ps.loc[~forecast, "p_model"].isna().all()
+    assert ps.loc[forecast, "p_model_recalibrated"].between(0, 1).all()
+    scores = passstop_scores(ps, "calibration test")
+    assert (scores["events"] == (ps.split == "calibration test").sum()).all() and scores["brier"].between(0, 1).all()
+    page = write_report(ev, tmp_path).read_text()
+    assert "calibration corpus, test split" in page and "fitted on the calibration corpus&#x27;s training split" in page

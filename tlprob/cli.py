@@ -123,25 +123,25 @@ def _evaluation(args: argparse.Namespace):
     from tlprob.evaluation.evaluate import EvaluationConfig, run_evaluation
 
     corpus = load_corpus(args.corpus) if args.corpus else default_corpus()
+    calibration = load_corpus(args.calibration_corpus) if args.calibration_corpus else None
     config = EvaluationConfig(max_point_windows=args.max_windows, prob_windows=args.prob_windows, particles=args.particles,
                               median_particles=args.median_particles, seed=args.seed)
-    return run_evaluation(corpus, args.models, config, progress=not args.quiet)
+    return run_evaluation(corpus, args.models, config, progress=not args.quiet, calibration=calibration)
 
 
 def _print_evaluation(ev) -> None:
-    from tlprob.evaluation.evaluate import passstop_scores, pooled_coverage
+    from tlprob.evaluation.evaluate import evaluated_splits, passstop_scores, worst_coverage_deviation
 
     for var, table in ev.tables.items():
         print(f"\n{var} errors (MAE, TWAE, ADN) per scenario and model:")
         print(table.round(3).to_string())
     print("\nprobabilistic scores:")
     print(ev.probabilistic.round(3).to_string(index=False))
-    pooled = pooled_coverage(ev.coverage)
-    worst = pooled.sub(pooled.index.get_level_values("level"), axis=0).abs().max(axis=1).unstack("level")
-    print("\nlargest |coverage - nominal| over horizon steps:")
-    print(worst.round(3).to_string())
-    print("\npass/stop at yellow onset (test):")
-    print(passstop_scores(ev.passstop).round(4).to_string())
+    for split in evaluated_splits(ev):
+        print(f"\nlargest |coverage - nominal| over horizon steps ({split}):")
+        print(worst_coverage_deviation(ev.coverage, split=split).round(3).to_string())
+        print(f"\npass/stop at yellow onset ({split}):")
+        print(passstop_scores(ev.passstop, split).round(4).to_string())
 
 
 def _evaluate(args: argparse.Namespace) -> int:
@@ -257,6 +257,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--median-particles", type=int, default=median_particles,
                        help="particles of the MDN median point forecasts (mdn_<variant>)")
         p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--calibration-corpus", help="an independent corpus (tlprob simulate --runs 192 --seed 7) to fit the "
+                       "recalibration on (its training split) and to score on as well (its test split)")
         p.add_argument("--quiet", action="store_true", help="no progress bars")
 
     p = sub.add_parser("evaluate", help="the paper's ablation, baselines, calibration and pass/stop scores on the test split")

@@ -101,8 +101,16 @@ def _prob_scores(d, v, es: EvaluationSet, index) -> dict:
     return out
 
 
-def run_evaluation(corpus: Corpus, models_dir=None, config: EvaluationConfig = EvaluationConfig(), progress: bool = True) -> Evaluation:
-    """Evaluate the models in ``models_dir`` (default: the shipped ones) on ``corpus``."""
+def run_evaluation(corpus: Corpus, models_dir=None, config: EvaluationConfig = EvaluationConfig(), progress: bool = True,
+                   calibration: Corpus | None = None) -> Evaluation:
+    """Evaluate the models in ``models_dir`` (default: the shipped ones) on ``corpus``.
+
+    Recalibration (interval spread and margins, Platt scaling of P(stop)) is fitted on ``corpus``'s
+    validation split, or, given an independent ``calibration`` corpus (e.g. ``tlprob simulate --runs 192
+    --seed 7``: splits are by run, so the validation split of the 24-run default corpus is only a few runs),
+    on that corpus's training split; its test split is then scored too (``split == "calibration test"``
+    in the coverage, probabilistic and pass/stop tables).
+    """
     rng = np.random.default_rng(config.seed)
     short, long = default_windows(corpus)
     bar = tqdm(total=6, desc="evaluating", unit="stage", disable=not progress)
@@ -132,53 +140,64 @@ def run_evaluation(corpus: Corpus, models_dir=None, config: EvaluationConfig = E
     tables = ablation_tables(errors)
     bar.update()
 
-    # 4. particle forecasts of the MDN models, recalibrated on validation (per horizon, pooled over scenarios)
+    # 4. particle forecasts of the MDN models, recalibrated per horizon step (pooled over the 5 s scenarios,
+    #    and GYR alone) on the fit sets, scored on the test split (and the calibration corpus's test split)
+    if calibration is None:
+        fit_sets, scored = val, {"test": test}
+    else:
+        cal_short, cal_long = default_windows(calibration)
+        fit_sets = evaluation_sets(calibration.tracks, cal_short, cal_long, "train", config.stride, config.prob_windows, config.seed + 3)
+        scored = {"test": test, "calibration test": evaluation_sets(calibration.tracks, cal_short, cal_long, "test", config.stride,
+                                                                    config.prob_windows, config.seed + 4)}
     prob_rows, cover_rows, pit_store = [], [], {}
     for variant in ("All", "NoFV"):
         forecaster = Forecaster(models_dir, variant=variant)
         n = config.prob_windows if variant == "All" else max(1, config.prob_windows // 3)
         draws = {}
-        for split_name, sets in (("test", test), ("val", val)):
+        for split_name, sets in {"fit": fit_sets, **scored}.items():
             for scenario, es in sets.items():
                 idx = np.sort(rng.choice(len(es.index), min(n, len(es.index)), replace=False))
                 draws[(split_name, scenario)] = (idx, *_particles(forecaster, es, idx, config.particles, config.seed))
         for group in (tuple(s for s in SCENARIOS if s != "GYR"), ("GYR",)):
-            fit = [(val[s], *draws[("val", s)]) for s in group if ("val", s) in draws]
+            fit = [(fit_sets[s], *draws[("fit", s)]) for s in group if ("fit", s) in draws]
             if not fit:
                 continue
             recal = {"d": Recalibrator.fit(np.concatenate([d for _, _, d, _ in fit]),
                                            np.concatenate([e.truth_d[idx] for e, idx, _, _ in fit])),
                      "v": Recalibrator.fit(np.concatenate([v for _, _, _, v in fit]),
                                            np.concatenate([e.truth_v[idx] for e, idx, _, _ in fit]))}
-            for scenario in group:
-                if ("test", scenario) not in draws:
-                    continue
-                es = test[scenario]
-                idx, d, v = draws[("test", scenario)]
-                stages = {"raw": (d, v), "recalibrated": (recal["d"].apply(d), recal["v"].apply(v))}
-                for stage, (dd, vv) in stages.items():
-                    sc = _prob_scores(dd, vv, es, idx)
-                    prob_rows.append({"model": f"mdn_{variant}", "scenario": scenario, "stage": stage, "windows": len(idx),
-                                      **{k: float(np.mean(sc[k])) for k in ("nll_d", "nll_v", "crps_d", "crps_v", "es_d", "es_v")}})
-                    for var, raw in (("d", d), ("v", v)):
-                        truth = (es.truth_d if var == "d" else es.truth_v)[idx]
-                        pit_store[(variant, scenario, stage, var)] = sc[f"pit_{var}"]
-                        for level in LEVELS:
-                            if stage == "raw":
-                                hit = sc[f"cover_{var}_{level}"]
-                            else:
-                                lo, hi = recal[var].interval(raw, level)
-                                hit = (truth >= lo) & (truth <= hi)
-                            cover_rows.append(pd.DataFrame({"model": f"mdn_{variant}", "scenario": scenario, "stage": stage,
-                                                            "variable": var, "level": level, "step": np.arange(1, hit.shape[1] + 1),
-                                                            "hits": hit.sum(0), "n": len(hit)}))
+            for split_name, sets in scored.items():
+                for scenario in group:
+                    if (split_name, scenario) not in draws:
+                        continue
+                    es = sets[scenario]
+                    idx, d, v = draws[(split_name, scenario)]
+                    stages = {"raw": (d, v), "recalibrated": (recal["d"].apply(d), recal["v"].apply(v))}
+                    for stage, (dd, vv) in stages.items():
+                        sc = _prob_scores(dd, vv, es, idx)
+                        prob_rows.append({"model": f"mdn_{variant}", "split": split_name, "scenario": scenario, "stage": stage,
+                                          "windows": len(idx),
+                                          **{k: float(np.mean(sc[k])) for k in ("nll_d", "nll_v", "crps_d", "crps_v", "es_d", "es_v")}})
+                        for var, raw in (("d", d), ("v", v)):
+                            truth = (es.truth_d if var == "d" else es.truth_v)[idx]
+                            if split_name == "test":
+                                pit_store[(variant, scenario, stage, var)] = sc[f"pit_{var}"]
+                            for level in LEVELS:
+                                if stage == "raw":
+                                    hit = sc[f"cover_{var}_{level}"]
+                                else:
+                                    lo, hi = recal[var].interval(raw, level)
+                                    hit = (truth >= lo) & (truth <= hi)
+                                cover_rows.append(pd.DataFrame({"model": f"mdn_{variant}", "split": split_name, "scenario": scenario,
+                                                                "stage": stage, "variable": var, "level": level,
+                                                                "step": np.arange(1, hit.shape[1] + 1), "hits": hit.sum(0), "n": len(hit)}))
     probabilistic = pd.DataFrame(prob_rows)
     coverage = pd.concat(cover_rows, ignore_index=True)
     coverage["coverage"] = coverage["hits"] / coverage["n"]
     bar.update()
 
     # 5. pass/stop at yellow onset: the MDN forecast against the logistic dilemma-zone model
-    passstop = _pass_stop(corpus, short, models_dir, config)
+    passstop = _pass_stop(corpus, short, models_dir, config, calibration, None if calibration is None else cal_short)
     bar.update()
 
     # 6. examples for the report (the paper's Fig. 6: RG, YR, GYR) and figure data
@@ -199,16 +218,14 @@ def run_evaluation(corpus: Corpus, models_dir=None, config: EvaluationConfig = E
     return Evaluation(config, counts, errors, tables, probabilistic, coverage, passstop, idm_params.to_dict(), figures, examples)
 
 
-def _pass_stop(corpus: Corpus, short, models_dir, config: EvaluationConfig) -> pd.DataFrame:
-    """P(stop) at every yellow-onset event of each split within ``max_tts`` of the line, from the MDN
-    forecast and from the logistic model.
+def _event_probabilities(corpus: Corpus, short, forecaster: Forecaster, config: EvaluationConfig, forecast_splits) -> pd.DataFrame:
+    """The yellow-onset events of ``corpus`` within ``max_tts`` of the line, one row each with ``split,
+    tts, v, stop`` (observed) and ``p_model``, P(stop) of the MDN forecast (NaN outside ``forecast_splits``).
 
     The forecast starts at the first grid time at or after onset, from the causal history, over
     ``passstop_horizon`` seconds; P(stop) is the share of particles that have not passed the line by
-    then (any driver within ``max_tts`` of the line who goes has passed it by then). Returns one row per
-    event with ``split, tts, v, stop`` (observed), ``p_model``, ``p_logistic`` and ``p_model_recalibrated``
-    (Platt scaling fitted on validation events). Events whose record ends before the horizon are
-    left out and counted in ``attrs["left_out"]``.
+    then (any driver within ``max_tts`` of the line who goes has passed it by then). Events whose record
+    ends before the horizon are left out and counted per split in ``attrs["left_out"]``.
     """
     events, _ = yellow_onset_events(corpus)
     events = events[events["tts"] <= config.max_tts].reset_index(drop=True)
@@ -216,14 +233,13 @@ def _pass_stop(corpus: Corpus, short, models_dir, config: EvaluationConfig) -> p
     events = events.assign(split=split.to_numpy())
     spec = WindowSpec()
     steps = spec.grid.steps_for(config.passstop_horizon)
-    forecaster = Forecaster(models_dir)
     rows, left_out = [], {}
     for name in ("train", "val", "test"):
         ev = events[events.split == name].reset_index(drop=True)
         windows, found = windows_at(short.grid, spec, ev["trip_id"].to_numpy(), ev["t_onset"].to_numpy(), steps)
         left_out[name] = int((~found).sum())  # recorded less than the horizon beyond onset (near-line passers)
         ev = ev[found].reset_index(drop=True)
-        if name == "train":
+        if name not in forecast_splits:
             rows.append(ev.assign(p_model=np.nan))
             continue
         request = causal_requests(corpus.tracks, windows, np.arange(len(windows)))
@@ -232,12 +248,33 @@ def _pass_stop(corpus: Corpus, short, models_dir, config: EvaluationConfig) -> p
                  for lo in range(0, len(ev), 40)]
         rows.append(ev.assign(p_model=np.concatenate(probs) if probs else np.empty(0)))
     table = pd.concat(rows, ignore_index=True)
-    train = table[table.split == "train"]
-    logistic = LogisticStopModel.fit(train["tts"].to_numpy(), train["v"].to_numpy(), train["stop"].to_numpy())
+    table.attrs["left_out"] = left_out
+    return table
+
+
+def _pass_stop(corpus: Corpus, short, models_dir, config: EvaluationConfig, calibration: Corpus | None = None,
+               calibration_short=None) -> pd.DataFrame:
+    """P(stop) at the yellow-onset events (:func:`_event_probabilities`) of ``corpus`` (validation and
+    test splits; ``split`` as in the corpus) and, given a ``calibration`` corpus, of its training and test
+    splits (``split`` ``calibration train`` / ``calibration test``), with ``p_logistic`` from the logistic
+    model and ``p_model_recalibrated`` (Platt scaling). Both maps are fitted on every event the fits may
+    use: the logistic on the training splits, Platt on the calibration corpus's training split or, without
+    one, on the corpus's validation split.
+    """
+    forecaster = Forecaster(models_dir)
+    table = _event_probabilities(corpus, short, forecaster, config, ("val", "test"))
+    left_out = {name: n for name, n in table.attrs["left_out"].items()}
+    if calibration is not None:
+        cal = _event_probabilities(calibration, calibration_short, forecaster, config, ("train", "test"))
+        left_out |= {f"calibration {name}": n for name, n in cal.attrs["left_out"].items()}
+        table = pd.concat([table, cal[cal.split != "val"].assign(split="calibration " + cal.loc[cal.split != "val", "split"])],
+                          ignore_index=True)
+    fit_logistic = table[table.split.isin(["train", "calibration train"])]
+    logistic = LogisticStopModel.fit(fit_logistic["tts"].to_numpy(), fit_logistic["v"].to_numpy(), fit_logistic["stop"].to_numpy())
     table["p_logistic"] = logistic.predict(table["tts"], table["v"])
-    val = table[table.split == "val"]
-    platt = fit_platt(val["p_model"].to_numpy(), val["stop"].to_numpy())
-    table["p_model_recalibrated"] = np.where(table.split == "train", np.nan, apply_platt(table["p_model"].fillna(0.5).to_numpy(), platt))
+    fit_platt_on = table[table.split == ("val" if calibration is None else "calibration train")]
+    platt = fit_platt(fit_platt_on["p_model"].to_numpy(), fit_platt_on["stop"].to_numpy())
+    table["p_model_recalibrated"] = np.where(table["p_model"].isna(), np.nan, apply_platt(table["p_model"].fillna(0.5).to_numpy(), platt))
     table.attrs["logistic_weights"] = logistic.w.tolist()
     table.attrs["platt"] = platt
     table.attrs["left_out"] = left_out
@@ -245,7 +282,7 @@ def _pass_stop(corpus: Corpus, short, models_dir, config: EvaluationConfig) -> p
 
 
 def passstop_scores(table: pd.DataFrame, split: str = "test") -> pd.DataFrame:
-    """Brier, ECE, AUC of each P(stop) column on ``split``."""
+    """Brier, ECE, AUC of each P(stop) column on ``split`` (``test``, or ``calibration test``)."""
     t = table[table.split == split]
     y = t["stop"].to_numpy()
     rows = {}
@@ -255,9 +292,22 @@ def passstop_scores(table: pd.DataFrame, split: str = "test") -> pd.DataFrame:
     return pd.DataFrame(rows).T
 
 
-def pooled_coverage(coverage: pd.DataFrame, model: str = "mdn_All") -> pd.DataFrame:
-    """Coverage per horizon step pooled over the 5 s scenarios (``5 s``) and for GYR (``15 s``): rows
-    (horizon, stage, variable, level), columns steps."""
-    c = coverage[coverage.model == model].assign(horizon=np.where(coverage.loc[coverage.model == model, "scenario"] == "GYR", "15 s", "5 s"))
+def pooled_coverage(coverage: pd.DataFrame, model: str = "mdn_All", split: str = "test") -> pd.DataFrame:
+    """Coverage per horizon step on ``split`` pooled over the 5 s scenarios (``5 s``) and for GYR
+    (``15 s``): rows (horizon, stage, variable, level), columns steps."""
+    c = coverage[(coverage.model == model) & (coverage.split == split)]
+    c = c.assign(horizon=np.where(c["scenario"] == "GYR", "15 s", "5 s"))
     g = c.groupby(["horizon", "stage", "variable", "level", "step"])[["hits", "n"]].sum()
     return (g["hits"] / g["n"]).unstack("step")
+
+
+def worst_coverage_deviation(coverage: pd.DataFrame, model: str = "mdn_All", split: str = "test") -> pd.DataFrame:
+    """The largest ``|coverage - nominal|`` over horizon steps of :func:`pooled_coverage`: rows
+    (horizon, stage, variable), columns levels."""
+    pooled = pooled_coverage(coverage, model, split)
+    return pooled.sub(pooled.index.get_level_values("level"), axis=0).abs().max(axis=1).unstack("level")
+
+
+def evaluated_splits(ev: Evaluation) -> list[str]:
+    """The splits an evaluation scored: ``test``, and ``calibration test`` when it had a calibration corpus."""
+    return [s for s in ("test", "calibration test") if (ev.coverage["split"] == s).any()]

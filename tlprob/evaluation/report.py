@@ -14,7 +14,7 @@ import pandas as pd
 
 from tlprob.data.windows import SCENARIOS
 from tlprob.evaluation.calibration import LEVELS
-from tlprob.evaluation.evaluate import Evaluation, passstop_scores, pooled_coverage
+from tlprob.evaluation.evaluate import Evaluation, evaluated_splits, passstop_scores, pooled_coverage, worst_coverage_deviation
 from tlprob.evaluation.metrics import reliability
 
 PAPER_MODELS = ("All", "NoFV", "NoTL", "NoFVTL")
@@ -113,18 +113,20 @@ def build_figures(ev: Evaluation) -> dict:
     fig.suptitle("PIT ECDF minus uniform, 95% simultaneous band (mdn_All, 5 s scenarios)")
     figs["pit"] = ("Probability integral transform of the distance (ArviZ ECDF difference plot)", _png(fig), {"histograms_10_bins": pit_data})
 
-    # pass/stop reliability
-    ps = ev.passstop[ev.passstop.split == "test"]
-    fig, ax = plt.subplots(figsize=(4.5, 4.2))
+    # pass/stop reliability, per scored split
+    splits = evaluated_splits(ev)
+    fig, axes = plt.subplots(1, len(splits), figsize=(4.5 * len(splits), 4.2), squeeze=False)
     rel_data = {}
-    for col, label, marker in (("p_model", "MDN forecast", "o"), ("p_model_recalibrated", "MDN recalibrated", "s"),
-                               ("p_logistic", "logistic (tts, v)", "^")):
-        r = reliability(ps[col].to_numpy(), ps["stop"].to_numpy())
-        ax.plot(r[:, 0], r[:, 1], marker + "-", label=label, ms=4)
-        rel_data[label] = r.round(4).tolist()
-    ax.plot([0, 1], [0, 1], "k--", lw=0.8)
-    ax.set(xlabel="predicted P(stop)", ylabel="observed stop frequency", title="Pass/stop at yellow onset (test)")
-    ax.legend(fontsize=7)
+    for ax, split in zip(axes[0], splits):
+        ps = ev.passstop[ev.passstop.split == split]
+        for col, label, marker in (("p_model", "MDN forecast", "o"), ("p_model_recalibrated", "MDN recalibrated", "s"),
+                                   ("p_logistic", "logistic (tts, v)", "^")):
+            r = reliability(ps[col].to_numpy(), ps["stop"].to_numpy())
+            ax.plot(r[:, 0], r[:, 1], marker + "-", label=label, ms=4)
+            rel_data[f"{split} / {label}"] = r.round(4).tolist()
+        ax.plot([0, 1], [0, 1], "k--", lw=0.8)
+        ax.set(xlabel="predicted P(stop)", ylabel="observed stop frequency", title=f"Pass/stop at yellow onset ({split}, {len(ps)} events)")
+        ax.legend(fontsize=7)
     figs["reliability"] = ("Reliability of P(stop) at yellow onset", _png(fig), {"bins_mean_pred_freq_count": rel_data})
 
     # examples (the paper's Fig. 6)
@@ -159,10 +161,10 @@ def write_report(ev: Evaluation, out_dir: str | Path, title: str = "tlprob evalu
         "deterministic policies f_d; mdn_*: per-step median of the MDN's particles; CV, CA, IDM: baselines": ev.tables["position"],
         "Velocity errors per scenario and model, m/s (the paper's Table III; best in bold)": ev.tables["velocity"],
     }
-    scores = passstop_scores(ev.passstop)
-    prob = ev.probabilistic.set_index(["model", "scenario", "stage"]).drop(columns="windows")
+    splits = evaluated_splits(ev)
+    scores = {split: passstop_scores(ev.passstop, split) for split in splits}
+    prob = ev.probabilistic.set_index(["model", "split", "scenario", "stage"]).drop(columns="windows")
     pooled = pooled_coverage(ev.coverage)
-    worst = (pooled.sub(pooled.index.get_level_values("level"), axis=0)).abs().max(axis=1).unstack("level")
     parts = [f"<h1>{html.escape(title)}</h1>",
              "<p>Forecasts from causal histories (tracker on the measurements up to t0) of the embedded corpus's test split, "
              "scored against the noise-free truth. Scenario GYR: 15 s horizon; others 5 s.</p>",
@@ -170,8 +172,13 @@ def write_report(ev: Evaluation, out_dir: str | Path, title: str = "tlprob evalu
     for caption, t in tables.items():
         parts.append(_table(t, caption, best_min=True))
     parts.append(_table(prob, "Probabilistic scores (mean over windows and steps; NLL by KDE, nats; CRPS and energy score in m or m/s)"))
-    parts.append(_table(worst, "Largest deviation |coverage - nominal| over horizon steps, pooled over scenarios"))
-    parts.append(_table(scores, "Pass/stop at yellow onset (test events): Brier, ECE (10 bins), AUC"))
+    fitted_on = ("the calibration corpus's training split" if "calibration test" in splits else "the validation split")
+    for split in splits:
+        where = "test split" if split == "test" else "calibration corpus, test split"
+        parts.append(_table(worst_coverage_deviation(ev.coverage, split=split),
+                            f"Largest deviation |coverage - nominal| over horizon steps, pooled over scenarios ({where}; "
+                            f"recalibration fitted on {fitted_on})"))
+        parts.append(_table(scores[split], f"Pass/stop at yellow onset ({where} events): Brier, ECE (10 bins), AUC"))
     parts.append(_table(pd.DataFrame([ev.idm_params]), "IDM baseline parameters fitted on the training split"))
     for name, (caption, b64, _) in figs.items():
         parts.append(f'<figure id="{name}"><img alt="{html.escape(caption)}" src="data:image/png;base64,{b64}">'
@@ -186,7 +193,8 @@ def write_report(ev: Evaluation, out_dir: str | Path, title: str = "tlprob evalu
     payload = {"config": ev.config.to_dict(), "counts": ev.counts.to_dict(),
                "tables": {k: json.loads(v.to_json(orient="split")) for k, v in ev.tables.items()},
                "probabilistic": json.loads(ev.probabilistic.to_json(orient="records")),
-               "coverage_pooled": json.loads(pooled.to_json(orient="split")), "passstop": json.loads(scores.to_json(orient="index")),
+               "coverage_pooled": json.loads(pooled.to_json(orient="split")),
+               "passstop": {split: json.loads(t.to_json(orient="index")) for split, t in scores.items()},
                "idm_params": ev.idm_params, "figures": {k: {"caption": c, "data": d} for k, (c, _, d) in figs.items()}}
     (out / "report.json").write_text(json.dumps(payload, indent=1, default=float))
     return path
