@@ -248,6 +248,13 @@ class Windows:
         return replace(self, start=self.start[mask], meta=self.meta.iloc[mask].reset_index(drop=True)
                        if mask.dtype != bool else self.meta.loc[mask].reset_index(drop=True))
 
+    def every_nth_origin(self, index: np.ndarray, stride: int) -> np.ndarray:
+        """The windows of ``index`` whose origin t0 is on every ``stride``-th grid step (5 at 5 Hz = one
+        window per second; windows 0.2 s apart share nearly all their steps)."""
+        if stride <= 1:
+            return index
+        return index[(self.meta["t0"].to_numpy()[index] / self.spec.grid.dt).round().astype(int) % stride == 0]
+
     def take(self, names: list[str] | tuple[str, ...], index: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Materialise grid columns over the window steps.
 

@@ -56,7 +56,7 @@ def evaluation_sets(tracks: pd.DataFrame, short: Windows, long: Windows, split: 
         windows = long if scenario == "GYR" else short
         meta = windows.meta
         idx = np.flatnonzero(((meta["split"] == split) & (meta["scenario"] == scenario)).to_numpy())
-        idx = idx[(meta["t0"].to_numpy()[idx] * 5).round().astype(int) % stride == 0] if stride > 1 else idx
+        idx = windows.every_nth_origin(idx, stride)
         if max_per_scenario is not None and len(idx) > max_per_scenario:
             idx = np.sort(rng.choice(idx, max_per_scenario, replace=False))
         if len(idx) == 0:

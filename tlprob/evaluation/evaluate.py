@@ -263,12 +263,12 @@ def _pass_stop(corpus: Corpus, short, models_dir, config: EvaluationConfig, cali
     """
     forecaster = Forecaster(models_dir)
     table = _event_probabilities(corpus, short, forecaster, config, ("val", "test"))
-    left_out = {name: n for name, n in table.attrs["left_out"].items()}
+    left_out = dict(table.attrs["left_out"])
     if calibration is not None:
         cal = _event_probabilities(calibration, calibration_short, forecaster, config, ("train", "test"))
         left_out |= {f"calibration {name}": n for name, n in cal.attrs["left_out"].items()}
-        table = pd.concat([table, cal[cal.split != "val"].assign(split="calibration " + cal.loc[cal.split != "val", "split"])],
-                          ignore_index=True)
+        cal = cal[cal.split != "val"]  # not forecast: neither fitted on nor scored
+        table = pd.concat([table, cal.assign(split="calibration " + cal["split"])], ignore_index=True)
     fit_logistic = table[table.split.isin(["train", "calibration train"])]
     logistic = LogisticStopModel.fit(fit_logistic["tts"].to_numpy(), fit_logistic["v"].to_numpy(), fit_logistic["stop"].to_numpy())
     table["p_logistic"] = logistic.predict(table["tts"], table["v"])

@@ -9,7 +9,7 @@ import torch
 from tlprob.data.schema import Phase
 from tlprob.data.windows import SCENARIOS, SOURCES, Windows
 from tlprob.inference.data import teacher_batch
-from tlprob.inference.model import sequence_log_likelihood, sequence_squared_error, teacher_forced_outputs
+from tlprob.inference.model import teacher_forced_outputs
 from tlprob.policy.networks import PolicyNet
 
 
@@ -23,12 +23,12 @@ def one_step_scores(net: PolicyNet, windows: Windows, index: np.ndarray, chunk: 
     is what makes the scenario matter: a GY window is green at t0, its yellow comes later.
     """
     nll, se = [], []
-    dt = windows.spec.grid.dt
     for lo in range(0, len(index), chunk):
         batch = teacher_batch(windows, index[lo:lo + chunk])
-        steps = batch.actions.shape[1]
-        se.append(sequence_squared_error(net, batch, dt).numpy() / steps)
-        nll.append(-sequence_log_likelihood(net, batch, dt).numpy() / steps if net.config.head == "mdn" else np.full(len(batch.actions), np.nan))
+        h, ctx = teacher_forced_outputs(net, batch, windows.spec.grid.dt)  # once for both scores
+        a = batch.actions
+        se.append(((net.mean_action(h, ctx) - a) ** 2).mean(1).numpy())
+        nll.append((-net.log_prob(h, ctx, a)).mean(1).numpy() if net.config.head == "mdn" else np.full(len(a), np.nan))
     return pd.DataFrame({"nll": np.concatenate(nll), "se": np.concatenate(se)})
 
 
@@ -57,7 +57,7 @@ def one_step_table(models: dict[str, PolicyNet], short: Windows, long: Windows, 
         meta = windows.meta
         for scenario in labels:
             idx = np.flatnonzero(((meta["split"] == split) & (meta["scenario"] == scenario)).to_numpy())
-            idx = idx[(meta["t0"].to_numpy()[idx] / windows.spec.grid.dt).round().astype(int) % stride == 0]
+            idx = windows.every_nth_origin(idx, stride)
             row = {("n", ""): len(idx)}
             for model, net in models.items():
                 scores = one_step_scores(net, windows, idx)
