@@ -9,10 +9,17 @@ Run: ``.venv/bin/python benchmarks/bench_forecast.py``. Cases (the issue's targe
 * the paper's way: a naive loop over particles, each step re-encoding the particle's last 2 s
   with the LSTM at batch size 1 (the paper reports 5-10 s for 1000 rollouts on a laptop).
 
-All run the shipped MDN/deterministic ``All`` policies (no front vehicle: one-vehicle timings).
+All run the shipped MDN/deterministic ``All`` policies (no front vehicle: one-vehicle timings), by
+default through the compiled kernel (:mod:`tlprob.inference.fast`); the ``*_pyro_model_ms`` rows run
+the same forecasts through the Pyro model itself, in the same run, for the ratio. torch and the BLAS
+that the kernel calls are held to one thread.
 """
 
 from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy loads OpenBLAS: one core
 
 import json
 import platform
@@ -72,17 +79,22 @@ def main() -> None:
                                        tl_phase=np.repeat(phase, 1000, 0), tl_elapsed=np.repeat(elapsed, 1000, 0))
     results = {
         "particles_1000_x_5s_with_modes_ms": median_ms(lambda: f.forecast(one, n_particles=1000).modes(), 30),
+        "particles_1000_x_5s_with_modes_pyro_model_ms": median_ms(lambda: f.forecast(one, n_particles=1000, compiled=False).modes(), 30),
         "particles_1000_x_15s_ms": median_ms(lambda: f.forecast(one, horizon=15.0, n_particles=1000), 10),
+        "particles_1000_x_15s_pyro_model_ms": median_ms(lambda: f.forecast(one, horizon=15.0, n_particles=1000, compiled=False), 10),
         "deterministic_1_x_5s_ms": median_ms(lambda: f.most_probable(one), 200),
         "deterministic_1_x_5s_pyro_model_ms": median_ms(lambda: f.most_probable(one, compiled=False), 50),
         "deterministic_1000_x_5s_ms": median_ms(lambda: f.most_probable(many), 20),
+        "deterministic_1000_x_5s_pyro_model_ms": median_ms(lambda: f.most_probable(many, compiled=False), 20),
     }
     mdn = f._net("mdn", "All")
     started = time.perf_counter()
     naive_paper_loop(mdn, one, 1000, 25, dt)
     results["naive_paper_loop_1000_x_5s_ms"] = (time.perf_counter() - started) * 1000
     results["speedup_over_naive_loop"] = results["naive_paper_loop_1000_x_5s_ms"] / results["particles_1000_x_5s_with_modes_ms"]
-    out = {"machine": platform.processor() or platform.machine(), "torch_threads": 1,
+    results["speedup_of_kernel_over_pyro_model_1000_x_5s"] = (results["particles_1000_x_5s_with_modes_pyro_model_ms"]
+                                                              / results["particles_1000_x_5s_with_modes_ms"])
+    out = {"machine": platform.processor() or platform.machine(), "torch_threads": 1, "blas_threads": os.environ["OPENBLAS_NUM_THREADS"],
            "targets_ms": {"particles_1000_x_5s_with_modes_ms": 30, "particles_1000_x_15s_ms": 100,
                           "deterministic_1_x_5s_ms": 2, "deterministic_1000_x_5s_ms": 50},
            "results": {k: round(v, 3) for k, v in results.items()}}

@@ -1,44 +1,105 @@
-"""The compiled deterministic rollout gives the Pyro model's trajectories."""
+"""The compiled rollout gives the Pyro model's trajectories: the deterministic ones, and for the same
+seed the same particles."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
-from tlprob.inference.fast import deterministic_rollout
+from tlprob.inference.fast import _tanh, compiled_rollout
+from tlprob.inference.forecaster import Forecaster, ForecastRequest
 from tlprob.inference.model import RolloutInputs, trajectory_model
 from tlprob.policy.features import BEHIND_LINE
 from tests.test_policy import _batch, _net
 
+FV_PRESENT = torch.tensor([True, False, True, True, False])
 
-def test_compiled_rollout_equals_the_pyro_model():
-    hv, fv = _net("All", head="deterministic", seed=0), _net("NoFV", head="deterministic", seed=1)
+
+def _inputs(near_line: bool = False, x0_cov: bool = False, particle_signals: int | None = None) -> RolloutInputs:
+    """Five vehicles, three with an FV; optionally near the line (they cross it), with a tracker
+    covariance at t0, or with one signal future per particle (as the sampling fallback makes)."""
     b = _batch(B=5, F=30, seed=4)
-    inputs = RolloutInputs(b.hist_d, b.hist_v, b.tl_phase, b.tl_elapsed, b.tod, torch.tensor([True, False, True, True, False]),
-                           b.hist_d - 25.0, b.hist_v + 1.0)
+    d = b.hist_d
+    if near_line:
+        d = b.hist_d - b.hist_d[:, -1:] + torch.tensor([[8.0], [2.0], [15.0], [30.0], [-5.0]])  # m before the line at t0
+    phase, elapsed = b.tl_phase, b.tl_elapsed
+    if particle_signals:
+        g = torch.Generator().manual_seed(9)
+        phase = torch.randint(0, 4, (particle_signals, 5, 30), generator=g)
+        elapsed = 30 * torch.rand(particle_signals, 5, 30, generator=g)
+    cov = torch.tensor([[0.3, 0.02], [0.02, 0.05]]).expand(5, 2, 2) if x0_cov else None
+    return RolloutInputs(d, b.hist_v, phase, elapsed, b.tod, FV_PRESENT, d - 10.0, b.hist_v + 1.0, x0_cov=cov)
+
+
+def _both(hv, fv, inputs, particles=None, seed=3):
+    torch.manual_seed(seed)
     with torch.inference_mode():
-        ref = trajectory_model(hv, inputs, 30, 0.2, fv=fv)
-    fast = deterministic_rollout(hv, fv, inputs, 30, 0.2)
-    for key in ("d", "v", "a", "fv_d", "fv_v"):
-        np.testing.assert_allclose(fast[key], ref[key].numpy(), atol=2e-4, rtol=1e-5, err_msg=key)
-    no_fv = RolloutInputs(b.hist_d, b.hist_v, b.tl_phase, b.tl_elapsed, b.tod, torch.zeros(5, dtype=torch.bool),
-                          b.hist_d, b.hist_v)
-    with torch.inference_mode():
-        ref = trajectory_model(_net("NoTL", head="deterministic", seed=2), no_fv, 30, 0.2, fv=fv)
-    fast = deterministic_rollout(_net("NoTL", head="deterministic", seed=2), fv, no_fv, 30, 0.2)
-    np.testing.assert_allclose(fast["d"], ref["d"].numpy(), atol=2e-4, rtol=1e-5)
+        ref = trajectory_model(hv, inputs, 30, 0.2, fv=fv, particles=particles)
+    torch.manual_seed(seed)
+    return ref, compiled_rollout(hv, inputs, 30, 0.2, fv=fv, particles=particles)
+
+
+def _assert_same(ref, fast):
+    assert set(fast) == set(ref)
+    for key in ref:
+        np.testing.assert_allclose(fast[key].numpy(), ref[key].numpy(), atol=2e-4, rtol=1e-5, err_msg=key)
+
+
+def test_the_compiled_tanh_is_torchs_to_float32_precision():
+    x = np.linspace(-12, 12, 20001, dtype=np.float32)
+    ours = np.array([_tanh(np.float32(t)) for t in x])
+    np.testing.assert_allclose(ours, torch.tanh(torch.from_numpy(x)).numpy(), atol=5e-7)
+
+
+@pytest.mark.parametrize("variant", ["All", "NoTL"])
+def test_compiled_deterministic_rollout_equals_the_pyro_model(variant):
+    hv, fv = _net(variant, head="deterministic", seed=0), _net("NoFV", head="deterministic", seed=1)
+    _assert_same(*_both(hv, fv, _inputs()))
+    no_fv = _inputs()
+    no_fv.fv_present = torch.zeros(5, dtype=torch.bool)
+    ref, fast = _both(hv, fv, no_fv)
+    _assert_same(ref, fast)
     assert "fv_d" not in fast
 
 
 def test_compiled_rollout_switches_the_signal_off_behind_the_line_like_the_model():
     hv, fv = _net("All", head="deterministic", seed=0), _net("NoFV", head="deterministic", seed=1)
-    b = _batch(B=5, F=30, seed=4)
-    near = b.hist_d - b.hist_d[:, -1:] + torch.tensor([[8.0], [2.0], [15.0], [30.0], [-5.0]])  # m before the line at t0
-    inputs = RolloutInputs(near, b.hist_v, b.tl_phase, b.tl_elapsed, b.tod, torch.tensor([True, False, True, True, False]),
-                           near - 10.0, b.hist_v + 1.0)
-    with torch.inference_mode():
-        ref = trajectory_model(hv, inputs, 30, 0.2, fv=fv)
-    fast = deterministic_rollout(hv, fv, inputs, 30, 0.2)
+    ref, fast = _both(hv, fv, _inputs(near_line=True))
     assert (ref["d"][:, -1] < BEHIND_LINE).sum() >= 3 and (ref["fv_d"][:, 0] < BEHIND_LINE).any()  # they get through
-    for key in ("d", "v", "a", "fv_d", "fv_v"):
-        np.testing.assert_allclose(fast[key], ref[key].numpy(), atol=2e-4, rtol=1e-5, err_msg=key)
+    _assert_same(ref, fast)
+
+
+@pytest.mark.parametrize("case", [dict(), dict(near_line=True, x0_cov=True), dict(particle_signals=64)])
+def test_compiled_particles_are_the_pyro_models_for_the_same_seed(case):
+    """The start drawn from the tracker's covariance, the mixture draws of HV and FV and the signal
+    switched off behind the line: the same particles, to float32 precision."""
+    hv, fv = _net("All", head="mdn", seed=0), _net("NoFV", head="mdn", seed=1)
+    ref, fast = _both(hv, fv, _inputs(**case), particles=64)
+    assert fast["d"].shape == (64, 5, 30)
+    assert float(ref["d"][..., -1].std(0).min()) > 0.1  # the particles do spread
+    _assert_same(ref, fast)
+    _, other = _both(hv, fv, _inputs(**case), particles=64, seed=4)
+    assert not torch.allclose(other["d"], fast["d"])
+
+
+def test_forecaster_gives_the_same_forecast_compiled_and_through_the_pyro_model():
+    f = Forecaster()
+    d = 40 + 14 * 0.2 * np.arange(9, -1, -1)
+    phase = np.array([[0] * 5 + [1] * 15 + [2] * 5])
+    request = ForecastRequest.from_arrays(d, np.full(10, 14.0), 8.0, d + 20.0, np.full(10, 13.0), x0_cov=np.diag([0.05, 0.01]),
+                                          tl_phase=phase, tl_elapsed=np.arange(25)[None] * 0.2)
+    fast, model = f.forecast(request, n_particles=300, seed=5), f.forecast(request, n_particles=300, seed=5, compiled=False)
+    np.testing.assert_allclose(fast.d, model.d, atol=2e-4)
+    np.testing.assert_allclose(fast.fv_d, model.fv_d, atol=2e-4)
+    assert fast.modes().equals(model.modes())
+    np.testing.assert_allclose(f.most_probable(request).d, f.most_probable(request, compiled=False).d, atol=2e-4)
+
+
+def test_compiled_rollout_refuses_what_it_does_not_evaluate():
+    hv = _net("All", head="mdn", seed=0)
+    b = _batch(B=5, F=30, seed=4)
+    with pytest.raises(ValueError, match="known FV future"):
+        compiled_rollout(hv, b.inputs(), 30, 0.2)
+    with pytest.raises(ValueError, match="no FV block"):
+        compiled_rollout(hv, _inputs(), 30, 0.2, fv=_net("All", head="mdn", seed=1))

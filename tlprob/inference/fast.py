@@ -1,10 +1,19 @@
-"""A compiled evaluation of :func:`trajectory_model` for deterministic policies.
+"""A compiled evaluation of :func:`trajectory_model` for forecasts, both heads.
 
-With a point action the model has no randomness: its rollout is a fixed function of the inputs,
-which numba compiles here (LSTM step, MLP head, context, eq. 6-7 kinematics, the FV rolled out
-alongside), cutting the hundreds of small tensor operations of the Pyro model to one call. It is
-an optimisation only: ``tests/test_fast.py`` checks it gives the Pyro model's trajectories to
-float32 precision, and :meth:`Forecaster.most_probable` falls back to the model when asked.
+The Pyro model takes some 80 tensor operations per step, each a pass over a ``(particles, 96)``
+array; a 1000-particle forecast spends most of its time moving those arrays through memory. The
+kernel here does one step in one pass per layer: the matrix products go to BLAS, and everything in
+between (LSTM gates, SiLU, the mixture draw, eq. 6-7 kinematics, the front vehicle rolled out
+alongside) runs fused in compiled loops, with a vectorisable tanh (the rational approximation of
+Eigen, a few float32 ulp from ``torch.tanh``).
+
+It evaluates the *same* model: the start (the draw of the tracker's state ``x0`` and the LSTM's
+reading of the history) is :func:`tlprob.inference.model.start_state` and
+:func:`~tlprob.inference.model.lstm_start`, the very code of the Pyro model, and the random numbers of every action draw are :meth:`GaussianMixture.noise`, drawn in the
+model's order (HV, then FV, step by step), so for the same seed the kernel gives the Pyro model's
+particles to float32 precision (``tests/test_fast.py``). The model itself stays the reference and
+serves what the kernel does not: training, scoring, conditioning (Pyro traces) and a front vehicle
+known over the horizon.
 """
 
 from __future__ import annotations
@@ -13,159 +22,305 @@ import numba
 import numpy as np
 import torch
 
-from tlprob.inference.model import A_MAX, A_MIN
-from tlprob.policy.features import BEHIND_LINE, TL_FEATURES, variant_blocks
+from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
+from tlprob.inference.model import A_MAX, A_MIN, RolloutInputs, lstm_start, rollout_plates, start_state, static_shares
+from tlprob.policy.distributions import GaussianMixture
+from tlprob.policy.features import BEHIND_LINE, variant_blocks
 from tlprob.policy.networks import PolicyNet
+
+_F32 = np.float32
+_TANH_LIMIT = _F32(7.90531110763549805)  # tanh is ±1 in float32 beyond this
+# Eigen's float32 rational approximation of tanh: x·P(x²)/Q(x²), coefficients highest power first
+_P6, _P5, _P4, _P3, _P2, _P1, _P0 = (_F32(c) for c in (-2.76076847742355e-16, 2.00018790482477e-13, -8.60467152213735e-11,
+                                                      5.12229709037114e-08, 1.48572235717979e-05, 6.37261928875436e-04,
+                                                      4.89352455891786e-03))
+_Q3, _Q2, _Q1, _Q0 = (_F32(c) for c in (1.19825839466702e-06, 1.18534705686654e-04, 2.26843463243900e-03, 4.89352518554385e-03))
+_HALF = _F32(0.5)
+_ZERO = _F32(0.0)
+_ONE = _F32(1.0)
+
+# error_model="numpy": a float division never raises, so the loops vectorise.
+_jit = numba.njit(cache=True, error_model="numpy")
+_inline = numba.njit(cache=True, error_model="numpy", inline="always")
+
+
+@_inline
+def _tanh(x):
+    """tanh of a float32 by Eigen's rational approximation (odd degree-13 over even degree-6)."""
+    x = min(max(x, -_TANH_LIMIT), _TANH_LIMIT)
+    x2 = x * x
+    p = ((((((_P6 * x2 + _P5) * x2 + _P4) * x2 + _P3) * x2 + _P2) * x2 + _P1) * x2 + _P0)
+    q = (((_Q3 * x2 + _Q2) * x2 + _Q1) * x2 + _Q0)
+    return x * p / q
+
+
+@_inline
+def _sigmoid(x):
+    return _HALF + _HALF * _tanh(_HALF * x)
 
 
 def pack(net: PolicyNet) -> tuple:
-    """The weights of a deterministic policy as float32 arrays, in the kernel's argument order.
+    """A policy's weights as float32 arrays in the kernel's order, each ``(outputs, inputs)``.
 
-    Each LSTM layer's fused matrix is split into its input and recurrent parts (no concatenation
-    per step); the first MLP layer into its LSTM and context parts.
+    LSTM: :meth:`PolicyNet.fused_lstm` (the first layer reads ``[d, v]`` in SI units, the cell-gate
+    blocks are doubled), the first layer's matrix split into its state and recurrent columns; head:
+    the first layer's LSTM and FV columns (the TL and TOD columns enter as projections made once per
+    forecast), then the second and last layers with the action de-standardisation folded in
+    (:meth:`PolicyNet.head_weights`). Last, the MDN's ``(scale floor, a_std)``.
     """
-    if net.config.head != "deterministic":
-        raise ValueError("the compiled rollout is for deterministic policies")
     f32 = lambda t: np.ascontiguousarray(t.detach().numpy(), dtype=np.float32)
-    (w1, b1), (w2, b2) = net.fused_lstm()  # cell-gate block doubled: g = 2σ(2g) - 1 = tanh(g)
-    lin = [m for m in net.mlp if isinstance(m, torch.nn.Linear)]
+    (w0, b0), (w1, b1) = net.fused_lstm(raw_state=True)
     H = net.config.lstm_hidden
-    l1 = lin[0].weight.T
-    n = net.normaliser
-    norm = np.array([n.d_mean, n.d_std, n.v_mean, n.v_std, n.r_mean, n.r_std, n.rr_mean, n.rr_std, n.a_mean, n.a_std], np.float32)
-    return (f32(w1[:2]), f32(w1[2:]), f32(b1), f32(w2[:H]), f32(w2[H:]), f32(b2), f32(l1[:H]), f32(l1[H:]), f32(lin[0].bias),
-            f32(lin[1].weight.T), f32(lin[1].bias), f32(lin[2].weight.T), f32(lin[2].bias), norm, *variant_blocks(net.config.variant))
+    (l1, _), (l2, c2), (l3, c3) = net.head_weights()
+    n_fv = 3 * variant_blocks(net.config.variant)[0]
+    scale = np.array([net.config.scale_floor, net.normaliser.a_std], np.float32)
+    return (f32(w0[:2].T), f32(w0[2:].T), f32(b0), f32(w1.T), f32(b1), f32(l1[:, :H]), f32(l1[:, H:H + n_fv]), f32(l2),
+            f32(c2), f32(l3), f32(c3), scale)
 
 
-_ONE = np.float32(1.0)
-_HALF = np.float32(0.5)
-_TL = TL_FEATURES
+# The kernel keeps every array feature-major, (features, N): its loops run over the N particles, long
+# enough to vectorise (a loop over the 24 hidden units is shorter than one vector body).
 
 
-@numba.njit(cache=True)
-def _sigmoid(x):
-    return _ONE / (_ONE + np.exp(-x))
+@_jit
+def _lstm_step(net, d, v, h1, c1, h2, c2, h12):
+    """Both LSTM layers after reading the state ``(d, v)`` (N,), SI units; ``h*, c*`` (H, N) in place,
+    and ``h12`` (2H, N), the second layer's input ``[h1; h2]``, kept alongside."""
+    w0x, w0h, b0, w1, b1 = net[0], net[1], net[2], net[3], net[4]
+    H, N = h1.shape
+    g = np.dot(w0h, h1)
+    for j in range(4 * H):
+        for n in range(N):
+            g[j, n] += w0x[j, 0] * d[n] + w0x[j, 1] * v[n] + b0[j]
+    for j in range(H):  # gate order i, f, g, o; the cell-gate block is doubled: tanh(g) = tanh(G / 2)
+        for n in range(N):
+            c = _sigmoid(g[H + j, n]) * c1[j, n] + _sigmoid(g[j, n]) * _tanh(_HALF * g[2 * H + j, n])
+            c1[j, n] = c
+            h1[j, n] = _sigmoid(g[3 * H + j, n]) * _tanh(c)
+    h12[:H] = h1
+    g = np.dot(w1, h12)
+    for j in range(4 * H):
+        for n in range(N):
+            g[j, n] += b1[j]
+    for j in range(H):
+        for n in range(N):
+            c = _sigmoid(g[H + j, n]) * c2[j, n] + _sigmoid(g[j, n]) * _tanh(_HALF * g[2 * H + j, n])
+            c2[j, n] = c
+            h2[j, n] = _sigmoid(g[3 * H + j, n]) * _tanh(c)
+    h12[H:] = h2
 
 
-@numba.njit(cache=True)
-def _lstm_layer(x, h, c, Wx, Wh, b):
-    H = h.shape[1]
-    gates = np.dot(x, Wx) + np.dot(h, Wh) + b
-    i = _sigmoid(gates[:, :H])
-    f = _sigmoid(gates[:, H:2 * H])
-    g = np.float32(2.0) * _sigmoid(gates[:, 2 * H:3 * H]) - _ONE
-    o = _sigmoid(gates[:, 3 * H:])
-    c_new = f * c + i * g
-    return o * np.tanh(c_new), c_new
-
-
-@numba.njit(cache=True)
-def _accel(h, ctx, l1h, l1c, c1, l2, c2, l3, c3, norm):
-    z = np.dot(h, l1h) + np.dot(ctx, l1c) + c1
-    z = z * _sigmoid(z)
-    z = np.dot(z, l2) + c2
-    z = z * _sigmoid(z)
-    return norm[8] + norm[9] * (np.dot(z, l3) + c3)[:, 0]
-
-
-@numba.njit(cache=True)
-def _advance(d, v, a, dt, a_min, a_max):
-    v_next = np.maximum(v + np.minimum(np.maximum(a, a_min), a_max) * dt, np.float32(0.0))
-    return d - _HALF * (v + v_next) * dt, v_next, (v_next - v) / dt
-
-
-@numba.njit(cache=True)
-def _state(d, v, norm):
-    out = np.empty((d.shape[0], 2), np.float32)
-    out[:, 0] = (d - norm[0]) / norm[1]
-    out[:, 1] = (v - norm[2]) / norm[3]
-    return out
-
-
-@numba.njit(cache=True)
-def _behind_line(ctx, tl, d, behind):
-    """In place: the TL block of ``ctx`` (starting at column ``tl``) becomes the behind-the-line
-    encoding for the vehicles with ``d <= behind`` (``BEHIND_LINE``, passed in: a compiled global would
-    outlive a change of it in numba's cache; see :meth:`Normaliser.behind_line`)."""
-    for b in range(ctx.shape[0]):
-        if d[b] <= behind:
-            ctx[b, tl:tl + _TL - 1] = 0.0
-            ctx[b, tl + _TL - 1] = _ONE
-
-
-@numba.njit(cache=True)
-def _rollout(w1x, w1h, b1, w2x, w2h, b2, l1h, l1c, c1, l2, c2, l3, c3, norm, uses_fv, uses_tl, h, c, d, v, static, present,
-             fw1x, fw1h, fb1, fw2x, fw2h, fb2, fl1h, fl1c, fc1, fl2, fc2, fl3, fc3, fnorm, f_uses_tl, fh, fc, fd, fv, fstatic,
-             roll_fv, dt, fv_length, a_min, a_max, behind):
-    B, F = static.shape[0], static.shape[1]
-    n_fv = 3 if uses_fv else 0
-    out_d, out_v, out_a = np.empty((B, F), np.float32), np.empty((B, F), np.float32), np.empty((B, F), np.float32)
-    out_fd, out_fv = np.empty((B, F), np.float32), np.empty((B, F), np.float32)
-    ctx = np.zeros((B, n_fv + static.shape[2]), np.float32)
-    h1, h2, c1_, c2_ = h[0].copy(), h[1].copy(), c[0].copy(), c[1].copy()
-    fh1, fh2, fc1_, fc2_ = fh[0].copy(), fh[1].copy(), fc[0].copy(), fc[1].copy()
-    for k in range(F):
-        ctx[:, n_fv:] = static[:, k]
-        if uses_tl:
-            _behind_line(ctx, n_fv, d, behind)
-        if uses_fv:
-            for b in range(B):
-                if present[b]:
-                    ctx[b, 0] = _ONE
-                    ctx[b, 1] = (d[b] - fd[b] - fv_length - norm[4]) / norm[5]
-                    ctx[b, 2] = (fv[b] - v[b] - norm[6]) / norm[7]
-                else:
-                    ctx[b, 0] = 0.0
-                    ctx[b, 1] = 0.0
-                    ctx[b, 2] = 0.0
-        a = _accel(h2, ctx, l1h, l1c, c1, l2, c2, l3, c3, norm)
-        if roll_fv:
-            fctx = np.ascontiguousarray(fstatic[:, k]).copy()
-            if f_uses_tl:
-                _behind_line(fctx, 0, fd, behind)
-            fa = _accel(fh2, fctx, fl1h, fl1c, fc1, fl2, fc2, fl3, fc3, fnorm)
-            fd, fv, _ = _advance(fd, fv, fa, dt, a_min, a_max)
-            fh1, fc1_ = _lstm_layer(_state(fd, fv, fnorm), fh1, fc1_, fw1x, fw1h, fb1)
-            fh2, fc2_ = _lstm_layer(fh1, fh2, fc2_, fw2x, fw2h, fb2)
-            out_fd[:, k], out_fv[:, k] = fd, fv
-        d, v, a_eff = _advance(d, v, a, dt, a_min, a_max)
-        h1, c1_ = _lstm_layer(_state(d, v, norm), h1, c1_, w1x, w1h, b1)
-        h2, c2_ = _lstm_layer(h1, h2, c2_, w2x, w2h, b2)
-        out_d[:, k], out_v[:, k], out_a[:, k] = d, v, a_eff
-    return out_d, out_v, out_a, out_fd, out_fv
-
-
-def deterministic_rollout(hv: PolicyNet, fv: PolicyNet | None, inputs, steps: int, dt: float, fv_length: float = 4.5,
-                          cache: dict | None = None) -> dict[str, np.ndarray]:
-    """The deterministic rollout of :func:`trajectory_model` (no particles, FV rolled out with ``fv``).
-
-    Returns numpy arrays ``d, v, a`` (B, F) and, when any FV is present, ``fv_d, fv_v``.
-    """
-    cache = cache if cache is not None else {}
-    packed = cache.setdefault(id(hv), pack(hv))
-    with torch.inference_mode():
-        _, (h, c) = hv.encode(hv.normaliser.state(inputs.hist_d, inputs.hist_v))  # the whole history, t0 included
-        static = hv.normaliser.context_static(hv.config.variant, inputs.tl_phase[:, :steps], inputs.tl_elapsed[:, :steps],
-                                              inputs.tod[:, None]).numpy()
-        roll_fv = fv is not None and bool(inputs.fv_present.any())
-        if roll_fv:
-            fpacked = cache.setdefault(id(fv), pack(fv))
-            if fpacked[-2]:
-                raise ValueError("the compiled rollout rolls the FV out with a policy that has no FV block (NoFV or NoFVTL)")
-            _, (fh, fc) = fv.encode(fv.normaliser.state(inputs.fv_hist_d, inputs.fv_hist_v))
-            fstatic = fv.normaliser.context_static(fv.config.variant, inputs.tl_phase[:, :steps], inputs.tl_elapsed[:, :steps],
-                                                   inputs.tod[:, None]).numpy()
-            fd0, fv0 = inputs.fv_hist_d[:, -1].numpy(), inputs.fv_hist_v[:, -1].numpy()
+@_jit
+def _static_share(ahead, behind, uses_tl, d, behind_line, share):
+    """Into ``share`` (M, N): column ``n % S`` of the step's projected TL/TOD context ``(M, S)``, the
+    behind-the-line one where ``d <= behind_line`` (m) and the variant reads the signal. (S is 1 for
+    one vehicle and N for a signal future per particle: loops without an index modulo, which would not
+    vectorise.)"""
+    M, N = share.shape
+    S = ahead.shape[1]
+    crossed = np.empty(N, np.bool_)
+    for n in range(N):
+        crossed[n] = uses_tl and d[n] <= behind_line
+    for m in range(M):
+        if S == 1:
+            a, b = ahead[m, 0], behind[m, 0]
+            for n in range(N):
+                share[m, n] = b if crossed[n] else a
+        elif S == N:
+            for n in range(N):
+                share[m, n] = behind[m, n] if crossed[n] else ahead[m, n]
         else:
-            fpacked, fh, fc, fstatic = packed, h, c, static
-            fd0 = fv0 = inputs.hist_d[:, -1].numpy()
-    f32 = lambda x: np.ascontiguousarray(x, dtype=np.float32)
-    d, v, a, fd, fvv = _rollout(*packed, f32(h.numpy()), f32(c.numpy()), f32(inputs.hist_d[:, -1].numpy()),
-                                f32(inputs.hist_v[:, -1].numpy()), f32(static), inputs.fv_present.numpy().astype(np.bool_),
-                                *fpacked[:-2], fpacked[-1], f32(fh.numpy()), f32(fc.numpy()), f32(fd0), f32(fv0), f32(fstatic), roll_fv,
-                                np.float32(dt), np.float32(fv_length), np.float32(A_MIN), np.float32(A_MAX),
-                                np.float32(BEHIND_LINE))
-    out = {"d": d, "v": v, "a": a}
-    if roll_fv:
-        out |= {"fv_d": fd, "fv_v": fvv}
+            for n in range(N):
+                share[m, n] = behind[m, n % S] if crossed[n] else ahead[m, n % S]
+
+
+@_jit
+def _add_fv_share(share, cols, present, d, v, fd, fvv, fv_length, norm):
+    """In place: the HV's FV block (flag, standardised range and range rate; zero where no FV) times
+    its columns ``cols`` (M, 3) of the head's first layer added to ``share`` (M, N)."""
+    M, N = share.shape
+    B = present.shape[0]
+    flag, r, rr = np.empty(N, np.float32), np.empty(N, np.float32), np.empty(N, np.float32)
+    for n in range(N):
+        seen = present[n % B]
+        flag[n] = _ONE if seen else _ZERO
+        r[n] = (d[n] - fd[n] - fv_length - norm[0]) / norm[1] if seen else _ZERO
+        rr[n] = (fvv[n] - v[n] - norm[2]) / norm[3] if seen else _ZERO
+    for m in range(M):
+        w0, w1, w2 = cols[m, 0], cols[m, 1], cols[m, 2]
+        for n in range(N):
+            share[m, n] += flag[n] * w0 + r[n] * w1 + rr[n] * w2
+
+
+@_jit
+def _silu_add(z, add):
+    """In place: ``z <- silu(z + add)``, ``add`` a column ``(M, 1)`` or a full ``(M, N)``."""
+    M, N = z.shape
+    full = add.shape[1] == N
+    for m in range(M):
+        for n in range(N):
+            x = z[m, n] + (add[m, n] if full else add[m, 0])
+            z[m, n] = x * _sigmoid(x)
+
+
+@_jit
+def _head(net, h2, share):
+    """The MLP head's outputs (n_out, N) in SI units from the top LSTM output and the context's share."""
+    l1h, l2, c2, l3, c3 = net[5], net[7], net[8], net[9], net[10]
+    z = np.dot(l1h, h2)
+    _silu_add(z, share)
+    z2 = np.dot(l2, z)
+    _silu_add(z2, c2.reshape(-1, 1))
+    out = np.dot(l3, z2)
+    for j in range(out.shape[0]):
+        for n in range(out.shape[1]):
+            out[j, n] += c3[j]
     return out
+
+
+@_jit
+def _action(out, log_neg_log_u, eps, scale, a):
+    """Into ``a`` (N,): the deterministic head's action, or the MDN's draw: the component by Gumbel-max
+    on the logits (``log_neg_log_u`` = log(-log u), (N, K)), then ``loc + scale·eps`` of that component,
+    ``scale = floor + a_std·softplus(raw)`` (``scale`` holds floor, a_std)."""
+    n_out, N = out.shape
+    if n_out == 1:
+        a[:] = out[0]
+        return
+    K = n_out // 3
+    for n in range(N):
+        best = 0
+        top = out[0, n] - log_neg_log_u[n, 0]
+        for j in range(1, K):
+            score = out[j, n] - log_neg_log_u[n, j]
+            if score > top:
+                best, top = j, score
+        raw = out[2 * K + best, n]
+        softplus = raw if raw > 20.0 else np.log1p(np.exp(raw))  # torch's threshold
+        a[n] = out[K + best, n] + (scale[0] + scale[1] * softplus) * eps[n]
+
+
+@_jit
+def _advance(d, v, a, dt, a_min, a_max, applied):
+    """Eq. 6-7 in place on ``d, v`` (N,), action bounded and speed kept >= 0; the applied action into ``applied``."""
+    for n in range(d.shape[0]):
+        v_next = max(v[n] + min(max(a[n], a_min), a_max) * dt, _ZERO)
+        d[n] = d[n] - _HALF * (v[n] + v_next) * dt
+        applied[n] = (v_next - v[n]) / dt
+        v[n] = v_next
+
+
+@_jit
+def _rollout(hv, hv_uses_tl, state, ahead, behind, noise, present, fv_norm, fv, fv_uses_tl, fv_state, fv_ahead,
+             fv_behind, fv_noise, roll_fv, dt, fv_length, a_min, a_max, behind_line):
+    """The steps of :func:`trajectory_model` for N = particles x vehicles (particle-major), the HV and,
+    with ``roll_fv``, its FV; the states ``(d, v, h1, c1, h2, c2)`` ((N,) and (H, N)) are updated in
+    place; ``ahead``/``behind`` are (F, M, S). Returns ``d, v, a, fv_d, fv_v`` stacked, (5, N, F)."""
+    d, v, h1, c1, h2, c2 = state
+    fd, fvv, fh1, fc1, fh2, fc2 = fv_state
+    h12 = np.concatenate((h1, h2))
+    fh12 = np.concatenate((fh1, fh2))
+    fv_cols = hv[6]
+    F, M = ahead.shape[0], ahead.shape[1]
+    N = d.shape[0]
+    out = np.empty((5, N, F), np.float32)
+    share = np.empty((M, N), np.float32)
+    fv_share = np.empty((fv_ahead.shape[1], N), np.float32)
+    a, fa, applied = np.empty(N, np.float32), np.empty(N, np.float32), np.empty(N, np.float32)
+    for k in range(F):
+        _static_share(ahead[k], behind[k], hv_uses_tl, d, behind_line, share)
+        if roll_fv and fv_cols.shape[1] == 3:  # the HV reads its FV
+            _add_fv_share(share, fv_cols, present, d, v, fd, fvv, fv_length, fv_norm)
+        _action(_head(hv, h2, share), noise[0][k], noise[1][k], hv[11], a)
+        if roll_fv:
+            _static_share(fv_ahead[k], fv_behind[k], fv_uses_tl, fd, behind_line, fv_share)
+            _action(_head(fv, fh2, fv_share), fv_noise[0][k], fv_noise[1][k], fv[11], fa)
+            _advance(fd, fvv, fa, dt, a_min, a_max, applied)
+            _lstm_step(fv, fd, fvv, fh1, fc1, fh2, fc2, fh12)
+            out[3, :, k], out[4, :, k] = fd, fvv
+        _advance(d, v, a, dt, a_min, a_max, applied)
+        _lstm_step(hv, d, v, h1, c1, h2, c2, h12)
+        out[0, :, k], out[1, :, k], out[2, :, k] = d, v, applied
+    return out
+
+
+def _prepare(net: PolicyNet, fused, hist_d, hist_v, d0, v0, inputs: RolloutInputs, steps: int, N: int) -> tuple:
+    """The kernel's inputs for one agent, by the model's own code: its state ``(d, v, h1, c1, h2, c2)``
+    after the history and the origin ``d0, v0`` (particle x vehicle tensors), in the kernel's layout
+    (copies: the kernel updates them in place), and the projected TL/TOD context ``(F, M, S)`` ahead of
+    and behind the stop line. ``fused``: the net's :meth:`PolicyNet.fused_lstm` for SI states."""
+    H = net.config.lstm_hidden
+    _, (hs, cs) = lstm_start(net, hist_d[:, :-1], hist_v[:, :-1], d0, v0, fused)
+    rows = lambda x: np.array(x.reshape(N).numpy(), dtype=np.float32)
+    features_first = lambda x: np.array(x.reshape(N, H).numpy().T, dtype=np.float32, order="C")
+    state = (rows(d0), rows(v0), features_first(hs[0]), features_first(cs[0]), features_first(hs[1]), features_first(cs[1]))
+    shares = [np.ascontiguousarray(x[:steps].reshape(steps, -1, x.shape[-1]).transpose(1, 2).numpy(), dtype=np.float32)
+              for x in static_shares(net, inputs)]
+    return state, *shares
+
+
+def _draw_noise(nets: list[PolicyNet], shape: tuple[int, ...], steps: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per net, the random numbers of its action draws as the model draws them (step by step, the
+    nets in turn): ``log(-log u)`` (F, N, K) and ``eps`` (F, N); empty for a deterministic head."""
+    draws = [[] for _ in nets]
+    for _ in range(steps):
+        for net, own in zip(nets, draws):
+            if net.config.head == "mdn":
+                own.append(GaussianMixture.noise(torch.Size(shape), net.config.components))
+    N = int(np.prod(shape))
+    noise = []
+    for own in draws:
+        if own:
+            u, eps = (torch.stack(x) for x in zip(*own))
+            noise.append((np.ascontiguousarray(torch.log(-torch.log(u)).reshape(steps, N, -1).numpy()),
+                          np.ascontiguousarray(eps.reshape(steps, N).numpy())))
+        else:
+            noise.append((np.zeros((steps, N, 0), np.float32), np.zeros((steps, N), np.float32)))
+    return noise
+
+
+def compiled_rollout(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float, fv: PolicyNet | None = None,
+                     particles: int | None = None, fv_length: float = NOMINAL_VEHICLE_LENGTH,
+                     cache: dict | None = None) -> dict[str, torch.Tensor]:
+    """``trajectory_model(hv, inputs, steps, dt, fv=fv, particles=particles)`` evaluated by the kernel:
+    the same outputs (``d``, ``v``, ``a`` and, with an FV rolled out, ``fv_d``, ``fv_v``, each
+    ``(…, F)``), and for the same torch seed the same particles. ``cache``: a dict that keeps the
+    weights in the kernel's form between calls (keyed by the net's id: for nets that do not change).
+
+    Raises:
+        ValueError: a front vehicle known over the horizon (``inputs.fv_future``: use the model), or
+            an FV rolled out by a policy that itself reads a front vehicle.
+    """
+    if inputs.fv_future is not None:
+        raise ValueError("the compiled rollout rolls the FV out; with a known FV future use trajectory_model")
+    roll_fv = fv is not None and bool(inputs.fv_present.any())
+    if roll_fv and variant_blocks(fv.config.variant)[0]:
+        raise ValueError("the compiled rollout rolls the FV out with a policy that has no FV block (NoFV or NoFVTL)")
+    cache = cache if cache is not None else {}
+    B = inputs.batch
+    shape = (particles, B) if particles else (B,)
+    N = int(np.prod(shape))
+    with torch.inference_mode():
+        vehicle_plate, particle_plate = rollout_plates(B, particles)
+        with vehicle_plate, particle_plate:
+            d0, v0 = start_state(inputs, shape)  # the model's own start: the same draw of x0
+        agents = [hv, fv] if roll_fv else [hv]
+        for net in agents:  # the torch and the kernel forms of the weights, once per net
+            if id(net) not in cache:
+                cache[id(net)] = (net.fused_lstm(raw_state=True), pack(net))
+        fused, packed = zip(*(cache[id(net)] for net in agents))
+        prepared = [_prepare(hv, fused[0], inputs.hist_d, inputs.hist_v, d0, v0, inputs, steps, N)]
+        if roll_fv:
+            fv_d0, fv_v0 = inputs.fv_hist_d[:, -1].expand(shape), inputs.fv_hist_v[:, -1].expand(shape)
+            prepared.append(_prepare(fv, fused[1], inputs.fv_hist_d, inputs.fv_hist_v, fv_d0, fv_v0, inputs, steps, N))
+        noise = _draw_noise(agents, shape, steps)
+    # without an FV, the HV's arrays stand in for the FV's (never read; the state a copy, as it is written)
+    f = 1 if roll_fv else 0
+    fv_state = prepared[1][0] if roll_fv else tuple(x.copy() for x in prepared[0][0])
+    n = hv.normaliser
+    fv_norm = np.array([n.r_mean, n.r_std, n.rr_mean, n.rr_std], np.float32)
+    res = _rollout(packed[0], variant_blocks(hv.config.variant)[1], *prepared[0], noise[0], inputs.fv_present.numpy().astype(np.bool_),
+                   fv_norm, packed[f], variant_blocks(agents[f].config.variant)[1], fv_state, *prepared[f][1:], noise[f], roll_fv,
+                   np.float32(dt), np.float32(fv_length), np.float32(A_MIN), np.float32(A_MAX), np.float32(BEHIND_LINE))
+    names = ("d", "v", "a", "fv_d", "fv_v") if roll_fv else ("d", "v", "a")
+    return {name: torch.from_numpy(res[i].reshape(shape + (steps,))) for i, name in enumerate(names)}

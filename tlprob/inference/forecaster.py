@@ -11,7 +11,8 @@ tracker), the tracker's covariance of ``[d, v]`` at t0, the front vehicle's own 
 day and either the signal over the horizon or where to read it (run, signal group, t0).
 :meth:`Forecaster.forecast` draws particles from :func:`trajectory_model` under a particle plate
 (the MDN policy), :meth:`Forecaster.most_probable` rolls the deterministic policy out through the
-same model; :meth:`Forecaster.condition` weights particles by new measurements (the model's
+same model (both evaluated by the compiled kernel of :mod:`tlprob.inference.fast` by default: the same
+trajectories, faster); :meth:`Forecaster.condition` weights particles by new measurements (the model's
 observation sites), resamples and re-forecasts.
 """
 
@@ -30,7 +31,7 @@ from pyro.poutine.util import site_is_subsample
 from tlprob.config import DEFAULT_GRID, TimeGrid
 from tlprob.data.signals import SignalTimeline
 from tlprob.errors import DataError
-from tlprob.inference.fast import deterministic_rollout
+from tlprob.inference.fast import compiled_rollout
 from tlprob.inference.forecast import Forecast
 from tlprob.inference.model import RolloutInputs, trajectory_model
 from tlprob.inference.signal_future import FALLBACKS, signal_future
@@ -159,11 +160,6 @@ def _backfill(fv_d: np.ndarray, fv_v: np.ndarray, dt: float) -> tuple[np.ndarray
     return fv_d, fv_v
 
 
-#: Deterministic forecasts of fewer vehicles than this run the compiled kernel (overhead-bound), more
-#: the vectorised Pyro model (compute-bound).
-COMPILED_BELOW = 64
-
-
 class Forecaster:
     """Forecasts of human-driven vehicles near a signalized intersection.
 
@@ -227,26 +223,26 @@ class Forecaster:
 
     # ------------------------------------------------------------------ forecasts
     def forecast(self, request: ForecastRequest, signals: SignalTimeline | None = None, horizon: float = 5.0,
-                 n_particles: int = 1000, seed: int = 0) -> Forecast:
+                 n_particles: int = 1000, seed: int = 0, compiled: bool | None = None) -> Forecast:
         """Particles from the probabilistic (MDN) model: ``n_particles`` per vehicle over ``horizon`` s.
 
-        Same ``seed``, same particles.
+        Same ``seed``, same particles. ``compiled`` evaluates the model with the kernel of
+        :mod:`tlprob.inference.fast` (the same particles for the same seed, tested; about 2x faster),
+        ``False`` runs the Pyro model itself; by default the kernel, unless the FV policy reads a
+        front vehicle of its own (which the kernel does not roll out).
         """
         if not (isinstance(n_particles, int) and n_particles >= 1):
             raise ValueError(f"The 'n_particles' parameter of forecast must be an int >= 1. Got {n_particles!r} instead.")
-        return self._run(request, signals, horizon, "mdn", n_particles, seed)
+        return self._run(request, signals, horizon, "mdn", n_particles, seed, compiled=self._compiled(compiled))
 
     def most_probable(self, request: ForecastRequest, signals: SignalTimeline | None = None, horizon: float = 5.0,
                       compiled: bool | None = None) -> Forecast:
-        """The most probable trajectory of the deterministic policy f_d (the paper's forecast).
+        """The most probable trajectory of the deterministic policy f_d (the paper's forecast);
+        ``compiled`` as for :meth:`forecast`."""
+        return self._run(request, signals, horizon, "det", None, 0, compiled=self._compiled(compiled))
 
-        ``compiled`` evaluates the model with the numba kernel of :mod:`tlprob.inference.fast` (the
-        same trajectories, tested; about 6x faster for a few vehicles), ``False`` runs the Pyro model
-        (faster for large batches); by default the kernel serves batches of fewer than 64 vehicles.
-        """
-        if compiled is None:
-            compiled = request.batch < COMPILED_BELOW and not variant_blocks(self.fv_variant)[0]
-        return self._run(request, signals, horizon, "det", None, 0, compiled=compiled)
+    def _compiled(self, compiled: bool | None) -> bool:
+        return not variant_blocks(self.fv_variant)[0] if compiled is None else compiled
 
     def _run(self, request, signals, horizon, head, particles, seed, condition: dict | None = None,
              prepared: tuple | None = None, compiled: bool = False):
@@ -261,9 +257,8 @@ class Forecaster:
         torch.default_generator.manual_seed(seed)  # the CPU stream only: torch.manual_seed also seeds lazy GPU state (0.2 ms)
         model = trajectory_model if condition is None else poutine.condition(trajectory_model, data=condition)
         with torch.inference_mode(), pyro.validation_enabled(False):
-            if compiled and head == "det":
-                out = {k: torch.as_tensor(x) for k, x in deterministic_rollout(hv, fv, inputs, steps, self.grid.dt,
-                                                                                cache=self._packed).items()}
+            if compiled and condition is None:
+                out = compiled_rollout(hv, inputs, steps, self.grid.dt, fv=fv, particles=particles, cache=self._packed)
             else:
                 out = model(hv, inputs, steps, self.grid.dt, fv=fv, particles=particles)
         to_np = lambda x: (x.unsqueeze(0) if particles is None else x).movedim(0, 1).numpy()  # (B, P, F)

@@ -93,7 +93,7 @@ class RolloutInputs:
         return self.hist_d.shape[0]
 
 
-def _start(net: PolicyNet, hist_d: torch.Tensor, hist_v: torch.Tensor, d0: torch.Tensor, v0: torch.Tensor, fused):
+def lstm_start(net: PolicyNet, hist_d: torch.Tensor, hist_v: torch.Tensor, d0: torch.Tensor, v0: torch.Tensor, fused):
     """LSTM state after the history: ``hist`` (B, H-1) read once per vehicle, then the origin state
     ``d0, v0`` (..., B) (one per particle when the start is drawn) read by every particle."""
     B, n = hist_d.shape
@@ -102,6 +102,35 @@ def _start(net: PolicyNet, hist_d: torch.Tensor, hist_v: torch.Tensor, d0: torch
     lift = (2,) + (1,) * (len(shape) - 1) + (B, h.shape[-1])  # (2, [1,] B, H) broadcasts over particles
     hc = (h.reshape(lift).expand((2,) + shape + h.shape[-1:]), c.reshape(lift).expand((2,) + shape + c.shape[-1:]))
     return net.step(torch.stack([d0, v0], -1), hc, fused)
+
+
+def rollout_plates(batch: int, particles: int | None):
+    """The plates of :func:`trajectory_model`: vehicles (dim -1) and, with ``particles``, particles (dim -2)."""
+    particle_plate = pyro.plate("particles", particles, dim=-2) if particles else nullcontext()
+    return pyro.plate("vehicles", batch, dim=-1), particle_plate
+
+
+def start_state(inputs: "RolloutInputs", shape: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(d, v)`` at t0 of shape ``shape`` (``(P, B)`` or ``(B,)``), inside :func:`rollout_plates`: the last
+    history sample, or with ``inputs.x0_cov`` a draw of the tracker's state distribution (site ``x0``)."""
+    B = inputs.batch
+    d, v = inputs.hist_d[:, -1].expand(shape), inputs.hist_v[:, -1].expand(shape)
+    if inputs.x0_cov is not None:
+        x0 = pyro.sample("x0", dist.MultivariateNormal(torch.zeros(B, 2), covariance_matrix=inputs.x0_cov))
+        d, v = d + x0[..., 0], torch.clamp(v + x0[..., 1], min=0.0)
+    return d, v
+
+
+def static_shares(net: PolicyNet, inputs: "RolloutInputs") -> tuple[torch.Tensor, torch.Tensor]:
+    """The context known in advance (TL, TOD) in the head's first layer, for the whole horizon, as
+    seen before and behind the stop line: ``(ahead, behind)``, each ``(F, [P,] B, mlp_hidden)`` (step
+    first), bias included. A step picks one per particle and adds the FV block's share."""
+    uses_fv, _ = variant_blocks(net.config.variant)
+    variant = net.config.variant
+    static = net.normaliser.context_static(variant, inputs.tl_phase, inputs.tl_elapsed, inputs.tod[:, None]).movedim(-2, 0)
+    ahead = net.project_context(static, first=3 * uses_fv)
+    behind = net.project_context(net.normaliser.behind_static(variant, static), first=3 * uses_fv)
+    return ahead, behind
 
 
 def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float, fv: PolicyNet | None = None,
@@ -127,37 +156,25 @@ def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
     """
     B = inputs.batch
     shape = (particles, B) if particles else (B,)
-    particle_plate = pyro.plate("particles", particles, dim=-2) if particles else nullcontext()
-    with pyro.plate("vehicles", B, dim=-1), particle_plate:
-        d, v = inputs.hist_d[:, -1].expand(shape), inputs.hist_v[:, -1].expand(shape)
-        if inputs.x0_cov is not None:  # start from a draw of the tracker's state distribution at t0
-            x0 = pyro.sample("x0", dist.MultivariateNormal(torch.zeros(B, 2), covariance_matrix=inputs.x0_cov))
-            d, v = d + x0[..., 0], torch.clamp(v + x0[..., 1], min=0.0)
+    vehicle_plate, particle_plate = rollout_plates(B, particles)
+    with vehicle_plate, particle_plate:
+        d, v = start_state(inputs, shape)
         fused = hv.fused_lstm(raw_state=True)  # the LSTM reads [d, v] in SI units: no per-step normalisation
         v_start = v
-        h, hc = _start(hv, inputs.hist_d[:, :-1], inputs.hist_v[:, :-1], d, v, fused)
-        # The context known in advance (TL, TOD: (F, [P,] B, C), step first) enters the head's first
-        # layer once for the whole horizon, as seen before and behind the stop line; each step picks one
-        # per particle and adds the FV block's share.
+        h, hc = lstm_start(hv, inputs.hist_d[:, :-1], inputs.hist_v[:, :-1], d, v, fused)
         uses_fv, uses_tl = variant_blocks(hv.config.variant)
         weights = hv.head_weights()
-        static = hv.normaliser.context_static(hv.config.variant, inputs.tl_phase, inputs.tl_elapsed, inputs.tod[:, None])
-        static = static.movedim(-2, 0)
-        ahead = hv.project_context(static, first=3 * uses_fv)
-        behind = hv.project_context(hv.normaliser.behind_static(hv.config.variant, static), first=3 * uses_fv)
+        ahead, behind = static_shares(hv, inputs)
 
         rolled_fv = inputs.fv_future is None and fv is not None and bool(inputs.fv_present.any())
         if rolled_fv:
             f_fused = fv.fused_lstm(raw_state=True)
             f_d, f_v = inputs.fv_hist_d[:, -1].expand(shape), inputs.fv_hist_v[:, -1].expand(shape)
-            fh, fhc = _start(fv, inputs.fv_hist_d[:, :-1], inputs.fv_hist_v[:, :-1], f_d, f_v, f_fused)
+            fh, fhc = lstm_start(fv, inputs.fv_hist_d[:, :-1], inputs.fv_hist_v[:, :-1], f_d, f_v, f_fused)
             # the FV's own front vehicle is unknown: its FV block is the flag and zeros, a zero share
-            f_uses_fv, f_uses_tl = variant_blocks(fv.config.variant)
+            f_uses_tl = variant_blocks(fv.config.variant)[1]
             f_weights = fv.head_weights()
-            f_static = fv.normaliser.context_static(fv.config.variant, inputs.tl_phase, inputs.tl_elapsed,
-                                                    inputs.tod[:, None]).movedim(-2, 0)
-            f_ahead = fv.project_context(f_static, first=3 * f_uses_fv)
-            f_behind = fv.project_context(fv.normaliser.behind_static(fv.config.variant, f_static), first=3 * f_uses_fv)
+            f_ahead, f_behind = static_shares(fv, inputs)
         out = {"d": [], "v": [], "fv_d": [], "fv_v": []}
         for k in pyro.markov(range(steps)):
             share = select_behind_line(d, behind[k], ahead[k]) if uses_tl else ahead[k]

@@ -41,15 +41,22 @@ class GaussianMixture(TorchDistribution):
         comp = -0.5 * z * z - torch.log(self.scale) - 0.5 * math.log(2 * math.pi)
         return torch.logsumexp(torch.log_softmax(self.logits, -1) + comp, -1)
 
+    @staticmethod
+    def noise(shape: torch.Size, components: int, dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
+        """The random numbers of one draw of ``shape``: uniforms ``shape + (K,)`` for the Gumbel-max
+        choice of the component (kept off 0) and standard normals ``shape``, drawn in this order."""
+        u = torch.rand(tuple(shape) + (components,), dtype=dtype).clamp_(min=1e-12)
+        return u, torch.randn(shape, dtype=dtype)
+
     def sample(self, sample_shape: torch.Size = torch.Size()) -> torch.Tensor:
         """Component by the Gumbel-max trick on the logits, then a normal draw of that component."""
         shape = torch.Size(sample_shape) + self.batch_shape
         K = self.logits.shape[-1:]
-        u = torch.rand(shape + K, dtype=self.logits.dtype).clamp_(min=1e-12)
+        u, eps = self.noise(shape, K[0], self.logits.dtype)
         k = torch.argmax(self.logits - torch.log(-torch.log(u)), -1, keepdim=True)
         loc = torch.gather(self.loc.expand(shape + K), -1, k)[..., 0]
         scale = torch.gather(self.scale.expand(shape + K), -1, k)[..., 0]
-        return loc + scale * torch.randn(shape, dtype=self.loc.dtype)
+        return loc + scale * eps
 
     def expand(self, batch_shape, _instance=None):
         """The same mixture with its parameters expanded to ``batch_shape + (K,)``; ``_instance`` is ignored."""
