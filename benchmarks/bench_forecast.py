@@ -52,13 +52,14 @@ def naive_paper_loop(net, request, particles: int, steps: int, dt: float) -> np.
         static = net.normaliser.context_static(net.config.variant, torch.as_tensor(request.tl_phase[:, :steps]),
                                                torch.as_tensor(request.tl_elapsed[:, :steps], dtype=torch.float32),
                                                torch.as_tensor(request.tod[:, None], dtype=torch.float32))
-        fv_none = torch.zeros(1, 3)
+        fv_none, fv_zero = torch.zeros(1, dtype=torch.bool), torch.zeros(1)
         for p in range(particles):
             d = torch.as_tensor(request.d_hist[:1], dtype=torch.float32)
             v = torch.as_tensor(request.v_hist[:1], dtype=torch.float32)
             for k in range(steps):
                 seq, _ = net.encode(net.normaliser.state(d[:, -H:], v[:, -H:]))
-                ctx = torch.cat([fv_none, net.normaliser.behind_line(net.config.variant, static[:, k], d[:, -1])], -1)
+                dynamic = net.normaliser.context_dynamic(net.config.variant, d[:, -1], v[:, -1], fv_none, fv_zero, fv_zero)
+                ctx = torch.cat([dynamic, net.normaliser.behind_line(net.config.variant, static[:, k], d[:, -1])], -1)
                 a = net.distribution(seq[:, -1], ctx).sample()
                 d_new, v_new, _ = kinematics(d[:, -1], v[:, -1], a, dt)
                 d, v = torch.cat([d, d_new[:, None]], 1), torch.cat([v, v_new[:, None]], 1)

@@ -7,6 +7,8 @@ import json
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pyro import poutine
 from pyro.poutine.util import site_is_subsample
 
@@ -14,7 +16,7 @@ from tlprob.data.schema import Phase
 from tlprob.errors import DataError
 from tlprob.inference.model import (A_MIN, RolloutInputs, TeacherBatch, kinematics, sequence_log_likelihood,
                                     trajectory_model)
-from tlprob.policy.features import Normaliser, context_size
+from tlprob.policy.features import A_REQ_CAP, D_FLOOR, Normaliser, context_size, stop_line_feature
 from tlprob.policy.modelfile import load_policy, save_policy
 from tlprob.policy.networks import PolicyConfig, PolicyNet
 
@@ -35,24 +37,48 @@ def _batch(B=6, H=10, F=12, seed=0):
                         torch.randint(0, 4, (B, F), generator=g), 30 * torch.rand(B, F, generator=g), 24 * torch.rand(B, generator=g))
 
 
-@pytest.mark.parametrize("variant, size", [("All", 11), ("NoFV", 8), ("NoTL", 5), ("NoFVTL", 2)])
+@pytest.mark.parametrize("variant, size", [("All", 12), ("NoFV", 9), ("NoTL", 6), ("NoFVTL", 3)])
 def test_context_variants_and_explicit_absence(variant, size):
     assert context_size(variant) == size
     red, no_data = int(Phase.R), int(Phase.NO_DATA)
     nan = float("nan")
-    ctx = NORM.context(variant, torch.tensor([40.0, 25.0, -8.0, -2.0]), torch.tensor([True, False, False, False]),
+    d, v = torch.tensor([40.0, 25.0, -8.0, -2.0]), torch.tensor([16.0, 10.0, 12.0, 3.0])
+    ctx = NORM.context(variant, d, v, torch.tensor([True, False, False, False]),
                        torch.tensor([30.0, nan, nan, nan]), torch.tensor([-2.0, nan, nan, nan]), torch.tensor([red, no_data, red, red]),
                        torch.tensor([10.0, nan, 10.0, 10.0]), torch.tensor([8.0, 8.0, 8.0, 8.0]))
     assert ctx.shape == (4, size) and torch.isfinite(ctx).all()
-    if variant in ("All", "NoTL"):  # absent FV: the flag and zeros, not a gap that looks real
+    n_fv = 3 if variant in ("All", "NoTL") else 0
+    if n_fv:  # absent FV: the flag and zeros, not a gap that looks real
         assert ctx[1, :3].tolist() == [0.0, 0.0, 0.0] and ctx[0, 0] == 1.0
+    # stop line: v²/(2d) over the cap ahead of the line (16²/80 = 3.2 m/s², 10²/50 = 2 m/s²), 0 behind it
+    torch.testing.assert_close(ctx[:, n_fv], torch.tensor([3.2, 2.0, 0.0, 0.0]) / A_REQ_CAP)
     if variant in ("All", "NoFV"):
-        tl = ctx[:, 3:9] if variant == "All" else ctx[:, :6]
+        tl = ctx[:, n_fv + 1:n_fv + 7]
         assert tl[0].tolist()[:3] == [0.0, 0.0, 1.0] and tl[0, 5] == 0.0  # red ahead
         assert tl[1].tolist() == [0.0, 0.0, 0.0, 0.0, 1.0, 0.0]  # no V2I data: the flag and zeros
         assert tl[2].tolist() == [0.0, 0.0, 0.0, 0.0, 0.0, 1.0]  # past the line: the red is behind it
         assert torch.equal(tl[3], tl[2])
     assert torch.equal(ctx[:, -2:], ctx[:1, -2:].expand(4, 2))  # time of day
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-50.0, 300.0), st.floats(0.0, 40.0))
+def test_stop_line_feature_is_the_needed_deceleration_bounded(d, v):
+    """In [0, 1]; the needed deceleration v²/(2d) over the cap ahead of the line (saturating where no
+    stop is possible), 0 behind it; it grows with speed and as the line nears."""
+    x = float(stop_line_feature(torch.tensor(d, dtype=torch.float64), torch.tensor(v, dtype=torch.float64))[0])
+    assert 0.0 <= x <= 1.0
+    need = v * v / (2 * max(d, D_FLOOR))  # at the line itself, taken D_FLOOR before it
+    if d <= 0:
+        assert x == 0.0
+    elif need < A_REQ_CAP:
+        assert x == pytest.approx(need / A_REQ_CAP, rel=1e-9)
+    else:
+        assert x == 1.0
+    if d > 0:
+        faster = float(stop_line_feature(torch.tensor(d, dtype=torch.float64), torch.tensor(v + 1.0, dtype=torch.float64))[0])
+        nearer = float(stop_line_feature(torch.tensor(d / 2, dtype=torch.float64), torch.tensor(v, dtype=torch.float64))[0])
+        assert faster >= x and nearer >= x
 
 
 def test_crossing_the_line_switches_the_signal_off_at_every_step_of_a_rollout():
@@ -147,7 +173,7 @@ def test_model_files_round_trip_and_refuse_bad_files(tmp_path):
     net = _net("NoTL")
     save_policy(net, tmp_path / "m", dt=0.2, fingerprint="abc", metrics={"val": 1.0})
     back, meta = load_policy(tmp_path / "m")
-    h, ctx = torch.randn(4, net.config.lstm_hidden), torch.randn(4, 5)
+    h, ctx = torch.randn(4, net.config.lstm_hidden), torch.randn(4, context_size("NoTL"))
     torch.testing.assert_close(back.log_prob(h, ctx, torch.zeros(4)), net.log_prob(h, ctx, torch.zeros(4)))
     assert meta["training_fingerprint"] == "abc" and meta["config"]["variant"] == "NoTL"
 

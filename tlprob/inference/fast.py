@@ -25,7 +25,7 @@ import torch
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
 from tlprob.inference.model import A_MAX, A_MIN, RolloutInputs, lstm_start, rollout_plates, start_state, static_shares
 from tlprob.policy.distributions import GaussianMixture
-from tlprob.policy.features import BEHIND_LINE, variant_blocks
+from tlprob.policy.features import A_REQ_CAP, BEHIND_LINE, D_FLOOR, dynamic_size, variant_blocks
 from tlprob.policy.networks import PolicyNet
 
 _F32 = np.float32
@@ -64,17 +64,17 @@ def pack(net: PolicyNet) -> tuple:
 
     LSTM: :meth:`PolicyNet.fused_lstm` (the first layer reads ``[d, v]`` in SI units, the cell-gate
     blocks are doubled), the first layer's matrix split into its state and recurrent columns; head:
-    the first layer's LSTM and FV columns (the TL and TOD columns enter as projections made once per
-    forecast), then the second and last layers with the action de-standardisation folded in
+    the first layer's LSTM and dynamic-context (FV, SL) columns (the TL and TOD columns enter as
+    projections made once per forecast), then the second and last layers with the action de-standardisation folded in
     (:meth:`PolicyNet.head_weights`). Last, the MDN's ``(scale floor, a_std)``.
     """
     f32 = lambda t: np.ascontiguousarray(t.detach().numpy(), dtype=np.float32)
     (w0, b0), (w1, b1) = net.fused_lstm(raw_state=True)
     H = net.config.lstm_hidden
     (l1, _), (l2, c2), (l3, c3) = net.head_weights()
-    n_fv = 3 * variant_blocks(net.config.variant)[0]
+    n_dyn = dynamic_size(net.config.variant)
     scale = np.array([net.config.scale_floor, net.normaliser.a_std], np.float32)
-    return (f32(w0[:2].T), f32(w0[2:].T), f32(b0), f32(w1.T), f32(b1), f32(l1[:, :H]), f32(l1[:, H:H + n_fv]), f32(l2),
+    return (f32(w0[:2].T), f32(w0[2:].T), f32(b0), f32(w1.T), f32(b1), f32(l1[:, :H]), f32(l1[:, H:H + n_dyn]), f32(l2),
             f32(c2), f32(l3), f32(c3), scale)
 
 
@@ -135,21 +135,31 @@ def _static_share(ahead, behind, uses_tl, d, behind_line, share):
 
 
 @_jit
-def _add_fv_share(share, cols, present, d, v, fd, fvv, fv_length, norm):
-    """In place: the HV's FV block (flag, standardised range and range rate; zero where no FV) times
-    its columns ``cols`` (M, 3) of the head's first layer added to ``share`` (M, N)."""
+def _add_dynamic_share(share, cols, d, v, fv_seen, fd, fvv, fv_length, norm, line):
+    """In place: the dynamic context blocks times their columns ``cols`` (M, 4 or 1) of the head's
+    first layer, added to ``share`` (M, N): with 4 columns the FV block (flag, standardised range and
+    range rate from the FV state ``fd, fvv``; zeros where ``fv_seen`` is False), then the SL block
+    (:func:`tlprob.policy.features.stop_line_feature` of ``d, v``; ``line`` holds its constants
+    BEHIND_LINE, A_REQ_CAP, D_FLOOR)."""
     M, N = share.shape
-    B = present.shape[0]
-    flag, r, rr = np.empty(N, np.float32), np.empty(N, np.float32), np.empty(N, np.float32)
+    with_fv = cols.shape[1] == 4
+    sl = cols.shape[1] - 1
+    flag, r, rr, need = np.zeros(N, np.float32), np.zeros(N, np.float32), np.zeros(N, np.float32), np.empty(N, np.float32)
     for n in range(N):
-        seen = present[n % B]
-        flag[n] = _ONE if seen else _ZERO
-        r[n] = (d[n] - fd[n] - fv_length - norm[0]) / norm[1] if seen else _ZERO
-        rr[n] = (fvv[n] - v[n] - norm[2]) / norm[3] if seen else _ZERO
+        x = min(v[n] * v[n] / (np.float32(2.0) * max(d[n], line[2])), line[1]) / line[1]
+        need[n] = x if d[n] > line[0] else _ZERO
+        if with_fv and fv_seen[n]:
+            flag[n] = _ONE
+            r[n] = (d[n] - fd[n] - fv_length - norm[0]) / norm[1]
+            rr[n] = (fvv[n] - v[n] - norm[2]) / norm[3]
     for m in range(M):
-        w0, w1, w2 = cols[m, 0], cols[m, 1], cols[m, 2]
+        w_sl = cols[m, sl]
         for n in range(N):
-            share[m, n] += flag[n] * w0 + r[n] * w1 + rr[n] * w2
+            share[m, n] += need[n] * w_sl
+        if with_fv:
+            w0, w1, w2 = cols[m, 0], cols[m, 1], cols[m, 2]
+            for n in range(N):
+                share[m, n] += flag[n] * w0 + r[n] * w1 + rr[n] * w2
 
 
 @_jit
@@ -212,7 +222,7 @@ def _advance(d, v, a, dt, a_min, a_max, applied):
 
 @_jit
 def _rollout(hv, hv_uses_tl, state, ahead, behind, noise, present, fv_norm, fv, fv_uses_tl, fv_state, fv_ahead,
-             fv_behind, fv_noise, roll_fv, dt, fv_length, a_min, a_max, behind_line):
+             fv_behind, fv_noise, roll_fv, dt, fv_length, a_min, a_max, line):
     """The steps of :func:`trajectory_model` for N = particles x vehicles (particle-major), the HV and,
     with ``roll_fv``, its FV; the states ``(d, v, h1, c1, h2, c2)`` ((N,) and (H, N)) are updated in
     place; ``ahead``/``behind`` are (F, M, S). Returns ``d, v, a, fv_d, fv_v`` stacked, (5, N, F)."""
@@ -220,20 +230,23 @@ def _rollout(hv, hv_uses_tl, state, ahead, behind, noise, present, fv_norm, fv, 
     fd, fvv, fh1, fc1, fh2, fc2 = fv_state
     h12 = np.concatenate((h1, h2))
     fh12 = np.concatenate((fh1, fh2))
-    fv_cols = hv[6]
-    F, M = ahead.shape[0], ahead.shape[1]
     N = d.shape[0]
+    fv_seen = np.zeros(N, np.bool_)  # the HV's FV: present at t0 and rolled out
+    if roll_fv:
+        for n in range(N):
+            fv_seen[n] = present[n % present.shape[0]]
+    F, M = ahead.shape[0], ahead.shape[1]
     out = np.empty((5, N, F), np.float32)
     share = np.empty((M, N), np.float32)
     fv_share = np.empty((fv_ahead.shape[1], N), np.float32)
     a, fa, applied = np.empty(N, np.float32), np.empty(N, np.float32), np.empty(N, np.float32)
     for k in range(F):
-        _static_share(ahead[k], behind[k], hv_uses_tl, d, behind_line, share)
-        if roll_fv and fv_cols.shape[1] == 3:  # the HV reads its FV
-            _add_fv_share(share, fv_cols, present, d, v, fd, fvv, fv_length, fv_norm)
+        _static_share(ahead[k], behind[k], hv_uses_tl, d, line[0], share)
+        _add_dynamic_share(share, hv[6], d, v, fv_seen, fd, fvv, fv_length, fv_norm, line)
         _action(_head(hv, h2, share), noise[0][k], noise[1][k], hv[11], a)
         if roll_fv:
-            _static_share(fv_ahead[k], fv_behind[k], fv_uses_tl, fd, behind_line, fv_share)
+            _static_share(fv_ahead[k], fv_behind[k], fv_uses_tl, fd, line[0], fv_share)
+            _add_dynamic_share(fv_share, fv[6], fd, fvv, fv_seen, fd, fvv, fv_length, fv_norm, line)  # SL only: no FV block
             _action(_head(fv, fh2, fv_share), fv_noise[0][k], fv_noise[1][k], fv[11], fa)
             _advance(fd, fvv, fa, dt, a_min, a_max, applied)
             _lstm_step(fv, fd, fvv, fh1, fc1, fh2, fc2, fh12)
@@ -321,6 +334,7 @@ def compiled_rollout(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
     fv_norm = np.array([n.r_mean, n.r_std, n.rr_mean, n.rr_std], np.float32)
     res = _rollout(packed[0], variant_blocks(hv.config.variant)[1], *prepared[0], noise[0], inputs.fv_present.numpy().astype(np.bool_),
                    fv_norm, packed[f], variant_blocks(agents[f].config.variant)[1], fv_state, *prepared[f][1:], noise[f], roll_fv,
-                   np.float32(dt), np.float32(fv_length), np.float32(A_MIN), np.float32(A_MAX), np.float32(BEHIND_LINE))
+                   np.float32(dt), np.float32(fv_length), np.float32(A_MIN), np.float32(A_MAX),
+                   np.array([BEHIND_LINE, A_REQ_CAP, D_FLOOR], np.float32))  # constants as arguments: numba's cache would keep old globals
     names = ("d", "v", "a", "fv_d", "fv_v") if roll_fv else ("d", "v", "a")
     return {name: torch.from_numpy(res[i].reshape(shape + (steps,))) for i, name in enumerate(names)}

@@ -26,7 +26,7 @@ import torch
 from pyro import poutine
 
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
-from tlprob.policy.features import select_behind_line, variant_blocks
+from tlprob.policy.features import dynamic_size, select_behind_line, variant_blocks
 from tlprob.policy.networks import PolicyNet
 
 #: Physical bounds of an action, m/s²: emergency braking and the strongest acceleration.
@@ -56,7 +56,7 @@ def hv_context(net: PolicyNet, d, v, fv_present, fv_d, fv_v, tl_phase, tl_elapse
     """Context features of the HV at one step from its state and the FV's (range = d - fv_d - length)."""
     r = d - fv_d - fv_length
     rr = fv_v - v
-    return net.normaliser.context(net.config.variant, d, fv_present, r, rr, tl_phase, tl_elapsed, tod)
+    return net.normaliser.context(net.config.variant, d, v, fv_present, r, rr, tl_phase, tl_elapsed, tod)
 
 
 @dataclass
@@ -124,12 +124,11 @@ def start_state(inputs: "RolloutInputs", shape: tuple[int, ...]) -> tuple[torch.
 def static_shares(net: PolicyNet, inputs: "RolloutInputs") -> tuple[torch.Tensor, torch.Tensor]:
     """The context known in advance (TL, TOD) in the head's first layer, for the whole horizon, as
     seen before and behind the stop line: ``(ahead, behind)``, each ``(F, [P,] B, mlp_hidden)`` (step
-    first), bias included. A step picks one per particle and adds the FV block's share."""
-    uses_fv, _ = variant_blocks(net.config.variant)
+    first), bias included. A step picks one per particle and adds the dynamic blocks' share (FV, SL)."""
     variant = net.config.variant
     static = net.normaliser.context_static(variant, inputs.tl_phase, inputs.tl_elapsed, inputs.tod[:, None]).movedim(-2, 0)
-    ahead = net.project_context(static, first=3 * uses_fv)
-    behind = net.project_context(net.normaliser.behind_static(variant, static), first=3 * uses_fv)
+    ahead = net.project_context(static, first=dynamic_size(variant))
+    behind = net.project_context(net.normaliser.behind_static(variant, static), first=dynamic_size(variant))
     return ahead, behind
 
 
@@ -162,7 +161,7 @@ def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
         fused = hv.fused_lstm(raw_state=True)  # the LSTM reads [d, v] in SI units: no per-step normalisation
         v_start = v
         h, hc = lstm_start(hv, inputs.hist_d[:, :-1], inputs.hist_v[:, :-1], d, v, fused)
-        uses_fv, uses_tl = variant_blocks(hv.config.variant)
+        uses_tl = variant_blocks(hv.config.variant)[1]
         weights = hv.head_weights()
         ahead, behind = static_shares(hv, inputs)
 
@@ -171,28 +170,29 @@ def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
             f_fused = fv.fused_lstm(raw_state=True)
             f_d, f_v = inputs.fv_hist_d[:, -1].expand(shape), inputs.fv_hist_v[:, -1].expand(shape)
             fh, fhc = lstm_start(fv, inputs.fv_hist_d[:, :-1], inputs.fv_hist_v[:, :-1], f_d, f_v, f_fused)
-            # the FV's own front vehicle is unknown: its FV block is the flag and zeros, a zero share
+            # the FV's own front vehicle is unknown: its FV block (if it has one) is the flag and zeros
             f_uses_tl = variant_blocks(fv.config.variant)[1]
             f_weights = fv.head_weights()
             f_ahead, f_behind = static_shares(fv, inputs)
         out = {"d": [], "v": [], "fv_d": [], "fv_v": []}
+        no_fv = torch.zeros(shape, dtype=torch.bool)
         for k in pyro.markov(range(steps)):
             share = select_behind_line(d, behind[k], ahead[k]) if uses_tl else ahead[k]
-            if uses_fv:
-                if inputs.fv_future is not None:
-                    present = inputs.fv_present[..., k] if inputs.fv_present.dim() == 2 else inputs.fv_present
-                    f_d_k, f_v_k = inputs.fv_future[0][..., k], inputs.fv_future[1][..., k]
-                    fv_part = hv.normaliser.context_fv(hv.config.variant, present.expand(shape), d - f_d_k - fv_length, f_v_k - v)
-                elif rolled_fv:
-                    fv_part = hv.normaliser.context_fv(hv.config.variant, inputs.fv_present.expand(shape), d - f_d - fv_length, f_v - v)
-                else:
-                    fv_part = None  # no front vehicle anywhere: the flag and zeros, a zero share
-                if fv_part is not None:
-                    share = share + hv.project_context(fv_part, bias=False, weights=weights)
+            if inputs.fv_future is not None:  # the FV known over the horizon
+                present = inputs.fv_present[..., k] if inputs.fv_present.dim() == 2 else inputs.fv_present
+                f_d_k, f_v_k = inputs.fv_future[0][..., k], inputs.fv_future[1][..., k]
+                dynamic = hv.normaliser.context_dynamic(hv.config.variant, d, v, present.expand(shape), d - f_d_k - fv_length, f_v_k - v)
+            elif rolled_fv:
+                dynamic = hv.normaliser.context_dynamic(hv.config.variant, d, v, inputs.fv_present.expand(shape), d - f_d - fv_length, f_v - v)
+            else:  # no front vehicle anywhere: its block is the flag and zeros
+                dynamic = hv.normaliser.context_dynamic(hv.config.variant, d, v, no_fv, torch.zeros_like(d), torch.zeros_like(d))
+            share = share + hv.project_context(dynamic, bias=False, weights=weights)
             a = pyro.sample(f"a_{k}", hv.distribution(h, projected=share, weights=weights),
                             obs=None if actions is None else actions[..., k])
             if rolled_fv:
                 f_share = select_behind_line(f_d, f_behind[k], f_ahead[k]) if f_uses_tl else f_ahead[k]
+                f_dynamic = fv.normaliser.context_dynamic(fv.config.variant, f_d, f_v, no_fv, torch.zeros_like(f_d), torch.zeros_like(f_d))
+                f_share = f_share + fv.project_context(f_dynamic, bias=False, weights=f_weights)
                 with poutine.mask(mask=inputs.fv_present):
                     fa = pyro.sample(f"fv_a_{k}", fv.distribution(fh, projected=f_share, weights=f_weights))
                 f_d, f_v = _advance(f_d, f_v, fa, dt)

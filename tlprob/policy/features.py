@@ -1,12 +1,14 @@
 """Policy inputs: the HV state the LSTM reads and the context C_t, with the ablation variants.
 
 The LSTM reads the HV state ``[d, v]`` (standardised). The context at each step is, for variant
-``All`` (the paper's C_t = [X_FV, X_TL, TOD]):
+``All`` (the paper's C_t = [X_FV, X_TL, TOD], plus the stop-line block):
 
 ===========================  ==  =======================================================
 feature                      n   encoding
 ===========================  ==  =======================================================
 front vehicle (FV)           3   present flag; standardised range and range rate, 0 when absent
+stop line (SL)               1   deceleration needed to stop at the line, v²/(2d), capped at
+                                 ``A_REQ_CAP`` and divided by it; 0 behind the line
 traffic light (TL)           6   one-hot G/Y/R; standardised elapsed time (capped); no-data flag;
                                  behind-the-line flag
 time of day (TOD)            2   sin and cos of 2π·tod/24
@@ -18,7 +20,15 @@ and no longer governs it: the TL block is then the behind-the-line flag plus zer
 phase. Without the flag the policy must tell ``d = -2 m`` from ``d = +5 m`` through a standardised
 distance that differs by 0.07, and it learns to brake past the line in red. (A threshold 4.5 m past
 the line, the overshoot that still counts as a stop, was tried: the policies trained with it
-over-predicted stopping at 2-3 s from the line.) Variants drop blocks: ``NoFV`` (TL, TOD), ``NoTL`` (FV, TOD), ``NoFVTL`` (TOD).
+over-predicted stopping at 2-3 s from the line.)
+
+The stop-line block is a function of ``[d, v]``, which the LSTM reads anyway; it makes explicit
+what the dilemma zone turns on: whether the vehicle *can* still stop. Without it the TL-aware
+policies predicted braking at red for the drivers 10-25 m from the line at 16 m/s, who cannot stop
+(they need 5-13 m/s²) and run the red. It is the HV's own state, not the signal's, so every variant
+has it and the ablation still removes only the FV and TL blocks: ``NoFV`` (SL, TL, TOD), ``NoTL``
+(FV, SL, TOD), ``NoFVTL`` (SL, TOD). The FV and SL blocks change along a rollout with the states
+(the *dynamic* columns, first); TL and TOD are known in advance through V2I (the *static* ones).
 The normaliser is fitted on training data and saved with the model.
 """
 
@@ -38,6 +48,18 @@ ELAPSED_CAP = 120.0
 TL_FEATURES = 6
 #: Distance to the stop line, m, at and below which a vehicle has crossed it (the signal is behind it).
 BEHIND_LINE = 0.0
+#: Deceleration needed to stop at the line, m/s², at which the stop-line feature saturates (above the
+#: emergency braking of 9 m/s²: a vehicle that needs more cannot stop).
+A_REQ_CAP = 10.0
+#: Distance below which the needed deceleration is taken at this distance, m (no division by ~0).
+D_FLOOR = 1e-3
+
+
+def stop_line_feature(d: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """The stop-line block ``(..., 1)``: ``min(v²/(2d), A_REQ_CAP) / A_REQ_CAP`` ahead of the line
+    (``d > BEHIND_LINE``, m; ``v`` m/s), 0 behind it."""
+    need = torch.clamp(v * v / (2 * torch.clamp(d, min=D_FLOOR)), max=A_REQ_CAP) / A_REQ_CAP
+    return torch.where(d > BEHIND_LINE, need, torch.zeros_like(need)).unsqueeze(-1)
 
 
 def select_behind_line(d: torch.Tensor, behind: torch.Tensor, ahead: torch.Tensor) -> torch.Tensor:
@@ -53,10 +75,14 @@ def variant_blocks(variant: str) -> tuple[bool, bool]:
     return variant in ("All", "NoTL"), variant in ("All", "NoFV")
 
 
+def dynamic_size(variant: str) -> int:
+    """Number of dynamic context features (FV 3 where used, SL 1), the first columns of the context."""
+    return 3 * variant_blocks(variant)[0] + 1
+
+
 def context_size(variant: str) -> int:
-    """Number of context features C of ``variant``: FV 3, TL 6 (where used) plus TOD 2; ValueError if unknown."""
-    uses_fv, uses_tl = variant_blocks(variant)
-    return 3 * uses_fv + TL_FEATURES * uses_tl + 2
+    """Number of context features C of ``variant``: FV 3 and TL 6 where used, SL 1 and TOD 2; ValueError if unknown."""
+    return dynamic_size(variant) + TL_FEATURES * variant_blocks(variant)[1] + 2
 
 
 @dataclass(frozen=True)
@@ -100,15 +126,21 @@ class Normaliser:
         """LSTM input ``(..., 2)`` from distance to the stop line (m) and speed (m/s)."""
         return torch.stack([(d - self.d_mean) / self.d_std, (v - self.v_mean) / self.v_std], dim=-1)
 
-    def context(self, variant: str, d: torch.Tensor, fv_present: torch.Tensor, fv_range: torch.Tensor,
+    def context(self, variant: str, d: torch.Tensor, v: torch.Tensor, fv_present: torch.Tensor, fv_range: torch.Tensor,
                 fv_range_rate: torch.Tensor, tl_phase: torch.Tensor, tl_elapsed: torch.Tensor, tod: torch.Tensor) -> torch.Tensor:
         """Context features ``(..., context_size(variant))`` of a vehicle at distance ``d`` (m) to its
-        stop line; inputs broadcast to one shape (phase as int codes, NaN range/elapsed where absent or
-        without data). The FV block comes first."""
-        d, fv_present, fv_range, fv_range_rate, tl_phase, tl_elapsed, tod = torch.broadcast_tensors(
-            d, fv_present, fv_range, fv_range_rate, tl_phase, tl_elapsed, tod)
+        stop line at speed ``v`` (m/s); inputs broadcast to one shape (phase as int codes, NaN
+        range/elapsed where absent or without data). The dynamic blocks (FV, SL) come first."""
+        d, v, fv_present, fv_range, fv_range_rate, tl_phase, tl_elapsed, tod = torch.broadcast_tensors(
+            d, v, fv_present, fv_range, fv_range_rate, tl_phase, tl_elapsed, tod)
         static = self.behind_line(variant, self.context_static(variant, tl_phase, tl_elapsed, tod), d)
-        return torch.cat([self.context_fv(variant, fv_present, fv_range, fv_range_rate), static], dim=-1)
+        return torch.cat([self.context_dynamic(variant, d, v, fv_present, fv_range, fv_range_rate), static], dim=-1)
+
+    def context_dynamic(self, variant: str, d: torch.Tensor, v: torch.Tensor, fv_present: torch.Tensor, fv_range: torch.Tensor,
+                        fv_range_rate: torch.Tensor) -> torch.Tensor:
+        """The blocks that change with the vehicles' states, ``(..., dynamic_size(variant))``: FV (where
+        the variant has it) and SL."""
+        return torch.cat([self.context_fv(variant, fv_present, fv_range, fv_range_rate), stop_line_feature(d, v)], dim=-1)
 
     def context_fv(self, variant: str, fv_present: torch.Tensor, fv_range: torch.Tensor, fv_range_rate: torch.Tensor) -> torch.Tensor:
         """The FV block of the context ``(..., 3)`` (``(..., 0)`` for variants without it)."""

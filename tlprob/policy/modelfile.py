@@ -23,7 +23,8 @@ from tlprob.policy.features import Normaliser
 from tlprob.policy.networks import PolicyConfig, PolicyNet
 
 #: Version 2: the TL block of the context has the behind-the-line flag (6 features instead of 5).
-FORMAT_VERSION = 2
+#: Version 3: every variant's context has the stop-line block (needed deceleration) after the FV block.
+FORMAT_VERSION = 3
 
 
 def _sha256(path: Path) -> str:
