@@ -7,11 +7,12 @@ between (LSTM gates, SiLU, the mixture draw, eq. 6-7 kinematics, the front vehic
 alongside) runs fused in compiled loops, with a vectorisable tanh (the rational approximation of
 Eigen, a few float32 ulp from ``torch.tanh``).
 
-It evaluates the *same* model: the start (the draw of the tracker's state ``x0`` and the LSTM's
-reading of the history) is :func:`tlprob.inference.model.start_state` and
-:func:`~tlprob.inference.model.lstm_start`, the very code of the Pyro model, and the random numbers of every action draw are :meth:`GaussianMixture.noise`, drawn in the
-model's order (HV, then FV, step by step), so for the same seed the kernel gives the Pyro model's
-particles to float32 precision (``tests/test_fast.py``). The model itself stays the reference and
+It evaluates the *same* model: the start (the draw of the tracker's state ``x0``, the LSTM's
+reading of the history, the projected TL/TOD context) is :func:`tlprob.inference.model.start_state`,
+:func:`~tlprob.inference.model.lstm_start` and :func:`~tlprob.inference.model.static_shares`, the
+very code of the Pyro model, and the random numbers of every action draw are
+:meth:`GaussianMixture.noise`, drawn in the model's order (HV, then FV, step by step), so for the
+same seed the kernel gives the Pyro model's particles to float32 precision (``tests/test_fast.py``). The model itself stays the reference and
 serves what the kernel does not: training, scoring, conditioning (Pyro traces) and a front vehicle
 known over the horizon.
 """
@@ -59,17 +60,18 @@ def _sigmoid(x):
     return _HALF + _HALF * _tanh(_HALF * x)
 
 
-def pack(net: PolicyNet) -> tuple:
+def pack(net: PolicyNet, fused=None) -> tuple:
     """A policy's weights as float32 arrays in the kernel's order, each ``(outputs, inputs)``.
 
     LSTM: :meth:`PolicyNet.fused_lstm` (the first layer reads ``[d, v]`` in SI units, the cell-gate
     blocks are doubled), the first layer's matrix split into its state and recurrent columns; head:
     the first layer's LSTM and dynamic-context (FV, SL) columns (the TL and TOD columns enter as
-    projections made once per forecast), then the second and last layers with the action de-standardisation folded in
-    (:meth:`PolicyNet.head_weights`). Last, the MDN's ``(scale floor, a_std)``.
+    projections made once per forecast), then the second and last layers with the action
+    de-standardisation folded in (:meth:`PolicyNet.head_weights`). Last, the MDN's ``(scale floor, a_std)``. ``fused``: the net's
+    ``fused_lstm(raw_state=True)`` when the caller has it already.
     """
     f32 = lambda t: np.ascontiguousarray(t.detach().numpy(), dtype=np.float32)
-    (w0, b0), (w1, b1) = net.fused_lstm(raw_state=True)
+    (w0, b0), (w1, b1) = fused or net.fused_lstm(raw_state=True)
     H = net.config.lstm_hidden
     (l1, _), (l2, c2), (l3, c3) = net.head_weights()
     n_dyn = dynamic_size(net.config.variant)
@@ -320,7 +322,8 @@ def compiled_rollout(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
         agents = [hv, fv] if roll_fv else [hv]
         for net in agents:  # the torch and the kernel forms of the weights, once per net
             if id(net) not in cache:
-                cache[id(net)] = (net.fused_lstm(raw_state=True), pack(net))
+                lstm = net.fused_lstm(raw_state=True)
+                cache[id(net)] = (lstm, pack(net, lstm))
         fused, packed = zip(*(cache[id(net)] for net in agents))
         prepared = [_prepare(hv, fused[0], inputs.hist_d, inputs.hist_v, d0, v0, inputs, steps, N)]
         if roll_fv:

@@ -180,18 +180,18 @@ def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
             share = select_behind_line(d, behind[k], ahead[k]) if uses_tl else ahead[k]
             if inputs.fv_future is not None:  # the FV known over the horizon
                 present = inputs.fv_present[..., k] if inputs.fv_present.dim() == 2 else inputs.fv_present
-                f_d_k, f_v_k = inputs.fv_future[0][..., k], inputs.fv_future[1][..., k]
-                dynamic = hv.normaliser.context_dynamic(hv.config.variant, d, v, present.expand(shape), d - f_d_k - fv_length, f_v_k - v)
+                present, f_d_k, f_v_k = present.expand(shape), inputs.fv_future[0][..., k], inputs.fv_future[1][..., k]
             elif rolled_fv:
-                dynamic = hv.normaliser.context_dynamic(hv.config.variant, d, v, inputs.fv_present.expand(shape), d - f_d - fv_length, f_v - v)
-            else:  # no front vehicle anywhere: its block is the flag and zeros
-                dynamic = hv.normaliser.context_dynamic(hv.config.variant, d, v, no_fv, torch.zeros_like(d), torch.zeros_like(d))
+                present, f_d_k, f_v_k = inputs.fv_present.expand(shape), f_d, f_v
+            else:  # no front vehicle anywhere: its block is the flag and zeros (the states are not read)
+                present, f_d_k, f_v_k = no_fv, d, v
+            dynamic = hv.normaliser.context_dynamic(hv.config.variant, d, v, present, d - f_d_k - fv_length, f_v_k - v)
             share = share + hv.project_context(dynamic, bias=False, weights=weights)
             a = pyro.sample(f"a_{k}", hv.distribution(h, projected=share, weights=weights),
                             obs=None if actions is None else actions[..., k])
             if rolled_fv:
                 f_share = select_behind_line(f_d, f_behind[k], f_ahead[k]) if f_uses_tl else f_ahead[k]
-                f_dynamic = fv.normaliser.context_dynamic(fv.config.variant, f_d, f_v, no_fv, torch.zeros_like(f_d), torch.zeros_like(f_d))
+                f_dynamic = fv.normaliser.context_dynamic(fv.config.variant, f_d, f_v, no_fv, f_d, f_v)  # its FV: unknown
                 f_share = f_share + fv.project_context(f_dynamic, bias=False, weights=f_weights)
                 with poutine.mask(mask=inputs.fv_present):
                     fa = pyro.sample(f"fv_a_{k}", fv.distribution(fh, projected=f_share, weights=f_weights))
