@@ -3,6 +3,8 @@
 Run: ``.venv/bin/python benchmarks/bench_forecast.py``. Cases (the issue's targets in brackets):
 
 * 1000 particles x 25 steps (5 s) for one vehicle, mode probabilities included  [<= 30 ms]
+* the same for a driver deciding at yellow onset: the decision model mixes the modes of
+  ``Forecaster.DECISION_OVERSAMPLE`` x 1000 drawn particles                        [no target]
 * 1000 particles x 75 steps (15 s, GYR)                                           [<= 100 ms]
 * one deterministic 5 s forecast                                                  [<= 2 ms]
 * a batch of 1000 vehicles x 5 s deterministic                                    [<= 50 ms]
@@ -76,11 +78,16 @@ def main() -> None:
     phase = np.zeros((1, 75), np.int64)
     elapsed = 20 + dt * np.arange(75)[None]
     one = ForecastRequest.from_arrays(d, v, 8.0, x0_cov=np.diag([0.02, 0.003]), tl_phase=phase, tl_elapsed=elapsed)
+    yellow_phase = np.where(np.arange(75) < 18, 1, 2)[None]  # yellow for 3.6 s from t0, then red
+    yellow_elapsed = np.where(np.arange(75) < 18, 0.0, -3.6)[None] + dt * np.arange(75)[None]
+    deciding = ForecastRequest.from_arrays(d, v, 8.0, x0_cov=np.diag([0.02, 0.003]), tl_phase=yellow_phase,
+                                           tl_elapsed=yellow_elapsed)
     many = ForecastRequest.from_arrays(np.repeat(d[None], 1000, 0), np.repeat(v[None], 1000, 0), np.full(1000, 8.0),
                                        tl_phase=np.repeat(phase, 1000, 0), tl_elapsed=np.repeat(elapsed, 1000, 0))
     results = {
         "particles_1000_x_5s_with_modes_ms": median_ms(lambda: f.forecast(one, n_particles=1000).modes(), 30),
         "particles_1000_x_5s_with_modes_pyro_model_ms": median_ms(lambda: f.forecast(one, n_particles=1000, compiled=False).modes(), 30),
+        "particles_1000_x_5s_deciding_at_yellow_ms": median_ms(lambda: f.forecast(deciding, n_particles=1000).modes(), 30),
         "particles_1000_x_15s_ms": median_ms(lambda: f.forecast(one, horizon=15.0, n_particles=1000), 10),
         "particles_1000_x_15s_pyro_model_ms": median_ms(lambda: f.forecast(one, horizon=15.0, n_particles=1000, compiled=False), 10),
         "deterministic_1_x_5s_ms": median_ms(lambda: f.most_probable(one), 200),

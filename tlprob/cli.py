@@ -65,7 +65,7 @@ def _track(args: argparse.Namespace) -> int:
 
 def _train(args: argparse.Namespace) -> int:
     from tlprob.data import default_corpus, load_corpus
-    from tlprob.inference.train import TrainConfig, train_all
+    from tlprob.inference.train import TrainConfig, fit_decision, train_all
     from tlprob.policy.networks import PolicyConfig
     from tlprob.tracking import track
 
@@ -80,6 +80,9 @@ def _train(args: argparse.Namespace) -> int:
                         progress=not args.quiet)
     for r in results:
         print(f"{r['model']}: best validation loss {r['best_val_loss']:.4f} after {r['epochs']} epochs, {r['seconds']:.0f} s")
+    fitted = fit_decision(tracked, args.out)
+    print(f"decision model: {fitted['samples']} yellow-light samples of {fitted['events']} training events; "
+          f"Brier {fitted.get('val_onset_brier', float('nan')):.4f} at {fitted.get('val_onset_events', 0)} validation onsets")
     print(f"trained {len(results)} models into {args.out} in {time.perf_counter() - started:.0f} s (wall, tracking included)")
     return 0
 

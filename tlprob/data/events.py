@@ -36,17 +36,23 @@ class EventSpec:
     max_sample_gap: float = 0.15
 
 
-def yellow_onset_events(corpus: Corpus, spec: EventSpec = EventSpec(), use_truth: bool = True) -> tuple[pd.DataFrame, int]:
+def yellow_onset_events(corpus: Corpus, spec: EventSpec = EventSpec(), use_truth: bool = True,
+                        every: float | None = None) -> tuple[pd.DataFrame, int]:
     """Every yellow-onset event of the corpus.
 
     Args:
         use_truth: read ``d_true``/``v_true`` where the corpus has them (simulated data), else the
             measured ``d``/``v``.
+        every: also sample each event every ``every`` seconds after onset while the light is still
+            yellow and the vehicle still approaches faster than ``spec.min_speed`` (the samples of the
+            decision model, :mod:`tlprob.policy.decision`); None: the onset only.
 
     Returns:
-        ``(events, undecided)``: one row per event with ``trip_id, run_id, signal_group, t_onset``
-        (s), ``d`` (m), ``v`` (m/s), ``tts`` (s), ``fv_present``, ``yellow`` (s, yellow duration) and
-        ``stop`` (bool); and the number of events left out because the record ended first.
+        ``(events, undecided)``: one row per event (and sample) with ``trip_id, run_id, signal_group,
+        t_onset`` (s), ``t`` (s, the sample's time; ``t_onset`` at onset), ``elapsed`` (s since onset),
+        ``d`` (m), ``v`` (m/s), ``tts`` (s), ``fv_present``, ``yellow`` (s, yellow duration) and
+        ``stop`` (bool, the event's outcome); and the number of events left out because the record
+        ended first.
     """
     tr = corpus.tracks
     suffix = "_true" if use_truth and "d_true" in tr else ""
@@ -76,9 +82,19 @@ def yellow_onset_events(corpus: Corpus, spec: EventSpec = EventSpec(), use_truth
                     undecided += 1
                     continue
                 stop = rest.size > 0 and (past.size == 0 or rest[0] < past[0])
-                rows.append((trip_id, run, group, onsets[j], d[i], v[i], d[i] / v[i], bool(fv_all[rows_i][i]),
-                             durations[j], stop))
-    events = pd.DataFrame(rows, columns=["trip_id", "run_id", "signal_group", "t_onset", "d", "v", "tts",
+                samples = [i]
+                if every is not None:
+                    for t_k in onsets[j] + every * np.arange(1, int(durations[j] / every) + 1):
+                        k = int(np.searchsorted(t, t_k - 1e-6))
+                        if k >= len(t) or t[k] - t_k > spec.max_sample_gap or t[k] >= onsets[j] + durations[j]:
+                            break
+                        if d[k] <= 0 or v[k] <= spec.min_speed:
+                            break
+                        samples.append(k)
+                for k in samples:
+                    rows.append((trip_id, run, group, onsets[j], t[k], t[k] - t[i], d[k], v[k], d[k] / v[k],
+                                 bool(fv_all[rows_i][k]), durations[j], stop))
+    events = pd.DataFrame(rows, columns=["trip_id", "run_id", "signal_group", "t_onset", "t", "elapsed", "d", "v", "tts",
                                          "fv_present", "yellow", "stop"])
     return events, undecided
 

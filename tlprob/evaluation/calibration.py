@@ -22,6 +22,8 @@ import numpy as np
 from scipy.optimize import minimize
 from scipy.special import expit, logit
 
+from tlprob.policy.decision import fit_logistic
+
 LEVELS = (0.5, 0.8, 0.9, 0.95)
 SCALES = np.exp(np.linspace(np.log(0.3), np.log(5.0), 57))
 
@@ -109,14 +111,7 @@ class LogisticStopModel:
             stop: (N,) whether the vehicle stopped (bool or 0/1).
             l2: penalty on the squared slopes ``w1, w2`` (the intercept is not penalised).
         """
-        X = np.column_stack([np.ones(len(tts)), tts, v])
-        y = np.asarray(stop, float)
-
-        def nll(w):
-            z = X @ w
-            return np.mean(np.logaddexp(0, z) - y * z) + l2 * np.sum(w[1:] ** 2)
-
-        return cls(minimize(nll, np.zeros(3), method="BFGS").x)
+        return cls(fit_logistic(np.column_stack([tts, v]), stop, l2))
 
     def predict(self, tts: np.ndarray, v: np.ndarray) -> np.ndarray:
         """P(stop) for times to the stop line ``tts`` (s) and speeds ``v`` (m/s) at yellow onset, broadcast together."""

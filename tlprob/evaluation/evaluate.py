@@ -21,7 +21,8 @@ from tlprob.evaluation.ablation import EvaluationSet, ParticleMedian, ablation_t
 from tlprob.evaluation.baselines import IDM, ConstantAcceleration, ConstantVelocity, fit_idm
 from tlprob.evaluation.calibration import LEVELS, LogisticStopModel, Recalibrator, apply_platt, fit_platt
 from tlprob.evaluation.inputs import causal_requests
-from tlprob.evaluation.metrics import auc, brier, central_interval_coverage, crps, energy_score, expected_calibration_error, pit
+from tlprob.evaluation.metrics import (auc, brier, central_interval_coverage, cluster_bootstrap_ci, crps, energy_score,
+                                       expected_calibration_error, pit)
 from tlprob.inference.forecaster import Forecaster
 from tlprob.policy.features import VARIANTS
 
@@ -224,7 +225,9 @@ def _event_probabilities(corpus: Corpus, short, forecaster: Forecaster, config: 
 
     The forecast starts at the first grid time at or after onset, from the causal history, over
     ``passstop_horizon`` seconds; P(stop) is the share of particles that have not passed the line by
-    then (any driver within ``max_tts`` of the line who goes has passed it by then). Events whose record
+    then (:meth:`tlprob.inference.forecast.Forecast.stop_bound`; any driver within ``max_tts`` of the
+    line who goes has passed it by then), after the forecaster's decision model mixed the modes;
+    ``p_rollout`` is the rollout's own share before it. Events whose record
     ends before the horizon are left out and counted per split in ``attrs["left_out"]``.
     """
     events, _ = yellow_onset_events(corpus)
@@ -240,13 +243,15 @@ def _event_probabilities(corpus: Corpus, short, forecaster: Forecaster, config: 
         left_out[name] = int((~found).sum())  # recorded less than the horizon beyond onset (near-line passers)
         ev = ev[found].reset_index(drop=True)
         if name not in forecast_splits:
-            rows.append(ev.assign(p_model=np.nan))
+            rows.append(ev.assign(p_model=np.nan, p_rollout=np.nan))
             continue
         request = causal_requests(corpus.tracks, windows, np.arange(len(windows)))
-        probs = [1.0 - forecaster.forecast(request.take(slice(lo, lo + 40)), horizon=config.passstop_horizon,
-                                           n_particles=config.particles, seed=config.seed + lo).modes()["p_pass"].to_numpy()
-                 for lo in range(0, len(ev), 40)]
-        rows.append(ev.assign(p_model=np.concatenate(probs) if probs else np.empty(0)))
+        modes = [forecaster.forecast(request.take(slice(lo, lo + 40)), horizon=config.passstop_horizon,
+                                     n_particles=config.particles, seed=config.seed + lo).modes() for lo in range(0, len(ev), 40)]
+        modes = pd.concat(modes, ignore_index=True) if modes else pd.DataFrame({"p_stop_bound": np.empty(0)})
+        p_model = modes["p_stop_bound"].to_numpy()
+        p_rollout = modes["p_stop_rollout"].to_numpy() if "p_stop_rollout" in modes else p_model
+        rows.append(ev.assign(p_model=p_model, p_rollout=p_rollout))
     table = pd.concat(rows, ignore_index=True)
     table.attrs["left_out"] = left_out
     return table
@@ -282,13 +287,20 @@ def _pass_stop(corpus: Corpus, short, models_dir, config: EvaluationConfig, cali
 
 
 def passstop_scores(table: pd.DataFrame, split: str = "test") -> pd.DataFrame:
-    """Brier, ECE, AUC of each P(stop) column on ``split`` (``test``, or ``calibration test``)."""
+    """Brier, ECE, AUC of each P(stop) column on ``split`` (``test``, or ``calibration test``), and each
+    column's Brier minus the logistic model's on the same events with a 95 % interval from resampling
+    whole simulation runs (:func:`cluster_bootstrap_ci`)."""
     t = table[table.split == split]
-    y = t["stop"].to_numpy()
+    y = t["stop"].to_numpy().astype(float)
+    base = (t["p_logistic"].to_numpy() - y) ** 2
     rows = {}
-    for col, label in (("p_model", "MDN forecast"), ("p_model_recalibrated", "MDN forecast, recalibrated"), ("p_logistic", "logistic (tts, v)")):
+    for col, label in (("p_rollout", "MDN rollout alone"), ("p_model", "MDN forecast"),
+                       ("p_model_recalibrated", "MDN forecast, recalibrated"), ("p_logistic", "logistic (tts, v)")):
         p = t[col].to_numpy()
-        rows[label] = {"events": len(t), "brier": brier(p, y), "ece": expected_calibration_error(p, y), "auc": auc(p, y)}
+        diff = (p - y) ** 2 - base
+        lo, hi = cluster_bootstrap_ci(diff, t["run_id"].to_numpy()) if len(t) else (np.nan, np.nan)
+        rows[label] = {"events": len(t), "brier": brier(p, y), "ece": expected_calibration_error(p, y), "auc": auc(p, y),
+                       "brier_minus_logistic": float(diff.mean()) if len(t) else np.nan, "ci95_lo": lo, "ci95_hi": hi}
     return pd.DataFrame(rows).T
 
 

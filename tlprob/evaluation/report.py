@@ -119,8 +119,8 @@ def build_figures(ev: Evaluation) -> dict:
     rel_data = {}
     for ax, split in zip(axes[0], splits):
         ps = ev.passstop[ev.passstop.split == split]
-        for col, label, marker in (("p_model", "MDN forecast", "o"), ("p_model_recalibrated", "MDN recalibrated", "s"),
-                                   ("p_logistic", "logistic (tts, v)", "^")):
+        for col, label, marker in (("p_rollout", "MDN rollout alone", "x"), ("p_model", "MDN forecast", "o"),
+                                   ("p_model_recalibrated", "MDN recalibrated", "s"), ("p_logistic", "logistic (tts, v)", "^")):
             r = reliability(ps[col].to_numpy(), ps["stop"].to_numpy())
             ax.plot(r[:, 0], r[:, 1], marker + "-", label=label, ms=4)
             rel_data[f"{split} / {label}"] = r.round(4).tolist()

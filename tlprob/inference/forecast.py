@@ -64,6 +64,13 @@ class Forecast:
         """P, the particles per vehicle (1 for a deterministic forecast)."""
         return self.d.shape[1]
 
+    def resampled(self, ancestors: np.ndarray) -> "Forecast":
+        """The forecast of particles ``ancestors`` (B, P') (indices into each vehicle's P particles)."""
+        pick = lambda x: None if x is None else np.take_along_axis(x, ancestors[..., None], axis=1)
+        return Forecast(times=self.times, d=pick(self.d), v=pick(self.v), a=pick(self.a), d0=self.d0, v0=self.v0,
+                        tl_phase=pick(self.tl_phase) if self.tl_phase.ndim == 3 else self.tl_phase,
+                        signal_status=self.signal_status, fv_d=pick(self.fv_d), fv_v=pick(self.fv_v), meta=dict(self.meta))
+
     # ------------------------------------------------------------------ views
     def dataset(self):
         """Particles as an xarray Dataset with dims ``(vehicle, particle, time)``."""
@@ -137,14 +144,30 @@ class Forecast:
         red = np.take_along_axis(phase, k[..., None], axis=-1)[..., 0] == int(Phase.R)
         return outcome, (outcome == 1) & red
 
+    def stop_bound(self) -> np.ndarray:
+        """Per particle (B, P): bound to stop -- it has not passed by the end of the horizon: it stopped,
+        or is undecided, still short of ``overshoot`` metres past the line (the stop mode of the
+        forecaster's decision model; a driver still creeping toward the line 8 s after yellow onset
+        is a stopper, and over a 5 s horizon one short of the line is rarely a red-light runner)."""
+        outcome, _ = self.outcomes()
+        return outcome != 1
+
     def modes(self) -> pd.DataFrame:
         """Per vehicle: probabilities of pass, stop, undecided and the red-light-violation rate.
 
-        Vehicles already past the line at t0 (``approaching`` False) trivially pass.
+        Vehicles already past the line at t0 (``approaching`` False) trivially pass. ``p_stop_bound`` is
+        the share of :meth:`stop_bound` particles, ``p_stop + p_undecided``. Where the forecaster mixed the modes with its decision model (``meta["decision"]``),
+        ``decision_applied`` says so, ``p_stop_bound`` is the decision model's P(stop) and
+        ``p_stop_rollout`` the rollout's own share before the mixing.
         """
         outcome, red = self.outcomes()
-        return pd.DataFrame({"approaching": self.d0 > 0, "p_pass": (outcome == 1).mean(1), "p_stop": (outcome == 0).mean(1),
-                             "p_undecided": (outcome == -1).mean(1), "red_violation_rate": red.mean(1)})
+        table = pd.DataFrame({"approaching": self.d0 > 0, "p_pass": (outcome == 1).mean(1), "p_stop": (outcome == 0).mean(1),
+                              "p_undecided": (outcome == -1).mean(1), "p_stop_bound": self.stop_bound().mean(1),
+                              "red_violation_rate": red.mean(1)})
+        if "decision" in self.meta:
+            table["decision_applied"] = self.meta["decision"]["applied"]
+            table["p_stop_rollout"] = self.meta["decision"]["p_stop_rollout"]
+        return table
 
     def mode_mean(self, mode: str, var: str = "d") -> np.ndarray:
         """Mean trajectory (B, F) of the particles in ``mode`` (``pass``, ``stop``, ``undecided``); NaN if none."""

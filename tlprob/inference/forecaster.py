@@ -12,7 +12,9 @@ day and either the signal over the horizon or where to read it (run, signal grou
 :meth:`Forecaster.forecast` draws particles from :func:`trajectory_model` under a particle plate
 (the MDN policy), :meth:`Forecaster.most_probable` rolls the deterministic policy out through the
 same model (both evaluated by the compiled kernel of :mod:`tlprob.inference.fast` by default: the same
-trajectories, faster); :meth:`Forecaster.condition` weights particles by new measurements (the model's
+trajectories, faster). For drivers deciding at a yellow light, the particles of each mode (pass,
+stop) are weighted to the probabilities of the decision model (:mod:`tlprob.policy.decision`) and
+resampled. :meth:`Forecaster.condition` weights particles by new measurements (the model's
 observation sites), resamples and re-forecasts.
 """
 
@@ -29,12 +31,14 @@ from pyro import poutine
 from pyro.poutine.util import site_is_subsample
 
 from tlprob.config import DEFAULT_GRID, TimeGrid
+from tlprob.data.schema import Phase
 from tlprob.data.signals import SignalTimeline
 from tlprob.errors import DataError
 from tlprob.inference.fast import compiled_rollout
 from tlprob.inference.forecast import Forecast
 from tlprob.inference.model import RolloutInputs, trajectory_model
 from tlprob.inference.signal_future import FALLBACKS, signal_future
+from tlprob.policy.decision import StopDecisionModel, deciding, request_features
 from tlprob.policy.features import VARIANTS, variant_blocks
 from tlprob.policy.modelfile import load_policy
 from tlprob.tracking.models import TrackerParams
@@ -171,10 +175,18 @@ class Forecaster:
             :mod:`tlprob.inference.signal_future`): ``"sample"``, ``"hold"`` or ``"error"``.
         grid: time grid (must match the models').
         tracker: measurement model used by :meth:`condition` and :meth:`request_from_tracks`.
+        decision: mix the modes of drivers deciding at a yellow light with the decision model's
+            P(stop) (``models_dir/decision.json``); False: the rollout's own mode shares. Only the
+            TL-aware variants (All, NoFV) can: the decision model reads the signal.
     """
 
+    #: Particles drawn per particle returned for a batch with a deciding driver, so that the rarer
+    #: mode keeps distinct particles when it is weighted up.
+    DECISION_OVERSAMPLE = 4
+
     def __init__(self, models_dir: str | Path | None = None, variant: str = "All", fv_variant: str = "NoFV",
-                 fallback: str = "sample", grid: TimeGrid = DEFAULT_GRID, tracker: TrackerParams = TrackerParams()):
+                 fallback: str = "sample", grid: TimeGrid = DEFAULT_GRID, tracker: TrackerParams = TrackerParams(),
+                 decision: bool = True):
         if variant not in VARIANTS or fv_variant not in VARIANTS:
             raise ValueError(f"The 'variant' and 'fv_variant' parameters of Forecaster must be in {VARIANTS}. "
                              f"Got {variant!r}, {fv_variant!r} instead.")
@@ -184,14 +196,18 @@ class Forecaster:
         self.fallback, self.grid, self.tracker = fallback, grid, tracker
         self._nets: dict[str, torch.nn.Module] = {}
         self._packed: dict = {}
+        self._decision = StopDecisionModel.load(self._models_dir()) if decision and variant_blocks(variant)[1] else None
+
+    def _models_dir(self) -> Path:
+        from tlprob.policy import default_models_dir
+
+        return Path(self.models_dir or default_models_dir())
 
     # ------------------------------------------------------------------ models
     def _net(self, head: str, variant: str):
         key = f"{head}_{variant}"
         if key not in self._nets:
-            from tlprob.policy import default_models_dir
-
-            net, meta = load_policy(Path(self.models_dir or default_models_dir()) / key)
+            net, meta = load_policy(self._models_dir() / key)
             if abs(meta["dt"] - self.grid.dt) > 1e-9:
                 raise DataError("bad_model_file", f"model step {meta['dt']} s does not match the grid's {self.grid.dt} s",
                                 source=key)
@@ -226,7 +242,11 @@ class Forecaster:
                  n_particles: int = 1000, seed: int = 0, compiled: bool | None = None) -> Forecast:
         """Particles from the probabilistic (MDN) model: ``n_particles`` per vehicle over ``horizon`` s.
 
-        Same ``seed``, same particles. ``compiled`` evaluates the model with the kernel of
+        Same ``seed``, same particles. Where a driver is deciding at a yellow light
+        (:func:`tlprob.policy.decision.deciding`), ``DECISION_OVERSAMPLE`` times as many particles are
+        drawn for the batch, weighted so that the stop-bound ones carry the decision model's P(stop),
+        and ``n_particles`` of them resampled (systematically); ``meta["decision"]`` says where it
+        applied, with both probabilities. ``compiled`` evaluates the model with the kernel of
         :mod:`tlprob.inference.fast` (the same particles for the same seed, tested; about 2x faster),
         ``False`` runs the Pyro model itself; by default the kernel, unless the FV policy reads a
         front vehicle of its own (which the kernel does not roll out).
@@ -253,6 +273,13 @@ class Forecaster:
             inputs, phase, status = prepared
         if head == "det":
             inputs = replace(inputs, x0_cov=None)
+        p_stop = self._decide(request, phase, inputs) if head == "mdn" and condition is None else None
+        if p_stop is not None:
+            particles *= self.DECISION_OVERSAMPLE
+            if phase.ndim == 3:  # sampled signal futures, one per particle: each serves DECISION_OVERSAMPLE particles
+                k = self.DECISION_OVERSAMPLE
+                phase = np.concatenate([phase] * k, 0)
+                inputs = replace(inputs, tl_phase=inputs.tl_phase.repeat(k, 1, 1), tl_elapsed=inputs.tl_elapsed.repeat(k, 1, 1))
         hv, fv = self._net(head, self.variant), self._net(head, self.fv_variant)
         torch.default_generator.manual_seed(seed)  # the CPU stream only: torch.manual_seed also seeds lazy GPU state (0.2 ms)
         model = trajectory_model if condition is None else poutine.condition(trajectory_model, data=condition)
@@ -272,7 +299,47 @@ class Forecaster:
             fv_v=np.where(fv_mask, to_np(out["fv_v"]), np.nan) if has_fv else None,
             meta={"model": f"{head}_{self.variant}", "fv_model": f"{head}_{self.fv_variant}", "seed": seed,
                   "particles": particles or 1, "deterministic": head == "det", "horizon_s": horizon})
+        if p_stop is not None:
+            result = self._mix_modes(result, p_stop, particles // self.DECISION_OVERSAMPLE, np.random.default_rng([seed, 2]))
         return result
+
+    def _decide(self, request: ForecastRequest, phase: np.ndarray, inputs: RolloutInputs) -> np.ndarray | None:
+        """P(stop) (B,) of the decision model where it applies (NaN elsewhere), or None if it applies nowhere."""
+        if self._decision is None:
+            return None
+        phase0 = phase[..., 0] if phase.ndim == 2 else phase[0, :, 0]
+        d0, v0 = request.d_hist[:, -1], request.v_hist[:, -1]
+        mask = deciding(phase0 == int(Phase.Y), d0, v0)
+        if not mask.any():
+            return None
+        elapsed = inputs.tl_elapsed[..., 0].numpy()
+        elapsed0 = elapsed if elapsed.ndim == 1 else elapsed[0]
+        X = request_features(request.d_hist, request.v_hist, self.grid.dt, elapsed0)
+        return np.where(mask, self._decision.predict(X), np.nan)
+
+    def _mix_modes(self, result: Forecast, p_stop: np.ndarray, particles: int, rng: np.random.Generator) -> Forecast:
+        """``particles`` of ``result``'s per vehicle, resampled so that the stop-bound share is ``p_stop``
+        where it is finite (and the rollout has particles of both modes), uniformly elsewhere
+        (:meth:`Forecast.stop_bound`: has not passed the line by the end of the horizon).
+        """
+        stop_bound = result.stop_bound()  # (B, P)
+        share = stop_bound.mean(1)
+        applied = np.isfinite(p_stop) & (share > 0) & (share < 1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            w = np.where(stop_bound, (p_stop / share)[:, None], ((1 - p_stop) / (1 - share))[:, None])
+        w = np.where(applied[:, None], w, 1.0)
+        # stop-bound particles first, so that each mode is one run of the CDF: systematic resampling then
+        # gives it floor or ceil of particles·P(mode) (scattered, its count could drift by several)
+        order = np.argsort(~stop_bound, axis=1, kind="stable")
+        w = np.take_along_axis(w, order, axis=1)
+        picked = _systematic_resample((w / w.sum(1, keepdims=True)).T, rng, particles).T  # (B, particles)
+        picked = rng.permuted(picked, axis=1)  # exchangeable again: no block of one mode first
+        ancestors = np.take_along_axis(order, picked, axis=1)
+        mixed = result.resampled(ancestors)
+        mixed.meta |= {"particles": particles, "decision": {
+            "applied": applied.tolist(), "p_stop": [float(p) if a else None for p, a in zip(p_stop, applied)],
+            "p_stop_rollout": share.tolist(), "oversample": self.DECISION_OVERSAMPLE}}
+        return mixed
 
     # ------------------------------------------------------------------ conditioning
     def condition(self, request: ForecastRequest, observations: np.ndarray, signals: SignalTimeline | None = None,
@@ -349,10 +416,11 @@ class Forecaster:
         return requests_from_tracks(tr, last.index.to_numpy(), origins, self.grid, self.tracker)
 
 
-def _systematic_resample(w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Systematic resampling of weights (P, B) (columns sum to 1) -> ancestor indices (P, B)."""
+def _systematic_resample(w: np.ndarray, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
+    """Systematic resampling of weights (P, B) (columns sum to 1) -> ``n`` (default P) ancestor indices (n, B)."""
     P, B = w.shape
-    u = (rng.random(B) + np.arange(P)[:, None]) / P
+    n = P if n is None else n
+    u = (rng.random(B) + np.arange(n)[:, None]) / n
     cdf = np.cumsum(w, 0)
     cdf[-1] = 1.0
     return np.stack([np.searchsorted(cdf[:, b], u[:, b]) for b in range(B)], 1)

@@ -268,3 +268,47 @@ def train_all(tracked, out_dir: str | os.PathLike, configs: list[PolicyConfig], 
                 bar.set_postfix(last=res["model"])
     bar.close()
     return sorted(results, key=lambda r: r["model"])
+
+
+def fit_decision(tracked, out_dir: str | os.PathLike, every: float = 0.4, tracker=None) -> dict:
+    """Fit the pass/stop decision model (:mod:`tlprob.policy.decision`) on the training split's yellow
+    lights and write ``out_dir/decision.json``.
+
+    Samples: each yellow-onset event of a training trip at onset and every ``every`` s while the light
+    is yellow (:func:`tlprob.data.events.yellow_onset_events`), with the features of a causal request
+    at that time (the tracker on the measurements up to it, as the forecaster sees them) where the
+    decision model applies; labels: the event's outcome.
+
+    Returns:
+        What it was fitted on, and its Brier score at the validation split's yellow onsets.
+    """
+    from tlprob.data.events import yellow_onset_events
+    from tlprob.data.windows import assign_splits
+    from tlprob.inference.data import SPLIT_SEED
+    from tlprob.inference.history import requests_from_tracks
+    from tlprob.policy.decision import StopDecisionModel, deciding, request_features
+    from tlprob.tracking import TrackerParams
+
+    from tlprob.config import DEFAULT_GRID as grid
+
+    tracker = tracker or TrackerParams()
+    tracks = tracked.tracks
+    events, _ = yellow_onset_events(tracked, every=every)
+    split = events["trip_id"].map(assign_splits(tracks, seed=SPLIT_SEED)).to_numpy()
+    start = events["trip_id"].map(tracks.groupby("trip_id")["time"].min()).to_numpy()
+    events = events[(events["t"].to_numpy() - start >= grid.history_s + 1e-6) & np.isin(split, ["train", "val"])]
+    split = events["trip_id"].map(assign_splits(tracks, seed=SPLIT_SEED)).to_numpy()
+    request = requests_from_tracks(tracks, events["trip_id"].to_numpy(), events["t"].to_numpy(), grid, tracker, lookback=10.0)
+    X = request_features(request.d_hist, request.v_hist, grid.dt, events["elapsed"].to_numpy())
+    use = deciding(np.ones(len(events), bool), request.d_hist[:, -1], request.v_hist[:, -1])
+    stop = events["stop"].to_numpy()
+    train = use & (split == "train")
+    fitted_on = {"samples": int(train.sum()), "events": int((train & (events["elapsed"].to_numpy() == 0)).sum()),
+                 "stop_share": float(stop[train].mean()), "every_s": every}
+    model = StopDecisionModel.fit(X[train], stop[train], fitted_on)
+    val = use & (split == "val") & (events["elapsed"].to_numpy() == 0)
+    if val.any():
+        fitted_on["val_onset_events"] = int(val.sum())
+        fitted_on["val_onset_brier"] = float(np.mean((model.predict(X[val]) - stop[val]) ** 2))
+    model.save(out_dir)
+    return fitted_on

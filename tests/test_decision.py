@@ -1,0 +1,124 @@
+"""The pass/stop decision model: its samples, its fit, its file, and how the forecaster mixes the modes with it."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.special import expit
+
+from tlprob import DataError, Forecaster, ForecastRequest
+from tlprob.data.events import EventSpec, yellow_onset_events
+from tlprob.data.schema import Phase
+from tlprob.policy.decision import FEATURES, TTS_CAP, StopDecisionModel, decision_features, fit_logistic
+
+G, Y, R = int(Phase.G), int(Phase.Y), int(Phase.R)
+
+
+def test_yellow_samples_follow_each_event_through_the_yellow(corpus):
+    onsets, undecided = yellow_onset_events(corpus)
+    samples, undecided_too = yellow_onset_events(corpus, every=0.4)
+    assert undecided_too == undecided
+    first = samples[samples["elapsed"] == 0].reset_index(drop=True)
+    assert first[onsets.columns].equals(onsets)  # the onset rows are the events themselves
+    later = samples[samples["elapsed"] > 0]
+    assert len(later) > len(onsets)  # most events are sampled again while the light is yellow
+    assert (later["elapsed"] < later["yellow"]).all() and (later["d"] > 0).all() and (later["v"] > EventSpec().min_speed).all()
+    steps = later["elapsed"] / 0.4
+    assert np.abs(steps - steps.round()).max() < 0.15 / 0.4  # on the 0.4 s raster, up to the sample gap
+    assert (samples.groupby(["trip_id", "t_onset"])["stop"].nunique() == 1).all()  # one outcome per event
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(30, 400), st.floats(-3, 3))
+def test_logistic_fit_matches_the_base_rate_and_recovers_weights(seed, n, bias):
+    """With an unpenalised intercept the fitted probabilities average to the observed rate (the
+    intercept's score equation); with much data the weights come back."""
+    rng = np.random.default_rng(seed)
+    X = rng.standard_normal((n, 3))
+    y = rng.random(n) < expit(bias + X @ np.array([1.5, -1.0, 0.0]))
+    if y.all() or not y.any():
+        return
+    w = fit_logistic(X, y)
+    assert expit(w[0] + X @ w[1:]).mean() == pytest.approx(y.mean(), abs=1e-4)
+
+
+def test_logistic_fit_recovers_known_weights():
+    rng = np.random.default_rng(0)
+    X = rng.standard_normal((40_000, 3))
+    truth = np.array([0.5, 1.5, -1.0, 0.0])
+    y = rng.random(len(X)) < expit(truth[0] + X @ truth[1:])
+    np.testing.assert_allclose(fit_logistic(X, y, l2=0.0), truth, atol=0.05)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.floats(-50, 300), st.floats(0, 40), st.floats(-9, 4), st.floats(0, 6))
+def test_decision_features_are_finite_and_bounded(d, v, a, elapsed):
+    x = decision_features([d], [v], [a], [elapsed])[0]
+    assert x.shape == (len(FEATURES),) and np.isfinite(x).all()
+    named = dict(zip(FEATURES, x))
+    assert abs(named["tts"]) <= TTS_CAP and 0 <= named["demand"] <= 10 and (d > 0 or named["demand"] == 0)
+
+
+def test_decision_model_file_round_trips_and_refuses_bad_files(tmp_path):
+    rng = np.random.default_rng(1)
+    X = rng.standard_normal((200, len(FEATURES)))
+    model = StopDecisionModel.fit(X, rng.random(200) < expit(X[:, 0]), {"samples": 200})
+    model.save(tmp_path)
+    back = StopDecisionModel.load(tmp_path)
+    np.testing.assert_array_equal(back.predict(X), model.predict(X))
+    body = json.loads((tmp_path / "decision.json").read_text())
+    (tmp_path / "decision.json").write_text(json.dumps(body | {"features": ["tts", "v"]}))
+    with pytest.raises(DataError, match="bad_model_file"):
+        StopDecisionModel.load(tmp_path)
+    (tmp_path / "decision.json").write_text(json.dumps(body)[:50])
+    with pytest.raises(DataError, match="bad_model_file"):
+        StopDecisionModel.load(tmp_path)
+    with pytest.raises(DataError, match="decision model not found"):
+        StopDecisionModel.load(tmp_path / "elsewhere")
+    with pytest.raises(DataError, match="at least 20"):
+        StopDecisionModel.fit(X[:10], np.arange(10) % 2 == 0)
+
+
+def _request(d0, v0, phases, F=40, n=10, dt=0.2):
+    d = d0 + v0 * dt * np.arange(n - 1, -1, -1)
+    phase, elapsed = np.empty((1, F), np.int64), np.empty((1, F))
+    for ph, k0, e0 in phases:
+        phase[0, k0:] = ph
+        elapsed[0, k0:] = e0 + dt * np.arange(F - k0)
+    return ForecastRequest.from_arrays(d, np.full(n, v0), 17.0, x0_cov=np.diag([0.02, 0.003]), tl_phase=phase,
+                                       tl_elapsed=elapsed)
+
+
+def test_a_deciding_driver_stops_with_the_decision_models_probability():
+    forecaster = Forecaster()
+    yellow = _request(45.0, 15.0, [(Y, 0, 0.0), (R, 18, 0.0)])  # 3 s from the line at yellow onset
+    result = forecaster.forecast(yellow, horizon=8.0, n_particles=1000, seed=0)
+    decision = result.meta["decision"]
+    assert decision["applied"] == [True] and result.n_particles == 1000
+    p = decision["p_stop"][0]
+    assert 0.1 < p < 0.9
+    modes = result.modes().iloc[0]
+    # stop-bound particles (not past the line 8 s later) carry P(stop): systematic resampling leaves the
+    # share within a particle of it
+    assert modes.p_stop_bound == pytest.approx(p, abs=1.5e-3) and modes.p_stop > p - 0.05
+    assert modes.p_stop_bound == pytest.approx(1 - modes.p_pass)
+    assert modes.p_stop_rollout == pytest.approx(decision["p_stop_rollout"][0])
+    again = forecaster.forecast(yellow, horizon=8.0, n_particles=1000, seed=0)
+    np.testing.assert_array_equal(again.d, result.d)  # same seed, same particles
+    # the rollout's own mode shares without the decision model
+    alone = Forecaster(decision=False).forecast(yellow, horizon=8.0, n_particles=4000, seed=0)
+    assert "decision" not in alone.meta and alone.modes().iloc[0].p_stop == pytest.approx(modes.p_stop_rollout, abs=0.02)
+
+
+def test_drivers_not_deciding_and_variants_blind_to_the_signal_are_left_to_the_rollout():
+    green = _request(45.0, 15.0, [(G, 0, 10.0)], F=25)
+    a, b = Forecaster().forecast(green, n_particles=300, seed=3), Forecaster(decision=False).forecast(green, n_particles=300, seed=3)
+    np.testing.assert_array_equal(a.d, b.d)
+    assert "decision" not in a.meta
+    yellow = _request(45.0, 15.0, [(Y, 0, 0.0), (R, 18, 0.0)], F=25)
+    assert "decision" not in Forecaster(variant="NoTL").forecast(yellow, n_particles=100, seed=0).meta
+    assert "decision" in Forecaster(variant="NoFV").forecast(yellow, n_particles=100, seed=0).meta

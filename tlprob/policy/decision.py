@@ -1,0 +1,146 @@
+"""The pass/stop decision at a yellow light: a logistic model of P(stop) on the state at t0.
+
+A particle rollout of the per-step MDN policy has no persistent intent: whether a particle stops
+emerges from some 40 independent action draws, and the share of stopping particles ranks yellow-light
+drivers worse than a logistic model on their time to the stop line and speed (AUC 0.86 against 0.90
+on 529 held-out events). The forecaster therefore mixes the rollout's trajectories of each mode with
+the probabilities of this *decision model* (:meth:`tlprob.Forecaster.forecast`):
+``p(trajectory) = P(stop)·p_MDN(trajectory | stop) + P(pass)·p_MDN(trajectory | pass)``.
+
+It applies while the light is yellow at t0 and the vehicle approaches the line (``d > 0``) faster than
+:attr:`EventSpec.min_speed <tlprob.data.events.EventSpec>` within ``MAX_TTS`` seconds of it: the
+drivers who are deciding, or have just decided. Its features (:data:`FEATURES`) are what the
+forecaster knows at t0: the tracker's ``d``, ``v`` and recent acceleration, the needed deceleration of
+the stop-line feature and the time since yellow onset (SPaT). It reads the signal, so only the
+TL-aware variants (All, NoFV) use it, and no front vehicle, so both use the same one (a front vehicle
+at onset did not improve the fit: Brier 0.1256 with it and without on 529 held-out events).
+It is fitted by penalised maximum likelihood on yellow-light samples of the training split
+(:func:`tlprob.inference.train.fit_decision`) and stored as JSON beside the policies.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.optimize import minimize
+from scipy.special import expit
+
+from tlprob.data.events import EventSpec
+from tlprob.data.io import atomic_write
+from tlprob.errors import DataError
+from tlprob.policy.features import A_REQ_CAP, stop_line_feature
+
+#: The decision model applies to vehicles at most this many seconds (d / v) from the line at t0, s.
+MAX_TTS = 8.0
+#: Times to the line are capped at ± this in the features, s.
+TTS_CAP = 12.0
+FEATURES = ("tts", "v", "demand", "accel", "elapsed")
+FILE_NAME = "decision.json"
+FORMAT_VERSION = 1
+
+
+def decision_features(d, v, accel, elapsed) -> np.ndarray:
+    """The features (N, len(FEATURES)) of :data:`FEATURES` (SI units).
+
+    Args:
+        d, v: (N,) distance to the stop line (m) and speed (m/s) at t0.
+        accel: (N,) mean acceleration over the last 0.4 s, m/s².
+        elapsed: (N,) time since yellow onset, s.
+    """
+    d, v = np.asarray(d, float), np.asarray(v, float)
+    demand = A_REQ_CAP * stop_line_feature(torch.as_tensor(d), torch.as_tensor(v))[..., 0].numpy()
+    return np.column_stack([np.clip(d / np.maximum(v, 0.1), -TTS_CAP, TTS_CAP), v, demand, np.asarray(accel, float),
+                            np.asarray(elapsed, float)])
+
+
+def request_features(d_hist: np.ndarray, v_hist: np.ndarray, dt: float, elapsed: np.ndarray) -> np.ndarray:
+    """:func:`decision_features` from histories (B, H) on a grid of step ``dt`` s (the last sample is t0)."""
+    accel = (v_hist[:, -1] - v_hist[:, -3]) / (2 * dt)
+    return decision_features(d_hist[:, -1], v_hist[:, -1], accel, elapsed)
+
+
+def deciding(phase_is_yellow: np.ndarray, d: np.ndarray, v: np.ndarray, spec: EventSpec = EventSpec()) -> np.ndarray:
+    """(N,) where the decision model applies: yellow at t0, approaching faster than ``spec.min_speed``
+    within ``MAX_TTS`` s of the line."""
+    d, v = np.asarray(d, float), np.asarray(v, float)
+    return np.asarray(phase_is_yellow, bool) & (d > 0) & (v > spec.min_speed) & (d <= MAX_TTS * v)
+
+
+def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1e-3) -> np.ndarray:
+    """Weights ``w`` (1 + F,) of ``P(y) = expit(w0 + X·w[1:])`` by L2-penalised maximum likelihood (BFGS);
+    the intercept is not penalised. ``X`` (N, F) should be standardised for the penalty to be fair."""
+    Z = np.column_stack([np.ones(len(X)), X])
+    y = np.asarray(y, float)
+
+    def nll(w):
+        z = Z @ w
+        return np.mean(np.logaddexp(0, z) - y * z) + l2 * np.sum(w[1:] ** 2)
+
+    def grad(w):
+        return Z.T @ (expit(Z @ w) - y) / len(y) + 2 * l2 * np.r_[0.0, w[1:]]
+
+    return minimize(nll, np.zeros(Z.shape[1]), jac=grad, method="BFGS").x
+
+
+@dataclass
+class StopDecisionModel:
+    """P(stop) of a deciding vehicle: ``expit(w0 + ((x - mean) / scale)·w[1:])`` on :data:`FEATURES`.
+
+    Attributes:
+        weights: (1 + F,) intercept and slopes.
+        mean, scale: (F,) standardisation of the features, from the training samples.
+        fitted_on: what it was fitted on (samples, events, stop share, training-data fingerprint).
+    """
+
+    weights: np.ndarray
+    mean: np.ndarray
+    scale: np.ndarray
+    fitted_on: dict
+
+    @classmethod
+    def fit(cls, X: np.ndarray, stop: np.ndarray, fitted_on: dict | None = None, l2: float = 1e-3) -> "StopDecisionModel":
+        """Fit on features (N, F) of :func:`decision_features` and outcomes ``stop`` (N,)."""
+        X = np.asarray(X, float)
+        if len(X) < 20 or len(np.unique(stop)) < 2:
+            raise DataError("too_short", f"the decision model needs at least 20 yellow-light samples with both outcomes; "
+                            f"got {len(X)}", source="decision model")
+        mean, scale = X.mean(0), np.where(X.std(0) > 0, X.std(0), 1.0)
+        w = fit_logistic((X - mean) / scale, stop, l2)
+        return cls(w, mean, scale, fitted_on or {})
+
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        """P(stop) (N,) for features (N, F)."""
+        return expit(self.weights[0] + ((np.asarray(X, float) - self.mean) / self.scale) @ self.weights[1:])
+
+    # ------------------------------------------------------------------ file
+    def save(self, directory: str | os.PathLike) -> Path:
+        """Write ``directory/decision.json`` atomically."""
+        path = Path(directory) / FILE_NAME
+        body = {"format_version": FORMAT_VERSION, "features": list(FEATURES), "max_tts": MAX_TTS,
+                "weights": self.weights.tolist(), "mean": self.mean.tolist(), "scale": self.scale.tolist(),
+                "fitted_on": self.fitted_on}
+        atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(body, indent=2)))
+        return path
+
+    @classmethod
+    def load(cls, directory: str | os.PathLike) -> "StopDecisionModel":
+        """Read ``directory/decision.json``; a missing, corrupt or mismatched file raises
+        :class:`tlprob.DataError` (rule ``bad_model_file``)."""
+        path = Path(directory) / FILE_NAME
+        if not path.is_file():
+            raise DataError("bad_model_file", "decision model not found (tlprob train writes it; or pass decision=False)",
+                            source=str(path))
+        try:
+            body = json.loads(path.read_text())
+            ok = (body["format_version"] == FORMAT_VERSION and body["features"] == list(FEATURES)
+                  and len(body["weights"]) == len(FEATURES) + 1 and len(body["mean"]) == len(body["scale"]) == len(FEATURES))
+        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as exc:
+            raise DataError("bad_model_file", f"not a decision model ({exc})", source=str(path)) from exc
+        if not ok:
+            raise DataError("bad_model_file", f"format version or features do not match {FEATURES}", source=str(path))
+        return cls(np.asarray(body["weights"]), np.asarray(body["mean"]), np.asarray(body["scale"]), body.get("fitted_on", {}))
