@@ -12,7 +12,7 @@ from tlprob import ForecastRequest
 from tlprob.data.schema import Phase
 from tlprob.evaluation.baselines import IDM, ConstantAcceleration, ConstantVelocity, IDMParams, fit_idm
 from tlprob.evaluation.calibration import LogisticStopModel, Recalibrator, apply_platt, fit_platt
-from tlprob.evaluation.metrics import (adn, auc, brier, central_interval_coverage, crps, energy_score,
+from tlprob.evaluation.metrics import (adn, auc, brier, central_interval_coverage, cluster_bootstrap_ci, crps, energy_score,
                                        expected_calibration_error, mae, pit, twae)
 
 
@@ -51,6 +51,19 @@ def test_probability_scores_by_hand():
     assert auc(p, y) == pytest.approx(2 / 3)  # positives 0.9, 0.8, 0.1 against the negative 0.3
     assert expected_calibration_error(np.full(10, 0.7), np.r_[np.ones(7), np.zeros(3)]) == pytest.approx(0.0)
     assert expected_calibration_error(np.full(4, 0.9), np.zeros(4)) == pytest.approx(0.9)
+
+
+def test_cluster_bootstrap_interval_widens_with_within_cluster_correlation():
+    rng = np.random.default_rng(3)
+    assert cluster_bootstrap_ci(np.full(50, 0.3), np.arange(50) % 5) == pytest.approx((0.3, 0.3))
+    effect = rng.standard_normal(20)  # 20 clusters of 50 events that share one effect
+    clusters = np.repeat(np.arange(20), 50)
+    shared = effect[clusters] + 0.1 * rng.standard_normal(1000)
+    lo, hi = cluster_bootstrap_ci(shared, clusters, seed=1)
+    assert lo < shared.mean() < hi
+    lo_iid, hi_iid = cluster_bootstrap_ci(shared, np.arange(1000), seed=1)  # each event its own cluster
+    assert hi - lo > 4 * (hi_iid - lo_iid)  # about sqrt(50) times wider: 20 effective samples, not 1000
+    assert hi - lo == pytest.approx(2 * 1.96 * effect.std() / np.sqrt(20), rel=0.3)
 
 
 def test_recalibration_fixes_an_overconfident_forecast():
@@ -188,7 +201,7 @@ def test_evaluation_with_an_independent_calibration_corpus_scores_its_test_split
     assert {"val", "test", "calibration train", "calibration test"} <= set(ps["split"])
     forecast = ps["split"] != "train"
     assert ps.loc[forecast, "p_model"].between(0, 1).all() and ps.loc[~forecast, "p_model"].isna().all()
-    assert ps.loc[forecast, "p_model_recalibrated"].between(0, 1).all()
+    assert ps.loc[forecast, "p_model_recalibrated"].between(0, 1).all() and ps.loc[forecast, "p_rollout"].between(0, 1).all()
     scores = passstop_scores(ps, "calibration test")
     assert (scores["events"] == (ps.split == "calibration test").sum()).all() and scores["brier"].between(0, 1).all()
     page = write_report(ev, tmp_path).read_text()

@@ -98,3 +98,17 @@ def auc(prob: np.ndarray, outcome: np.ndarray) -> float:
         return float("nan")
     ranks = rankdata(prob)
     return float((ranks[outcome].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+
+
+def cluster_bootstrap_ci(values: np.ndarray, clusters: np.ndarray, level: float = 0.95, resamples: int = 2000,
+                         seed: int = 0) -> tuple[float, float]:
+    """Percentile interval of the mean of ``values`` (N,) under resampling whole ``clusters`` (N,) with
+    replacement (e.g. simulation runs, whose events share signal cycles and traffic)."""
+    values = np.asarray(values, float)
+    _, inverse = np.unique(np.asarray(clusters), return_inverse=True)
+    sums, counts = np.bincount(inverse, values), np.bincount(inverse)
+    rng = np.random.default_rng(seed)
+    pick = rng.integers(0, len(sums), (resamples, len(sums)))
+    means = sums[pick].sum(1) / counts[pick].sum(1)
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
