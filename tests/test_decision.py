@@ -119,6 +119,8 @@ def test_drivers_not_deciding_and_variants_blind_to_the_signal_are_left_to_the_r
     a, b = Forecaster().forecast(green, n_particles=300, seed=3), Forecaster(decision=False).forecast(green, n_particles=300, seed=3)
     np.testing.assert_array_equal(a.d, b.d)
     assert "decision" not in a.meta
+    modes = a.modes()
+    assert not modes.decision_applied.any() and (modes.p_stop_rollout == modes.p_stop_bound).all()
     yellow = _request(45.0, 15.0, [(Y, 0, 0.0), (R, 18, 0.0)], F=25)
     assert "decision" not in Forecaster(variant="NoTL").forecast(yellow, n_particles=100, seed=0).meta
     assert "decision" in Forecaster(variant="NoFV").forecast(yellow, n_particles=100, seed=0).meta

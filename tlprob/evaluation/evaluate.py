@@ -248,10 +248,8 @@ def _event_probabilities(corpus: Corpus, short, forecaster: Forecaster, config: 
         request = causal_requests(corpus.tracks, windows, np.arange(len(windows)))
         modes = [forecaster.forecast(request.take(slice(lo, lo + 40)), horizon=config.passstop_horizon,
                                      n_particles=config.particles, seed=config.seed + lo).modes() for lo in range(0, len(ev), 40)]
-        modes = pd.concat(modes, ignore_index=True) if modes else pd.DataFrame({"p_stop_bound": np.empty(0)})
-        p_model = modes["p_stop_bound"].to_numpy()
-        p_rollout = modes["p_stop_rollout"].to_numpy() if "p_stop_rollout" in modes else p_model
-        rows.append(ev.assign(p_model=p_model, p_rollout=p_rollout))
+        pick = lambda col: np.concatenate([m[col].to_numpy() for m in modes]) if modes else np.empty(0)
+        rows.append(ev.assign(p_model=pick("p_stop_bound"), p_rollout=pick("p_stop_rollout")))
     table = pd.concat(rows, ignore_index=True)
     table.attrs["left_out"] = left_out
     return table

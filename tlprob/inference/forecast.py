@@ -149,25 +149,28 @@ class Forecast:
         or is undecided, still short of ``overshoot`` metres past the line (the stop mode of the
         forecaster's decision model; a driver still creeping toward the line 8 s after yellow onset
         is a stopper, and over a 5 s horizon one short of the line is rarely a red-light runner)."""
-        outcome, _ = self.outcomes()
+        return self._stop_bound(self.outcomes()[0])
+
+    @staticmethod
+    def _stop_bound(outcome: np.ndarray) -> np.ndarray:
         return outcome != 1
 
     def modes(self) -> pd.DataFrame:
         """Per vehicle: probabilities of pass, stop, undecided and the red-light-violation rate.
 
         Vehicles already past the line at t0 (``approaching`` False) trivially pass. ``p_stop_bound`` is
-        the share of :meth:`stop_bound` particles, ``p_stop + p_undecided``. Where the forecaster mixed the modes with its decision model (``meta["decision"]``),
-        ``decision_applied`` says so, ``p_stop_bound`` is the decision model's P(stop) and
-        ``p_stop_rollout`` the rollout's own share before the mixing.
+        the share of :meth:`stop_bound` particles, ``p_stop + p_undecided``. ``decision_applied`` says
+        where the forecaster mixed the modes with its decision model (``meta["decision"]``): there
+        ``p_stop_bound`` is the decision model's P(stop) and ``p_stop_rollout`` the rollout's own share
+        before the mixing; elsewhere the two are equal.
         """
         outcome, red = self.outcomes()
-        table = pd.DataFrame({"approaching": self.d0 > 0, "p_pass": (outcome == 1).mean(1), "p_stop": (outcome == 0).mean(1),
-                              "p_undecided": (outcome == -1).mean(1), "p_stop_bound": self.stop_bound().mean(1),
-                              "red_violation_rate": red.mean(1)})
-        if "decision" in self.meta:
-            table["decision_applied"] = self.meta["decision"]["applied"]
-            table["p_stop_rollout"] = self.meta["decision"]["p_stop_rollout"]
-        return table
+        p_stop_bound = self._stop_bound(outcome).mean(1)
+        decision = self.meta.get("decision", {"applied": np.zeros(self.n_vehicles, bool), "p_stop_rollout": p_stop_bound})
+        return pd.DataFrame({"approaching": self.d0 > 0, "p_pass": (outcome == 1).mean(1), "p_stop": (outcome == 0).mean(1),
+                             "p_undecided": (outcome == -1).mean(1), "p_stop_bound": p_stop_bound,
+                             "red_violation_rate": red.mean(1), "decision_applied": decision["applied"],
+                             "p_stop_rollout": decision["p_stop_rollout"]})
 
     def mode_mean(self, mode: str, var: str = "d") -> np.ndarray:
         """Mean trajectory (B, F) of the particles in ``mode`` (``pass``, ``stop``, ``undecided``); NaN if none."""

@@ -296,8 +296,8 @@ def fit_decision(tracked, out_dir: str | os.PathLike, every: float = 0.4, tracke
     events, _ = yellow_onset_events(tracked, every=every)
     split = events["trip_id"].map(assign_splits(tracks, seed=SPLIT_SEED)).to_numpy()
     start = events["trip_id"].map(tracks.groupby("trip_id")["time"].min()).to_numpy()
-    events = events[(events["t"].to_numpy() - start >= grid.history_s + 1e-6) & np.isin(split, ["train", "val"])]
-    split = events["trip_id"].map(assign_splits(tracks, seed=SPLIT_SEED)).to_numpy()
+    keep = (events["t"].to_numpy() - start >= grid.history_s + 1e-6) & np.isin(split, ["train", "val"])
+    events, split = events[keep], split[keep]
     request = requests_from_tracks(tracks, events["trip_id"].to_numpy(), events["t"].to_numpy(), grid, tracker, lookback=10.0)
     X = request_features(request.d_hist, request.v_hist, grid.dt, events["elapsed"].to_numpy())
     use = deciding(np.ones(len(events), bool), request.d_hist[:, -1], request.v_hist[:, -1])
