@@ -225,6 +225,14 @@ def test_training_reduces_the_loss_and_resumes_identically(tmp_path):
     resumed, _ = train_policy(cfg, data, NORM, 0.2, tmp_path / "b", cfg4, resume=True, progress=False, log_epochs=False)
     for (k, a), b in zip(full.state_dict().items(), resumed.state_dict().values()):
         torch.testing.assert_close(a, b, msg=k)
+    with pytest.raises(ValueError, match="cannot resume"):  # checkpoints of another architecture
+        train_policy(PolicyConfig(head="mdn", lstm_hidden=6, mlp_hidden=16), data, NORM, 0.2, tmp_path / "b", cfg4,
+                     resume=True, progress=False, log_epochs=False)
+    # a fresh run in a used directory starts afresh: the same result, and only its own checkpoints are left
+    again, state = train_policy(cfg, data, NORM, 0.2, tmp_path / "b", TrainConfig(epochs=2, batch_size=64, patience=10),
+                                progress=False, log_epochs=False)
+    assert sorted(p.name for p in (tmp_path / "b").iterdir() if p.is_dir()) == ["epoch-0", "epoch-1"]
+    assert len(state["history"]) == 2
 
 
 def test_gaussian_mixture_matches_pyro_mixture_same_family():

@@ -130,6 +130,11 @@ def train_policy(config: PolicyConfig, data: dict[str, list[TeacherBatch]], norm
     """
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
+    if not resume:  # a fresh run: checkpoints of an earlier one would be resumed from, or outlive the new ones
+        for old in [*work.glob("epoch-*"), *work.glob(".epoch-*.tmp")]:
+            shutil.rmtree(old)
+        for old in (work / "best.safetensors", work / ".best.tmp"):
+            old.unlink(missing_ok=True)
     torch.manual_seed(train.seed)
     net = PolicyNet(config, normaliser)
     opt = torch.optim.Adam(net.parameters(), lr=train.lr)
@@ -141,10 +146,15 @@ def train_policy(config: PolicyConfig, data: dict[str, list[TeacherBatch]], norm
     # every batch's loss is its sum over actions divided by one constant, so the gradient is that of
     # the likelihood of all training sequences (long and short sets weighted by their actions)
     scale = float(train.batch_size * max(t.actions.shape[1] for t in trainsets))  # actions in a full batch
-    state = {"history": [], "best_val": math.inf, "best_epoch": -1, "stale": 0, "best_state": None}
+    state = {"history": [], "best_val": math.inf, "best_epoch": -1, "stale": 0, "best_state": None,
+             "config": config.to_dict()}
     start = 0
     if resume and _checkpoints(work):
         latest = _checkpoints(work)[-1]
+        saved = json.loads((latest / "state.json").read_text()).get("config")
+        if saved != config.to_dict():
+            raise ValueError(f"cannot resume {config.name} from {latest}: it was trained with {saved}, not {config.to_dict()}; "
+                             "train without resume to start afresh")
         state = _load_checkpoint(latest, net, opt)
         start = state["epoch"] + 1
         if log_epochs:
