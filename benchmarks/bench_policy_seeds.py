@@ -1,58 +1,79 @@
 """One-step MSE of the deterministic policies over several training seeds: mean and sd per variant and
-scenario on the embedded test split (teacher-forced, every step of each window, as in
-``bench_policy.py``). Writes ``benchmarks/results/policy_seeds.json``.
+scenario (teacher-forced, every step of each window, as in ``bench_policy.py``), and per scenario each
+TL-aware minus non-TL difference (seeds averaged) with a 95 % interval from resampling whole
+simulation runs. On the embedded test split by default; with ``--corpus`` on every window of a corpus
+the policies never saw (e.g. the 192-run calibration corpus: 36,000 YR windows against the test
+split's 1,000). Writes ``benchmarks/results/policy_seeds.json`` (``policy_seeds_<corpus>.json``).
 
-Run, after training the extra seeds (about 4 min per seed and pair of variants on 2 cores)::
+Run, after training the extra seeds (about 6 min per seed on 2 cores)::
 
     for s in 1 2; do .venv/bin/tlprob train --heads det --seed $s --out runs/seeds/s$s --work runs/seeds/work$s; done
     .venv/bin/python benchmarks/bench_policy_seeds.py tlprob/assets/models runs/seeds/s1 runs/seeds/s2
+    .venv/bin/python benchmarks/bench_policy_seeds.py --corpus runs/calibration tlprob/assets/models runs/seeds/s1 runs/seeds/s2
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import torch
 
-from tlprob.data import default_corpus
+from tlprob.data import default_corpus, load_corpus
 from tlprob.data.summary import default_windows
 from tlprob.data.windows import WindowSpec
-from tlprob.inference.scoring import one_step_table
+from tlprob.evaluation.metrics import cluster_bootstrap_ci
+from tlprob.inference.scoring import one_step_scores, scenario_windows
 from tlprob.policy import load_policy
 from tlprob.policy.features import VARIANTS
 from tlprob.tracking import track
 
-SCENARIOS = ("G", "R", "GY", "YR", "RG", "GYR")
+TL_AWARE, NON_TL = ("All", "NoFV"), ("NoTL", "NoFVTL")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("model_dirs", nargs="+", help="one directory of det_<variant> models per training seed")
+    parser.add_argument("--corpus", help="score every window of this corpus directory instead of the embedded test split")
     args = parser.parse_args()
     torch.set_num_threads(2)
-    tracked, _ = track(default_corpus(), progress=False)
+    tracked, _ = track(load_corpus(args.corpus) if args.corpus else default_corpus(), progress=False)
     short, long = default_windows(tracked, WindowSpec(source="tracked"))
-    models = {f"det_{v}@{i}": load_policy(Path(d) / f"det_{v}")[0] for i, d in enumerate(args.model_dirs) for v in VARIANTS}
-    mse = one_step_table(models, short, long)["mse"]
-    runs = {v: mse[[f"det_{v}@{i}" for i in range(len(args.model_dirs))]].loc[list(SCENARIOS)] for v in VARIANTS}
-    mean = pd.DataFrame({v: r.mean(1) for v, r in runs.items()})
-    sd = pd.DataFrame({v: r.std(1, ddof=1) for v, r in runs.items()})
-    per_seed = {i: {s: bool(max(mse.loc[s, f"det_All@{i}"], mse.loc[s, f"det_NoFV@{i}"])
-                            < min(mse.loc[s, f"det_NoTL@{i}"], mse.loc[s, f"det_NoFVTL@{i}"])) for s in SCENARIOS[1:]}
-                for i in range(len(args.model_dirs))}
-    out = {"model_dirs": args.model_dirs, "mean": mean.round(4).to_dict(orient="index"), "sd": sd.round(4).to_dict(orient="index"),
-           "per_seed": {d: mse[[f"det_{v}@{i}" for v in VARIANTS]].loc[list(SCENARIOS)].round(4).to_dict(orient="index")
+    seeds = range(len(args.model_dirs))
+    models = {(v, i): load_policy(Path(d) / f"det_{v}")[0] for i, d in enumerate(args.model_dirs) for v in VARIANTS}
+    mse, gaps, windows_n = {}, {}, {}
+    for scenario, windows, idx in scenario_windows(short, long, split=None if args.corpus else "test"):
+        se = {key: one_step_scores(net, windows, idx)["se"].to_numpy() for key, net in models.items()}
+        runs = windows.meta["run_id"].to_numpy()[idx]
+        windows_n[scenario] = len(idx)
+        mse[scenario] = {key: float(x.mean()) for key, x in se.items()}
+        gaps[scenario] = {}
+        for aware, blind in itertools.product(TL_AWARE, NON_TL):  # seed-averaged per-window differences
+            diff = np.mean([se[(aware, i)] - se[(blind, i)] for i in seeds], axis=0)
+            lo, hi = cluster_bootstrap_ci(diff, runs)
+            gaps[scenario][f"{aware}-{blind}"] = {"mean": round(float(diff.mean()), 5), "ci95": [round(lo, 5), round(hi, 5)]}
+    table = pd.DataFrame(mse).T  # scenario x (variant, seed)
+    mean = pd.DataFrame({v: table[[(v, i) for i in seeds]].mean(1) for v in VARIANTS})
+    sd = pd.DataFrame({v: table[[(v, i) for i in seeds]].std(1, ddof=1) for v in VARIANTS})
+    tested = [s for s in mean.index if s != "G"]
+    both = lambda row: bool(max(row[v] for v in TL_AWARE) < min(row[v] for v in NON_TL))
+    out = {"model_dirs": args.model_dirs, "corpus": args.corpus or "embedded (test split)", "windows": windows_n,
+           "mean": mean.round(4).to_dict(orient="index"), "sd": sd.round(4).to_dict(orient="index"),
+           "per_seed": {d: {s: {v: round(table.loc[s, (v, i)], 4) for v in VARIANTS} for s in mean.index}
                         for i, d in enumerate(args.model_dirs)},
-           "both_tl_aware_beat_both_non_tl": {"seed_mean": {s: bool(mean.loc[s, ["All", "NoFV"]].max() < mean.loc[s, ["NoTL", "NoFVTL"]].min())
-                                                            for s in SCENARIOS[1:]},
-                                              "per_seed": per_seed}}
-    path = Path(__file__).parent / "results" / "policy_seeds.json"
-    path.write_text(json.dumps(out, indent=2))
+           "tl_aware_minus_non_tl": gaps,
+           "both_tl_aware_beat_both_non_tl": {
+               "seed_mean": {s: both(mean.loc[s]) for s in tested},
+               "per_seed": {i: {s: both({v: table.loc[s, (v, i)] for v in VARIANTS}) for s in tested} for i in seeds},
+               "every_interval_below_zero": {s: all(g["ci95"][1] < 0 for g in gaps[s].values()) for s in tested}}}
+    name = f"policy_seeds_{Path(args.corpus).name}.json" if args.corpus else "policy_seeds.json"
+    (Path(__file__).parent / "results" / name).write_text(json.dumps(out, indent=2))
     print("mean over seeds\n", mean.round(4).to_string(), "\nsd\n", sd.round(4).to_string())
-    print(json.dumps(out["both_tl_aware_beat_both_non_tl"], indent=2))
+    print(json.dumps({"tl_aware_minus_non_tl": gaps, **out["both_tl_aware_beat_both_non_tl"]}, indent=1))
 
 
 if __name__ == "__main__":

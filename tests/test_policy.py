@@ -257,7 +257,7 @@ def test_one_step_scores_are_the_per_step_training_losses_and_see_the_signal(tra
     signal-aware MDN predicts the next action better than the signal-blind one where the light changes."""
     from tlprob.inference.data import teacher_batch
     from tlprob.inference.model import sequence_squared_error
-    from tlprob.inference.scoring import one_step_scores, one_step_table
+    from tlprob.inference.scoring import one_step_scores, one_step_table, scenario_windows
     from tlprob.data.summary import default_windows
     from tlprob.data.windows import WindowSpec
     from tlprob.policy import default_models_dir
@@ -279,3 +279,6 @@ def test_one_step_scores_are_the_per_step_training_losses_and_see_the_signal(tra
         assert table.loc[scenario, ("nll", "mdn_All")] < table.loc[scenario, ("nll", "mdn_NoTL")] - 0.03
     every = np.flatnonzero(((short.meta["split"] == "test") & (short.meta["scenario"] == "YR")).to_numpy())
     assert table.loc["YR", ("n", "")] == pytest.approx(len(every) / 5, rel=0.05)  # one window origin per second
+    picked = {scenario: idx for scenario, _, idx in scenario_windows(short, long, split=None)}  # every split
+    assert set(picked) == set(table.index) and len(picked["YR"]) > 4 * table.loc["YR", ("n", "")]
+    assert set(short.meta["scenario"].to_numpy()[picked["YR"]]) == {"YR"}

@@ -41,30 +41,40 @@ def _first_step(batch):
                         cut(batch.fv_v), cut(batch.tl_phase), cut(batch.tl_elapsed), batch.tod)
 
 
-def one_step_table(models: dict[str, PolicyNet], short: Windows, long: Windows, split: str = "test",
-                   stride: int = 5) -> pd.DataFrame:
-    """Mean one-step NLL (MDN models) and MSE (all) per scenario on ``split`` (:func:`one_step_scores`).
+def scenario_windows(short: Windows, long: Windows, split: str | None = "test", stride: int = 5):
+    """Per scenario, ``(scenario, windows, index)`` of the windows one-step scores are taken on.
 
     Scenarios G, R, GY, YR, RG come from the 5 s windows, GYR from the 15 s windows, as in the paper;
-    every ``stride``-th window origin of each trip (5 = one per second: windows that start 0.2 s apart
-    share nearly all their steps).
-
-    Returns:
-        index = scenario (plus ``all``), columns = ``(metric, model)``; ``n`` holds the window counts.
+    windows of ``split`` (None: every window, e.g. of a corpus the policies never saw), every
+    ``stride``-th window origin of each trip (5 = one per second: windows that start 0.2 s apart share
+    nearly all their steps).
     """
-    rows = {}
-    for name, windows, labels in (("short", short, [s for s in SCENARIOS if s != "GYR"]), ("long", long, ["GYR"])):
+    for windows, labels in ((short, [s for s in SCENARIOS if s != "GYR"]), (long, ["GYR"])):
         meta = windows.meta
         for scenario in labels:
-            idx = np.flatnonzero(((meta["split"] == split) & (meta["scenario"] == scenario)).to_numpy())
-            idx = windows.every_nth_origin(idx, stride)
-            row = {("n", ""): len(idx)}
-            for model, net in models.items():
-                scores = one_step_scores(net, windows, idx)
-                row[("mse", model)] = float(scores["se"].mean())
-                if net.config.head == "mdn":
-                    row[("nll", model)] = float(scores["nll"].mean())
-            rows[scenario] = row
+            pick = meta["scenario"] == scenario
+            if split is not None:
+                pick &= meta["split"] == split
+            yield scenario, windows, windows.every_nth_origin(np.flatnonzero(pick.to_numpy()), stride)
+
+
+def one_step_table(models: dict[str, PolicyNet], short: Windows, long: Windows, split: str | None = "test",
+                   stride: int = 5) -> pd.DataFrame:
+    """Mean one-step NLL (MDN models) and MSE (all) per scenario (:func:`one_step_scores` on the
+    windows of :func:`scenario_windows`).
+
+    Returns:
+        index = scenario, columns = ``(metric, model)``; ``n`` holds the window counts.
+    """
+    rows = {}
+    for scenario, windows, idx in scenario_windows(short, long, split, stride):
+        row = {("n", ""): len(idx)}
+        for model, net in models.items():
+            scores = one_step_scores(net, windows, idx)
+            row[("mse", model)] = float(scores["se"].mean())
+            if net.config.head == "mdn":
+                row[("nll", model)] = float(scores["nll"].mean())
+        rows[scenario] = row
     table = pd.DataFrame(rows).T
     table.columns = pd.MultiIndex.from_tuples(table.columns)
     return table.loc[list(SCENARIOS)]
