@@ -32,6 +32,8 @@ from tlprob.policy import load_policy
 from tlprob.policy.features import VARIANTS
 from tlprob.tracking import track
 
+from bench_policy import tl_aware_wins  # a sibling script: benchmarks/ is on the path when run as one
+
 TL_AWARE, NON_TL = ("All", "NoFV"), ("NoTL", "NoFVTL")
 
 
@@ -60,15 +62,16 @@ def main() -> None:
     mean = pd.DataFrame({v: table[[(v, i) for i in seeds]].mean(1) for v in VARIANTS})
     sd = pd.DataFrame({v: table[[(v, i) for i in seeds]].std(1, ddof=1) for v in VARIANTS})
     tested = [s for s in mean.index if s != "G"]
-    both = lambda row: bool(max(row[v] for v in TL_AWARE) < min(row[v] for v in NON_TL))
+    named = lambda frame: frame.rename(columns=lambda v: f"det_{v}")  # the names tl_aware_wins reads
+    both = lambda frame: {s: wins["both"] for s, wins in tl_aware_wins(named(frame), "det", tested).items()}
     out = {"model_dirs": args.model_dirs, "corpus": args.corpus or "embedded (test split)", "windows": windows_n,
            "mean": mean.round(4).to_dict(orient="index"), "sd": sd.round(4).to_dict(orient="index"),
            "per_seed": {d: {s: {v: round(table.loc[s, (v, i)], 4) for v in VARIANTS} for s in mean.index}
                         for i, d in enumerate(args.model_dirs)},
            "tl_aware_minus_non_tl": gaps,
            "both_tl_aware_beat_both_non_tl": {
-               "seed_mean": {s: both(mean.loc[s]) for s in tested},
-               "per_seed": {i: {s: both({v: table.loc[s, (v, i)] for v in VARIANTS}) for s in tested} for i in seeds},
+               "seed_mean": both(mean),
+               "per_seed": {i: both(pd.DataFrame({v: table[(v, i)] for v in VARIANTS})) for i in seeds},
                "every_interval_below_zero": {s: all(g["ci95"][1] < 0 for g in gaps[s].values()) for s in tested}}}
     name = f"policy_seeds_{Path(args.corpus).name}.json" if args.corpus else "policy_seeds.json"
     (Path(__file__).parent / "results" / name).write_text(json.dumps(out, indent=2))
