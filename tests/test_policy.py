@@ -15,8 +15,8 @@ from pyro.poutine.util import site_is_subsample
 from tlprob.data.schema import Phase
 from tlprob.errors import DataError
 from tlprob.inference.model import (A_MIN, RolloutInputs, TeacherBatch, kinematics, sequence_log_likelihood,
-                                    trajectory_model)
-from tlprob.policy.features import A_REQ_CAP, D_FLOOR, Normaliser, context_size, stop_line_feature
+                                    sequence_squared_error, trajectory_model)
+from tlprob.policy.features import A_REQ_CAP, D_FLOOR, RED_ONSET_S, VARIANTS, Normaliser, context_size, stop_line_feature
 from tlprob.policy.modelfile import load_policy, save_policy
 from tlprob.policy.networks import PolicyConfig, PolicyNet
 
@@ -77,8 +77,47 @@ def test_stop_line_feature_is_the_needed_deceleration_bounded(d, v):
         assert x == 1.0
     if d > 0:
         faster = float(stop_line_feature(torch.tensor(d, dtype=torch.float64), torch.tensor(v + 1.0, dtype=torch.float64))[0])
-        nearer = float(stop_line_feature(torch.tensor(d / 2, dtype=torch.float64), torch.tensor(v, dtype=torch.float64))[0])
-        assert faster >= x and nearer >= x
+        assert faster >= x
+        if d / 2 > 0:  # still before the line (the smallest subnormal d halves to 0: on it)
+            nearer = float(stop_line_feature(torch.tensor(d / 2, dtype=torch.float64), torch.tensor(v, dtype=torch.float64))[0])
+            assert nearer >= x
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.floats(-30.0, 200.0), st.sampled_from(list(Phase)), st.floats(0.0, 150.0)), min_size=1, max_size=8))
+def test_signal_change_marks_yellow_and_fresh_red_ahead_of_the_line_from_the_context_alone(steps):
+    """The loss weight's marker: yellow, or red that began less than RED_ONSET_S ago, for a vehicle before
+    its line; read from the policy's context (so nothing the policy cannot see), absent without the TL block."""
+    steps = [(d, ph, el) for d, ph, el in steps if abs(el - RED_ONSET_S) > 1e-3]  # float32 round-off at the edge
+    if not steps:
+        return
+    d, phase, elapsed = (torch.tensor(x) for x in zip(*steps))
+    expected = (d > 0) & ((phase == Phase.Y) | ((phase == Phase.R) & (elapsed < RED_ONSET_S)))
+    for variant in VARIANTS:
+        ctx = NORM.context(variant, d, torch.full_like(d, 10.0), torch.zeros_like(d, dtype=torch.bool), torch.full_like(d, float("nan")),
+                           torch.full_like(d, float("nan")), phase, elapsed, torch.full_like(d, 8.0))
+        marked = NORM.signal_change(variant, ctx)
+        assert marked.tolist() == (expected.float() if variant in ("All", "NoFV") else torch.zeros_like(d)).tolist()
+
+
+@pytest.mark.parametrize("head", ["mdn", "deterministic"])
+def test_signal_weight_weighs_only_the_marked_steps_of_tl_aware_policies(head):
+    from tlprob.inference.train import SIGNAL_WEIGHT, TrainConfig, loss_sum
+
+    batch = _batch(B=40, F=12)
+    for variant in VARIANTS:
+        net = _net(variant, head)
+        plain, w3, w5 = (loss_sum(net, batch, 0.2, w).item() for w in (1.0, 3.0, 5.0))
+        objective = -sequence_log_likelihood(net, batch, 0.2) if head == "mdn" else sequence_squared_error(net, batch, 0.2)
+        assert plain == objective.sum().item()  # unweighted: the training loss is eq. 4 / eq. 5 (and the Pyro model's)
+        if variant in ("NoTL", "NoFVTL"):  # cannot see the signal: weighting changes nothing
+            assert plain == w3 == w5
+        else:  # linear in the weight, through the marked steps' loss
+            assert w5 - plain == pytest.approx(2 * (w3 - plain), rel=1e-4) and w3 != plain
+    assert TrainConfig().for_head(head).signal_weight == SIGNAL_WEIGHT[head]
+    assert TrainConfig(signal_weight=2.0).for_head(head).signal_weight == 2.0
+    with pytest.raises(ValueError, match="signal_weight"):
+        TrainConfig(signal_weight=0.0)
 
 
 def test_crossing_the_line_switches_the_signal_off_at_every_step_of_a_rollout():
@@ -256,7 +295,6 @@ def test_one_step_scores_are_the_per_step_training_losses_and_see_the_signal(tra
     """The one-step table scores every step of a window (teacher forcing); on the shipped models the
     signal-aware MDN predicts the next action better than the signal-blind one where the light changes."""
     from tlprob.inference.data import teacher_batch
-    from tlprob.inference.model import sequence_squared_error
     from tlprob.inference.scoring import one_step_scores, one_step_table, scenario_windows
     from tlprob.data.summary import default_windows
     from tlprob.data.windows import WindowSpec

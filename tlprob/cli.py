@@ -75,7 +75,7 @@ def _train(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     tracked, report = track(corpus, progress=not args.quiet)
     print(report)
-    train = TrainConfig(epochs=args.epochs, seed=args.seed, max_train=args.max_train)
+    train = TrainConfig(epochs=args.epochs, seed=args.seed, max_train=args.max_train, signal_weight=args.signal_weight)
     results = train_all(tracked, args.out, configs, args.work, train, resume=args.resume, workers=args.workers,
                         progress=not args.quiet)
     for r in results:
@@ -229,6 +229,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, default=10)
     p.add_argument("--max-train", type=int, help="use at most this many training sequences")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--signal-weight", type=float, help="loss weight of the steps at a yellow light or a red one under 5 s old, "
+                   "for the TL-aware variants (default: 6 for det, 1 for mdn)")
     p.add_argument("--workers", type=int, default=2, help="models trained in parallel, one thread each (default 2)")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoints in --work")
     p.add_argument("--quiet", action="store_true", help="no progress bars")

@@ -270,13 +270,23 @@ def teacher_forced_outputs(net: PolicyNet, batch: TeacherBatch, dt: float, fv_le
     return h, ctx
 
 
+def step_log_likelihood(net: PolicyNet, batch: TeacherBatch, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """log p(a_k | history, context) per step, ``(B, F)`` (nats; MDN heads), and the contexts ``(B, F, C)``."""
+    h, ctx = teacher_forced_outputs(net, batch, dt)
+    return net.log_prob(h, ctx, batch.actions), ctx
+
+
+def step_squared_error(net: PolicyNet, batch: TeacherBatch, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(a_k - f_d)² per step, ``(B, F)`` ((m/s²)²), and the contexts ``(B, F, C)``."""
+    h, ctx = teacher_forced_outputs(net, batch, dt)
+    return (net.mean_action(h, ctx) - batch.actions) ** 2, ctx
+
+
 def sequence_log_likelihood(net: PolicyNet, batch: TeacherBatch, dt: float) -> torch.Tensor:
     """log p(a_0..a_{F-1} | history, context) per sequence, (B,): the MDN training objective (eq. 5)."""
-    h, ctx = teacher_forced_outputs(net, batch, dt)
-    return net.log_prob(h, ctx, batch.actions).sum(-1)
+    return step_log_likelihood(net, batch, dt)[0].sum(-1)
 
 
 def sequence_squared_error(net: PolicyNet, batch: TeacherBatch, dt: float) -> torch.Tensor:
     """Sum over steps of (a_k - f_d)², (B,): the deterministic training objective (eq. 4)."""
-    h, ctx = teacher_forced_outputs(net, batch, dt)
-    return ((net.mean_action(h, ctx) - batch.actions) ** 2).sum(-1)
+    return step_squared_error(net, batch, dt)[0].sum(-1)

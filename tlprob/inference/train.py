@@ -5,6 +5,12 @@ MDN policies maximise the log-likelihood of the observed actions under the gener
 deterministic policies minimise the squared error of the most probable action. Adam, gradient
 clipping, early stopping on the validation loss.
 
+The signal-aware f_d weight the steps at a yellow light, or a red one under 5 s old, six-fold
+(``TrainConfig.signal_weight``): they are about 5 % of the training steps, and unweighted the f_d
+that read the signal predicted the yellow-to-red windows worse than the one that does not. The
+weight is a function of the policy's inputs, so it changes where the fit spends its effort, not what
+the loss is minimised by.
+
 Each epoch ends with a checkpoint directory written under a temporary name and renamed into place,
 so a killed run leaves only complete checkpoints; :func:`train_policy` with ``resume=True`` starts
 from the newest one. Every epoch's data order comes from ``(seed, epoch)``, so a resumed run
@@ -18,7 +24,7 @@ import math
 import os
 import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -26,10 +32,15 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
-from tlprob.inference.model import TeacherBatch, sequence_log_likelihood, sequence_squared_error
+from tlprob.inference.model import TeacherBatch, step_log_likelihood, step_squared_error
 from tlprob.policy.features import Normaliser
 from tlprob.policy.modelfile import save_policy
 from tlprob.policy.networks import PolicyConfig, PolicyNet
+
+
+#: Default ``TrainConfig.signal_weight`` per head. The MSE-trained f_d gains from it: its yellow-light
+#: mistakes were bias, not noise (see the README); the MDN already beat the non-TL variants without it.
+SIGNAL_WEIGHT = {"deterministic": 6.0, "mdn": 1.0}
 
 
 @dataclass(frozen=True)
@@ -46,6 +57,12 @@ class TrainConfig:
         grad_clip: global gradient-norm clip.
         seed: seed of the initialisation and of every epoch's data order.
         max_train: use at most this many training sequences (a seeded subset; None: all).
+        signal_weight: weight of the loss at the steps where the policy's context shows a yellow light,
+            or a red one that began less than 5 s ago (:meth:`Normaliser.signal_change`); 1 elsewhere.
+            None: ``SIGNAL_WEIGHT`` of the head. The weight is a function of the policy's own inputs, so
+            the loss's minimiser is unchanged (the conditional mean action for f_d, the conditional
+            density for f_p); it moves the fit's effort to those rare steps (about 5 % of the training
+            steps). Variants without the TL block cannot see the signal and train unweighted.
     """
 
     epochs: int = 10
@@ -56,28 +73,43 @@ class TrainConfig:
     grad_clip: float = 5.0
     seed: int = 0
     max_train: int | None = None
+    signal_weight: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.signal_weight is not None and not self.signal_weight > 0:
+            raise ValueError(f"The 'signal_weight' parameter of TrainConfig must be > 0. Got {self.signal_weight!r} instead.")
+
+    def for_head(self, head: str) -> "TrainConfig":
+        """These settings with ``signal_weight`` resolved for a ``head`` (``SIGNAL_WEIGHT`` where None)."""
+        return self if self.signal_weight is not None else replace(self, signal_weight=SIGNAL_WEIGHT[head])
 
     def to_dict(self) -> dict:
         """JSON-ready dict of the fields."""
         return asdict(self)
 
 
-def loss_sum(net: PolicyNet, batch: TeacherBatch, dt: float) -> torch.Tensor:
-    """Sum over sequences and steps: NLL of the actions (MDN, nats; eq. 5) or squared error (MLP; eq. 4)."""
+def loss_sum(net: PolicyNet, batch: TeacherBatch, dt: float, signal_weight: float = 1.0) -> torch.Tensor:
+    """Sum over sequences and steps: NLL of the actions (MDN, nats; eq. 5) or squared error (MLP; eq. 4),
+    each step weighted by ``signal_weight`` where :meth:`Normaliser.signal_change` marks it, by 1 elsewhere."""
     if net.config.head == "mdn":
-        return -sequence_log_likelihood(net, batch, dt).sum()
-    return sequence_squared_error(net, batch, dt).sum()
+        log_p, ctx = step_log_likelihood(net, batch, dt)
+        per_step = -log_p
+    else:
+        per_step, ctx = step_squared_error(net, batch, dt)
+    if signal_weight != 1.0:
+        per_step = per_step * (1 + (signal_weight - 1) * net.normaliser.signal_change(net.config.variant, ctx))
+    return per_step.sum(-1).sum()  # sequences first: unweighted, the same sum as the sequence objectives
 
 
 @torch.no_grad()
-def evaluate(net: PolicyNet, batches: list[TeacherBatch], dt: float, chunk: int = 2048) -> float:
-    """Loss per action over every step of every sequence of ``batches``."""
+def evaluate(net: PolicyNet, batches: list[TeacherBatch], dt: float, chunk: int = 2048, signal_weight: float = 1.0) -> float:
+    """Loss per action over every step of every sequence of ``batches`` (weighted as :func:`loss_sum`)."""
     net.eval()
     total, steps = 0.0, 0
     for batch in batches:
         for lo in range(0, len(batch.actions), chunk):
             part = batch.index(slice(lo, lo + chunk))
-            total += float(loss_sum(net, part, dt))
+            total += float(loss_sum(net, part, dt, signal_weight))
             steps += part.actions.numel()
     return total / steps
 
@@ -127,6 +159,9 @@ def train_policy(config: PolicyConfig, data: dict[str, list[TeacherBatch]], norm
         resume: continue from the newest checkpoint in ``work_dir`` if there is one.
         progress: show a progress bar over the batches of each epoch.
         log_epochs: print one line per epoch (losses, and ``*`` for a new best).
+
+    The losses in the history, and the validation loss that picks the best epoch, are weighted by
+    ``train.signal_weight`` as the training loss is.
     """
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
@@ -135,6 +170,7 @@ def train_policy(config: PolicyConfig, data: dict[str, list[TeacherBatch]], norm
             shutil.rmtree(old)
         for old in (work / "best.safetensors", work / ".best.tmp"):
             old.unlink(missing_ok=True)
+    train = train.for_head(config.head)
     torch.manual_seed(train.seed)
     net = PolicyNet(config, normaliser)
     opt = torch.optim.Adam(net.parameters(), lr=train.lr)
@@ -179,7 +215,7 @@ def train_policy(config: PolicyConfig, data: dict[str, list[TeacherBatch]], norm
         bar = tqdm(plan, desc=f"{config.name} epoch {epoch + 1}/{train.epochs}", unit="batch", disable=not progress, leave=False)
         for s, idx in bar:
             batch = trainsets[s].index(torch.as_tensor(idx))
-            loss = loss_sum(net, batch, dt) / scale
+            loss = loss_sum(net, batch, dt, train.signal_weight) / scale
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), train.grad_clip)
@@ -187,7 +223,7 @@ def train_policy(config: PolicyConfig, data: dict[str, list[TeacherBatch]], norm
             losses.append(loss.item() * scale / batch.actions.numel())
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
         bar.close()
-        val = evaluate(net, data["val"], dt)
+        val = evaluate(net, data["val"], dt, signal_weight=train.signal_weight)
         state["history"].append({"epoch": epoch, "train_loss": float(np.mean(losses)), "val_loss": val,
                                  "seconds": time.perf_counter() - started})
         if val < state["best_val"] - 1e-5:
@@ -226,6 +262,7 @@ def _load_sequences(path: Path) -> dict[str, list[TeacherBatch]]:
 
 def _train_job(args) -> dict:
     config, work, out, dt, fp, train, resume = args
+    train = train.for_head(config.head)
     torch.set_num_threads(1)
     data = _load_sequences(Path(work) / "sequences.safetensors")
     normaliser = Normaliser(**json.loads((Path(work) / "normaliser.json").read_text()))

@@ -46,6 +46,9 @@ VARIANTS = ("All", "NoFV", "NoTL", "NoFVTL")
 ELAPSED_CAP = 120.0
 #: Size of the TL block of the context: G, Y, R, elapsed, no-data flag, behind-the-line flag.
 TL_FEATURES = 6
+#: A red light that began less than this long ago, s, still counts as a signal change
+#: (:meth:`Normaliser.signal_change`): the steps right after yellow, where stopping drivers finish braking.
+RED_ONSET_S = 5.0
 #: Distance to the stop line, m, at and below which a vehicle has crossed it (the signal is behind it).
 BEHIND_LINE = 0.0
 #: Deceleration needed to stop at the line, m/s², at which the stop-line feature saturates (above the
@@ -168,6 +171,19 @@ class Normaliser:
         angle = 2 * np.pi * tod / 24.0
         parts += [torch.sin(angle), torch.cos(angle)]
         return torch.stack(parts, dim=-1)
+
+    def signal_change(self, variant: str, context: torch.Tensor) -> torch.Tensor:
+        """1.0 where a context of ``variant`` (``(..., C)``, as :meth:`context` makes it) shows a vehicle
+        before its stop line at a yellow light, or at a red one that began less than ``RED_ONSET_S``
+        ago; 0.0 elsewhere, and everywhere for variants without the TL block. ``(...)``.
+
+        It reads only the context, so a loss weighted by it still has the conditional mean (or density)
+        of the action given the policy's inputs as its minimiser (see ``TrainConfig.signal_weight``)."""
+        if not variant_blocks(variant)[1]:
+            return context.new_zeros(context.shape[:-1])
+        tl = context[..., dynamic_size(variant):dynamic_size(variant) + TL_FEATURES]  # G, Y, R, elapsed, ...
+        elapsed = tl[..., 3] * self.elapsed_std + self.elapsed_mean
+        return tl[..., 1] + tl[..., 2] * (elapsed < RED_ONSET_S)
 
     @staticmethod
     def behind_static(variant: str, static: torch.Tensor) -> torch.Tensor:
