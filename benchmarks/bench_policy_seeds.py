@@ -59,8 +59,8 @@ def main() -> None:
             lo, hi = cluster_bootstrap_ci(diff, runs)
             gaps[scenario][f"{aware}-{blind}"] = {"mean": round(float(diff.mean()), 5), "ci95": [round(lo, 5), round(hi, 5)]}
     table = pd.DataFrame(mse).T  # scenario x (variant, seed)
-    mean = pd.DataFrame({v: table[[(v, i) for i in seeds]].mean(1) for v in VARIANTS})
-    sd = pd.DataFrame({v: table[[(v, i) for i in seeds]].std(1, ddof=1) for v in VARIANTS})
+    mean = pd.DataFrame({v: table[[(v, i) for i in seeds]].mean(axis=1) for v in VARIANTS})
+    sd = pd.DataFrame({v: table[[(v, i) for i in seeds]].std(axis=1, ddof=1) for v in VARIANTS})
     tested = [s for s in mean.index if s != "G"]
     named = lambda frame: frame.rename(columns=lambda v: f"det_{v}")  # the names tl_aware_wins reads
     both = lambda frame: {s: wins["both"] for s, wins in tl_aware_wins(named(frame), "det", tested).items()}
