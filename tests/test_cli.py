@@ -70,3 +70,21 @@ def test_track_writes_a_tracked_corpus(small_corpus, tmp_path):
     tracked = load_corpus(tmp_path / "tracked")
     assert {"d_est", "v_filt", "cov_filt_vv", "fv_range_est"} <= set(tracked.tracks.columns)
     assert "tracker" in tracked.meta
+
+
+def test_track_a_corpus_without_the_optional_acceleration(small_corpus, tmp_path):
+    out, _ = small_corpus
+    corpus = load_corpus(out)
+    no_imu = corpus.tracks.drop(columns=["a", "a_true"])
+    type(corpus)(no_imu, corpus.signals, corpus.meta).save(tmp_path / "no_imu")
+    done = _tlprob("track", str(tmp_path / "no_imu"), "--quiet")
+    assert "rts smoother" in done.stdout and "ego_dv" in done.stdout and "ego_dva" not in done.stdout
+    rows = [line.split()[0] for line in done.stdout.splitlines() if line.split()]
+    assert "d" in rows and "a" not in rows  # no truth of a to score against
+
+
+@pytest.mark.parametrize("args", [["nowhere"], ["--fit", "--fit-trips", "0"], ["--fit-trips", "x"], ["--bogus"]])
+def test_bad_track_invocations_exit_2_with_one_line(tmp_path, args):
+    done = _tlprob("track", *[str(tmp_path / a) if a == "nowhere" else a for a in args], "--quiet", check=False)
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert "error:" in done.stderr and "Traceback" not in done.stderr

@@ -185,13 +185,30 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line on stderr and exit status 2, as a DataError's are."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = None
+    if value is None or value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``tlprob`` argument parser.
 
     One subcommand each for simulate, corpus, track, train, forecast, evaluate, report and demo; each sets
     ``func``, the handler that :func:`main` calls with the parsed namespace.
     """
-    parser = argparse.ArgumentParser(prog="tlprob", description=__doc__)
+    parser = _Parser(prog="tlprob", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="log what loaders drop and why")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -215,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("path", nargs="?", help="corpus directory (default: the embedded corpus)")
     p.add_argument("--out", help="write the tracked corpus (tracks with *_est, *_filt, cov_filt_* columns) here")
     p.add_argument("--fit", action="store_true", help="first fit the noise parameters to this corpus (max likelihood)")
-    p.add_argument("--fit-trips", type=int, default=100, help="trips used by --fit (default 100)")
+    p.add_argument("--fit-trips", type=_positive_int, default=100, help="trips used by --fit (default 100)")
     p.add_argument("--known-sensors", action="store_true", help="with --fit: keep the measurement sigmas, fit the process only")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_track)

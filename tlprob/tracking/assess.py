@@ -18,13 +18,16 @@ def rmse_table(tracked: pd.DataFrame, extra: dict[str, dict[str, np.ndarray]] | 
         extra: more estimators, ``{name: {quantity: (n,) estimate}}`` (e.g. Savitzky-Golay).
 
     Returns:
-        rows = quantities, columns = estimators, in the quantity's unit.
+        rows = quantities with a ``<q>_true`` column, columns = estimators, in the quantity's unit; an
+        estimator the table lacks (e.g. ``raw`` for a corpus without ``a``) is NaN.
     """
     table = {}
     for q in QUANTITIES:
+        if f"{q}_true" not in tracked:  # e.g. no IMU: neither a measured nor a true acceleration
+            continue
         truth = tracked[f"{q}_true"].to_numpy(float)
-        cols = {"raw": tracked[q].to_numpy(float), "kalman filter": tracked[f"{q}_filt"].to_numpy(float)
-                if f"{q}_filt" in tracked else None, "rts smoother": tracked[f"{q}_est"].to_numpy(float)}
+        column = lambda name: tracked[name].to_numpy(float) if name in tracked else None
+        cols = {"raw": column(q), "kalman filter": column(f"{q}_filt"), "rts smoother": column(f"{q}_est")}
         for name, est in (extra or {}).items():
             cols[name] = est.get(q)
         row = {}
@@ -32,7 +35,7 @@ def rmse_table(tracked: pd.DataFrame, extra: dict[str, dict[str, np.ndarray]] | 
             if est is None:
                 continue
             ok = np.isfinite(truth) & np.isfinite(est)
-            row[name] = float(np.sqrt(np.mean((est[ok] - truth[ok]) ** 2)))
+            row[name] = float(np.sqrt(np.mean((est[ok] - truth[ok]) ** 2))) if ok.any() else np.nan
         table[q] = row
     order = ["raw", "savitzky-golay", "kalman filter", "rts smoother"]
     frame = pd.DataFrame(table).T
@@ -51,13 +54,16 @@ def nees(tracked: pd.DataFrame) -> dict[str, np.ndarray]:
     """Normalised estimation error squared of the online filter at every row.
 
     Returns:
-        ``ego_dv`` (d, v; 2 dof), ``ego_dva`` (d, v, a; 3 dof) for every row, and ``lead`` (r, ṙ;
-        2 dof) for rows with a front vehicle.
+        ``ego_dv`` (d, v; 2 dof), ``ego_dva`` (d, v, a; 3 dof; where the table has ``a_true``) for
+        every row, and ``lead`` (r, ṙ; 2 dof) for rows with a front vehicle.
     """
-    e = tracked[["d_true", "v_true", "a_true"]].to_numpy(float) - tracked[["d_filt", "v_filt", "a_filt"]].to_numpy(float)
+    truth = tracked[["d_true", "v_true"]].to_numpy(float)
+    truth = np.column_stack([truth, tracked["a_true"].to_numpy(float) if "a_true" in tracked else np.full(len(truth), np.nan)])
+    e = truth - tracked[["d_filt", "v_filt", "a_filt"]].to_numpy(float)
     P = _cov(tracked, EGO_COV, 3)
-    out = {"ego_dva": np.einsum("ni,nij,nj->n", e, np.linalg.inv(P), e),
-           "ego_dv": np.einsum("ni,nij,nj->n", e[:, :2], np.linalg.inv(P[:, :2, :2]), e[:, :2])}
+    out = {"ego_dv": np.einsum("ni,nij,nj->n", e[:, :2], np.linalg.inv(P[:, :2, :2]), e[:, :2])}
+    if "a_true" in tracked:
+        out["ego_dva"] = np.einsum("ni,nij,nj->n", e, np.linalg.inv(P), e)
     m = tracked["fv_present"].to_numpy()
     lead = tracked.loc[m]
     el = (lead[["fv_range_true", "fv_range_rate_true"]].to_numpy(float)
@@ -84,6 +90,8 @@ def nees_test(tracked: pd.DataFrame, seed: int = 0, draws: int = 20) -> pd.DataF
     trips = tracked["trip_id"].to_numpy()
     rows = []
     for name, dof in (("ego_dv", 2), ("ego_dva", 3), ("lead", 2)):
+        if name not in values:
+            continue
         owner = trips[tracked["fv_present"].to_numpy()] if name == "lead" else trips
         groups = pd.Series(np.arange(len(owner))).groupby(owner).indices
         positions = list(groups.values())
