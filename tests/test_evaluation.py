@@ -8,7 +8,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from tlprob import ForecastRequest
+from tlprob import DataError, Forecaster, ForecastRequest
 from tlprob.data.schema import Phase
 from tlprob.evaluation.baselines import IDM, ConstantAcceleration, ConstantVelocity, IDMParams, fit_idm
 from tlprob.evaluation.calibration import LogisticStopModel, Recalibrator, apply_platt, fit_platt
@@ -146,6 +146,61 @@ def test_evaluation_tables_cover_every_scenario_and_model(small_evaluation):
     assert ev.passstop["stop"].isin([True, False]).all() and ev.passstop["p_model"].dropna().between(0, 1).all()
 
 
+def test_pass_stop_scores_every_decided_event_and_fits_platt_on_validation(small_evaluation, corpus, corpus_windows):
+    """Every yellow-onset event within max_tts of the line is scored unless it is undecided or lacks
+    its 2 s history, however soon after passing its record ends, and every other is counted with its
+    reason; Platt scaling is fitted on the validation events (both outcomes, enough of them)."""
+    from tlprob.data.events import yellow_onset_events
+    from tlprob.evaluation.evaluate import passstop_counts
+
+    ps = small_evaluation.passstop
+    events, undecided = yellow_onset_events(corpus)
+    split_of = corpus_windows[0].meta.drop_duplicates("trip_id").set_index("trip_id")["split"]
+    events = events.assign(split=events["trip_id"].map(split_of))
+    far = events["tts"] > small_evaluation.config.max_tts
+    for split in ("val", "test"):
+        counts = passstop_counts(ps, split)
+        dropped = counts["dropped"]
+        assert set(dropped) == {"beyond_max_tts", "undecided", "short_history"}
+        assert counts["scored"] == (ps.split == split).sum() and counts["passes"] > 0 and counts["stops"] > 0
+        assert ((events.split == split) & ~far).sum() == counts["scored"] + dropped["short_history"]
+        assert ((events.split == split) & far).sum() == dropped["beyond_max_tts"]
+    assert ps.attrs["platt_refused"] is None and ps.attrs["platt_split"] == "val"
+    assert ps.loc[ps.split.isin(["val", "test"]), "p_model_recalibrated"].between(0, 1).all()
+
+
+def test_passers_whose_record_ends_soon_after_the_line_are_scored(corpus):
+    """Tracks cut 80 m past the line (as many real recordings end): a passer is known to have passed
+    once it is 4.5 m past, so it is scored, though its record ends before the 8 s horizon."""
+    from tlprob.data.summary import default_windows
+    from tlprob.evaluation.evaluate import EvaluationConfig, _event_probabilities
+
+    tracks = corpus.tracks
+    cut = type(corpus)(tracks[tracks["d_true"] > -80.0].reset_index(drop=True), corpus.signals, corpus.meta)
+    short, _ = default_windows(corpus)
+    config = EvaluationConfig(particles=20)
+    table = _event_probabilities(cut, short, Forecaster(), config, ("test",))
+    test = table[table.split == "test"]
+    full = _event_probabilities(corpus, short, Forecaster(), config, ())
+    assert len(test) == (full.split == "test").sum() > 50  # the same events, none dropped by the shorter record
+    passers = test[~test["stop"]]
+    assert len(passers) >= 10 and passers["p_model"].between(0, 1).all()
+    assert table.attrs["dropped"]["test"]["undecided"] == 0
+
+
+def test_platt_scaling_refuses_one_outcome_or_too_few_events():
+    rng = np.random.default_rng(0)
+    p = rng.uniform(0.2, 0.9, 40)
+    with pytest.raises(DataError, match="too_short"):
+        fit_platt(p[:13], np.ones(13, bool))  # 13 events that all stopped
+    with pytest.raises(DataError, match="got 40 events, 40 of them stops"):
+        fit_platt(p, np.ones(40, bool))
+    with pytest.raises(DataError, match="got 20 events"):
+        fit_platt(p[:20], np.arange(20) % 2 == 0)
+    a, b = fit_platt(p, np.arange(40) % 3 == 0)
+    assert np.isfinite([a, b]).all()
+
+
 @pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian's chromium is not installed (.ci/run installs it)")
 def test_report_renders_in_headless_chromium_with_every_figure(small_evaluation, tmp_path):
     import json
@@ -186,7 +241,8 @@ def test_evaluation_with_an_independent_calibration_corpus_scores_its_test_split
     """``run_evaluation(..., calibration=C)`` fits the recalibration on C's training split and scores C's
     test split beside the corpus's; the report shows both."""
     from tlprob.data.sumo.corpus import CorpusSpec, generate_corpus
-    from tlprob.evaluation.evaluate import EvaluationConfig, evaluated_splits, passstop_scores, run_evaluation, worst_coverage_deviation
+    from tlprob.evaluation.evaluate import (EvaluationConfig, evaluated_splits, passstop_counts, passstop_scores, run_evaluation,
+                                            worst_coverage_deviation)
     from tlprob.evaluation.report import write_report
 
     calibration = generate_corpus(CorpusSpec(seed=11, n_runs=8, duration=240.0), workers=1, progress=False)
@@ -201,8 +257,18 @@ def test_evaluation_with_an_independent_calibration_corpus_scores_its_test_split
     assert {"val", "test", "calibration train", "calibration test"} <= set(ps["split"])
     forecast = ps["split"] != "train"
     assert ps.loc[forecast, "p_model"].between(0, 1).all() and ps.loc[~forecast, "p_model"].isna().all()
-    assert ps.loc[forecast, "p_model_recalibrated"].between(0, 1).all() and ps.loc[forecast, "p_rollout"].between(0, 1).all()
+    assert ps.loc[forecast, "p_rollout"].between(0, 1).all()
+    # the 8 short runs give the calibration corpus's training split too few yellow onsets to fit Platt
+    # scaling on: it is refused, said so, and nothing is recalibrated
+    counts = passstop_counts(ps, "calibration test")
+    assert counts["platt_fitted_on"]["split"] == "calibration train" and counts["platt_fitted_on"]["events"] < 30
+    assert "Platt scaling needs at least 30 events" in counts["platt_refused"] and ps["p_model_recalibrated"].isna().all()
     scores = passstop_scores(ps, "calibration test")
-    assert (scores["events"] == (ps.split == "calibration test").sum()).all() and scores["brier"].between(0, 1).all()
+    scored = (ps.split == "calibration test").sum()
+    assert counts["scored"] == scored == counts["stops"] + counts["passes"]
+    assert (scores.drop(index="MDN forecast, recalibrated")["events"] == scored).all()
+    assert scores.loc["MDN forecast, recalibrated", "events"] == 0
+    assert scores.drop(index="MDN forecast, recalibrated")["brier"].between(0, 1).all()
     page = write_report(ev, tmp_path).read_text()
     assert "calibration corpus, test split" in page and "fitted on the calibration corpus&#x27;s training split" in page
+    assert "Platt scaling refused" in page and f"{scored} events scored" in page

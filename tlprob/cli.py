@@ -133,7 +133,8 @@ def _evaluation(args: argparse.Namespace):
 
 
 def _print_evaluation(ev) -> None:
-    from tlprob.evaluation.evaluate import evaluated_splits, passstop_scores, worst_coverage_deviation
+    from tlprob.evaluation.evaluate import (evaluated_splits, format_passstop_counts, passstop_counts, passstop_scores,
+                                            worst_coverage_deviation)
 
     for var, table in ev.tables.items():
         print(f"\n{var} errors (MAE, TWAE, ADN) per scenario and model:")
@@ -145,6 +146,7 @@ def _print_evaluation(ev) -> None:
         print(worst_coverage_deviation(ev.coverage, split=split).round(3).to_string())
         print(f"\npass/stop at yellow onset ({split}):")
         print(passstop_scores(ev.passstop, split).round(4).to_string())
+        print(format_passstop_counts(passstop_counts(ev.passstop, split)))
 
 
 def _evaluate(args: argparse.Namespace) -> int:

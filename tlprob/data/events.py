@@ -37,7 +37,7 @@ class EventSpec:
 
 
 def yellow_onset_events(corpus: Corpus, spec: EventSpec = EventSpec(), use_truth: bool = True,
-                        every: float | None = None) -> tuple[pd.DataFrame, int]:
+                        every: float | None = None, with_undecided: bool = False) -> tuple[pd.DataFrame, int]:
     """Every yellow-onset event of the corpus.
 
     Args:
@@ -46,13 +46,15 @@ def yellow_onset_events(corpus: Corpus, spec: EventSpec = EventSpec(), use_truth
         every: also sample each event every ``every`` seconds after onset while the light is still
             yellow and the vehicle still approaches faster than ``spec.min_speed`` (the samples of the
             decision model, :mod:`tlprob.policy.decision`); None: the onset only.
+        with_undecided: also return the onsets of the events left out (one row each, ``decided``
+            False and ``stop`` False), so that a caller can say where they were.
 
     Returns:
         ``(events, undecided)``: one row per event (and sample) with ``trip_id, run_id, signal_group,
         t_onset`` (s), ``t`` (s, the sample's time; ``t_onset`` at onset), ``elapsed`` (s since onset),
         ``d`` (m), ``v`` (m/s), ``tts`` (s), ``fv_present``, ``yellow`` (s, yellow duration) and
-        ``stop`` (bool, the event's outcome); and the number of events left out because the record
-        ended first.
+        ``stop`` (bool, the event's outcome), and with ``with_undecided`` ``decided`` (bool); and the
+        number of events left out because the record ended first.
     """
     tr = corpus.tracks
     suffix = "_true" if use_truth and "d_true" in tr else ""
@@ -80,6 +82,9 @@ def yellow_onset_events(corpus: Corpus, spec: EventSpec = EventSpec(), use_truth
                 past = np.flatnonzero(d[i:] <= -spec.overshoot)
                 if rest.size == 0 and past.size == 0:
                     undecided += 1
+                    if with_undecided:
+                        rows.append((trip_id, run, group, onsets[j], t[i], 0.0, d[i], v[i], d[i] / v[i],
+                                     bool(fv_all[rows_i][i]), durations[j], False, False))
                     continue
                 stop = rest.size > 0 and (past.size == 0 or rest[0] < past[0])
                 samples = [i]
@@ -93,10 +98,10 @@ def yellow_onset_events(corpus: Corpus, spec: EventSpec = EventSpec(), use_truth
                         samples.append(k)
                 for k in samples:
                     rows.append((trip_id, run, group, onsets[j], t[k], t[k] - t[i], d[k], v[k], d[k] / v[k],
-                                 bool(fv_all[rows_i][k]), durations[j], stop))
+                                 bool(fv_all[rows_i][k]), durations[j], stop, True))
     events = pd.DataFrame(rows, columns=["trip_id", "run_id", "signal_group", "t_onset", "t", "elapsed", "d", "v", "tts",
-                                         "fv_present", "yellow", "stop"])
-    return events, undecided
+                                         "fv_present", "yellow", "stop", "decided"])
+    return (events if with_undecided else events.drop(columns="decided")), undecided
 
 
 def stop_fraction_table(events: pd.DataFrame, bins: tuple[float, ...] = TTS_BINS) -> pd.DataFrame:

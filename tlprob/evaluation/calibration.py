@@ -22,6 +22,7 @@ import numpy as np
 from scipy.optimize import minimize
 from scipy.special import expit, logit
 
+from tlprob.errors import DataError
 from tlprob.policy.decision import fit_logistic
 
 LEVELS = (0.5, 0.8, 0.9, 0.95)
@@ -74,10 +75,24 @@ class Recalibrator:
         return med + s * (lo[0] - med) - delta, med + s * (hi[0] - med) + delta
 
 
-def fit_platt(prob: np.ndarray, outcome: np.ndarray) -> tuple[float, float]:
-    """Platt scaling ``p' = expit(a·logit(p) + b)``, fitted by maximum likelihood."""
-    z = logit(np.clip(prob, 1e-4, 1 - 1e-4))
+#: Platt scaling needs at least this many events, and this many of each outcome among them: with one
+#: outcome alone its maximum-likelihood map sends every probability to that outcome.
+PLATT_MIN_EVENTS, PLATT_MIN_PER_OUTCOME = 30, 5
+
+
+def fit_platt(prob: np.ndarray, outcome: np.ndarray, source: str = "pass/stop events") -> tuple[float, float]:
+    """Platt scaling ``p' = expit(a·logit(p) + b)``, fitted by maximum likelihood.
+
+    Raises:
+        DataError: (rule ``too_short``) fewer than :data:`PLATT_MIN_EVENTS` events, or fewer than
+            :data:`PLATT_MIN_PER_OUTCOME` of either outcome; ``source`` names them in the message.
+    """
     y = np.asarray(outcome, float)
+    n_true = int(y.sum())
+    if len(y) < PLATT_MIN_EVENTS or min(n_true, len(y) - n_true) < PLATT_MIN_PER_OUTCOME:
+        raise DataError("too_short", f"Platt scaling needs at least {PLATT_MIN_EVENTS} events with {PLATT_MIN_PER_OUTCOME} "
+                        f"of each outcome; got {len(y)} events, {n_true} of them stops", source=source)
+    z = logit(np.clip(prob, 1e-4, 1 - 1e-4))
 
     def nll(ab):
         p = np.clip(expit(ab[0] * z + ab[1]), 1e-9, 1 - 1e-9)

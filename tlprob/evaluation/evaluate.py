@@ -7,6 +7,7 @@ figure; :mod:`tlprob.evaluation.report` renders it as HTML.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -17,14 +18,17 @@ from tlprob.data.events import yellow_onset_events
 from tlprob.data.io import Corpus
 from tlprob.data.summary import default_windows
 from tlprob.data.windows import SCENARIOS, WindowSpec, windows_at
+from tlprob.errors import DataError
 from tlprob.evaluation.ablation import EvaluationSet, ParticleMedian, ablation_tables, evaluation_sets, point_errors
 from tlprob.evaluation.baselines import IDM, ConstantAcceleration, ConstantVelocity, fit_idm
 from tlprob.evaluation.calibration import LEVELS, LogisticStopModel, Recalibrator, apply_platt, fit_platt
-from tlprob.evaluation.inputs import causal_requests
 from tlprob.evaluation.metrics import (auc, brier, central_interval_coverage, cluster_bootstrap_ci, crps, energy_score,
                                        expected_calibration_error, pit)
 from tlprob.inference.forecaster import Forecaster
+from tlprob.inference.history import requests_from_tracks
 from tlprob.policy.features import VARIANTS
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -219,39 +223,52 @@ def run_evaluation(corpus: Corpus, models_dir=None, config: EvaluationConfig = E
     return Evaluation(config, counts, errors, tables, probabilistic, coverage, passstop, idm_params.to_dict(), figures, examples)
 
 
+#: Why a yellow-onset event of the corpus is not scored (the keys of ``passstop.attrs["dropped"]``).
+DROP_REASONS = {
+    "beyond_max_tts": "farther than max_tts seconds from the line at onset (outside what is scored)",
+    "undecided": "the record ends before the vehicle comes to rest or gets overshoot metres past the line",
+    "short_history": "less than the 2 s history recorded before onset",
+}
+
+
 def _event_probabilities(corpus: Corpus, short, forecaster: Forecaster, config: EvaluationConfig, forecast_splits) -> pd.DataFrame:
     """The yellow-onset events of ``corpus`` within ``max_tts`` of the line, one row each with ``split,
     tts, v, stop`` (observed) and ``p_model``, P(stop) of the MDN forecast (NaN outside ``forecast_splits``).
 
-    The forecast starts at the first grid time at or after onset, from the causal history, over
-    ``passstop_horizon`` seconds; P(stop) is the share of particles that have not passed the line by
-    then (:meth:`tlprob.inference.forecast.Forecast.stop_bound`; any driver within ``max_tts`` of the
-    line who goes has passed it by then), after the forecaster's decision model mixed the modes;
-    ``p_rollout`` is the rollout's own share before it. Events whose record
-    ends before the horizon are left out and counted per split in ``attrs["left_out"]``.
+    The forecast starts at the first grid time at or after onset, from the causal history (the tracker on
+    the measurements up to then), with the signal over ``passstop_horizon`` seconds read from the corpus's
+    timeline; P(stop) is the share of particles that have not passed the line by then
+    (:meth:`tlprob.inference.forecast.Forecast.stop_bound`; any driver within ``max_tts`` of the line who
+    goes has passed it by then), after the forecaster's decision model mixed the modes; ``p_rollout`` is
+    the rollout's own share before it. Only the history needs to be recorded: an event's outcome is known
+    once the vehicle has stopped or passed, however soon its record ends after that. The events left out
+    are counted per split and reason (:data:`DROP_REASONS`) in ``attrs["dropped"]``.
     """
-    events, _ = yellow_onset_events(corpus)
-    events = events[events["tts"] <= config.max_tts].reset_index(drop=True)
-    split = events["trip_id"].map(short.meta.drop_duplicates("trip_id").set_index("trip_id")["split"])
-    events = events.assign(split=split.to_numpy())
+    events, _ = yellow_onset_events(corpus, with_undecided=True)
+    split_of = short.meta.drop_duplicates("trip_id").set_index("trip_id")["split"]
+    events = events.assign(split=events["trip_id"].map(split_of).to_numpy())
     spec = WindowSpec()
-    steps = spec.grid.steps_for(config.passstop_horizon)
-    rows, left_out = [], {}
+    rows, dropped = [], {}
     for name in ("train", "val", "test"):
         ev = events[events.split == name].reset_index(drop=True)
-        windows, found = windows_at(short.grid, spec, ev["trip_id"].to_numpy(), ev["t_onset"].to_numpy(), steps)
-        left_out[name] = int((~found).sum())  # recorded less than the horizon beyond onset (near-line passers)
-        ev = ev[found].reset_index(drop=True)
+        far = ev["tts"].to_numpy() > config.max_tts
+        undecided = ~far & ~ev["decided"].to_numpy(bool)
+        ev = ev[~far & ~undecided].reset_index(drop=True)
+        windows, found = windows_at(short.grid, spec, ev["trip_id"].to_numpy(), ev["t_onset"].to_numpy(), 0)
+        dropped[name] = {"beyond_max_tts": int(far.sum()), "undecided": int(undecided.sum()), "short_history": int((~found).sum())}
+        ev = ev[found].reset_index(drop=True).drop(columns="decided")
         if name not in forecast_splits:
             rows.append(ev.assign(p_model=np.nan, p_rollout=np.nan))
             continue
-        request = causal_requests(corpus.tracks, windows, np.arange(len(windows)))
-        modes = [forecaster.forecast(request.take(slice(lo, lo + 40)), horizon=config.passstop_horizon,
+        meta = windows.meta
+        request = requests_from_tracks(corpus.tracks, meta["trip_id"].to_numpy(), meta["t0"].to_numpy(), spec.grid,
+                                       lookback=10.0)
+        modes = [forecaster.forecast(request.take(slice(lo, lo + 40)), corpus.signals, horizon=config.passstop_horizon,
                                      n_particles=config.particles, seed=config.seed + lo).modes() for lo in range(0, len(ev), 40)]
         pick = lambda col: np.concatenate([m[col].to_numpy() for m in modes]) if modes else np.empty(0)
         rows.append(ev.assign(p_model=pick("p_stop_bound"), p_rollout=pick("p_stop_rollout")))
     table = pd.concat(rows, ignore_index=True)
-    table.attrs["left_out"] = left_out
+    table.attrs["dropped"] = dropped
     return table
 
 
@@ -262,43 +279,84 @@ def _pass_stop(corpus: Corpus, short, models_dir, config: EvaluationConfig, cali
     splits (``split`` ``calibration train`` / ``calibration test``), with ``p_logistic`` from the logistic
     model and ``p_model_recalibrated`` (Platt scaling). Both maps are fitted on every event the fits may
     use: the logistic on the training splits, Platt on the calibration corpus's training split or, without
-    one, on the corpus's validation split.
+    one, on the corpus's validation split. Where those events cannot support a Platt fit
+    (:func:`~tlprob.evaluation.calibration.fit_platt` refuses too few events or a single outcome),
+    ``p_model_recalibrated`` is NaN and ``attrs["platt_refused"]`` says why.
     """
     forecaster = Forecaster(models_dir)
     table = _event_probabilities(corpus, short, forecaster, config, ("val", "test"))
-    left_out = dict(table.attrs["left_out"])
+    dropped = dict(table.attrs["dropped"])
     if calibration is not None:
         cal = _event_probabilities(calibration, calibration_short, forecaster, config, ("train", "test"))
-        left_out |= {f"calibration {name}": n for name, n in cal.attrs["left_out"].items()}
+        dropped |= {f"calibration {name}": n for name, n in cal.attrs["dropped"].items()}
         cal = cal[cal.split != "val"]  # not forecast: neither fitted on nor scored
         table = pd.concat([table, cal.assign(split="calibration " + cal["split"])], ignore_index=True)
     fit_logistic = table[table.split.isin(["train", "calibration train"])]
     logistic = LogisticStopModel.fit(fit_logistic["tts"].to_numpy(), fit_logistic["v"].to_numpy(), fit_logistic["stop"].to_numpy())
     table["p_logistic"] = logistic.predict(table["tts"], table["v"])
-    fit_platt_on = table[table.split == ("val" if calibration is None else "calibration train")]
-    platt = fit_platt(fit_platt_on["p_model"].to_numpy(), fit_platt_on["stop"].to_numpy())
-    table["p_model_recalibrated"] = np.where(table["p_model"].isna(), np.nan, apply_platt(table["p_model"].fillna(0.5).to_numpy(), platt))
-    table.attrs["logistic_weights"] = logistic.w.tolist()
-    table.attrs["platt"] = platt
-    table.attrs["left_out"] = left_out
+    platt_split = "val" if calibration is None else "calibration train"
+    fit_platt_on = table[table.split == platt_split]
+    try:
+        platt = fit_platt(fit_platt_on["p_model"].to_numpy(), fit_platt_on["stop"].to_numpy(), source=f"{platt_split} split")
+        refused = None
+    except DataError as exc:
+        platt, refused = None, str(exc)
+        log.warning("pass/stop recalibration not fitted: %s", refused)
+    recalibrated = np.nan if platt is None else apply_platt(table["p_model"].fillna(0.5).to_numpy(), platt)
+    table["p_model_recalibrated"] = np.where(table["p_model"].isna(), np.nan, recalibrated)
+    table.attrs |= {"logistic_weights": logistic.w.tolist(), "platt": platt, "platt_split": platt_split,
+                    "platt_refused": refused, "dropped": dropped}
     return table
 
 
+def passstop_counts(table: pd.DataFrame, split: str = "test") -> dict:
+    """What the pass/stop scores of ``split`` rest on: events scored, of them stops and passes, events
+    dropped per reason (:data:`DROP_REASONS`), and the Platt fit's events or why it was refused."""
+    t = table[table.split == split]
+    stops = int(t["stop"].sum())
+    fit = table[table.split == table.attrs.get("platt_split")]
+    return {"scored": len(t), "stops": stops, "passes": len(t) - stops, "dropped": table.attrs.get("dropped", {}).get(split, {}),
+            "platt_fitted_on": {"split": table.attrs.get("platt_split"), "events": len(fit), "stops": int(fit["stop"].sum())},
+            "platt_refused": table.attrs.get("platt_refused")}
+
+
+def format_passstop_counts(counts: dict) -> str:
+    """:func:`passstop_counts` as two lines of text."""
+    dropped = ", ".join(f"{n} {reason.replace('_', ' ')}" for reason, n in counts["dropped"].items()) or "none"
+    fit = counts["platt_fitted_on"]
+    platt = (f"Platt scaling refused: {counts['platt_refused']}" if counts["platt_refused"] else
+             f"Platt scaling fitted on {fit['events']} events ({fit['stops']} stops) of the {fit['split']} split")
+    return (f"{counts['scored']} events scored ({counts['stops']} stops, {counts['passes']} passes); dropped: {dropped}\n"
+            f"{platt}")
+
+
+#: The P(stop) columns of the pass/stop table and their labels in the scores.
+PASSSTOP_COLUMNS = {"p_rollout": "MDN rollout alone", "p_model": "MDN forecast",
+                    "p_model_recalibrated": "MDN forecast, recalibrated", "p_logistic": "logistic (tts, v)"}
+
+
 def passstop_scores(table: pd.DataFrame, split: str = "test") -> pd.DataFrame:
-    """Brier, ECE, AUC of each P(stop) column on ``split`` (``test``, or ``calibration test``), and each
-    column's Brier minus the logistic model's on the same events with a 95 % interval from resampling
-    whole simulation runs (:func:`cluster_bootstrap_ci`)."""
+    """Brier, ECE, AUC of each P(stop) column on ``split`` (``test``, or ``calibration test``), with the
+    events scored and how many of them stopped, and each column's Brier minus the logistic model's on
+    the same events with a 95 % interval from resampling whole simulation runs
+    (:func:`cluster_bootstrap_ci`). A column without values (``p_model_recalibrated`` where Platt
+    scaling was refused) scores NaN on 0 events."""
     t = table[table.split == split]
     y = t["stop"].to_numpy().astype(float)
     base = (t["p_logistic"].to_numpy() - y) ** 2
     rows = {}
-    for col, label in (("p_rollout", "MDN rollout alone"), ("p_model", "MDN forecast"),
-                       ("p_model_recalibrated", "MDN forecast, recalibrated"), ("p_logistic", "logistic (tts, v)")):
-        p = t[col].to_numpy()
-        diff = (p - y) ** 2 - base
-        lo, hi = cluster_bootstrap_ci(diff, t["run_id"].to_numpy()) if len(t) else (np.nan, np.nan)
-        rows[label] = {"events": len(t), "brier": brier(p, y), "ece": expected_calibration_error(p, y), "auc": auc(p, y),
-                       "brier_minus_logistic": float(diff.mean()) if len(t) else np.nan, "ci95_lo": lo, "ci95_hi": hi}
+    for col, label in PASSSTOP_COLUMNS.items():
+        p = t[col].to_numpy(float)
+        ok = np.isfinite(p)
+        diff = ((p - y) ** 2 - base)[ok]
+        if not ok.any():
+            rows[label] = {"events": 0, "stops": 0} | dict.fromkeys(("brier", "ece", "auc", "brier_minus_logistic", "ci95_lo",
+                                                                   "ci95_hi"), np.nan)
+            continue
+        lo, hi = cluster_bootstrap_ci(diff, t["run_id"].to_numpy()[ok])
+        rows[label] = {"events": int(ok.sum()), "stops": int(y[ok].sum()), "brier": brier(p[ok], y[ok]),
+                       "ece": expected_calibration_error(p[ok], y[ok]), "auc": auc(p[ok], y[ok]),
+                       "brier_minus_logistic": float(diff.mean()), "ci95_lo": lo, "ci95_hi": hi}
     return pd.DataFrame(rows).T
 
 

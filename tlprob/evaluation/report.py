@@ -14,7 +14,8 @@ import pandas as pd
 
 from tlprob.data.windows import SCENARIOS
 from tlprob.evaluation.calibration import LEVELS
-from tlprob.evaluation.evaluate import Evaluation, evaluated_splits, passstop_scores, pooled_coverage, worst_coverage_deviation
+from tlprob.evaluation.evaluate import (PASSSTOP_COLUMNS, Evaluation, evaluated_splits, format_passstop_counts, passstop_counts,
+                                        passstop_scores, pooled_coverage, worst_coverage_deviation)
 from tlprob.evaluation.metrics import reliability
 
 PAPER_MODELS = ("All", "NoFV", "NoTL", "NoFVTL")
@@ -119,9 +120,11 @@ def build_figures(ev: Evaluation) -> dict:
     rel_data = {}
     for ax, split in zip(axes[0], splits):
         ps = ev.passstop[ev.passstop.split == split]
-        for col, label, marker in (("p_rollout", "MDN rollout alone", "x"), ("p_model", "MDN forecast", "o"),
-                                   ("p_model_recalibrated", "MDN recalibrated", "s"), ("p_logistic", "logistic (tts, v)", "^")):
-            r = reliability(ps[col].to_numpy(), ps["stop"].to_numpy())
+        for (col, label), marker in zip(PASSSTOP_COLUMNS.items(), "xos^"):
+            ok = ps[col].notna().to_numpy()
+            if not ok.any():  # Platt scaling refused: nothing recalibrated to show
+                continue
+            r = reliability(ps[col].to_numpy()[ok], ps["stop"].to_numpy()[ok])
             ax.plot(r[:, 0], r[:, 1], marker + "-", label=label, ms=4)
             rel_data[f"{split} / {label}"] = r.round(4).tolist()
         ax.plot([0, 1], [0, 1], "k--", lw=0.8)
@@ -179,6 +182,8 @@ def write_report(ev: Evaluation, out_dir: str | Path, title: str = "tlprob evalu
                             f"Largest deviation |coverage - nominal| over horizon steps, pooled over scenarios ({where}; "
                             f"recalibration fitted on {fitted_on})"))
         parts.append(_table(scores[split], f"Pass/stop at yellow onset ({where} events): Brier, ECE (10 bins), AUC"))
+        counts = html.escape(format_passstop_counts(passstop_counts(ev.passstop, split))).replace("\n", "<br>")
+        parts.append(f"<p class='passstop-counts'>{counts}</p>")
     parts.append(_table(pd.DataFrame([ev.idm_params]), "IDM baseline parameters fitted on the training split"))
     for name, (caption, b64, _) in figs.items():
         parts.append(f'<figure id="{name}"><img alt="{html.escape(caption)}" src="data:image/png;base64,{b64}">'
@@ -195,6 +200,7 @@ def write_report(ev: Evaluation, out_dir: str | Path, title: str = "tlprob evalu
                "probabilistic": json.loads(ev.probabilistic.to_json(orient="records")),
                "coverage_pooled": json.loads(pooled.to_json(orient="split")),
                "passstop": {split: json.loads(t.to_json(orient="index")) for split, t in scores.items()},
+               "passstop_counts": {split: passstop_counts(ev.passstop, split) for split in splits},
                "idm_params": ev.idm_params, "figures": {k: {"caption": c, "data": d} for k, (c, _, d) in figs.items()}}
     (out / "report.json").write_text(json.dumps(payload, indent=1, default=float))
     return path
