@@ -172,6 +172,35 @@ def test_kinematics_follow_eq_6_7_keep_speed_nonnegative_and_bound_actions():
     torch.testing.assert_close(a_eff, torch.tensor([-2.0, -5.0, A_MIN]))
 
 
+def test_kinematics_never_accelerate_past_v_max_but_keep_a_faster_speed():
+    d, v, a = torch.full((4,), 50.0), torch.tensor([20.0, 21.0, 25.0, 25.0]), torch.tensor([3.0, 3.0, 3.0, -2.0])
+    _, v1, a_eff = kinematics(d, v, a, 0.2, v_max=21.0)
+    torch.testing.assert_close(v1, torch.tensor([20.6, 21.0, 25.0, 24.6]))  # capped, held, held, braking as asked
+    torch.testing.assert_close(a_eff, torch.tensor([3.0, 0.0, 0.0, -2.0]))
+    torch.testing.assert_close(kinematics(d, v, a, 0.2)[1], v + 0.2 * a)  # no bound by default
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.floats(0.0, 30.0), st.floats(40.0, 400.0), st.sampled_from(VARIANTS), st.integers(0, 2**16))
+def test_shipped_policies_keep_speeds_physical_at_any_horizon(v0, d0, variant, seed):
+    """A free-road start at up to 30 m/s at green, rolled out 60 s: the deterministic policies and the
+    MDN particles never go faster than the start or the policy's fastest training speed, whichever
+    is higher, and every applied action is within [A_MIN, A_MAX]."""
+    from tlprob import Forecaster, ForecastRequest
+    from tlprob.inference.model import A_MAX
+
+    H, F, dt = 10, 300, 0.2
+    request = ForecastRequest.from_arrays(d0 + v0 * dt * np.arange(H - 1, -1, -1), np.full(H, v0), 12.0,
+                                          tl_phase=np.zeros((1, F), np.int64), tl_elapsed=10.0 + dt * np.arange(F)[None])
+    forecaster = Forecaster(variant=variant)
+    v_max = forecaster._net("det", variant).normaliser.v_max
+    assert np.isfinite(v_max)
+    for result in (forecaster.most_probable(request, horizon=F * dt),
+                   forecaster.forecast(request, horizon=F * dt, n_particles=20, seed=seed)):
+        assert result.v.max() <= max(v0, v_max) + 1e-3
+        assert (result.a >= A_MIN - 1e-3).all() and (result.a <= A_MAX + 1e-3).all()
+
+
 def test_deterministic_rollout_equals_the_closed_form_of_eq_8():
     """With a constant action the paper's eq. 8 sums to d_N = d_0 - v_0 T - a T²/2, v_N = v_0 + a T."""
     net = _net(head="deterministic")

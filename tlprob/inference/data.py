@@ -68,12 +68,15 @@ def training_sequences(tracked: Corpus, spec: SequenceSpec = SequenceSpec()) -> 
     return out
 
 
-def fit_normaliser(batch: TeacherBatch, fv_length: float = 4.5) -> Normaliser:
-    """Standardisation of the inputs and actions, from training sequences (FV at the origin)."""
+def fit_normaliser(batch: TeacherBatch, dt: float, fv_length: float = 4.5) -> Normaliser:
+    """Standardisation of the inputs and actions, from training sequences (FV at the origin) on a grid
+    of step ``dt`` s; ``v_max`` spans the histories and the future speeds the actions lead to, so that
+    the speed bound of :func:`tlprob.inference.model.kinematics` never binds on the training data."""
     present = batch.fv_present[:, 0].numpy()
     d0, v0 = batch.hist_d[:, -1].numpy(), batch.hist_v[:, -1].numpy()
+    future_v = v0[:, None] + np.cumsum(batch.actions.numpy().astype(np.float64), axis=1) * dt
     return Normaliser.fit(
-        d=batch.hist_d.numpy(), v=batch.hist_v.numpy(),
+        d=batch.hist_d.numpy(), v=batch.hist_v.numpy(), v_max=float(max(batch.hist_v.max(), future_v.max())),
         fv_range=np.where(present, d0 - batch.fv_d[:, 0].numpy() - fv_length, np.nan),
         fv_range_rate=np.where(present, batch.fv_v[:, 0].numpy() - v0, np.nan),
         tl_elapsed=batch.tl_elapsed.numpy(), accel=batch.actions.numpy())

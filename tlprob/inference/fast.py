@@ -213,10 +213,11 @@ def _action(out, log_neg_log_u, eps, scale, a):
 
 
 @_jit
-def _advance(d, v, a, dt, a_min, a_max, applied):
-    """Eq. 6-7 in place on ``d, v`` (N,), action bounded and speed kept >= 0; the applied action into ``applied``."""
+def _advance(d, v, a, dt, a_min, a_max, v_max, applied):
+    """Eq. 6-7 in place on ``d, v`` (N,) as :func:`tlprob.inference.model.kinematics`: action bounded,
+    speed kept >= 0 and not raised past ``v_max``; the applied action into ``applied``."""
     for n in range(d.shape[0]):
-        v_next = max(v[n] + min(max(a[n], a_min), a_max) * dt, _ZERO)
+        v_next = min(max(v[n] + min(max(a[n], a_min), a_max) * dt, _ZERO), max(v[n], v_max))
         d[n] = d[n] - _HALF * (v[n] + v_next) * dt
         applied[n] = (v_next - v[n]) / dt
         v[n] = v_next
@@ -224,10 +225,11 @@ def _advance(d, v, a, dt, a_min, a_max, applied):
 
 @_jit
 def _rollout(hv, hv_uses_tl, state, ahead, behind, noise, present, fv_norm, fv, fv_uses_tl, fv_state, fv_ahead,
-             fv_behind, fv_noise, roll_fv, dt, fv_length, a_min, a_max, line):
+             fv_behind, fv_noise, roll_fv, dt, fv_length, a_min, a_max, v_max, line):
     """The steps of :func:`trajectory_model` for N = particles x vehicles (particle-major), the HV and,
     with ``roll_fv``, its FV; the states ``(d, v, h1, c1, h2, c2)`` ((N,) and (H, N)) are updated in
-    place; ``ahead``/``behind`` are (F, M, S). Returns ``d, v, a, fv_d, fv_v`` stacked, (5, N, F)."""
+    place; ``ahead``/``behind`` are (F, M, S); ``v_max`` (2,) the speed bounds of the HV and FV policies.
+    Returns ``d, v, a, fv_d, fv_v`` stacked, (5, N, F)."""
     d, v, h1, c1, h2, c2 = state
     fd, fvv, fh1, fc1, fh2, fc2 = fv_state
     h12 = np.concatenate((h1, h2))
@@ -250,10 +252,10 @@ def _rollout(hv, hv_uses_tl, state, ahead, behind, noise, present, fv_norm, fv, 
             _static_share(fv_ahead[k], fv_behind[k], fv_uses_tl, fd, line[0], fv_share)
             _add_dynamic_share(fv_share, fv[6], fd, fvv, fv_seen, fd, fvv, fv_length, fv_norm, line)  # SL only: no FV block
             _action(_head(fv, fh2, fv_share), fv_noise[0][k], fv_noise[1][k], fv[11], fa)
-            _advance(fd, fvv, fa, dt, a_min, a_max, applied)
+            _advance(fd, fvv, fa, dt, a_min, a_max, v_max[1], applied)
             _lstm_step(fv, fd, fvv, fh1, fc1, fh2, fc2, fh12)
             out[3, :, k], out[4, :, k] = fd, fvv
-        _advance(d, v, a, dt, a_min, a_max, applied)
+        _advance(d, v, a, dt, a_min, a_max, v_max[0], applied)
         _lstm_step(hv, d, v, h1, c1, h2, c2, h12)
         out[0, :, k], out[1, :, k], out[2, :, k] = d, v, applied
     return out
@@ -338,6 +340,7 @@ def compiled_rollout(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
     res = _rollout(packed[0], variant_blocks(hv.config.variant)[1], *prepared[0], noise[0], inputs.fv_present.numpy().astype(np.bool_),
                    fv_norm, packed[f], variant_blocks(agents[f].config.variant)[1], fv_state, *prepared[f][1:], noise[f], roll_fv,
                    np.float32(dt), np.float32(fv_length), np.float32(A_MIN), np.float32(A_MAX),
+                   np.array([hv.normaliser.v_max, agents[f].normaliser.v_max], np.float32),
                    np.array([BEHIND_LINE, A_REQ_CAP, D_FLOOR], np.float32))  # constants as arguments: numba's cache would keep old globals
     names = ("d", "v", "a", "fv_d", "fv_v") if roll_fv else ("d", "v", "a")
     return {name: torch.from_numpy(res[i].reshape(shape + (steps,))) for i, name in enumerate(names)}

@@ -2,8 +2,8 @@
 
 :func:`trajectory_model` is a Pyro model. At every step ``k`` the HV's action is a ``pyro.sample``
 site ``a_k`` drawn from the policy network (an MDN: the stochastic action prior; a deterministic
-policy: a point mass), the state advances by eq. 6-7 with the speed kept >= 0 and the action
-bounded, and, when measurements are given, ``obs_k`` scores the new state under the tracker's
+policy: a point mass), the state advances by eq. 6-7 with the speed kept >= 0, the action
+bounded and no acceleration past the policy's fastest training speed (:func:`kinematics`), and, when measurements are given, ``obs_k`` scores the new state under the tracker's
 measurement model. The front vehicle (FV) is either known over the horizon (teacher forcing) or
 rolled out alongside with its own policy (the paper uses f_d^NoFV), as sites ``fv_a_k``.
 
@@ -17,6 +17,7 @@ Shapes: B vehicles, P particles, H history samples, F steps; states inside are `
 
 from __future__ import annotations
 
+import math
 from contextlib import nullcontext
 from dataclasses import dataclass
 
@@ -33,22 +34,27 @@ from tlprob.policy.networks import PolicyNet
 A_MIN, A_MAX = -9.0, 4.0
 
 
-def _advance(d: torch.Tensor, v: torch.Tensor, a: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+def _advance(d: torch.Tensor, v: torch.Tensor, a: torch.Tensor, dt: float, v_max: float = math.inf
+             ) -> tuple[torch.Tensor, torch.Tensor]:
     """``(d', v')`` of :func:`kinematics`, without the applied action (a rollout derives all of them at once)."""
     v_next = torch.clamp(v + torch.clamp(a, A_MIN, A_MAX) * dt, min=0.0)
+    v_next = torch.minimum(v_next, torch.clamp(v, min=v_max))
     return d - 0.5 * (v + v_next) * dt, v_next
 
 
-def kinematics(d: torch.Tensor, v: torch.Tensor, a: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def kinematics(d: torch.Tensor, v: torch.Tensor, a: torch.Tensor, dt: float, v_max: float = math.inf
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One step of the paper's eq. 6-7, with ``d`` the distance *to* the stop line (it decreases).
 
-    ``a`` is bounded to [A_MIN, A_MAX] and the speed kept >= 0:
-    ``v' = max(0, v + a·dt)``, ``d' = d - (v + v')·dt/2``.
+    ``a`` is bounded to [A_MIN, A_MAX], the speed kept >= 0 and never raised past ``v_max`` (m/s; the
+    policy's :attr:`Normaliser.v_max <tlprob.policy.features.Normaliser>`, the fastest speed of its
+    training data: beyond it a policy extrapolates), while a vehicle already faster may keep its speed:
+    ``v' = min(max(0, v + a·dt), max(v, v_max))``, ``d' = d - (v + v')·dt/2``.
 
     Returns:
         ``(d', v', a_eff)`` with ``a_eff = (v' - v) / dt`` the action actually applied.
     """
-    d_next, v_next = _advance(d, v, a, dt)
+    d_next, v_next = _advance(d, v, a, dt, v_max)
     return d_next, v_next, (v_next - v) / dt
 
 
@@ -195,11 +201,11 @@ def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
                 f_share = f_share + fv.project_context(f_dynamic, bias=False, weights=f_weights)
                 with poutine.mask(mask=inputs.fv_present):
                     fa = pyro.sample(f"fv_a_{k}", fv.distribution(fh, projected=f_share, weights=f_weights))
-                f_d, f_v = _advance(f_d, f_v, fa, dt)
+                f_d, f_v = _advance(f_d, f_v, fa, dt, fv.normaliser.v_max)
                 fh, fhc = fv.step(torch.stack([f_d, f_v], -1), fhc, f_fused)
                 out["fv_d"].append(f_d)
                 out["fv_v"].append(f_v)
-            d, v = _advance(d, v, a, dt)
+            d, v = _advance(d, v, a, dt, hv.normaliser.v_max)
             if observations is not None:
                 z = observations[..., k, :]  # a component not measured is NaN and does not count
                 seen = torch.isfinite(z).expand(shape + (2,))
@@ -256,7 +262,7 @@ def teacher_forced_outputs(net: PolicyNet, batch: TeacherBatch, dt: float, fv_le
     d, v = batch.hist_d[:, -1], batch.hist_v[:, -1]
     ds, vs = [d], [v]
     for k in range(batch.actions.shape[1] - 1):
-        d, v, _ = kinematics(d, v, batch.actions[:, k], dt)
+        d, v, _ = kinematics(d, v, batch.actions[:, k], dt, net.normaliser.v_max)
         ds.append(d)
         vs.append(v)
     fut_d, fut_v = torch.stack(ds, 1), torch.stack(vs, 1)  # (B, F): states at t0 + k·dt

@@ -297,7 +297,7 @@ def train_all(tracked, out_dir: str | os.PathLike, configs: list[PolicyConfig], 
     if not (resume and stamp.is_file() and json.loads(stamp.read_text()).get("fingerprint") == fp):
         data = training_sequences(tracked, spec)
         _save_sequences(work / "sequences.safetensors", data)
-        (work / "normaliser.json").write_text(json.dumps(fit_normaliser(data["train"][0]).to_dict()))
+        (work / "normaliser.json").write_text(json.dumps(fit_normaliser(data["train"][0], spec.grid.dt).to_dict()))
         stamp.write_text(json.dumps({"fingerprint": fp, "spec": asdict(spec),
                                      "sizes": {k: [len(b.actions) for b in v] for k, v in data.items()}}, default=str))
     jobs = [(c, str(work), str(out), spec.grid.dt, fp, train, resume) for c in configs]

@@ -34,6 +34,7 @@ The normaliser is fitted on training data and saved with the model.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -90,7 +91,11 @@ def context_size(variant: str) -> int:
 
 @dataclass(frozen=True)
 class Normaliser:
-    """Means and standard deviations of the raw inputs (SI units), fitted on training data."""
+    """Means and standard deviations of the raw inputs (SI units), fitted on training data, and
+    ``v_max``, the fastest speed of that data (m/s): a rollout never accelerates a vehicle past it
+    (:func:`tlprob.inference.model.kinematics`), since a policy read beyond its data extrapolates its
+    actions without bound. ``inf`` (a model file without it): no such bound.
+    """
 
     d_mean: float
     d_std: float
@@ -104,10 +109,12 @@ class Normaliser:
     elapsed_std: float
     a_mean: float
     a_std: float
+    v_max: float = math.inf
 
     @classmethod
-    def fit(cls, d, v, fv_range, fv_range_rate, tl_elapsed, accel) -> "Normaliser":
-        """Fit on arrays of any shape (NaN ignored: absent FVs, phases without data)."""
+    def fit(cls, d, v, fv_range, fv_range_rate, tl_elapsed, accel, v_max: float | None = None) -> "Normaliser":
+        """Fit on arrays of any shape (NaN ignored: absent FVs, phases without data); ``v_max`` (m/s)
+        defaults to the largest finite ``v``."""
         def ms(x):
             x = np.asarray(x, float)
             x = x[np.isfinite(x)]
@@ -119,7 +126,10 @@ class Normaliser:
         rr_m, rr_s = ms(fv_range_rate)
         e_m, e_s = ms(np.minimum(tl_elapsed, ELAPSED_CAP))
         a_m, a_s = ms(accel)
-        return cls(d_m, d_s, v_m, v_s, r_m, r_s, rr_m, rr_s, e_m, e_s, a_m, a_s)
+        if v_max is None:
+            v = np.asarray(v, float)
+            v_max = float(v[np.isfinite(v)].max())
+        return cls(d_m, d_s, v_m, v_s, r_m, r_s, rr_m, rr_s, e_m, e_s, a_m, a_s, float(v_max))
 
     def to_dict(self) -> dict:
         """JSON-ready dict of the means and standard deviations; ``Normaliser(**d)`` is the inverse."""
