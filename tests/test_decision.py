@@ -13,7 +13,8 @@ from scipy.special import expit
 from tlprob import DataError, Forecaster, ForecastRequest
 from tlprob.data.events import EventSpec, yellow_onset_events
 from tlprob.data.schema import Phase
-from tlprob.policy.decision import FEATURES, TTS_CAP, StopDecisionModel, decision_features, fit_logistic
+from tlprob.policy.decision import (FEATURES, REMAINING_CAP, TTS_CAP, StopDecisionModel, decision_features, fit_logistic,
+                                    yellow_remaining)
 
 G, Y, R = int(Phase.G), int(Phase.Y), int(Phase.R)
 
@@ -55,12 +56,45 @@ def test_logistic_fit_recovers_known_weights():
 
 
 @settings(max_examples=50, deadline=None)
-@given(st.floats(-50, 300), st.floats(0, 40), st.floats(-9, 4), st.floats(0, 6))
-def test_decision_features_are_finite_and_bounded(d, v, a, elapsed):
-    x = decision_features([d], [v], [a], [elapsed])[0]
+@given(st.floats(-50, 300), st.floats(0, 40), st.floats(-9, 4), st.floats(0, 6), st.floats(0, 100))
+def test_decision_features_are_finite_and_bounded(d, v, a, elapsed, remaining):
+    x = decision_features([d], [v], [a], [elapsed], [remaining])[0]
     assert x.shape == (len(FEATURES),) and np.isfinite(x).all()
     named = dict(zip(FEATURES, x))
     assert abs(named["tts"]) <= TTS_CAP and 0 <= named["demand"] <= 10 and (d > 0 or named["demand"] == 0)
+    assert 0 <= named["remaining"] <= REMAINING_CAP
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.floats(0.0, 6.0), st.floats(1.0, 8.0), st.integers(5, 40))
+def test_yellow_remaining_is_read_from_the_signal_future(elapsed0, duration, steps):
+    """The time left in a yellow comes from where the future turns red (the red's own elapsed time
+    says when it began), not from the grid step; a yellow outlasting the horizon gives the horizon."""
+    dt = 0.2
+    t = dt * np.arange(steps)
+    end = max(duration - elapsed0, 0.0)  # s after t0
+    phase = np.where(t < end, Y, R)[None]
+    elapsed = np.where(t < end, elapsed0 + t, t - end)[None]
+    got = yellow_remaining(phase, elapsed, dt)[0]
+    assert got == pytest.approx(end if phase[0, -1] == R else steps * dt, abs=1e-9)
+
+
+def test_the_forecaster_reads_the_time_left_in_the_yellow_from_spat():
+    """Same driver 1 s into a yellow of 2 s or of 4.4 s (longer than any the models were trained on):
+    the decision model gets the time left from the signal over the horizon, and its P(stop) is the one
+    for that time; the policies read the later red onset through the signal at every step."""
+    forecaster = Forecaster()
+    model = StopDecisionModel.load(forecaster._models_dir())
+    got, paths = [], []
+    for left in (1.0, 3.4):
+        request = _request(50.0, 12.5, [(Y, 0, 1.0), (R, int(round(left / 0.2)), 0.0)])
+        result = forecaster.forecast(request, horizon=8.0, n_particles=200, seed=0)
+        expected = model.predict(decision_features([50.0], [12.5], [0.0], [1.0], [left]))[0]
+        assert result.meta["decision"]["p_stop"][0] == pytest.approx(expected, rel=1e-6)
+        got.append(expected)
+        paths.append(forecaster.most_probable(request, horizon=8.0).v[0, 0])
+    assert got[0] != got[1]
+    assert np.abs(paths[0] - paths[1]).max() > 0.5  # the f_d trajectory follows the red onset, m/s
 
 
 def test_decision_model_file_round_trips_and_refuses_bad_files(tmp_path):

@@ -38,7 +38,7 @@ from tlprob.inference.fast import compiled_rollout
 from tlprob.inference.forecast import Forecast
 from tlprob.inference.model import RolloutInputs, trajectory_model
 from tlprob.inference.signal_future import FALLBACKS, signal_future
-from tlprob.policy.decision import StopDecisionModel, deciding, request_features
+from tlprob.policy.decision import StopDecisionModel, deciding, request_features, yellow_remaining
 from tlprob.policy.features import VARIANTS, variant_blocks
 from tlprob.policy.modelfile import load_policy
 from tlprob.tracking.models import TrackerParams
@@ -312,10 +312,13 @@ class Forecaster:
         mask = deciding(phase0 == int(Phase.Y), d0, v0)
         if not mask.any():
             return None
-        elapsed = inputs.tl_elapsed[..., 0].numpy()
-        elapsed0 = elapsed if elapsed.ndim == 1 else elapsed[0]
-        X = request_features(request.d_hist, request.v_hist, self.grid.dt, elapsed0)
-        return np.where(mask, self._decision.predict(X), np.nan)
+        elapsed = inputs.tl_elapsed.numpy()
+        remaining = yellow_remaining(phase, elapsed, self.grid.dt)  # (B,), or (P, B) with sampled futures
+        elapsed0 = elapsed[..., 0] if elapsed.ndim == 2 else elapsed[0, :, 0]
+        P = 1 if remaining.ndim == 1 else len(remaining)  # switch times sampled: P(stop) averaged over the signal futures
+        tile = lambda x: np.tile(x, (P,) + (1,) * (x.ndim - 1))
+        X = request_features(tile(request.d_hist), tile(request.v_hist), self.grid.dt, tile(elapsed0), remaining.reshape(-1))
+        return np.where(mask, self._decision.predict(X).reshape(P, -1).mean(0), np.nan)
 
     def _mix_modes(self, result: Forecast, p_stop: np.ndarray, particles: int, rng: np.random.Generator) -> Forecast:
         """``particles`` of ``result``'s per vehicle, resampled so that the stop-bound share is ``p_stop``

@@ -346,7 +346,8 @@ def fit_decision(tracked, out_dir: str | os.PathLike, every: float = 0.4, tracke
     keep = (events["t"].to_numpy() - start >= grid.history_s + 1e-6) & np.isin(split, ["train", "val"])
     events, split = events[keep], split[keep]
     request = requests_from_tracks(tracks, events["trip_id"].to_numpy(), events["t"].to_numpy(), grid, tracker, lookback=10.0)
-    X = request_features(request.d_hist, request.v_hist, grid.dt, events["elapsed"].to_numpy())
+    X = request_features(request.d_hist, request.v_hist, grid.dt, events["elapsed"].to_numpy(),
+                         (events["yellow"] - events["elapsed"]).to_numpy())
     use = deciding(np.ones(len(events), bool), request.d_hist[:, -1], request.v_hist[:, -1])
     stop = events["stop"].to_numpy()
     train = use & (split == "train")

@@ -11,7 +11,9 @@ It applies while the light is yellow at t0 and the vehicle approaches the line (
 :attr:`EventSpec.min_speed <tlprob.data.events.EventSpec>` within ``MAX_TTS`` seconds of it: the
 drivers who are deciding, or have just decided. Its features (:data:`FEATURES`) are what the
 forecaster knows at t0: the tracker's ``d``, ``v`` and recent acceleration, the needed deceleration of
-the stop-line feature and the time since yellow onset (SPaT). It reads the signal, so only the
+the stop-line feature, the time since yellow onset and the time left until it ends (both from SPaT:
+yellow durations differ between intersections, so the elapsed time alone does not say how soon red
+comes). It reads the signal, so only the
 TL-aware variants (All, NoFV) use it, and no front vehicle, so both use the same one (a front vehicle
 at onset did not improve the fit: Brier 0.1256 with it and without on 529 held-out events).
 It is fitted by penalised maximum likelihood on yellow-light samples of the training split
@@ -39,29 +41,54 @@ from tlprob.policy.features import A_REQ_CAP, stop_line_feature
 MAX_TTS = 8.0
 #: Times to the line are capped at ± this in the features, s.
 TTS_CAP = 12.0
-FEATURES = ("tts", "v", "demand", "accel", "elapsed")
+#: The time left in the yellow is capped at this in the features, s (beyond any yellow interval).
+REMAINING_CAP = 10.0
+FEATURES = ("tts", "v", "demand", "accel", "elapsed", "remaining")
 FILE_NAME = "decision.json"
-FORMAT_VERSION = 1
+#: Version 2: the time left in the yellow (``remaining``) is a feature.
+FORMAT_VERSION = 2
 
 
-def decision_features(d, v, accel, elapsed) -> np.ndarray:
+def decision_features(d, v, accel, elapsed, remaining) -> np.ndarray:
     """The features (N, len(FEATURES)) of :data:`FEATURES` (SI units).
 
     Args:
         d, v: (N,) distance to the stop line (m) and speed (m/s) at t0.
         accel: (N,) mean acceleration over the last 0.4 s, m/s².
         elapsed: (N,) time since yellow onset, s.
+        remaining: (N,) time until the yellow ends (red onset), s; capped at ``REMAINING_CAP``.
     """
     d, v = np.asarray(d, float), np.asarray(v, float)
     demand = A_REQ_CAP * stop_line_feature(torch.as_tensor(d), torch.as_tensor(v))[..., 0].numpy()
     return np.column_stack([np.clip(d / np.maximum(v, 0.1), -TTS_CAP, TTS_CAP), v, demand, np.asarray(accel, float),
-                            np.asarray(elapsed, float)])
+                            np.asarray(elapsed, float), np.clip(np.asarray(remaining, float), 0.0, REMAINING_CAP)])
 
 
-def request_features(d_hist: np.ndarray, v_hist: np.ndarray, dt: float, elapsed: np.ndarray) -> np.ndarray:
+def request_features(d_hist: np.ndarray, v_hist: np.ndarray, dt: float, elapsed: np.ndarray, remaining: np.ndarray) -> np.ndarray:
     """:func:`decision_features` from histories (B, H) on a grid of step ``dt`` s (the last sample is t0)."""
     accel = (v_hist[:, -1] - v_hist[:, -3]) / (2 * dt)
-    return decision_features(d_hist[:, -1], v_hist[:, -1], accel, elapsed)
+    return decision_features(d_hist[:, -1], v_hist[:, -1], accel, elapsed, remaining)
+
+
+def yellow_remaining(phase: np.ndarray, elapsed: np.ndarray, dt: float) -> np.ndarray:
+    """Time (s) from t0 until a yellow at t0 ends, read from the signal over the horizon.
+
+    Args:
+        phase, elapsed: (..., F) phase codes and elapsed times (s) at t0 + k·dt, k = 0..F-1 (as a
+            :class:`~tlprob.inference.signal_future.SignalFuture` gives them).
+
+    Returns:
+        (...,) where the phase first differs from yellow at step k, ``k·dt - elapsed[k]`` (the new
+        phase's start); the horizon ``F·dt`` where the yellow lasts it out (a lower bound).
+    """
+    from tlprob.data.schema import Phase
+
+    phase, elapsed = np.asarray(phase), np.asarray(elapsed, float)
+    other = phase != int(Phase.Y)
+    k = np.argmax(other, axis=-1)
+    ended = np.take_along_axis(other, k[..., None], -1)[..., 0]
+    start = k * dt - np.nan_to_num(np.take_along_axis(elapsed, k[..., None], -1)[..., 0])
+    return np.where(ended, np.maximum(start, 0.0), phase.shape[-1] * dt)
 
 
 def deciding(phase_is_yellow: np.ndarray, d: np.ndarray, v: np.ndarray, spec: EventSpec = EventSpec()) -> np.ndarray:
