@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -17,16 +19,19 @@ from tlprob.tracking.models import censored_pseudo_measurement
 
 
 def simulate_model(model, times, rng, x0=(120.0, 12.0, 0.0)):
-    """Truth drawn from the tracker's own process model, and measurements from its measurement model."""
+    """Truth drawn from the tracker's own process model (a GPS bias, where the model has one, from its
+    stationary distribution), and measurements from its measurement model."""
     x = np.array(x0, float)
+    if model.dim == 4:
+        x = np.r_[x, model.bias_sigma * rng.standard_normal()]
     xs = [x.copy()]
     for dt in np.diff(times):
         F, Q = model.transition(dt)
-        x = F @ x + rng.multivariate_normal(np.zeros(3), Q)
+        x = F @ x + rng.multivariate_normal(np.zeros(model.dim), Q)
         xs.append(x.copy())
     truth = np.array(xs)
     sig = np.where(np.isfinite(model.sigmas), model.sigmas, np.nan)
-    z = truth + rng.standard_normal(truth.shape) * sig
+    z = truth @ model.H.T + rng.standard_normal((len(truth), 3)) * sig
     return truth, z
 
 
@@ -72,13 +77,14 @@ def _corpus_trips(corpus, n, step=97):
     return [tr[tr.trip_id == i] for i in ids]
 
 
-@pytest.mark.parametrize("which", ["ego", "lead"])
+@pytest.mark.parametrize("which", ["ego", "ego with GPS bias", "lead"])
 def test_batch_engine_equals_filterpy_reference(corpus, which):
-    params = TrackerParams()
-    model = params.ego() if which == "ego" else params.lead()
+    params = TrackerParams(gps_bias_sigma=1.2 if "bias" in which else 0.0)
+    model = params.lead() if which == "lead" else params.ego()
+    assert model.dim == (4 if "bias" in which else 3)
     T, Z = [], []
     for g in _corpus_trips(corpus, 25):
-        if which == "ego":
+        if which != "lead":
             T.append(g.time.to_numpy()); Z.append(g[["d", "v", "a"]].to_numpy())
         else:
             g = g[g.fv_present]
@@ -122,6 +128,68 @@ def test_filter_is_consistent_on_data_from_its_own_model_with_irregular_steps():
     assert nees.mean() == pytest.approx(3.0, rel=0.08)
     es = np.concatenate([t - r.x_smooth for t, r in zip(truths, results)])
     assert np.sqrt((es**2).mean(0))[0] < np.sqrt((e**2).mean(0))[0]  # the smoother beats the filter
+
+
+def test_gps_bias_state_keeps_the_filter_consistent():
+    """Positions with a slowly varying bias (sigma 1.2 m, tau 20 s) on top of white noise: the tracker
+    with the bias state is consistent on [d, v] (NEES ~ 2), the one without it is not."""
+    rng = np.random.default_rng(4)
+    biased = TrackerParams(gps_bias_sigma=1.2, gps_bias_tau=20.0)
+    times = np.round(np.arange(0, 40, 0.1), 6)
+    runs = [simulate_model(biased.ego(), times, rng, x0=(500.0, 40.0, 0.0)) for _ in range(40)]  # never stops
+    nees = {}
+    for name, params in (("with bias state", biased), ("without", TrackerParams())):
+        model = params.ego()
+        values = []
+        for truth, z in runs:
+            r = run_tracks(model, [times], [z])[0]
+            e = truth[:, :2] - r.x_filt[:, :2]
+            values.append(np.einsum("ni,nij,nj->n", e, np.linalg.inv(r.P_filt[:, :2, :2]), e)[50:])  # after the start
+        nees[name] = float(np.concatenate(values).mean())
+    assert nees["with bias state"] == pytest.approx(2.0, rel=0.15), nees
+    assert nees["without"] > 4.0, nees
+
+
+def test_estimate_params_finds_a_gps_bias():
+    """Trips of 50 s with a GPS bias of sigma 1.2 m, tau 20 s: the fit splits the position error into
+    white noise and the bias (trips much shorter than tau would show only the bias's drift rate). The
+    full fit from the defaults on a biased corpus is in ``benchmarks/bench_gps_bias.py``."""
+    rng = np.random.default_rng(12)
+    true = TrackerParams(d_sigma=0.5, v_sigma=0.2, a_sigma=0.3, ego_tau=2.0, ego_accel_sigma=0.8, gps_bias_sigma=1.2,
+                         gps_bias_tau=20.0)
+    times = np.round(np.arange(0, 50, 0.1), 6)
+    frames = [_tracks_from(times, *simulate_model(true.ego(), times, rng, x0=(1600.0, 30.0, 0.0)), trip=k) for k in range(24)]
+    tracks, _ = validate_tracks(pd.concat(frames, ignore_index=True))
+    start = replace(true, d_sigma=1.0, gps_bias_sigma=0.0)  # the process known, the GPS error not
+    fitted = estimate_params(tracks, start, max_tracks=24, only=("d_sigma", "gps_bias_sigma", "gps_bias_tau"))
+    assert (fitted.v_sigma, fitted.ego_tau) == (true.v_sigma, true.ego_tau)  # only what was asked is fitted
+    with pytest.raises(ValueError, match="'only' parameter of estimate_params"):
+        estimate_params(tracks, only=("d_sigmaa",))
+    assert fitted.gps_bias_sigma == pytest.approx(1.2, rel=0.3) and fitted.d_sigma == pytest.approx(0.5, rel=0.15), fitted
+    assert 8.0 < fitted.gps_bias_tau < 50.0, fitted
+
+
+def test_simulated_gps_bias_is_a_gauss_markov_process_per_trip():
+    from tlprob.data.noise import SensorNoise, add_sensor_noise, gauss_markov
+
+    rng = np.random.default_rng(0)
+    t = np.tile(np.round(np.arange(0, 300, 0.1), 6), 40)
+    trip = np.repeat(np.arange(40), 3000)
+    b = gauss_markov(trip, t, 1.2, 20.0, rng)
+    assert b.std() == pytest.approx(1.2, rel=0.1)
+    same = np.diff(trip, 200) == 0  # pairs 20 s apart within a trip
+    assert np.corrcoef(b[:-200][same[: len(b) - 200]], b[200:][same[: len(b) - 200]])[0, 1] == pytest.approx(np.exp(-1), abs=0.08)
+    irregular = np.sort(rng.uniform(0, 300, 3000))  # dropouts and jitter: the same process
+    assert gauss_markov(np.zeros(3000), irregular, 1.2, 20.0, rng).std() == pytest.approx(1.2, rel=0.35)
+    frame = pd.DataFrame({"trip_id": trip[:600], "time": t[:600], "d_true": 100.0, "v_true": 10.0, "a_true": 0.0,
+                          "fv_range_true": np.nan, "fv_range_rate_true": np.nan})
+    plain = add_sensor_noise(frame, SensorNoise(), np.random.default_rng(1))
+    drifting = add_sensor_noise(frame, SensorNoise(d_bias_sigma=1.2), np.random.default_rng(1))
+    for col in ("v", "a"):  # the bias is drawn last: every other error is the same
+        np.testing.assert_array_equal(plain[col], drifting[col])
+    assert np.abs(drifting["d"] - plain["d"]).max() > 0.1
+    with pytest.raises(ValueError, match="d_bias_sigma >= 0"):
+        SensorNoise(d_bias_sigma=-1.0)
 
 
 def test_dropouts_grow_the_uncertainty_and_are_survived():
@@ -225,6 +293,7 @@ def test_estimate_params_recovers_the_noise_of_simulated_sensors():
     fitted = estimate_params(tracks, TrackerParams(), max_tracks=30)
     for name in ("d_sigma", "v_sigma", "a_sigma"):
         assert getattr(fitted, name) == pytest.approx(getattr(true, name), rel=0.1), name
+    assert fitted.gps_bias_sigma < 0.15, fitted  # no bias in these positions: next to none fitted
     # over 30 s trips what is identifiable is the acceleration noise's spectral density 2 sigma² / tau
     spectral = lambda p: 2 * p.ego_accel_sigma**2 / p.ego_tau
     assert spectral(fitted) == pytest.approx(spectral(true), rel=0.3), fitted

@@ -15,6 +15,11 @@ fv_range_rate      radar range rate                0.15 m/s 0.01 m/s
 
 Speed is a magnitude, so a measured speed is ``max(0, v + e)``: standing vehicles read small
 positive speeds half the time, as real GPS receivers do. Radar range stays > 0.
+
+Real GPS positions also drift slowly (multipath, atmosphere): with ``d_bias_sigma > 0`` each trip's
+position carries a first-order Gauss-Markov bias of that stationary standard deviation (m) and
+correlation time ``d_bias_tau`` (s), started from its stationary distribution, on top of the white
+error (the tracker's matching state: ``TrackerParams.gps_bias_sigma``). The embedded corpus has none.
 """
 
 from __future__ import annotations
@@ -38,6 +43,13 @@ class SensorNoise:
     fv_range_sigma: float = 0.30
     fv_range_rate_sigma: float = 0.15
     resolution: float = 0.01
+    d_bias_sigma: float = 0.0
+    d_bias_tau: float = 20.0
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.d_bias_sigma) and self.d_bias_sigma >= 0 and np.isfinite(self.d_bias_tau) and self.d_bias_tau > 0):
+            raise ValueError(f"The GPS bias of SensorNoise must have d_bias_sigma >= 0 and d_bias_tau > 0. "
+                             f"Got {self.d_bias_sigma!r}, {self.d_bias_tau!r} instead.")
 
     def sigma(self, quantity: str) -> float:
         """Standard deviation of the measurement ``quantity`` (``d``, ``v``, ``a``, ``fv_range``, ``fv_range_rate``), SI units."""
@@ -52,18 +64,46 @@ def add_sensor_noise(tracks: pd.DataFrame, noise: SensorNoise, rng: np.random.Ge
     """Return ``tracks`` with measured columns ``d, v, a, fv_range, fv_range_rate`` drawn around the truth.
 
     Args:
-        tracks: a table with the ``*_true`` columns of :data:`MEASURED` (``fv_*`` NaN when absent).
+        tracks: a table with the ``*_true`` columns of :data:`MEASURED` (``fv_*`` NaN when absent), and
+            ``trip_id`` and ``time`` (s) where ``noise`` has a GPS bias.
         noise: the sensor model.
-        rng: the generator every draw comes from (same state, same noise).
+        rng: the generator every draw comes from (same state, same noise; the bias is drawn last, so
+            the white errors are those of the same noise without it).
     """
     out = tracks.copy()
     n = len(out)
-    for measured, truth in MEASURED.items():
-        x = out[truth].to_numpy(np.float64) + noise.sigma(measured) * rng.standard_normal(n)
+    values = {measured: out[truth].to_numpy(np.float64) + noise.sigma(measured) * rng.standard_normal(n)
+              for measured, truth in MEASURED.items()}
+    if noise.d_bias_sigma > 0:
+        values["d"] = values["d"] + gauss_markov(out["trip_id"].to_numpy(), out["time"].to_numpy(float), noise.d_bias_sigma,
+                                                 noise.d_bias_tau, rng)
+    for measured, x in values.items():
         if measured == "v":
             x = np.maximum(x, 0.0)
         x = np.round(x / noise.resolution) * noise.resolution
         if measured == "fv_range":
             x = np.maximum(x, noise.resolution)
         out[measured] = x
+    return out
+
+
+def gauss_markov(trip_id: np.ndarray, time: np.ndarray, sigma: float, tau: float, rng: np.random.Generator) -> np.ndarray:
+    """(n,) a first-order Gauss-Markov process per trip: stationary std ``sigma``, correlation time
+    ``tau`` (s), exact for any step, ``b_k = f_k b_{k-1} + sigma·sqrt(1 - f_k²)·e_k`` with
+    ``f_k = exp(-(t_k - t_{k-1}) / tau)``, each trip started from N(0, sigma²)."""
+    from scipy.signal import lfilter
+
+    eps = rng.standard_normal(len(time))
+    out = np.empty(len(time))
+    for rows in pd.Series(np.arange(len(time))).groupby(trip_id, sort=False).indices.values():
+        rows = rows[np.argsort(time[rows], kind="stable")]
+        f = np.exp(-np.diff(time[rows]) / tau)
+        drive = sigma * eps[rows] * np.sqrt(1.0 - np.r_[0.0, f] ** 2)
+        if f.size == 0 or np.allclose(f, f[0], rtol=0, atol=1e-12):  # a regular step: one linear filter
+            out[rows] = lfilter([1.0], [1.0, -(f[0] if f.size else 0.0)], drive)
+        else:
+            b = drive.copy()
+            for k in range(1, len(b)):
+                b[k] += f[k - 1] * b[k - 1]
+            out[rows] = b
     return out

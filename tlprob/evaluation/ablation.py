@@ -45,11 +45,14 @@ class EvaluationSet:
 
 
 def evaluation_sets(tracks: pd.DataFrame, short: Windows, long: Windows, split: str = "test", stride: int = 5,
-                    max_per_scenario: int | None = None, seed: int = 0) -> dict[str, EvaluationSet]:
+                    max_per_scenario: int | None = None, seed: int = 0, tracker=None) -> dict[str, EvaluationSet]:
     """One :class:`EvaluationSet` per scenario of ``split``: every ``stride``-th window (5 = one per second of
-    each trip), at most ``max_per_scenario`` (a seeded subset)."""
+    each trip), at most ``max_per_scenario`` (a seeded subset); the requests tracked with ``tracker``
+    (:class:`~tlprob.tracking.TrackerParams`; default: the defaults)."""
     from tlprob.evaluation.inputs import causal_requests
+    from tlprob.tracking import TrackerParams
 
+    tracker = tracker or TrackerParams()
     rng = np.random.default_rng(seed)
     out = {}
     for scenario in SCENARIOS:
@@ -63,7 +66,7 @@ def evaluation_sets(tracks: pd.DataFrame, short: Windows, long: Windows, split: 
             continue
         truth = windows.truth(idx)
         H = windows.history_steps
-        out[scenario] = EvaluationSet(scenario, windows, idx, causal_requests(tracks, windows, idx), truth["d"][:, H:],
+        out[scenario] = EvaluationSet(scenario, windows, idx, causal_requests(tracks, windows, idx, tracker), truth["d"][:, H:],
                                       truth["v"][:, H:], windows.horizon_steps * windows.spec.grid.dt)
     return out
 

@@ -14,13 +14,11 @@ from scipy.special import log_ndtr
 from tlprob.tracking.kalman import TrackResult, check_measurements, project
 from tlprob.tracking.models import Model, censored_pseudo_measurement
 
-_EYE = np.eye(3)
-
-
 def _transitions(model: Model, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``F, Q`` (B, 3, 3) for a vector of step lengths (cached per distinct step)."""
+    """``F, Q`` (B, dim, dim) for a vector of step lengths (cached per distinct step)."""
     uniq, inverse = np.unique(np.round(dt, 6), return_inverse=True)
-    mats = [model.transition(u) if u > 0 else (_EYE, np.zeros((3, 3))) for u in uniq]
+    m = model.dim
+    mats = [model.transition(u) if u > 0 else (np.eye(m), np.zeros((m, m))) for u in uniq]
     F = np.stack([m[0] for m in mats])[inverse]
     Q = np.stack([m[1] for m in mats])[inverse]
     return F, Q
@@ -29,8 +27,10 @@ def _transitions(model: Model, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _filter_batch(model: Model, t: np.ndarray, z: np.ndarray, valid: np.ndarray):
     """Forward pass over B padded tracks: t (B, L), z (B, L, 3), valid (B, L) (left-aligned)."""
     B, L = valid.shape
-    xs, Ps = np.zeros((B, L, 3)), np.zeros((B, L, 3, 3))
-    Fs, Qs = np.tile(_EYE, (B, L, 1, 1)), np.zeros((B, L, 3, 3))
+    m, H = model.dim, model.H
+    eye = np.eye(m)
+    xs, Ps = np.zeros((B, L, m)), np.zeros((B, L, m, m))
+    Fs, Qs = np.tile(eye, (B, L, 1, 1)), np.zeros((B, L, m, m))
     rejected = np.zeros((B, L, 3), dtype=bool)
     start = np.zeros((B, L), dtype=bool)
     loglik = np.zeros(B)
@@ -67,17 +67,19 @@ def _filter_batch(model: Model, t: np.ndarray, z: np.ndarray, valid: np.ndarray)
                     plain = has & ~cens
                 else:
                     plain = has
-                y = value - x[:, j]  # y = z - Hx
-                S = P[:, j, j] + r  # S = HPH' + R
+                h = H[j]
+                y = value - x @ h  # y = z - Hx
+                PH = P @ h  # PH' (B, m)
+                S = PH @ h + r  # S = HPH' + R
                 outlier = plain & (y * y > model.gate**2 * S) & ((streak[:, j] == 0) if j > 0 else True)
                 rejected[:, k, j] = outlier
                 streak[:, j] = np.where(has & ~cens if j == 1 and model.censor is not None else has,
                                         np.where(outlier, streak[:, j] + 1, 0), streak[:, j])
                 use &= ~outlier
                 loglik += np.where(plain & use, -0.5 * (np.log(2 * np.pi * S) + y * y / S), 0.0)
-                K = P[:, :, j] / S[:, None]  # K = PH'/S
+                K = PH / S[:, None]  # K = PH'/S
                 x = np.where(use[:, None], x + K * y[:, None], x)
-                IKH = _EYE - K[:, :, None] * _EYE[j][None, None, :]  # I - KH
+                IKH = eye - K[:, :, None] * h[None, None, :]  # I - KH
                 P_new = IKH @ P @ IKH.transpose(0, 2, 1) + r[:, None, None] * K[:, :, None] * K[:, None, :]  # Joseph form
                 P = np.where(use[:, None, None], P_new, P)
             restart = act & (streak[:, 0] >= model.reinit_after)
@@ -99,6 +101,7 @@ def _initial(model: Model, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _smooth_batch(model: Model, xs, Ps, Fs, Qs, valid, start):
     """Backward RTS pass (filterpy's rts_smoother, stretch by stretch between restarts)."""
     B, L = valid.shape
+    eye = np.eye(model.dim)
     x_s, P_s = xs.copy(), Ps.copy()
     for k in range(L - 2, -1, -1):
         link = valid[:, k + 1] & ~start[:, k + 1]
@@ -106,7 +109,7 @@ def _smooth_batch(model: Model, xs, Ps, Fs, Qs, valid, start):
             continue
         F, Q = Fs[:, k + 1], Qs[:, k + 1]
         Pp = F @ Ps[:, k] @ F.transpose(0, 2, 1) + Q  # Pp = FPF' + Q
-        G = Ps[:, k] @ F.transpose(0, 2, 1) @ np.linalg.inv(np.where(link[:, None, None], Pp, _EYE))
+        G = Ps[:, k] @ F.transpose(0, 2, 1) @ np.linalg.inv(np.where(link[:, None, None], Pp, eye))
         dx = x_s[:, k + 1] - np.einsum("bij,bj->bi", F, xs[:, k])
         x_s[:, k] = np.where(link[:, None], xs[:, k] + np.einsum("bij,bj->bi", G, dx), xs[:, k])
         P_s[:, k] = np.where(link[:, None, None], Ps[:, k] + G @ (P_s[:, k + 1] - Pp) @ G.transpose(0, 2, 1), Ps[:, k])

@@ -25,15 +25,13 @@ from scipy.special import log_ndtr
 from tlprob.errors import DataError
 from tlprob.tracking.models import Model, TrackerParams, censored_pseudo_measurement
 
-_H = np.eye(3)
-
-
 @dataclass
 class TrackResult:
     """Estimates of one track of n steps.
 
     Attributes:
-        x_filt, P_filt: filtered means (n, 3) and covariances (n, 3, 3); speeds clipped at 0.
+        x_filt, P_filt: filtered means (n, dim) and covariances (n, dim, dim) (``dim`` of the model: 3,
+            or 4 with the GPS bias); speeds clipped at 0.
         x_smooth, P_smooth: RTS-smoothed means and covariances.
         rejected: (n, 3) measurement components rejected as outliers.
         start: (n,) steps where the track (re)started from a measurement.
@@ -65,7 +63,7 @@ def check_measurements(times: np.ndarray, z: np.ndarray, source: str = "track") 
 
 def _start(model: Model, z: np.ndarray) -> KalmanFilter:
     """A new filterpy filter initialised from measurement ``z``."""
-    kf = KalmanFilter(dim_x=3, dim_z=1)
+    kf = KalmanFilter(dim_x=model.dim, dim_z=1)
     x0, P0 = model.initial(z)
     kf.x, kf.P = x0[:, None].copy(), P0.copy()
     return kf
@@ -89,14 +87,14 @@ def _step(kf: KalmanFilter, model: Model, F: np.ndarray, Q: np.ndarray, z: np.nd
     for j in range(3):
         if not (np.isfinite(z[j]) and np.isfinite(model.sigmas[j])):
             continue
-        H, r = _H[j:j + 1], model.sigmas[j] ** 2
+        H, r = model.H[j:j + 1], model.sigmas[j] ** 2
         if j == 1 and model.censor is not None and z[j] <= model.censor:
             zc, rc, informative = censored_pseudo_measurement(kf.x[1, 0], kf.P[1, 1], model.censor, model.sigmas[1])
             loglik += float(log_ndtr((model.censor - kf.x[1, 0]) / np.sqrt(kf.P[1, 1] + r)))
             if informative:
                 kf.update(np.array([[float(zc)]]), R=np.array([[float(rc)]]), H=H)
             continue
-        y, S = z[j] - kf.x[j, 0], kf.P[j, j] + r  # y = z - Hx, S = HPH' + R
+        y, S = z[j] - (H @ kf.x).item(), (H @ kf.P @ H.T).item() + r  # y = z - Hx, S = HPH' + R
         if y * y > model.gate**2 * S and (j == 0 or streak[j] == 0):
             rejected[j] = True
             streak[j] += 1
@@ -108,7 +106,7 @@ def _step(kf: KalmanFilter, model: Model, F: np.ndarray, Q: np.ndarray, z: np.nd
 
 
 def project(x: np.ndarray, model: Model) -> np.ndarray:
-    """Estimates (..., 3) clipped to what is physically possible (ego speed >= 0)."""
+    """Estimates (..., dim) clipped to what is physically possible (ego speed >= 0)."""
     if model.nonnegative_rate:
         x = x.copy()
         x[..., 1] = np.maximum(x[..., 1], 0.0)
@@ -126,9 +124,9 @@ def run_track(model: Model, times: np.ndarray, z: np.ndarray) -> TrackResult:
     times = np.asarray(times, float)
     z = np.asarray(z, float)
     check_measurements(times, z)
-    n = len(times)
-    xs, Ps = np.zeros((n, 3)), np.zeros((n, 3, 3))
-    Fs, Qs = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3, 3))
+    n, m = len(times), model.dim
+    xs, Ps = np.zeros((n, m)), np.zeros((n, m, m))
+    Fs, Qs = np.tile(np.eye(m), (n, 1, 1)), np.zeros((n, m, m))
     rejected = np.zeros((n, 3), dtype=bool)
     start = np.zeros(n, dtype=bool)
     start[0] = True
@@ -187,12 +185,13 @@ class OnlineTracker:
     @property
     def ego_mean(self) -> np.ndarray | None:
         """``[d, v, a]`` (m, m/s, m/s²), speed clipped at 0."""
-        return None if self._ego_kf is None else project(self._ego_kf.x[:, 0], self._ego)
+        return None if self._ego_kf is None else project(self._ego_kf.x[:3, 0], self._ego)
 
     @property
     def ego_cov(self) -> np.ndarray | None:
-        """(3, 3) covariance of the filter's ``[d, v, a]`` (SI units, speed not clipped), a copy; None before the first update."""
-        return None if self._ego_kf is None else self._ego_kf.P.copy()
+        """(3, 3) covariance of the filter's ``[d, v, a]`` (SI units, speed not clipped; with a GPS bias
+        state, its uncertainty included), a copy; None before the first update."""
+        return None if self._ego_kf is None else self._ego_kf.P[:3, :3].copy()
 
     @property
     def lead_mean(self) -> np.ndarray | None:

@@ -4,6 +4,13 @@
 with ``d' = -v`` (d shrinks while approaching). **Lead** state ``x = [r, ṙ, a_r]``: range (m),
 range rate (m/s) and relative acceleration ``a_r = a_FV - a_HV`` (m/s²), with ``r' = ṙ``.
 
+The ego state may carry a fourth component, a slowly varying GPS position bias ``b`` (m): a
+first-order Gauss-Markov process of stationary standard deviation ``gps_bias_sigma`` and correlation
+time ``gps_bias_tau``, measured only through the position, ``z_d = d + b + e``. Speed (Doppler) and
+acceleration (IMU) do not share it, so they tell the bias's changes from the vehicle's; its level stays
+uncertain, and that uncertainty is part of the estimate's covariance, and so of the forecasts'.
+With ``gps_bias_sigma = 0`` (the default) the state is ``[d, v, a]``.
+
 Both use the Singer model for the acceleration, a first-order Gauss-Markov process
 ``a' = -a / tau + w`` with ``E[w(t) w(s)] = (2 sigma² / tau) δ(t - s)``: stationary standard
 deviation ``sigma`` and correlation time ``tau``, plus white noise of spectral density ``q²`` on the
@@ -14,7 +21,7 @@ a smooth acceleration cannot. Irregular steps and dropouts need nothing special:
 The filter state is Gaussian and unconstrained; estimates handed out are projected onto what is
 physically possible (speed >= 0), which keeps the filter unbiased at standstill.
 
-Measurements are ``z = H x + e`` with diagonal ``R``: GPS position and Doppler speed and IMU
+Measurements are ``z_j = h_j x + e_j`` (rows of ``H``) with diagonal ``R``: GPS position and Doppler speed and IMU
 acceleration for the ego, radar range and range rate for the lead. A GPS speed is a magnitude, so
 standing vehicles read ``max(0, v + e)``: readings at or below ``censor_speed`` are *censored*
 (``v + e <= censor_speed``) and enter through an equivalent Gaussian pseudo-measurement that
@@ -52,6 +59,8 @@ class TrackerParams:
         lead_reinit_after: that many consecutive rejected ranges start a new lead track (a cut-in).
         censor_speed: speed readings at or below this are censored (a standing vehicle), m/s.
         init_accel_sigma: prior std of the acceleration of a new track, m/s².
+        gps_bias_sigma, gps_bias_tau: stationary std (m) and correlation time (s) of a slowly varying
+            GPS position bias, a state of the ego tracker; 0 m: no bias state.
     """
 
     d_sigma: float = 1.0
@@ -70,30 +79,32 @@ class TrackerParams:
     lead_reinit_after: int = 1
     censor_speed: float = 0.005
     init_accel_sigma: float = 1.5
+    gps_bias_sigma: float = 0.0
+    gps_bias_tau: float = 20.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name == "censor_speed" or f.name.endswith("rate_noise"):
-                ok = np.isfinite(value) and value >= 0
+            if f.name in ("censor_speed", "gps_bias_sigma") or f.name.endswith("rate_noise"):
+                ok, rule = np.isfinite(value) and value >= 0, ">= 0"
             elif f.name.endswith("reinit_after"):
-                ok = isinstance(value, int) and value >= 1
+                ok, rule = isinstance(value, int) and value >= 1, "an int >= 1"
             else:
-                ok = np.isfinite(value) and value > 0
+                ok, rule = np.isfinite(value) and value > 0, "> 0"
             if not ok:
-                raise ValueError(f"The {f.name!r} parameter of TrackerParams must be "
-                                 f"{'an int >= 1' if 'reinit' in f.name else '>= 0' if f.name == 'censor_speed' or 'rate_noise' in f.name else '> 0'}"
-                                 f". Got {value!r} instead.")
+                raise ValueError(f"The {f.name!r} parameter of TrackerParams must be {rule}. Got {value!r} instead.")
 
     def to_dict(self) -> dict:
         """JSON-ready dict of the fields; ``TrackerParams(**d)`` is the inverse."""
         return asdict(self)
 
     def ego(self) -> "Model":
-        """The ego tracker's :class:`Model`: ``[d, v, a]`` with ``d' = -v``; GPS/IMU sigmas, censored speed kept >= 0."""
+        """The ego tracker's :class:`Model`: ``[d, v, a]`` (and the GPS bias ``b``) with ``d' = -v``;
+        GPS/IMU sigmas, censored speed kept >= 0."""
         return Model(sign=-1.0, tau=self.ego_tau, accel_sigma=self.ego_accel_sigma, rate_noise=self.ego_rate_noise,
                      sigmas=(self.d_sigma, self.v_sigma, self.a_sigma), gate=self.gate, reinit_after=self.reinit_after,
-                     censor=self.censor_speed, init_accel_sigma=self.init_accel_sigma, nonnegative_rate=True)
+                     censor=self.censor_speed, init_accel_sigma=self.init_accel_sigma, nonnegative_rate=True,
+                     bias_sigma=self.gps_bias_sigma, bias_tau=self.gps_bias_tau)
 
     def lead(self) -> "Model":
         """The lead tracker's :class:`Model`: ``[r, ṙ, a_r]`` with ``r' = ṙ``; radar range and range rate, a_r unmeasured."""
@@ -105,13 +116,15 @@ class TrackerParams:
 
 @dataclass(frozen=True)
 class Model:
-    """One tracker's model: ``x = [p, p', a]`` with ``dp/dt = sign · v``.
+    """One tracker's model: ``x = [p, p', a]`` with ``dp/dt = sign · v``, and with ``bias_sigma > 0`` a
+    fourth component, a Gauss-Markov bias of the measured position (``z_p = p + b + e``).
 
     Attributes:
         sign: -1 for the ego (d shrinks as it drives), +1 for the lead range.
-        sigmas: measurement std of the three state components (``inf``: never measured).
+        sigmas: measurement std of ``p``, ``p'`` and ``a`` (``inf``: never measured).
         censor: censoring threshold of the second component (ego speed), or ``None``.
         nonnegative_rate: the second component is a speed: estimates handed out are clipped at 0.
+        bias_sigma, bias_tau: stationary std (m) and correlation time (s) of the position bias; 0: none.
     """
 
     sign: float
@@ -124,20 +137,67 @@ class Model:
     censor: float | None
     init_accel_sigma: float
     nonnegative_rate: bool
+    bias_sigma: float = 0.0
+    bias_tau: float = 20.0
+
+    @property
+    def dim(self) -> int:
+        """Size of the state: 3, or 4 with the position bias."""
+        return 4 if self.bias_sigma > 0 else 3
+
+    @property
+    def H(self) -> np.ndarray:
+        """(3, dim) measurement rows of ``p``, ``p'`` and ``a`` (the position reads ``p + b``), read-only."""
+        return _rows(self.dim)
 
     def transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """``(F, Q)`` for a step of ``dt`` seconds (cached on ``dt`` rounded to 1 µs)."""
-        return _singer(round(float(dt), 6), self.sign, self.tau, self.accel_sigma, self.rate_noise)
+        dt = round(float(dt), 6)
+        if self.dim == 3:
+            return _singer(dt, self.sign, self.tau, self.accel_sigma, self.rate_noise)
+        return _singer_with_bias(dt, self.sign, self.tau, self.accel_sigma, self.rate_noise, self.bias_sigma, self.bias_tau)
 
     def initial(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """State mean (3,) and covariance (3, 3) of a new track from a measurement ``z`` (NaN: missing)."""
+        """State mean (dim,) and covariance (dim, dim) of a new track from a measurement ``z`` (3,) (NaN:
+        missing). With the bias, a measured position ``z_p`` gives ``p = z_p - b`` with ``b`` at its
+        stationary prior: ``var p = sigma_p² + bias_sigma²``, ``cov(p, b) = -bias_sigma²``."""
         x = np.where(np.isfinite(z), z, 0.0)
         var = np.array([self.sigmas[0] ** 2, self.sigmas[1] ** 2, self.init_accel_sigma ** 2])
         if np.isfinite(self.sigmas[2]) and np.isfinite(z[2]):
             var[2] = self.sigmas[2] ** 2
         if not np.isfinite(z[1]):
             var[1] = 10.0 ** 2
-        return x, np.diag(var)
+        if self.dim == 3:
+            return x, np.diag(var)
+        b2 = self.bias_sigma**2
+        P = np.diag(np.r_[var, b2])
+        if np.isfinite(z[0]):
+            P[0, 0] += b2
+            P[0, 3] = P[3, 0] = -b2
+        return np.r_[x, 0.0], P
+
+
+@lru_cache(maxsize=2)
+def _rows(dim: int) -> np.ndarray:
+    H = np.eye(3, dim)
+    if dim == 4:
+        H[0, 3] = 1.0
+    H.setflags(write=False)
+    return H
+
+
+@lru_cache(maxsize=4096)
+def _singer_with_bias(dt: float, sign: float, tau: float, sigma: float, rate_noise: float, bias_sigma: float,
+                      bias_tau: float) -> tuple[np.ndarray, np.ndarray]:
+    """``F, Q`` (4, 4): the Singer blocks of :func:`_singer` and the bias's ``exp(-dt/bias_tau)``,
+    ``bias_sigma²(1 - exp(-2dt/bias_tau))`` (exact for any step)."""
+    f = np.exp(-dt / bias_tau)
+    F, Q = np.zeros((4, 4)), np.zeros((4, 4))
+    F[:3, :3], Q[:3, :3] = _singer(dt, sign, tau, sigma, rate_noise)
+    F[3, 3], Q[3, 3] = f, bias_sigma**2 * (1.0 - f * f)
+    F.setflags(write=False)
+    Q.setflags(write=False)
+    return F, Q
 
 
 @lru_cache(maxsize=4096)

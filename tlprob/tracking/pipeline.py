@@ -31,6 +31,11 @@ from tlprob.tracking.batch import run_tracks
 from tlprob.tracking.models import TrackerParams
 
 EGO_COV = ("dd", "dv", "da", "vv", "va", "aa")
+#: Where :func:`estimate_params` starts the GPS bias (sigma m, tau s) when ``params`` has none.
+BIAS_START = {"gps_bias_sigma": 0.5, "gps_bias_tau": 20.0}
+#: Bounds of fitted parameters: a bias slower than a few trips is a constant offset per trip, which no
+#: likelihood of GPS, Doppler and IMU readings can tell from the position itself (its fit would wander).
+FIT_BOUNDS = {"gps_bias_tau": (1.0, 120.0)}
 _EGO_IJ = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 LEAD_COV = ("rr", "rrd", "rdrd")
 _LEAD_IJ = ((0, 0), (0, 1), (1, 1))
@@ -104,7 +109,7 @@ def track_corpus(tracks: pd.DataFrame, params: TrackerParams = TrackerParams(), 
     x_f, x_s = np.zeros((len(tracks), 3)), np.zeros((len(tracks), 3))
     cov = np.zeros((len(tracks), 6))
     for rows, r in zip(trips, res):
-        x_f[rows], x_s[rows] = r.x_filt, r.x_smooth
+        x_f[rows], x_s[rows] = r.x_filt[:, :3], r.x_smooth[:, :3]
         cov[rows] = np.stack([r.P_filt[:, i, j] for i, j in _EGO_IJ], axis=1)
         for j, name in enumerate(("d", "v", "a")):
             report.outliers[name] += int(r.rejected[:, j].sum())
@@ -141,16 +146,30 @@ def track_corpus(tracks: pd.DataFrame, params: TrackerParams = TrackerParams(), 
     return out, report
 
 
+#: The parameters :func:`estimate_params` fits, per tracker: process first, then measurement.
+EGO_FIT = ("ego_tau", "ego_accel_sigma", "ego_rate_noise", "d_sigma", "v_sigma", "a_sigma", "gps_bias_sigma", "gps_bias_tau")
+LEAD_FIT = ("lead_tau", "lead_accel_sigma", "lead_rate_noise", "range_sigma", "range_rate_sigma")
+
+
 def estimate_params(tracks: pd.DataFrame, params: TrackerParams = TrackerParams(), max_tracks: int = 400,
-                    seed: int = 0, fit_measurement: bool = True) -> TrackerParams:
+                    seed: int = 0, fit_measurement: bool = True, only: tuple[str, ...] | None = None) -> TrackerParams:
     """Fit the trackers' noise parameters by maximising the innovation likelihood of the measurements.
 
     Ego: ``ego_tau``, ``ego_accel_sigma``, ``ego_rate_noise`` (and, with ``fit_measurement``,
-    ``d_sigma``, ``v_sigma``, ``a_sigma``); lead: ``lead_tau``, ``lead_accel_sigma``,
-    ``lead_rate_noise`` (and ``range_sigma``, ``range_rate_sigma``). Fitting runs on up to ``max_tracks`` random trips (seeded), without the
-    outlier gate (so a poor start does not throw data away), by Nelder-Mead on log-parameters.
-    A user with other sensors gets a tracker tuned to them from their own data.
+    ``d_sigma``, ``v_sigma``, ``a_sigma`` and the GPS bias's ``gps_bias_sigma``, ``gps_bias_tau``); lead:
+    ``lead_tau``, ``lead_accel_sigma``, ``lead_rate_noise`` (and ``range_sigma``, ``range_rate_sigma``).
+    Fitting runs on up to ``max_tracks`` random trips (seeded), without the outlier gate (so a poor
+    start does not throw data away), by Nelder-Mead on log-parameters: first everything but the bias,
+    then ``d_sigma`` with the bias (which starts at ``BIAS_START`` where ``params`` has none), within
+    ``FIT_BOUNDS``. Where the data has no bias its fitted sigma comes out small, which costs the
+    estimates little. ``only``: fit just these parameters (of :data:`EGO_FIT` and :data:`LEAD_FIT`), in
+    one stage, the rest as in ``params`` (e.g. the GPS error of a receiver on a vehicle whose dynamics
+    the defaults describe). A user with other sensors gets a tracker tuned to them from their own data.
     """
+    unknown = set(only or ()) - set(EGO_FIT) - set(LEAD_FIT)
+    if unknown:
+        raise ValueError(f"The 'only' parameter of estimate_params must name parameters of {EGO_FIT + LEAD_FIT}. "
+                         f"Got {sorted(unknown)} instead.")
     from scipy.optimize import minimize
 
     rng = np.random.default_rng(seed)
@@ -166,21 +185,28 @@ def estimate_params(tracks: pd.DataFrame, params: TrackerParams = TrackerParams(
     zlead = np.column_stack([tracks["fv_range"].to_numpy(float), tracks["fv_range_rate"].to_numpy(float),
                              np.full(len(tracks), np.nan)])
     lead_T, lead_Z = [time[s] for s in segs], [zlead[s] for s in segs]
-    open_gate = replace(params, gate=1e6, reinit_after=10**9, lead_reinit_after=10**9)
-
-    def fit(names, T, Z, which):
-        if not T:
+    def fit(base, names, T, Z, which):
+        if not T or not names:
             return {}
-        x0 = np.log([max(getattr(params, n), 1e-3) for n in names])  # rate noise may start at 0
+        open_gate = replace(base, gate=1e6, reinit_after=10**9, lead_reinit_after=10**9)
+        x0 = np.log([max(getattr(base, n), BIAS_START.get(n, 1e-3)) for n in names])  # rate noise and bias may be 0
+        lo = np.array([np.log(FIT_BOUNDS[n][0]) if n in FIT_BOUNDS else -np.inf for n in names])
+        hi = np.array([np.log(FIT_BOUNDS[n][1]) if n in FIT_BOUNDS else np.inf for n in names])
+        values = lambda logp: np.exp(np.clip(logp, lo, hi))
 
         def nll(logp):
-            p = replace(open_gate, **dict(zip(names, np.exp(logp))))
+            p = replace(open_gate, **dict(zip(names, values(logp))))
             model = p.ego() if which == "ego" else p.lead()
             return -sum(r.loglik for r in run_tracks(model, T, Z, smooth=False))
 
-        best = minimize(nll, x0, method="Nelder-Mead", options={"xatol": 1e-3, "fatol": 1e-2, "maxiter": 400})
-        return dict(zip(names, (float(v) for v in np.exp(best.x))))
+        best = minimize(nll, np.clip(x0, lo, hi), method="Nelder-Mead", options={"xatol": 1e-3, "fatol": 1e-2, "maxiter": 400})
+        return dict(zip(names, (float(v) for v in values(best.x))))
 
-    ego = ["ego_tau", "ego_accel_sigma", "ego_rate_noise"] + (["d_sigma", "v_sigma", "a_sigma"] if fit_measurement else [])
-    lead = ["lead_tau", "lead_accel_sigma", "lead_rate_noise"] + (["range_sigma", "range_rate_sigma"] if fit_measurement else [])
-    return replace(params, **fit(ego, ego_T, ego_Z, "ego"), **fit(lead, lead_T, lead_Z, "lead"))
+    if only is not None:
+        return replace(params, **fit(params, [n for n in EGO_FIT if n in only], ego_T, ego_Z, "ego"),
+                       **fit(params, [n for n in LEAD_FIT if n in only], lead_T, lead_Z, "lead"))
+    ego, lead = list(EGO_FIT[:6] if fit_measurement else EGO_FIT[:3]), list(LEAD_FIT if fit_measurement else LEAD_FIT[:3])
+    fitted = replace(params, **fit(params, ego, ego_T, ego_Z, "ego"), **fit(params, lead, lead_T, lead_Z, "lead"))
+    if fit_measurement:  # then the position's error, split into white noise and the slowly varying bias
+        fitted = replace(fitted, **fit(fitted, ["d_sigma", *BIAS_START], ego_T, ego_Z, "ego"))
+    return fitted

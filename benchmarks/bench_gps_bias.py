@@ -1,0 +1,86 @@
+"""A slowly varying GPS bias: tracker consistency and forecast coverage, with and without its state.
+
+Run: ``.venv/bin/python benchmarks/bench_gps_bias.py`` (or ``make bench``; about 15 min on 2 cores,
+most of it the noise fit); writes ``benchmarks/results/gps_bias.json``.
+
+The embedded corpus's truth is measured again with its own sensor noise plus a GPS position bias,
+a Gauss-Markov process of sigma 1.2 m and tau 20 s per trip (``SensorNoise.d_bias_sigma``, seeded).
+The tracker with the default parameters (no bias state) is compared with the one that
+``estimate_params`` fits on 100 training trips of that corpus (with the bias state), on its test split:
+
+* NEES of the online filter's [d, v] and [d, v, a], one random step per trip, against the 95 % band
+  (``tlprob.tracking.assess.nees_test``), and RMSE against the truth;
+* coverage of the raw (not recalibrated) 90 % intervals of ``mdn_All``'s particle forecasts at 5 s,
+  pooled over the 5 s scenarios, from requests tracked with each parameter set; beside it the same on
+  the embedded corpus itself (no bias, default tracker).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from tlprob import Forecaster
+from tlprob.data import default_corpus
+from tlprob.data.noise import SensorNoise, add_sensor_noise
+from tlprob.data.summary import SPLIT_SEED, default_windows
+from tlprob.data.windows import SCENARIOS, assign_splits
+from tlprob.evaluation.ablation import evaluation_sets
+from tlprob.evaluation.metrics import central_interval_coverage
+from tlprob.tracking import TrackerParams, estimate_params, track_corpus
+from tlprob.tracking.assess import nees_test, rmse_table
+
+BIAS = {"d_bias_sigma": 1.2, "d_bias_tau": 20.0}
+WINDOWS, PARTICLES = 300, 200
+
+
+def coverage_at_5s(corpus, tracker: TrackerParams, forecaster: Forecaster) -> dict:
+    """Share of test windows (5 s scenarios) whose truth at 5 s lies in the particles' central 90 % interval."""
+    short, long = default_windows(corpus)
+    sets = evaluation_sets(corpus.tracks, short, long, "test", 5, WINDOWS, seed=0, tracker=tracker)
+    hits = {"d": [], "v": []}
+    for scenario in SCENARIOS:
+        if scenario == "GYR" or scenario not in sets:
+            continue
+        es = sets[scenario]
+        for lo in range(0, len(es.index), 50):
+            fc = forecaster.forecast(es.request.take(slice(lo, lo + 50)), horizon=es.horizon, n_particles=PARTICLES, seed=lo)
+            for var, truth in (("d", es.truth_d), ("v", es.truth_v)):
+                hit = central_interval_coverage(getattr(fc, var), truth[lo:lo + 50], (0.9,))[0.9]
+                hits[var].append(hit[:, -1])
+    return {var: float(np.concatenate(h).mean()) for var, h in hits.items()} | {"windows": int(sum(len(h) for h in hits["d"]))}
+
+
+def main() -> None:
+    corpus = default_corpus()
+    noise = SensorNoise(**corpus.meta["spec"]["noise"] | BIAS)
+    biased = replace(corpus, tracks=add_sensor_noise(corpus.tracks, noise, np.random.default_rng(7)))
+    tr = biased.tracks
+    split = tr["trip_id"].map(assign_splits(tr, seed=SPLIT_SEED)).to_numpy()
+    started = time.perf_counter()
+    fitted = estimate_params(tr[split == "train"], max_tracks=100)
+    fit_s = time.perf_counter() - started
+    print(f"fitted in {fit_s:.0f} s: {fitted}")
+    test = tr[split == "test"].reset_index(drop=True)
+    forecaster = Forecaster()
+    result = {"bias": BIAS, "fit_trips": 100, "fit_seconds": fit_s, "fitted_params": fitted.to_dict(), "trackers": {}}
+    for name, params in (("default (no bias state)", TrackerParams()), ("fitted (bias state)", fitted)):
+        tracked, _ = track_corpus(test, params, progress=False)
+        nees = nees_test(tracked)
+        result["trackers"][name] = {"nees": json.loads(nees.to_json(orient="index")),
+                                    "rmse": json.loads(rmse_table(tracked).to_json(orient="index")),
+                                    "coverage_90_at_5s": coverage_at_5s(biased, params, forecaster)}
+        print(name, nees.round(3).to_string(), result["trackers"][name]["coverage_90_at_5s"], sep="\n")
+    result["embedded corpus (no bias), default tracker"] = {"coverage_90_at_5s": coverage_at_5s(corpus, TrackerParams(), forecaster)}
+    print(result["embedded corpus (no bias), default tracker"])
+    out = Path(__file__).parent / "results" / "gps_bias.json"
+    out.write_text(json.dumps(result, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
