@@ -36,7 +36,7 @@ runs/calibration/meta.json: | $(STAMP)
 calibrated-report: $(STAMP) runs/calibration/meta.json
 	$(BIN)/tlprob report --calibration-corpus runs/calibration --prob-windows 1500 --out out/report-calibrated
 
-bench: $(STAMP)
+bench: $(STAMP) runs/calibration/meta.json
 	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done
 
 clean:

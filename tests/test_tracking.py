@@ -139,10 +139,8 @@ def test_gps_bias_state_keeps_the_filter_consistent():
     runs = [simulate_model(biased.ego(), times, rng, x0=(500.0, 40.0, 0.0)) for _ in range(40)]  # never stops
     nees = {}
     for name, params in (("with bias state", biased), ("without", TrackerParams())):
-        model = params.ego()
         values = []
-        for truth, z in runs:
-            r = run_tracks(model, [times], [z])[0]
+        for (truth, _), r in zip(runs, run_tracks(params.ego(), [times] * len(runs), [z for _, z in runs])):
             e = truth[:, :2] - r.x_filt[:, :2]
             values.append(np.einsum("ni,nij,nj->n", e, np.linalg.inv(r.P_filt[:, :2, :2]), e)[50:])  # after the start
         nees[name] = float(np.concatenate(values).mean())
