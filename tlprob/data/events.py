@@ -78,13 +78,14 @@ def yellow_onset_events(corpus: Corpus, spec: EventSpec = EventSpec(), use_truth
                 d, v = d_all[rows_i], v_all[rows_i]
                 if d[i] <= 0 or v[i] <= spec.min_speed:
                     continue
+                row = lambda k, stop, decided: (trip_id, run, group, onsets[j], t[k], t[k] - t[i], d[k], v[k], d[k] / v[k],
+                                                bool(fv_all[rows_i][k]), durations[j], stop, decided)
                 rest = np.flatnonzero((v[i:] < spec.stop_speed) & (d[i:] > -spec.overshoot))
                 past = np.flatnonzero(d[i:] <= -spec.overshoot)
                 if rest.size == 0 and past.size == 0:
                     undecided += 1
                     if with_undecided:
-                        rows.append((trip_id, run, group, onsets[j], t[i], 0.0, d[i], v[i], d[i] / v[i],
-                                     bool(fv_all[rows_i][i]), durations[j], False, False))
+                        rows.append(row(i, False, False))
                     continue
                 stop = rest.size > 0 and (past.size == 0 or rest[0] < past[0])
                 samples = [i]
@@ -96,9 +97,7 @@ def yellow_onset_events(corpus: Corpus, spec: EventSpec = EventSpec(), use_truth
                         if d[k] <= 0 or v[k] <= spec.min_speed:
                             break
                         samples.append(k)
-                for k in samples:
-                    rows.append((trip_id, run, group, onsets[j], t[k], t[k] - t[i], d[k], v[k], d[k] / v[k],
-                                 bool(fv_all[rows_i][k]), durations[j], stop, True))
+                rows.extend(row(k, stop, True) for k in samples)
     events = pd.DataFrame(rows, columns=["trip_id", "run_id", "signal_group", "t_onset", "t", "elapsed", "d", "v", "tts",
                                          "fv_present", "yellow", "stop", "decided"])
     return (events if with_undecided else events.drop(columns="decided")), undecided

@@ -21,6 +21,7 @@ import pandas as pd
 from tlprob.data.windows import SCENARIOS, Windows
 from tlprob.evaluation.metrics import METRICS
 from tlprob.inference.forecaster import ForecastRequest
+from tlprob.tracking import TrackerParams
 
 
 @dataclass
@@ -45,14 +46,13 @@ class EvaluationSet:
 
 
 def evaluation_sets(tracks: pd.DataFrame, short: Windows, long: Windows, split: str = "test", stride: int = 5,
-                    max_per_scenario: int | None = None, seed: int = 0, tracker=None) -> dict[str, EvaluationSet]:
+                    max_per_scenario: int | None = None, seed: int = 0, tracker: TrackerParams = TrackerParams()
+                    ) -> dict[str, EvaluationSet]:
     """One :class:`EvaluationSet` per scenario of ``split``: every ``stride``-th window (5 = one per second of
     each trip), at most ``max_per_scenario`` (a seeded subset); the requests tracked with ``tracker``
-    (:class:`~tlprob.tracking.TrackerParams`; default: the defaults)."""
+    (default: the defaults)."""
     from tlprob.evaluation.inputs import causal_requests
-    from tlprob.tracking import TrackerParams
 
-    tracker = tracker or TrackerParams()
     rng = np.random.default_rng(seed)
     out = {}
     for scenario in SCENARIOS:

@@ -3,7 +3,8 @@
 :func:`trajectory_model` is a Pyro model. At every step ``k`` the HV's action is a ``pyro.sample``
 site ``a_k`` drawn from the policy network (an MDN: the stochastic action prior; a deterministic
 policy: a point mass), the state advances by eq. 6-7 with the speed kept >= 0, the action
-bounded and no acceleration past the policy's fastest training speed (:func:`kinematics`), and, when measurements are given, ``obs_k`` scores the new state under the tracker's
+bounded and no acceleration past the policy's fastest training speed (:func:`kinematics`), and,
+when measurements are given, ``obs_k`` scores the new state under the tracker's
 measurement model. The front vehicle (FV) is either known over the horizon (teacher forcing) or
 rolled out alongside with its own policy (the paper uses f_d^NoFV), as sites ``fv_a_k``.
 

@@ -34,6 +34,7 @@ from scipy.special import expit
 
 from tlprob.data.events import EventSpec
 from tlprob.data.io import atomic_write
+from tlprob.data.schema import Phase
 from tlprob.errors import DataError
 from tlprob.policy.features import A_REQ_CAP, stop_line_feature
 
@@ -81,8 +82,6 @@ def yellow_remaining(phase: np.ndarray, elapsed: np.ndarray, dt: float) -> np.nd
         (...,) where the phase first differs from yellow at step k, ``k·dt - elapsed[k]`` (the new
         phase's start); the horizon ``F·dt`` where the yellow lasts it out (a lower bound).
     """
-    from tlprob.data.schema import Phase
-
     phase, elapsed = np.asarray(phase), np.asarray(elapsed, float)
     other = phase != int(Phase.Y)
     k = np.argmax(other, axis=-1)

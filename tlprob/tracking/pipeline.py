@@ -146,9 +146,10 @@ def track_corpus(tracks: pd.DataFrame, params: TrackerParams = TrackerParams(), 
     return out, report
 
 
-#: The parameters :func:`estimate_params` fits, per tracker: process first, then measurement.
-EGO_FIT = ("ego_tau", "ego_accel_sigma", "ego_rate_noise", "d_sigma", "v_sigma", "a_sigma", "gps_bias_sigma", "gps_bias_tau")
-LEAD_FIT = ("lead_tau", "lead_accel_sigma", "lead_rate_noise", "range_sigma", "range_rate_sigma")
+#: The parameters :func:`estimate_params` fits, per tracker: the process, the sensors, the GPS bias.
+EGO_PROCESS, EGO_SENSORS = ("ego_tau", "ego_accel_sigma", "ego_rate_noise"), ("d_sigma", "v_sigma", "a_sigma")
+LEAD_PROCESS, LEAD_SENSORS = ("lead_tau", "lead_accel_sigma", "lead_rate_noise"), ("range_sigma", "range_rate_sigma")
+EGO_FIT, LEAD_FIT = EGO_PROCESS + EGO_SENSORS + tuple(BIAS_START), LEAD_PROCESS + LEAD_SENSORS
 
 
 def estimate_params(tracks: pd.DataFrame, params: TrackerParams = TrackerParams(), max_tracks: int = 400,
@@ -205,7 +206,8 @@ def estimate_params(tracks: pd.DataFrame, params: TrackerParams = TrackerParams(
     if only is not None:
         return replace(params, **fit(params, [n for n in EGO_FIT if n in only], ego_T, ego_Z, "ego"),
                        **fit(params, [n for n in LEAD_FIT if n in only], lead_T, lead_Z, "lead"))
-    ego, lead = list(EGO_FIT[:6] if fit_measurement else EGO_FIT[:3]), list(LEAD_FIT if fit_measurement else LEAD_FIT[:3])
+    ego = EGO_PROCESS + (EGO_SENSORS if fit_measurement else ())
+    lead = LEAD_PROCESS + (LEAD_SENSORS if fit_measurement else ())
     fitted = replace(params, **fit(params, ego, ego_T, ego_Z, "ego"), **fit(params, lead, lead_T, lead_Z, "lead"))
     if fit_measurement:  # then the position's error, split into white noise and the slowly varying bias
         fitted = replace(fitted, **fit(fitted, ["d_sigma", *BIAS_START], ego_T, ego_Z, "ego"))
