@@ -37,6 +37,7 @@ from tlprob.data.io import atomic_write
 from tlprob.data.schema import Phase
 from tlprob.errors import DataError
 from tlprob.policy.features import A_REQ_CAP, stop_line_feature
+from tlprob.policy.modelfile import as_float, read_model_json, short_repr
 
 #: The decision model applies to vehicles at most this many seconds (d / v) from the line at t0, s.
 MAX_TTS = 8.0
@@ -48,6 +49,12 @@ FEATURES = ("tts", "v", "demand", "accel", "elapsed", "remaining")
 FILE_NAME = "decision.json"
 #: Version 2: the time left in the yellow (``remaining``) is a feature.
 FORMAT_VERSION = 2
+#: Bounds of a decision model read from a file (the shipped one: |w| < 3.1, |mean| < 16, scale
+#: 1.07-2.38). Within them ``|w0 + ((x - mean) / scale)·w[1:]|`` stays below 1e18 for features up
+#: to 1e6 in magnitude, so P(stop) is never NaN.
+MAX_ABS_COEF = 1e4
+MAX_ABS_MEAN = 1e6
+SCALE_RANGE = (1e-6, 1e6)
 
 
 def decision_features(d, v, accel, elapsed, remaining) -> np.ndarray:
@@ -155,18 +162,36 @@ class StopDecisionModel:
 
     @classmethod
     def load(cls, directory: str | os.PathLike) -> "StopDecisionModel":
-        """Read ``directory/decision.json``; a missing, corrupt or mismatched file raises
-        :class:`tlprob.DataError` (rule ``bad_model_file``)."""
+        """Read ``directory/decision.json``; a missing, corrupt, mismatched or out-of-bounds file
+        (coefficients beyond ``MAX_ABS_COEF``, means beyond ``MAX_ABS_MEAN``, scales outside
+        ``SCALE_RANGE``, anything not a finite number) raises :class:`tlprob.DataError` (rule
+        ``bad_model_file``)."""
         path = Path(directory) / FILE_NAME
+        source = str(path)
         if not path.is_file():
             raise DataError("bad_model_file", "decision model not found (tlprob train writes it; or pass decision=False)",
-                            source=str(path))
-        try:
-            body = json.loads(path.read_text())
-            ok = (body["format_version"] == FORMAT_VERSION and body["features"] == list(FEATURES)
-                  and len(body["weights"]) == len(FEATURES) + 1 and len(body["mean"]) == len(body["scale"]) == len(FEATURES))
-        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as exc:
-            raise DataError("bad_model_file", f"not a decision model ({exc})", source=str(path)) from exc
-        if not ok:
-            raise DataError("bad_model_file", f"format version or features do not match {FEATURES}", source=str(path))
-        return cls(np.asarray(body["weights"]), np.asarray(body["mean"]), np.asarray(body["scale"]), body.get("fitted_on", {}))
+                            source=source)
+        body = read_model_json(path)
+        if not (isinstance(body, dict) and type(body.get("format_version")) is int
+                and body["format_version"] == FORMAT_VERSION and body.get("features") == list(FEATURES)):
+            raise DataError("bad_model_file", f"format version or features do not match {FEATURES}", source=source)
+        fitted_on = body.get("fitted_on", {})
+        if not isinstance(fitted_on, dict):
+            raise DataError("bad_model_file", f"'fitted_on' is not an object: {short_repr(fitted_on)}", source=source)
+        n = len(FEATURES)
+        vectors = [_vector(body, "weights", n + 1, -MAX_ABS_COEF, MAX_ABS_COEF, source),
+                   _vector(body, "mean", n, -MAX_ABS_MEAN, MAX_ABS_MEAN, source), _vector(body, "scale", n, *SCALE_RANGE, source)]
+        return cls(*vectors, fitted_on)
+
+
+def _vector(body: dict, key: str, n: int, lo: float, hi: float, source: str) -> np.ndarray:
+    """``body[key]`` as an (n,) float array, each entry a JSON number in [lo, hi]; else :class:`DataError`."""
+    raw = body.get(key)
+    if not isinstance(raw, list) or len(raw) != n:
+        raise DataError("bad_model_file", f"{key!r} must be a list of {n} numbers; got {short_repr(raw)}", source=source)
+    values = [as_float(x) for x in raw]
+    for i, x in enumerate(values):
+        if x is None or not lo <= x <= hi:
+            raise DataError("bad_model_file", f"{key!r}[{i}] must be a number in [{lo:g}, {hi:g}]; got {short_repr(raw[i])}",
+                            source=source)
+    return np.asarray(values)
