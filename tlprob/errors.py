@@ -13,6 +13,10 @@ from dataclasses import dataclass
 #: documents the same list; ``tests/test_schema.py`` checks that every rule raised is listed here.
 RULES: dict[str, str] = {
     "unreadable": "the file cannot be read or parsed as CSV/parquet",
+    "field_count": "a CSV line has more or fewer fields than the header",
+    "duplicate_column": "a column name appears twice",
+    "unsupported_type": "a column's storage type cannot hold its values (lists, structs, bytes, dates, booleans for numbers)",
+    "empty": "a table has no data rows",
     "missing_column": "a required column is absent",
     "not_numeric": "a numeric column holds a value that is not a number",
     "nan": "a required value is missing (empty or NaN)",

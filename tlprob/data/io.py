@@ -10,18 +10,23 @@ A *corpus directory* holds ``tracks.parquet`` (or ``tracks.csv``), ``signals.par
 
 from __future__ import annotations
 
+import csv
+import hashlib
 import json
 import os
 import tempfile
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
-from tlprob.data.schema import LoadReport, Phase, validate_tracks
+from tlprob.data.schema import COLUMNS_BY_NAME, EMPTY_TOKENS, LoadReport, Phase, validate_tracks
 from tlprob.data.signals import SignalTimeline
 from tlprob.errors import DataError
 
@@ -35,22 +40,100 @@ def _format(path: Path) -> str:
     return fmt
 
 
-def read_table(path: str | os.PathLike) -> tuple[pd.DataFrame, bool]:
-    """Read a CSV (every value as text, so validation sees exactly what the file says) or parquet file.
+#: Tracks columns that hold numbers (read from CSV as float64 where every cell parses).
+NUMERIC_TRACK_COLUMNS = frozenset(c.name for c in COLUMNS_BY_NAME.values() if c.kind in ("float", "int"))
+
+
+def read_table(path: str | os.PathLike, numeric: Collection[str] = ()) -> tuple[pd.DataFrame, bool]:
+    """Read a CSV or parquet file as the loaders' validation sees it.
+
+    A CSV is parsed by Arrow (linear in file size; a line whose field count differs from the
+    header's is refused with rule ``field_count``, and no data ever becomes an index). Cells are
+    read as text, stripped of surrounding blanks. A ``numeric`` column whose every cell is a number
+    or empty is handed on as float64 (empty as NaN); any other column stays text (categorical), so
+    validation sees exactly what the file says and names the cell at fault. Header names are
+    stripped; a name given twice is refused (``duplicate_column``).
 
     Returns:
         ``(table, is_csv)``.
+
+    Raises:
+        DataError: ``unreadable`` (missing, not UTF-8, not parquet, corrupt), ``field_count``,
+            ``duplicate_column``.
     """
     path = Path(path)
     fmt = _format(path)
     if not path.is_file():
         raise DataError("unreadable", "file not found", source=str(path))
     try:
-        if fmt == "csv":
-            return pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True), True
-        return pq.read_table(path).to_pandas(), False
-    except (OSError, ValueError, pa.ArrowException, pd.errors.ParserError) as exc:
-        raise DataError("unreadable", f"cannot parse as {fmt}: {exc}", source=str(path)) from exc
+        table = _read_csv(path) if fmt == "csv" else pq.read_table(path)
+    except DataError:
+        raise
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError, OSError, ValueError) as exc:
+        raise DataError("unreadable", f"cannot parse as {fmt}: {_one_line(exc)}", source=str(path)) from exc
+    names = [str(n).strip() for n in table.column_names]
+    seen: set[str] = set()
+    for name in names:
+        if name in seen:
+            raise DataError("duplicate_column", f"column {name!r} appears twice in the header", source=str(path), column=name)
+        seen.add(name)
+    if fmt == "parquet":
+        return table.rename_columns(names).to_pandas(), False
+    return pd.DataFrame({name: _csv_column(table.column(i), name in numeric) for i, name in enumerate(names)}), True
+
+
+def _one_line(exc: BaseException, limit: int = 300) -> str:
+    """An exception's message on one line, at most ``limit`` characters."""
+    text = " ".join(str(exc).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _read_csv(path: Path) -> pa.Table:
+    with open(path, "rb") as f:
+        first = f.readline(1 << 20)
+        header_only = not f.read(1 << 16).strip()
+    if not first.strip():
+        raise DataError("unreadable", "the file is empty (no header line)", source=str(path), line=1)
+    try:
+        header = next(csv.reader([first.decode("utf-8-sig").rstrip("\r\n")]))
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise DataError("unreadable", f"the header line is not UTF-8 CSV: {_one_line(exc)}", source=str(path), line=1) from exc
+    if header_only:
+        return pa.table({name: pa.array([], pa.string()) for name in header})
+    bad_rows: list = []
+
+    def refuse(row) -> str:
+        bad_rows.append(row)
+        return "error"
+
+    try:
+        return pacsv.read_csv(
+            path,
+            read_options=pacsv.ReadOptions(use_threads=False),
+            parse_options=pacsv.ParseOptions(invalid_row_handler=refuse),
+            convert_options=pacsv.ConvertOptions(column_types={name: pa.string() for name in header},
+                                                 strings_can_be_null=False, quoted_strings_can_be_null=False),
+        )
+    except pa.ArrowInvalid:
+        if not bad_rows:
+            raise
+        row = bad_rows[0]
+        line = None if row.number is None else int(row.number)
+        raise DataError("field_count", f"a line has {row.actual_columns} fields where the header has "
+                        f"{row.expected_columns}", source=str(path), line=line,
+                        row=None if line is None else line - 2) from None
+
+
+def _csv_column(column: pa.ChunkedArray, numeric: bool) -> np.ndarray | pd.Series:
+    """One CSV column: float64 when ``numeric`` and every cell is a number or empty, else stripped text."""
+    text = pc.utf8_trim_whitespace(column)
+    if numeric:
+        empty = pc.is_in(pc.utf8_lower(text), value_set=pa.array(sorted(EMPTY_TOKENS)))
+        try:
+            return pc.cast(pc.if_else(empty, None, text), pa.float64()).to_numpy(zero_copy_only=False)
+        except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+            pass
+    return text.dictionary_encode().to_pandas()
 
 
 def load_tracks(path: str | os.PathLike) -> tuple[pd.DataFrame, LoadReport]:
@@ -59,13 +142,13 @@ def load_tracks(path: str | os.PathLike) -> tuple[pd.DataFrame, LoadReport]:
     Returns:
         ``(tracks, report)``: the canonical table and the count of rows dropped on purpose.
     """
-    table, is_csv = read_table(path)
+    table, is_csv = read_table(path, numeric=NUMERIC_TRACK_COLUMNS)
     return validate_tracks(table, source=str(path), csv=is_csv)
 
 
 def load_signals(path: str | os.PathLike) -> SignalTimeline:
     """Load and validate a signal timeline (schema in :mod:`tlprob.data.signals`)."""
-    table, is_csv = read_table(path)
+    table, is_csv = read_table(path, numeric=("run_id", "start", "end"))
     return SignalTimeline.from_frame(table, source=str(path), csv=is_csv)
 
 
@@ -161,15 +244,59 @@ class Corpus:
                             "timeline does not describe", source="corpus")
 
     def save(self, directory: str | os.PathLike, fmt: str = "parquet") -> Path:
-        """Write ``tracks.<fmt>``, ``signals.<fmt>`` and ``meta.json`` into ``directory``."""
+        """Write ``tracks.<fmt>``, ``signals.<fmt>``, ``drivers.parquet`` (simulated corpora) and
+        ``meta.json`` into ``directory``, each atomically, then ``manifest.json`` with their SHA-256.
+
+        :func:`load_corpus` checks the manifest, so a save that dies half-way over an earlier corpus
+        (new tracks beside the old signal timeline) is refused, not read as one corpus.
+        """
+        if fmt not in ("parquet", "csv"):
+            raise ValueError(f"The 'fmt' parameter of Corpus.save must be 'parquet' or 'csv'. Got {fmt!r} instead.")
         directory = Path(directory)
-        save_tracks(self.tracks, directory / f"tracks.{fmt}")
-        save_signals(self.signals, directory / f"signals.{fmt}")
+        written = [directory / f"tracks.{fmt}", directory / f"signals.{fmt}", directory / "meta.json"]
+        save_tracks(self.tracks, written[0])
+        save_signals(self.signals, written[1])
         if self.drivers is not None:
             table = pa.Table.from_pandas(self.drivers.reset_index(), preserve_index=False)
-            atomic_write(directory / "drivers.parquet", lambda tmp: pq.write_table(table, tmp, compression="zstd"))
-        atomic_write(directory / "meta.json", lambda tmp: Path(tmp).write_text(json.dumps(self.meta, indent=2)))
+            written.append(directory / "drivers.parquet")
+            atomic_write(written[-1], lambda tmp: pq.write_table(table, tmp, compression="zstd"))
+        atomic_write(written[2], lambda tmp: Path(tmp).write_text(json.dumps(self.meta, indent=2)))
+        manifest = {path.name: _sha256(path) for path in written}
+        atomic_write(directory / MANIFEST, lambda tmp: Path(tmp).write_text(json.dumps(manifest, indent=2)))
         return directory
+
+
+#: The file of a corpus directory that lists the SHA-256 of every other file, written last by :meth:`Corpus.save`.
+MANIFEST = "manifest.json"
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _check_manifest(directory: Path) -> None:
+    path = directory / MANIFEST
+    if not path.is_file():
+        return  # a corpus assembled by hand: nothing to check against
+    manifest = _read_json(path)
+    if not (isinstance(manifest, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in manifest.items())):
+        raise DataError("unreadable", "the manifest is not a mapping of file names to SHA-256 digests", source=str(path))
+    for name, digest in manifest.items():
+        member = directory / Path(name).name
+        if not member.is_file() or _sha256(member) != digest:
+            raise DataError("unreadable", f"{name} does not match the manifest (a save that did not finish, or a file "
+                            "changed by hand); save the corpus again", source=str(directory))
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise DataError("unreadable", f"not valid JSON: {_one_line(exc)}", source=str(path)) from exc
 
 
 def _find(directory: Path, stem: str) -> Path:
@@ -180,12 +307,23 @@ def _find(directory: Path, stem: str) -> Path:
 
 
 def load_corpus(directory: str | os.PathLike) -> Corpus:
-    """Load a corpus directory (tracks, signals, optional meta.json), validating both tables."""
+    """Load a corpus directory (tracks, signals, optional meta.json and drivers), validating each file
+    and, where the directory has one, the manifest :meth:`Corpus.save` wrote."""
     directory = Path(directory)
+    if not directory.is_dir():
+        raise DataError("unreadable", "not a corpus directory", source=str(directory))
+    _check_manifest(directory)
     tracks, report = load_tracks(_find(directory, "tracks"))
     signals = load_signals(_find(directory, "signals"))
     meta_path = directory / "meta.json"
-    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    meta = _read_json(meta_path) if meta_path.is_file() else {}
+    if not isinstance(meta, dict):
+        raise DataError("unreadable", "meta.json must hold a JSON object", source=str(meta_path))
     drivers_path = directory / "drivers.parquet"
-    drivers = pq.read_table(drivers_path).to_pandas().set_index("trip_id") if drivers_path.is_file() else None
+    drivers = None
+    if drivers_path.is_file():
+        try:
+            drivers = pq.read_table(drivers_path).to_pandas().set_index("trip_id")
+        except (pa.ArrowException, OSError, KeyError) as exc:
+            raise DataError("unreadable", f"cannot read the drivers table: {_one_line(exc)}", source=str(drivers_path)) from exc
     return Corpus(tracks=tracks, signals=signals, meta=meta, report=report, drivers=drivers)

@@ -171,13 +171,56 @@ def _first(mask: np.ndarray) -> int | None:
     return int(idx[0]) if idx.size else None
 
 
+#: Text cells that mean "no value" (compared stripped and lower-cased).
+EMPTY_TOKENS = frozenset({"", "nan", "none", "null", "<na>"})
+
+#: What :func:`pandas.api.types.infer_dtype` may say of an object column that holds numbers or text.
+_SCALAR_INFERRED = {"string", "integer", "floating", "mixed-integer-float", "decimal", "empty", "boolean"}
+
+
+def _check_storage(raw: pd.Series, name: str, kind: str, where: _Where) -> None:
+    """Refuse storage types that cannot hold the column's values (rule ``unsupported_type``).
+
+    Lists, structs, bytes, dates, times and durations are refused in every column; booleans in a
+    numeric (float or int) column are too, as a number stored as true/false has lost its value.
+    """
+    dtype = raw.dtype
+    if isinstance(dtype, pd.CategoricalDtype):
+        dtype = dtype.categories.dtype
+        values = pd.Series(raw.cat.categories)
+    else:
+        values = raw
+    if pd.api.types.is_bool_dtype(dtype):
+        if kind in ("float", "int"):
+            raise where.error("unsupported_type", "a numeric column stored as true/false", _first(np.ones(len(raw), bool)), name)
+        return
+    if pd.api.types.is_numeric_dtype(dtype) and not pd.api.types.is_complex_dtype(dtype):
+        return
+    if pd.api.types.is_string_dtype(dtype) and dtype != object:
+        return
+    inferred = pd.api.types.infer_dtype(values, skipna=True) if dtype == object else str(dtype)
+    if dtype == object and inferred in _SCALAR_INFERRED:
+        if inferred == "boolean" and kind in ("float", "int"):
+            raise where.error("unsupported_type", "a numeric column stored as true/false", _first(raw.notna().to_numpy()), name)
+        return
+    if dtype == object and inferred in ("mixed", "mixed-integer"):
+        scalar = values.map(lambda x: x is None or isinstance(x, (str, int, float, np.number))).to_numpy(bool)
+        if scalar.all():
+            return
+        bad = _first(~scalar) if values is raw else None
+        raise where.error("unsupported_type", f"a cell holds a {type(values.iloc[_first(~scalar)]).__name__}, "
+                          "not a number or text", bad, name)
+    bad = _first(raw.notna().to_numpy()) if len(raw) else None
+    raise where.error("unsupported_type", f"stored as {inferred}, not as numbers or text", bad, name)
+
+
 def _to_float(raw: pd.Series, name: str, where: _Where) -> np.ndarray:
     if pd.api.types.is_numeric_dtype(raw.dtype) and not pd.api.types.is_bool_dtype(raw.dtype):
         values = raw.to_numpy(dtype=np.float64, na_value=np.nan)
     else:
-        values = pd.to_numeric(raw, errors="coerce").to_numpy(dtype=np.float64, na_value=np.nan)
-        text = raw.astype(str).str.strip().str.lower()
-        given = raw.notna().to_numpy() & ~text.isin(["", "nan", "none", "null", "<na>"]).to_numpy()
+        values = pd.to_numeric(raw.astype(object), errors="coerce").to_numpy(dtype=np.float64, na_value=np.nan)
+        text = _labels(raw, lambda x: x.str.strip().str.lower())
+        given = raw.notna().to_numpy() & ~text.isin(EMPTY_TOKENS).to_numpy()
         bad = _first(given & np.isnan(values))
         if bad is not None:
             raise where.error("not_numeric", f"{raw.iloc[bad]!r} is not a number", bad, name)
@@ -187,8 +230,21 @@ def _to_float(raw: pd.Series, name: str, where: _Where) -> np.ndarray:
     return values
 
 
+def _labels(raw: pd.Series, transform) -> pd.Series:
+    """``transform`` applied to the text of every cell (on the categories only, for a categorical)."""
+    if isinstance(raw.dtype, pd.CategoricalDtype):
+        labels = transform(pd.Series(raw.cat.categories.astype(str)))
+        codes = raw.cat.codes.to_numpy()
+        return pd.Series(np.where(codes >= 0, labels.to_numpy(dtype=object)[codes], "nan"), index=raw.index)
+    return transform(raw.astype(str))
+
+
 def _to_int(raw: pd.Series, name: str, where: _Where) -> np.ndarray:
     if pd.api.types.is_integer_dtype(raw.dtype) and not raw.isna().any():
+        if pd.api.types.is_unsigned_integer_dtype(raw.dtype):
+            bad = _first(raw.to_numpy() > np.iinfo(np.int64).max)
+            if bad is not None:
+                raise where.error("out_of_range", f"id {raw.iloc[bad]} is too large (|id| <= 2**63 - 1)", bad, name)
         return raw.to_numpy(np.int64)
     values = _to_float(raw, name, where)
     bad = _first(np.isnan(values))
@@ -205,7 +261,10 @@ def _to_int(raw: pd.Series, name: str, where: _Where) -> np.ndarray:
 
 def _to_category(raw: pd.Series, name: str, where: _Where) -> pd.Categorical:
     """Text labels (stripped) as a categorical; empty labels are refused."""
-    cat = raw.astype("category") if not isinstance(raw.dtype, pd.CategoricalDtype) else raw
+    if isinstance(raw.dtype, pd.CategoricalDtype):
+        cat = raw
+    else:
+        cat = raw.where(raw.isna(), raw.astype(str)).astype("category")
     labels = pd.Index(cat.cat.categories.astype(str)).str.strip()
     codes = cat.cat.codes.to_numpy()
     bad = _first((codes < 0) | (labels.to_numpy()[codes] == ""))
@@ -221,7 +280,7 @@ _FALSE = {"false", "0", "0.0", "f", "no"}
 def _to_bool(raw: pd.Series, name: str, where: _Where) -> np.ndarray:
     if raw.dtype == bool:
         return raw.to_numpy()
-    text = raw.astype(str).str.strip().str.lower()
+    text = _labels(raw, lambda x: x.str.strip().str.lower())
     ok = text.isin(_TRUE | _FALSE).to_numpy()
     bad = _first(~ok)
     if bad is not None:
@@ -231,14 +290,14 @@ def _to_bool(raw: pd.Series, name: str, where: _Where) -> np.ndarray:
 
 def _to_phase(raw: pd.Series, name: str, where: _Where) -> np.ndarray:
     """Phase names (G, Y, R, NO_DATA, UNKNOWN; any case) or, in typed files, their int8 codes."""
-    if pd.api.types.is_integer_dtype(raw.dtype):
+    if pd.api.types.is_integer_dtype(raw.dtype) and not raw.isna().any():
         codes = raw.to_numpy()
         bad = _first(~np.isin(codes, [int(p) for p in Phase]))
         if bad is not None:
             raise where.error("unknown_phase", f"code {codes[bad]} is not one of "
                               f"{', '.join(f'{int(p)}={p.name}' for p in Phase)}", bad, name)
         return codes.astype(np.int8)
-    text = raw.astype(str).str.strip().str.upper()
+    text = _labels(raw, lambda x: x.str.strip().str.upper())
     codes = text.map({k: int(v) for k, v in PHASE_CODES.items()})
     bad = _first(codes.isna().to_numpy())
     if bad is not None:
@@ -246,6 +305,24 @@ def _to_phase(raw: pd.Series, name: str, where: _Where) -> np.ndarray:
             "unknown_phase", f"{raw.iloc[bad]!r} is not one of {', '.join(PHASE_CODES)}", bad, name
         )
     return codes.to_numpy(dtype=np.int8)
+
+
+def check_frame(table: pd.DataFrame, where: _Where) -> pd.DataFrame:
+    """``table`` with text column names, refused if it has no rows (``empty``) or a name twice
+    (``duplicate_column``)."""
+    if len(table) == 0:
+        raise where.error("empty", "the table has no data rows")
+    names = [str(c) for c in table.columns]
+    twice = next((c for c in names if names.count(c) > 1), None)
+    if twice is not None:
+        raise where.error("duplicate_column", f"column {twice!r} appears twice", None, twice)
+    return table.set_axis(names, axis=1)
+
+
+def convert_column(raw: pd.Series, name: str, kind: str, where: _Where):
+    """A raw column in its schema type (``kind`` of :class:`Column`), after its storage type is checked."""
+    _check_storage(raw, name, kind, where)
+    return {"float": _to_float, "int": _to_int, "bool": _to_bool, "phase": _to_phase, "str": _to_category}[kind](raw, name, where)
 
 
 def _kinematic_ratio(pos: np.ndarray, rate: np.ndarray, time: np.ndarray) -> float | None:
@@ -284,6 +361,9 @@ def validate_tracks(table: pd.DataFrame, source: str = "<table>", csv: bool = Fa
     """
     report = LoadReport(source=source, rows_read=len(table))
     where = _Where(source, np.arange(len(table)), csv)
+    table = check_frame(table, where)
+    optional_nulls = [c.name for c in TRACK_COLUMNS if not c.required and c.name in table and table[c.name].isna().all()]
+    table = table.drop(columns=optional_nulls)  # an all-empty optional column means "absent"
     missing = [c.name for c in TRACK_COLUMNS if c.required and c.name not in table.columns]
     if missing:
         raise where.error("missing_column", f"required column(s) {', '.join(missing)} not found "
@@ -294,17 +374,7 @@ def validate_tracks(table: pd.DataFrame, source: str = "<table>", csv: bool = Fa
         spec = COLUMNS_BY_NAME.get(str(name))
         if spec is None:
             continue  # extra columns are carried along untouched below
-        raw = table[name]
-        if spec.kind == "float":
-            out[spec.name] = _to_float(raw, spec.name, where)
-        elif spec.kind == "int":
-            out[spec.name] = _to_int(raw, spec.name, where)
-        elif spec.kind == "bool":
-            out[spec.name] = _to_bool(raw, spec.name, where)
-        elif spec.kind == "phase":
-            out[spec.name] = _to_phase(raw, spec.name, where)
-        else:
-            out[spec.name] = _to_category(raw, spec.name, where)
+        out[spec.name] = convert_column(table[name], spec.name, spec.kind, where)
 
     n = len(table)
     out.setdefault("run_id", np.zeros(n, dtype=np.int64))
@@ -387,7 +457,9 @@ def _exact_duplicates(frame: pd.DataFrame) -> np.ndarray:
     candidates = key.duplicated(keep=False)
     dup = np.zeros(len(frame), dtype=bool)
     if candidates.any():
-        dup[candidates] = frame.loc[candidates].duplicated(keep="first").to_numpy()
+        rows = frame.loc[candidates]
+        rows = rows.apply(lambda col: col.map(repr) if col.dtype == object else col)  # lists and dicts are unhashable
+        dup[candidates] = rows.duplicated(keep="first").to_numpy()
     return dup
 
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from tlprob.data.schema import PHASE_CODES, Phase, _first, _to_float, _to_int, _to_phase, _Where
+from tlprob.data.schema import PHASE_CODES, Phase, _first, _Where, check_frame, convert_column
 from tlprob.errors import DataError
 
 SIGNAL_COLUMNS = ("run_id", "signal_group", "start", "end", "phase")
@@ -59,20 +59,22 @@ class SignalTimeline:
                 code, or overlapping intervals within one (run, group).
         """
         where = _Where(source, np.arange(len(table)), csv)
+        table = check_frame(table, where)
         for name in ("start", "end", "phase"):
             if name not in table.columns:
                 raise where.error("missing_column", f"required column {name} not found", None, name)
         n = len(table)
-        start = _to_float(table["start"], "start", where)
-        end = _to_float(table["end"], "end", where)
+        start = convert_column(table["start"], "start", "float", where)
+        end = convert_column(table["end"], "end", "float", where)
         for name, x in (("start", start), ("end", end)):
             bad = _first(np.isnan(x))
             if bad is not None:
                 raise where.error("nan", f"{name} must not be empty", bad, name)
-        phase = _to_phase(table["phase"], "phase", where)
-        run = _to_int(table["run_id"], "run_id", where) if "run_id" in table else np.zeros(n, dtype=np.int64)
-        group = (table["signal_group"].astype(str).str.strip().to_numpy(dtype=object)
-                 if "signal_group" in table else np.full(n, "main", dtype=object))
+        phase = convert_column(table["phase"], "phase", "phase", where)
+        given = lambda name: name in table and not table[name].isna().all()  # an all-empty column means "absent"
+        run = convert_column(table["run_id"], "run_id", "int", where) if given("run_id") else np.zeros(n, dtype=np.int64)
+        group = (np.asarray(convert_column(table["signal_group"], "signal_group", "str", where), dtype=object)
+                 if given("signal_group") else np.full(n, "main", dtype=object))
         bad = _first(end <= start)
         if bad is not None:
             raise where.error("out_of_range", f"interval end {end[bad]} s is not after start {start[bad]} s", bad, "end")
