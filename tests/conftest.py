@@ -5,9 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 
 from tlprob.data import default_corpus
 from tlprob.data.summary import default_windows
+
+# `make test` runs two xdist workers on two cores: one torch thread each, or their thread pools
+# oversubscribe the cores and small rollouts wait on each other's threads.
+torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")

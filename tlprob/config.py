@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class TimeGrid:
@@ -19,17 +21,20 @@ class TimeGrid:
             (10 samples at 0.2 s = the paper's τ = 2 s).
         horizon_steps: forecast steps N for the 5 s scenarios (25 at 0.2 s).
         long_horizon_steps: forecast steps for scenario GYR (75 at 0.2 s = 15 s).
+        max_horizon_steps: the longest forecast :meth:`steps_for` accepts (300 at 0.2 s = 60 s: a
+            full signal cycle and more; four times the longest horizon the policies are scored on).
     """
 
     dt: float = 0.2
     history_steps: int = 10
     horizon_steps: int = 25
     long_horizon_steps: int = 75
+    max_horizon_steps: int = 300
 
     def __post_init__(self) -> None:
         if not self.dt > 0:
             raise ValueError(f"The 'dt' parameter of TimeGrid must be > 0. Got {self.dt!r} instead.")
-        for name in ("history_steps", "horizon_steps", "long_horizon_steps"):
+        for name in ("history_steps", "horizon_steps", "long_horizon_steps", "max_horizon_steps"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
                 raise ValueError(f"The {name!r} parameter of TimeGrid must be an int >= 1. Got {value!r} instead.")
@@ -49,11 +54,24 @@ class TimeGrid:
         """Long (GYR) forecast horizon, s."""
         return self.long_horizon_steps * self.dt
 
+    @property
+    def max_horizon_s(self) -> float:
+        """Longest forecast horizon, s."""
+        return self.max_horizon_steps * self.dt
+
     def steps_for(self, horizon_s: float) -> int:
-        """Number of Δt steps in ``horizon_s`` seconds; refuses horizons that are not a multiple of Δt."""
-        steps = round(horizon_s / self.dt)
-        if steps < 1 or abs(steps * self.dt - horizon_s) > 1e-6:
-            raise ValueError(f"The 'horizon' must be a positive multiple of dt={self.dt} s. Got {horizon_s!r} instead.")
+        """Number of Δt steps in ``horizon_s`` seconds.
+
+        Raises:
+            ValueError: the horizon is not a finite, positive multiple of Δt of at most
+                :attr:`max_horizon_s`.
+        """
+        real = isinstance(horizon_s, (int, float, np.number)) and not isinstance(horizon_s, bool)
+        ratio = float(horizon_s) / self.dt if real else float("nan")
+        steps = round(ratio) if np.isfinite(ratio) else 0
+        if not 1 <= steps <= self.max_horizon_steps or abs(steps * self.dt - float(horizon_s)) > 1e-6:
+            raise ValueError(f"The 'horizon' must be a multiple of dt={self.dt} s in [{self.dt}, {self.max_horizon_s:g}] s. "
+                             f"Got {horizon_s!r} instead.")
         return steps
 
 

@@ -20,6 +20,8 @@ observation sites), resamples and re-forecasts.
 
 from __future__ import annotations
 
+import threading
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -31,7 +33,7 @@ from pyro import poutine
 from pyro.poutine.util import site_is_subsample
 
 from tlprob.config import DEFAULT_GRID, TimeGrid
-from tlprob.data.schema import Phase
+from tlprob.data.schema import Phase, _first
 from tlprob.data.signals import SignalTimeline
 from tlprob.errors import DataError
 from tlprob.inference.fast import compiled_rollout
@@ -89,40 +91,69 @@ class ForecastRequest:
                     **where) -> "ForecastRequest":
         """Validate arrays (one vehicle's 1-d histories or a batch's 2-d) into a request.
 
+        ``where`` takes ``run_id``, ``signal_group`` and ``t0`` (B,), or ``tl_phase`` and ``tl_elapsed``
+        (B, F) (1-d for one vehicle).
+
         Raises:
-            DataError: history shorter than ``grid.history_steps`` (rule ``too_short``), NaN or
-                infinite values, negative speeds, or a covariance that is not positive definite.
+            DataError: naming the vehicle (``row``) where there is one: no vehicle (``empty``); a
+                history shorter than ``grid.history_steps`` (``too_short``); NaN or infinite
+                histories or t0 (``nan``, ``out_of_range``); negative speeds; a time of day outside
+                [0, 24) h; FV histories of another shape than the HV's, or infinite; a covariance
+                that is not positive definite; unknown phase codes, or negative or missing elapsed
+                times at a known phase.
         """
+        error = lambda rule, detail, column, row=None: DataError(rule, detail, source="forecast request", row=row, column=column)
         d = np.atleast_2d(np.asarray(d_hist, float))
         v = np.atleast_2d(np.asarray(v_hist, float))
         H = grid.history_steps
-        if d.shape != v.shape:
-            raise DataError("out_of_range", f"d_hist {d.shape} and v_hist {v.shape} differ in shape", source="forecast request")
+        if d.ndim != 2 or d.shape != v.shape:
+            raise error("out_of_range", f"d_hist {d.shape} and v_hist {v.shape} must be one (B, H) shape", "d_hist")
+        B = len(d)
+        if B == 0:
+            raise error("empty", "the request holds no vehicle", "d_hist")
         if d.shape[1] < H:
-            raise DataError("too_short", f"a forecast needs {H} history samples ({grid.history_s:.1f} s at {grid.dt} s); "
-                            f"got {d.shape[1]}", source="forecast request", column="d_hist")
+            raise error("too_short", f"a forecast needs {H} history samples ({grid.history_s:.1f} s at {grid.dt} s); "
+                        f"got {d.shape[1]}", "d_hist")
         d, v = d[:, -H:], v[:, -H:]
         for name, x in (("d_hist", d), ("v_hist", v)):
-            if not np.isfinite(x).all():
-                raise DataError("nan", f"{name} has NaN or infinite values", source="forecast request", column=name)
+            bad = ~np.isfinite(x).all(1)
+            if bad.any():
+                raise error("nan", f"{name} of vehicle {_first(bad)} has NaN or infinite values", name, _first(bad))
         if (v < 0).any():
-            raise DataError("negative_speed", "v_hist has speeds below 0 m/s", source="forecast request", column="v_hist")
-        B = len(d)
-        tod = np.broadcast_to(np.asarray(tod, float), (B,)).copy()
-        if fv_d_hist is None:
+            raise error("negative_speed", "v_hist has speeds below 0 m/s", "v_hist", _first((v < 0).any(1)))
+        try:
+            tod = np.broadcast_to(np.asarray(tod, float), (B,)).copy()
+        except ValueError:
+            raise error("out_of_range", f"tod must be one value or one per vehicle ({B}); got shape {np.shape(tod)}", "tod") from None
+        bad = ~((tod >= 0) & (tod < 24))
+        if bad.any():
+            raise error("out_of_range", f"tod = {tod[_first(bad)]} h is outside [0, 24)", "tod", _first(bad))
+        if fv_d_hist is None and fv_v_hist is None:
             fv_d, fv_v, present = np.zeros((B, H)), np.zeros((B, H)), np.zeros(B, bool)  # never read (masked)
         else:
-            fv_d = np.atleast_2d(np.asarray(fv_d_hist, float))[:, -H:]
-            fv_v = np.atleast_2d(np.asarray(fv_v_hist, float))[:, -H:]
+            fv_d = np.atleast_2d(np.asarray(fv_d_hist if fv_d_hist is not None else np.nan, float))
+            fv_v = np.atleast_2d(np.asarray(fv_v_hist if fv_v_hist is not None else np.nan, float))
+            if fv_d.shape[0] != B or fv_d.shape != fv_v.shape or fv_d.ndim != 2 or fv_d.shape[1] < H:
+                raise error("out_of_range", f"fv_d_hist {fv_d.shape} and fv_v_hist {fv_v.shape} must both be (B, >= H) = "
+                            f"({B}, >= {H})", "fv_d_hist")
+            fv_d, fv_v = fv_d[:, -H:], fv_v[:, -H:]
+            bad = np.isinf(fv_d).any(1) | np.isinf(fv_v).any(1)
+            if bad.any():
+                raise error("out_of_range", f"the FV history of vehicle {_first(bad)} is infinite (NaN marks 'not seen')",
+                            "fv_d_hist", _first(bad))
             present = np.isfinite(fv_d[:, -1]) & np.isfinite(fv_v[:, -1])
             fv_d, fv_v = _backfill(fv_d, fv_v, grid.dt)
         if x0_cov is not None:
-            x0_cov = np.broadcast_to(np.asarray(x0_cov, float), (B, 2, 2)).copy()
-            if not (np.isfinite(x0_cov).all() and (np.linalg.eigvalsh(x0_cov) > 0).all()):
-                raise DataError("out_of_range", "x0_cov must be finite and positive definite", source="forecast request",
-                                column="x0_cov")
-        extra = {k: (None if val is None else np.asarray(val)) for k, val in where.items()}
-        return cls(d, v, tod, present, fv_d, fv_v, x0_cov, **extra)
+            try:
+                x0_cov = np.broadcast_to(np.asarray(x0_cov, float), (B, 2, 2)).copy()
+            except ValueError:
+                raise error("out_of_range", f"x0_cov must be (2, 2) or (B, 2, 2); got {np.shape(x0_cov)}", "x0_cov") from None
+            finite = np.isfinite(x0_cov).all((1, 2))
+            bad = ~finite | ~(np.linalg.eigvalsh(np.where(finite[:, None, None], x0_cov, 1.0)) > 0).all(1)
+            if bad.any():
+                raise error("out_of_range", f"x0_cov of vehicle {_first(bad)} must be finite and positive definite", "x0_cov",
+                            _first(bad))
+        return cls(d, v, tod, present, fv_d, fv_v, x0_cov, **_where_arrays(where, B, error))
 
     @classmethod
     def from_windows(cls, windows, index: np.ndarray, with_signal: bool = True) -> "ForecastRequest":
@@ -145,6 +176,44 @@ class ForecastRequest:
                               run_id=meta["run_id"].to_numpy(), signal_group=meta["signal_group"].astype(str).to_numpy(),
                               t0=meta["t0"].to_numpy(), **signal)
         return req
+
+
+def _where_arrays(where: dict, B: int, error) -> dict:
+    """The signal arguments of :meth:`ForecastRequest.from_arrays`, checked: (B,) run_id,
+    signal_group and t0; (B, F) tl_phase and tl_elapsed."""
+    unknown = set(where) - {"run_id", "signal_group", "t0", "tl_phase", "tl_elapsed"}
+    if unknown:
+        raise TypeError(f"ForecastRequest.from_arrays() got unexpected arguments {sorted(unknown)}")
+    out = {}
+    for name in ("run_id", "signal_group", "t0"):
+        if where.get(name) is not None:
+            out[name] = np.broadcast_to(np.asarray(where[name]), (B,)).copy() if np.ndim(where[name]) == 0 else np.asarray(where[name])
+            if out[name].shape != (B,):
+                raise error("out_of_range", f"{name} must hold one value per vehicle ({B}); got shape {out[name].shape}", name)
+    if "t0" in out and not np.isfinite(out["t0"].astype(float)).all():
+        raise error("nan", "t0 must be finite", "t0", _first(~np.isfinite(out["t0"].astype(float))))
+    phase, elapsed = where.get("tl_phase"), where.get("tl_elapsed")
+    if (phase is None) != (elapsed is None):
+        raise error("nan", "tl_phase and tl_elapsed must be given together", "tl_elapsed" if elapsed is None else "tl_phase")
+    if phase is not None:
+        phase, elapsed = np.asarray(phase), np.asarray(elapsed, float)
+        if B == 1 and phase.ndim == 1:
+            phase, elapsed = phase[None], elapsed[None] if elapsed.ndim == 1 else elapsed
+        if phase.ndim != 2 or phase.shape[0] != B or elapsed.shape != phase.shape:
+            raise error("out_of_range", f"tl_phase {phase.shape} and tl_elapsed {elapsed.shape} must both be (B, F) with "
+                        f"B = {B}", "tl_phase")
+        codes = [int(p) for p in Phase]
+        bad = ~np.isin(phase, codes).all(1)
+        if bad.any():
+            raise error("unknown_phase", f"tl_phase of vehicle {_first(bad)} holds codes outside {codes}",
+                        "tl_phase", _first(bad))
+        timed = np.isin(phase, [int(p) for p in Phase.known()])
+        bad = (timed & ~(np.isfinite(elapsed) & (elapsed >= 0))).any(1)
+        if bad.any():
+            raise error("out_of_range", f"tl_elapsed of vehicle {_first(bad)} is negative or missing at a "
+                        "G, Y or R phase", "tl_elapsed", _first(bad))
+        out["tl_phase"], out["tl_elapsed"] = phase.astype(np.int64), elapsed
+    return out
 
 
 def _backfill(fv_d: np.ndarray, fv_v: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -178,6 +247,10 @@ class Forecaster:
         decision: mix the modes of drivers deciding at a yellow light with the decision model's
             P(stop) (``models_dir/decision.json``); False: the rollout's own mode shares. Only the
             TL-aware variants (All, NoFV) can: the decision model reads the signal.
+
+    Forecasts draw from torch's CPU random stream under their own seed and give the caller's stream
+    back unchanged. Threads may share a forecaster: their draws take turns (a lock), so each call
+    returns the particles it returns alone.
     """
 
     #: Particles drawn per particle returned for a batch with a deciding driver, so that the rarer
@@ -244,16 +317,16 @@ class Forecaster:
 
         Same ``seed``, same particles. Where a driver is deciding at a yellow light
         (:func:`tlprob.policy.decision.deciding`), ``DECISION_OVERSAMPLE`` times as many particles are
-        drawn for the batch, weighted so that the stop-bound ones carry the decision model's P(stop),
-        and ``n_particles`` of them resampled (systematically); ``meta["decision"]`` says where it
-        applied, with both probabilities. ``compiled`` evaluates the model with the kernel of
+        drawn for that driver (the rest of the batch is rolled out apart, at ``n_particles``), weighted
+        so that the stop-bound ones carry the decision model's P(stop), and ``n_particles`` of them
+        resampled (systematically); ``meta["decision"]`` says where it applied, with both
+        probabilities. ``compiled`` evaluates the model with the kernel of
         :mod:`tlprob.inference.fast` (the same particles for the same seed, tested; about 2x faster),
         ``False`` runs the Pyro model itself; by default the kernel, unless the FV policy reads a
         front vehicle of its own (which the kernel does not roll out).
         """
-        if not (isinstance(n_particles, int) and n_particles >= 1):
-            raise ValueError(f"The 'n_particles' parameter of forecast must be an int >= 1. Got {n_particles!r} instead.")
-        return self._run(request, signals, horizon, "mdn", n_particles, seed, compiled=self._compiled(compiled))
+        _check_count(n_particles, seed)
+        return self._run(request, signals, horizon, "mdn", int(n_particles), int(seed), compiled=self._compiled(compiled))
 
     def most_probable(self, request: ForecastRequest, signals: SignalTimeline | None = None, horizon: float = 5.0,
                       compiled: bool | None = None) -> Forecast:
@@ -274,6 +347,13 @@ class Forecaster:
         if head == "det":
             inputs = replace(inputs, x0_cov=None)
         p_stop = self._decide(request, phase, inputs) if head == "mdn" and condition is None else None
+        if p_stop is not None and not np.isfinite(p_stop).all():  # oversample only the deciding drivers
+            deciding = np.flatnonzero(np.isfinite(p_stop))
+            others = np.flatnonzero(~np.isfinite(p_stop))
+            parts = [self._run(request.take(idx), signals, horizon, head, particles, seed,
+                               prepared=_take_prepared((inputs, phase, status), idx), compiled=compiled)
+                     for idx in (deciding, others)]
+            return _concat_forecasts(parts, np.concatenate([deciding, others]))
         if p_stop is not None:
             particles *= self.DECISION_OVERSAMPLE
             if phase.ndim == 3:  # sampled signal futures, one per particle: each serves DECISION_OVERSAMPLE particles
@@ -281,9 +361,8 @@ class Forecaster:
                 phase = np.concatenate([phase] * k, 0)
                 inputs = replace(inputs, tl_phase=inputs.tl_phase.repeat(k, 1, 1), tl_elapsed=inputs.tl_elapsed.repeat(k, 1, 1))
         hv, fv = self._net(head, self.variant), self._net(head, self.fv_variant)
-        torch.default_generator.manual_seed(seed)  # the CPU stream only: torch.manual_seed also seeds lazy GPU state (0.2 ms)
         model = trajectory_model if condition is None else poutine.condition(trajectory_model, data=condition)
-        with torch.inference_mode(), pyro.validation_enabled(False):
+        with _seeded(seed), torch.inference_mode(), pyro.validation_enabled(False):
             if compiled and condition is None:
                 out = compiled_rollout(hv, inputs, steps, self.grid.dt, fv=fv, particles=particles, cache=self._packed)
             else:
@@ -363,6 +442,7 @@ class Forecaster:
             sample size of the weights over the measured steps (``n_particles`` when nothing is measured).
         """
         steps = self.grid.steps_for(horizon)
+        _check_count(n_particles, seed)
         obs = np.asarray(observations, float)
         if obs.shape != (request.batch, steps, 2):
             raise ValueError(f"observations must be (B, F, 2) = ({request.batch}, {steps}, 2); got {obs.shape}")
@@ -375,8 +455,7 @@ class Forecaster:
         data: dict[str, torch.Tensor] = {}
         ess = np.full(request.batch, float(n_particles))
         for i, k in enumerate(seen):
-            torch.default_generator.manual_seed(seed + 1 + i)
-            with torch.inference_mode(), pyro.validation_enabled(False):
+            with _seeded(seed + 1 + i), torch.inference_mode(), pyro.validation_enabled(False):
                 tr = poutine.trace(poutine.condition(trajectory_model, data=data)).get_trace(
                     hv, inputs, int(k) + 1, self.grid.dt, fv=fv, particles=n_particles, observations=obs_t[:, :k + 1], obs_sigma=sigma)
                 tr.compute_log_prob(site_filter=lambda name, site: name == f"obs_{k}")
@@ -417,6 +496,59 @@ class Forecaster:
         last = tr.groupby("trip_id", sort=True)["time"].max()
         origins = last.to_numpy() if t0 is None else np.full(len(last), float(t0))
         return requests_from_tracks(tr, last.index.to_numpy(), origins, self.grid, self.tracker)
+
+
+#: Most particles per vehicle a forecast draws (memory: about 1.2 kB per particle and 5 s of horizon).
+MAX_PARTICLES = 100_000
+
+#: Held while a forecast draws from torch's random stream, so that threads sharing it stay reproducible.
+_RNG_LOCK = threading.Lock()
+
+
+@contextmanager
+def _seeded(seed: int):
+    """Draw from torch's CPU stream seeded with ``seed``, and give the caller's stream back untouched after."""
+    with _RNG_LOCK, torch.random.fork_rng(devices=[]):
+        torch.default_generator.manual_seed(seed)  # the CPU stream only: torch.manual_seed also seeds lazy GPU state
+        yield
+
+
+def _check_count(n_particles, seed) -> None:
+    """Raise ValueError unless ``n_particles`` is an int in [1, MAX_PARTICLES] and ``seed`` one in [0, 2**63)."""
+    is_int = lambda x: isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+    if not (is_int(n_particles) and 1 <= n_particles <= MAX_PARTICLES):
+        raise ValueError(f"The 'n_particles' parameter must be an int in [1, {MAX_PARTICLES}]. Got {n_particles!r} instead.")
+    if not (is_int(seed) and 0 <= seed < 2**63):
+        raise ValueError(f"The 'seed' parameter must be an int in [0, 2**63). Got {seed!r} instead.")
+
+
+def _take_prepared(prepared: tuple, index: np.ndarray) -> tuple:
+    """The rollout inputs, signal phases and statuses of :meth:`Forecaster._inputs` for vehicles ``index``."""
+    inputs, phase, status = prepared
+    at = torch.as_tensor(index, dtype=torch.long)
+    pick = lambda x, dim=0: None if x is None else x.index_select(dim, at)
+    per_particle = inputs.tl_phase.dim() == 3  # (P, B, F): the vehicles are dim 1
+    inputs = replace(inputs, hist_d=pick(inputs.hist_d), hist_v=pick(inputs.hist_v), tod=pick(inputs.tod),
+                     tl_phase=pick(inputs.tl_phase, int(per_particle)), tl_elapsed=pick(inputs.tl_elapsed, int(per_particle)),
+                     fv_present=pick(inputs.fv_present), fv_hist_d=pick(inputs.fv_hist_d), fv_hist_v=pick(inputs.fv_hist_v),
+                     x0_cov=pick(inputs.x0_cov))
+    return inputs, (phase[:, index] if per_particle else phase[index]), status[index]
+
+
+def _concat_forecasts(parts: list[Forecast], index: np.ndarray) -> Forecast:
+    """One forecast of the vehicles of ``parts`` (in order), put back in the request's order:
+    ``index[i]`` is the request position of the i-th vehicle of the concatenation."""
+    order = np.argsort(index)
+    cat = lambda name: None if getattr(parts[0], name) is None else np.concatenate([getattr(f, name) for f in parts])[order]
+    meta = dict(parts[0].meta)
+    if any("decision" in f.meta for f in parts):
+        lists = [f.meta.get("decision") or {"applied": [False] * f.n_vehicles, "p_stop": [None] * f.n_vehicles,
+                                            "p_stop_rollout": f.stop_bound().mean(1).tolist()} for f in parts]
+        meta["decision"] = {key: [x for d in lists for x in d[key]] for key in ("applied", "p_stop", "p_stop_rollout")}
+        meta["decision"] = {key: [values[i] for i in order] for key, values in meta["decision"].items()}
+        meta["decision"]["oversample"] = Forecaster.DECISION_OVERSAMPLE
+    return Forecast(times=parts[0].times, d=cat("d"), v=cat("v"), a=cat("a"), d0=cat("d0"), v0=cat("v0"), tl_phase=cat("tl_phase"),
+                    signal_status=cat("signal_status"), fv_d=cat("fv_d"), fv_v=cat("fv_v"), meta=meta)
 
 
 def _systematic_resample(w: np.ndarray, rng: np.random.Generator, n: int | None = None) -> np.ndarray:

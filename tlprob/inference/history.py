@@ -21,6 +21,10 @@ from tlprob.tracking import TrackerParams, track_corpus
 MEASURED = ["time", "d", "v", "a", "fv_present", "fv_range", "fv_range_rate", "fv_id"]
 
 
+#: Longest gap, s, between a trip's last measurement and the forecast origin t0 that the tracker bridges.
+MAX_EXTRAPOLATION_S = 1.0
+
+
 def requests_from_tracks(tracks: pd.DataFrame, trip_ids, t0, grid: TimeGrid = DEFAULT_GRID,
                          params: TrackerParams = TrackerParams(), lookback: float | None = None) -> ForecastRequest:
     """One request per ``(trip_ids[i], t0[i])`` from a canonical tracks table.
@@ -31,9 +35,13 @@ def requests_from_tracks(tracks: pd.DataFrame, trip_ids, t0, grid: TimeGrid = DE
         lookback: seconds of measurements before t0 the tracker may use (``None``: the whole trip up to t0).
 
     Raises:
-        DataError: an unknown trip (``nan``), or less than the grid's history before t0 (``too_short``).
+        DataError: an unknown trip (``nan``), less than the grid's history before t0 (``too_short``),
+            or a t0 that is not finite or lies more than :data:`MAX_EXTRAPOLATION_S` after the trip's
+            last measurement before it (``out_of_range``).
     """
     trip_ids, t0 = np.asarray(trip_ids), np.asarray(t0, float)
+    if not np.isfinite(t0).all():
+        raise DataError("out_of_range", f"t0 = {t0[~np.isfinite(t0)][0]} is not finite", source="tracks", column="time")
     H, dt = grid.history_steps, grid.dt
     if not (tracks["trip_id"].is_monotonic_increasing and tracks.groupby("trip_id")["time"].is_monotonic_increasing.all()):
         tracks = tracks.sort_values(["trip_id", "time"], kind="stable").reset_index(drop=True)
@@ -51,6 +59,11 @@ def requests_from_tracks(tracks: pd.DataFrame, trip_ids, t0, grid: TimeGrid = DE
             raise DataError("too_short", f"trip {trip_ids[w]} has {max(t - tt[0], 0.0):.2f} s of data before t0 = {t:.2f} s; "
                             f"a forecast needs {grid.history_s:.1f} s", source="tracks", column="time")
         keep = a + np.flatnonzero((tt <= t + 1e-6) & ((tt >= t - lookback - 1e-6) if lookback is not None else True))
+        if not keep.size or t - time[keep[-1]] > MAX_EXTRAPOLATION_S + 1e-6:
+            last = tt[tt <= t + 1e-6].max()
+            raise DataError("out_of_range", f"t0 = {t:.2f} s is {t - last:.2f} s after trip {trip_ids[w]}'s last measurement "
+                            f"({last:.2f} s); a forecast starts at most {MAX_EXTRAPOLATION_S:g} s after one",
+                            source="tracks", column="time")
         rows.append(keep)
         owner.append(np.full(len(keep), w))
     rows, owner = np.concatenate(rows), np.concatenate(owner)

@@ -24,6 +24,9 @@ from tlprob.data.signals import SignalTimeline
 from tlprob.errors import DataError
 
 FALLBACKS = ("error", "sample", "hold")
+#: Shortest phase duration, s, that the ``sample`` fallback draws: shorter ones in a timeline count as this
+#: long, so that a timeline of very short phases cannot make the draw slow (half the model step of 0.2 s).
+MIN_SAMPLED_PHASE_S = 0.1
 _NEXT = {int(Phase.G): int(Phase.Y), int(Phase.Y): int(Phase.R), int(Phase.R): int(Phase.G)}
 
 
@@ -53,19 +56,24 @@ def _durations(timeline: SignalTimeline, run: int, group: str, before: float) ->
 
 def _sample_future(phase0: int, elapsed0: float, durations: dict[int, np.ndarray], times: np.ndarray,
                    particles: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """(P, F) phases and elapsed times at ``times`` (s after t0) from sampled switch times."""
-    P, F = particles, len(times)
-    phase = np.empty((P, F), dtype=np.int8)
-    elapsed = np.empty((P, F))
-    for p in range(P):
-        current, start = phase0, -elapsed0  # phase start relative to t0
-        longer = durations[current][durations[current] > elapsed0]
-        end = start + (rng.choice(longer) if len(longer) else elapsed0 + 0.1)
-        for k, t in enumerate(times):
-            while t >= end:
-                current, start = _NEXT[current], end
-                end = start + rng.choice(durations[current])
-            phase[p, k], elapsed[p, k] = current, t - start
+    """(P, F) phases and elapsed times at ``times`` (s after t0) from sampled switch times.
+
+    The phases follow each other in the fixed order G -> Y -> R -> G, so only the durations differ
+    between particles: one vectorised draw per switch, each at least :data:`MIN_SAMPLED_PHASE_S`.
+    """
+    P = particles
+    durations = {p: np.maximum(d, MIN_SAMPLED_PHASE_S) for p, d in durations.items()}
+    longer = durations[phase0][durations[phase0] > elapsed0]
+    first = rng.choice(longer, P) if len(longer) else np.full(P, elapsed0 + 0.1)
+    starts, ends, phases = [np.full(P, -elapsed0)], [first - elapsed0], [phase0]  # relative to t0
+    while ends[-1].min() <= times[-1]:
+        phases.append(_NEXT[phases[-1]])
+        starts.append(ends[-1])
+        ends.append(ends[-1] + rng.choice(durations[phases[-1]], P))
+    ends_pk = np.stack(ends, 1)  # (P, K): every particle's phase ends, increasing
+    k = np.stack([np.searchsorted(e, times, side="right") for e in ends_pk])  # (P, F) the phase each time is in
+    phase = np.asarray(phases, np.int8)[k]
+    elapsed = times[None, :] - np.take_along_axis(np.stack(starts, 1), k, 1)
     return phase, elapsed
 
 

@@ -244,7 +244,8 @@ def load_policy(stem: str | os.PathLike) -> tuple[PolicyNet, dict]:
         if not bool((t.abs() <= MAX_ABS_WEIGHT).all()):  # False for NaN and inf too
             raise DataError("bad_model_file", f"tensor {name!r} holds a value that is not finite or exceeds "
                             f"{MAX_ABS_WEIGHT:g} in magnitude", source=source)
-    net = PolicyNet(config, normaliser)
+    with torch.random.fork_rng(devices=[]):  # the random initialisation is overwritten: leave the caller's stream alone
+        net = PolicyNet(config, normaliser)
     net.load_state_dict(tensors)
     net.eval()
     return net, meta
