@@ -5,11 +5,19 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
+import tempfile
 import time
 from pathlib import Path
 
+from tlprob.config import DEFAULT_GRID
 from tlprob.errors import DataError
+
+
+class UsageError(Exception):
+    """A request the command refuses (e.g. a trip that is not in the file): :func:`main` prints it on one
+    line and exits with status 2."""
 
 
 def _simulate(args: argparse.Namespace) -> int:
@@ -35,10 +43,7 @@ def _corpus(args: argparse.Namespace) -> int:
     if args.plot:
         print(f"wrote {plot_dilemma(summary, args.plot)}")
     if args.json:
-        Path(args.json).write_text(json.dumps({
-            "trips": summary.trips, "rows": summary.rows, "runs": summary.runs, "vehicle_hours": summary.vehicle_hours,
-            "windows": summary.windows.to_dict(), "dilemma": summary.dilemma.to_dict(orient="index"),
-        }, indent=2, default=float))
+        print(f"wrote {summary.save_json(args.json)}")
     return 0
 
 
@@ -65,17 +70,19 @@ def _track(args: argparse.Namespace) -> int:
 
 def _train(args: argparse.Namespace) -> int:
     from tlprob.data import default_corpus, load_corpus
-    from tlprob.inference.train import TrainConfig, fit_decision, train_all
+    from tlprob.inference.train import TrainConfig, fit_decision, resume_conflicts, train_all
     from tlprob.policy.networks import PolicyConfig
     from tlprob.tracking import track
 
-    corpus = load_corpus(args.corpus) if args.corpus else default_corpus()
     heads = {"det": "deterministic", "mdn": "mdn"}
     configs = [PolicyConfig(variant=v, head=heads[h]) for h in args.heads for v in args.variants]
+    train = TrainConfig(epochs=args.epochs, seed=args.seed, max_train=args.max_train, signal_weight=args.signal_weight)
+    if args.resume and (conflicts := resume_conflicts(args.work, configs, train)):
+        raise UsageError("; ".join(conflicts))
+    corpus = load_corpus(args.corpus) if args.corpus else default_corpus()
     started = time.perf_counter()
     tracked, report = track(corpus, progress=not args.quiet)
     print(report)
-    train = TrainConfig(epochs=args.epochs, seed=args.seed, max_train=args.max_train, signal_weight=args.signal_weight)
     results = train_all(tracked, args.out, configs, args.work, train, resume=args.resume, workers=args.workers,
                         progress=not args.quiet)
     for r in results:
@@ -95,20 +102,14 @@ def _forecast(args: argparse.Namespace) -> int:
     signals = load_signals(args.signals) if args.signals else None
     trip = args.trip if args.trip is not None else int(tracks["trip_id"].iloc[0])
     if trip not in set(tracks["trip_id"]):
-        raise SystemExit(f"tlprob: error: trip {trip} is not in {args.tracks}")
+        raise UsageError(f"trip {trip} is not in {args.tracks}")
     forecaster = Forecaster(models_dir=args.models, variant=args.variant, fallback=args.fallback)
     request = forecaster.request_from_tracks(tracks, signals, t0=args.t0, trip_id=trip)
     if args.deterministic:
         result = forecaster.most_probable(request, signals, horizon=args.horizon)
     else:
         result = forecaster.forecast(request, signals, horizon=args.horizon, n_particles=args.particles, seed=args.seed)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if out.suffix == ".parquet":
-        ds = result.dataset().to_dataframe().reset_index()
-        ds.to_parquet(out, index=False)
-    else:
-        result.dataset().to_netcdf(out, engine="h5netcdf")
+    out = result.save(args.out)
     modes = result.modes().iloc[0]
     print(f"trip {trip} at t0={request.t0[0]:.1f} s: d={request.d_hist[0, -1]:.1f} m, v={request.v_hist[0, -1]:.1f} m/s, "
           f"signal {result.signal_status[0]}")
@@ -149,17 +150,24 @@ def _print_evaluation(ev) -> None:
         print(format_passstop_counts(passstop_counts(ev.passstop, split)))
 
 
+def _write_tables(ev, out_dir: str | Path) -> Path:
+    """Write the per-window errors, coverage and pass/stop tables (parquet) and the probabilistic scores (CSV)
+    into ``out_dir``, each file atomically; returns the directory."""
+    from tlprob.data.io import atomic_write
+
+    out = Path(out_dir)
+    for name in ("point_errors", "coverage", "passstop"):
+        table = getattr(ev, name)
+        atomic_write(out / f"{name}.parquet", lambda tmp: table.to_parquet(tmp, index=False))
+    atomic_write(out / "probabilistic.csv", lambda tmp: ev.probabilistic.to_csv(tmp, index=False))
+    return out
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     ev = _evaluation(args)
     _print_evaluation(ev)
     if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        ev.point_errors.to_parquet(out / "point_errors.parquet", index=False)
-        ev.coverage.to_parquet(out / "coverage.parquet", index=False)
-        ev.passstop.to_parquet(out / "passstop.parquet", index=False)
-        ev.probabilistic.to_csv(out / "probabilistic.csv", index=False)
-        print(f"wrote {out}")
+        print(f"wrote {_write_tables(ev, args.out)}")
     return 0
 
 
@@ -188,20 +196,103 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 class _Parser(argparse.ArgumentParser):
-    """An argument parser whose errors are one line on stderr and exit status 2, as a DataError's are."""
+    """An argument parser whose errors are one line ``tlprob: error: ...`` on stderr and exit status 2, as a
+    DataError's are."""
 
     def error(self, message: str):
-        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        self.exit(2, f"tlprob: error: {message} (see {self.prog} --help)\n")
+
+
+def _checked(convert, text: str, rule: str, ok=lambda value: True):
+    """``convert(text)`` where that succeeds and the value passes ``ok``; else an argparse error that the
+    value must be ``rule``."""
+    try:
+        value = convert(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be {rule}, got {text!r}") from None
+    if not ok(value):
+        raise argparse.ArgumentTypeError(f"must be {rule}, got {text!r}")
+    return value
 
 
 def _positive_int(text: str) -> int:
+    return _checked(int, text, "an integer >= 1", lambda value: value >= 1)
+
+
+def _seed(text: str) -> int:
+    return _checked(int, text, "an integer >= 0", lambda value: value >= 0)
+
+
+def _positive_float(text: str) -> float:
+    return _checked(float, text, "a finite number > 0", lambda value: math.isfinite(value) and value > 0)
+
+
+def _finite_float(text: str) -> float:
+    return _checked(float, text, "a finite number", math.isfinite)
+
+
+def _horizon(text: str) -> float:
+    """A forecast horizon, s: what :meth:`TimeGrid.steps_for` of the default grid accepts."""
+    grid = DEFAULT_GRID
+
+    def convert(t: str) -> float:
+        grid.steps_for(float(t))
+        return float(t)
+
+    return _checked(convert, text, f"a multiple of {grid.dt:g} s in [{grid.dt:g}, {grid.max_horizon_s:g}] s")
+
+
+def _creatable(path: Path) -> None:
+    """Refuse a path under which no file can be made: its nearest existing ancestor is not a directory, or
+    refuses a new file (probed with an anonymous temporary file, which also catches read-only file
+    systems and a root user's special folders)."""
+    existing = path
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise argparse.ArgumentTypeError(f"{existing} is not a directory")
     try:
-        value = int(text)
-    except ValueError:
-        value = None
-    if value is None or value < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
-    return value
+        tempfile.TemporaryFile(dir=existing).close()
+    except OSError as exc:
+        raise argparse.ArgumentTypeError(f"cannot write in {existing}: {exc.strerror}") from None
+
+
+def _output_dir(text: str) -> str:
+    """A directory to write into: an existing one, or one that can be made."""
+    path = Path(text)
+    if path.exists() and not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} exists and is not a directory")
+    _creatable(path)
+    return text
+
+
+def _output_file(text: str) -> str:
+    """A file to write: not a directory, in a directory that exists or can be made."""
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a directory")
+    _creatable(path.parent)
+    return text
+
+
+def _forecast_file(text: str) -> str:
+    """A forecast file to write (:meth:`Forecast.save`): ``.nc`` or ``.parquet``."""
+    from tlprob.inference.forecast import FILE_SUFFIXES
+
+    if Path(text).suffix not in FILE_SUFFIXES:
+        raise argparse.ArgumentTypeError(f"must end in {' or '.join(FILE_SUFFIXES)}, got {text!r}")
+    return _output_file(text)
+
+
+def _figure_file(text: str) -> str:
+    """An image file to write, in a format matplotlib writes (:func:`tlprob.data.summary.figure_format`)."""
+    from tlprob.data.summary import figure_format
+
+    try:
+        figure_format(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return _output_file(text)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -215,24 +306,25 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("simulate", help="generate a SUMO corpus (tracks, signals, drivers, meta)")
-    p.add_argument("--out", required=True, help="corpus directory to write")
-    p.add_argument("--runs", type=int, default=24, help="simulation runs, spread over the day (default 24)")
-    p.add_argument("--duration", type=float, default=720.0, help="recorded departures per run, s (default 720)")
-    p.add_argument("--seed", type=int, default=20261214, help="root seed (default: the embedded corpus's)")
-    p.add_argument("--workers", type=int, default=2, help="parallel SUMO processes (default 2)")
+    p.add_argument("--out", required=True, type=_output_dir, help="corpus directory to write")
+    p.add_argument("--runs", type=_positive_int, default=24, help="simulation runs, spread over the day (default 24)")
+    p.add_argument("--duration", type=_positive_float, default=720.0, help="recorded departures per run, s (default 720)")
+    p.add_argument("--seed", type=_seed, default=20261214, help="root seed (default: the embedded corpus's)")
+    p.add_argument("--workers", type=_positive_int, default=2, help="parallel SUMO processes (default 2)")
     p.add_argument("--format", choices=("parquet", "csv"), default="parquet")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_simulate)
 
     p = sub.add_parser("corpus", help="summarise a corpus: windows per scenario and split, dilemma-zone table")
     p.add_argument("path", nargs="?", help="corpus directory (default: the embedded corpus)")
-    p.add_argument("--plot", help="write the dilemma-zone plot to this PNG")
-    p.add_argument("--json", help="write the summary as JSON")
+    p.add_argument("--plot", type=_figure_file, help="write the dilemma-zone plot to this PNG")
+    p.add_argument("--json", type=_output_file, help="write the summary as JSON")
     p.set_defaults(func=_corpus)
 
     p = sub.add_parser("track", help="Kalman-filter and RTS-smooth every trip and lead track of a corpus")
     p.add_argument("path", nargs="?", help="corpus directory (default: the embedded corpus)")
-    p.add_argument("--out", help="write the tracked corpus (tracks with *_est, *_filt, cov_filt_* columns) here")
+    p.add_argument("--out", type=_output_dir,
+                   help="write the tracked corpus (tracks with *_est, *_filt, cov_filt_* columns) here")
     p.add_argument("--fit", action="store_true", help="first fit the noise parameters to this corpus (max likelihood)")
     p.add_argument("--fit-trips", type=_positive_int, default=100, help="trips used by --fit (default 100)")
     p.add_argument("--known-sensors", action="store_true", help="with --fit: keep the measurement sigmas, fit the process only")
@@ -241,17 +333,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train the policy models (variants x heads) by behaviour cloning")
     p.add_argument("--corpus", help="corpus directory (default: the embedded corpus)")
-    p.add_argument("--out", default="tlprob/assets/models", help="where the model files go (default: the shipped ones)")
-    p.add_argument("--work", default="runs/train", help="checkpoints and prepared sequences (default runs/train)")
+    p.add_argument("--out", type=_output_dir, default="runs/models",
+                   help="where the model files go (default runs/models; make models writes the shipped tlprob/assets/models)")
+    p.add_argument("--work", type=_output_dir, default="runs/train", help="checkpoints and prepared sequences (default runs/train)")
     p.add_argument("--variants", nargs="+", default=["All", "NoFV", "NoTL", "NoFVTL"], choices=["All", "NoFV", "NoTL", "NoFVTL"])
     p.add_argument("--heads", nargs="+", default=["det", "mdn"], choices=["det", "mdn"])
-    p.add_argument("--epochs", type=int, default=10)
-    p.add_argument("--max-train", type=int, help="use at most this many training sequences")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--signal-weight", type=float, help="loss weight of the steps at a yellow light or a red one under 5 s old, "
+    p.add_argument("--epochs", type=_positive_int, default=10)
+    p.add_argument("--max-train", type=_positive_int, help="use at most this many training sequences")
+    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--signal-weight", type=_positive_float, help="loss weight of the steps at a yellow light or a red one under 5 s old, "
                    "for the TL-aware variants (default: 6 for det, 1 for mdn)")
-    p.add_argument("--workers", type=int, default=2, help="models trained in parallel, one thread each (default 2)")
-    p.add_argument("--resume", action="store_true", help="continue from the checkpoints in --work")
+    p.add_argument("--workers", type=_positive_int, default=2, help="models trained in parallel, one thread each (default 2)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the checkpoints in --work (refused if they were made with other settings)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_train)
 
@@ -259,45 +353,46 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("tracks", help="tracks table (canonical schema)")
     p.add_argument("--signals", help="signal timeline (SPaT) of the trip's run")
     p.add_argument("--trip", type=int, help="trip_id to forecast (default: the first)")
-    p.add_argument("--t0", type=float, help="forecast origin in the run's clock, s (default: the trip's last sample)")
-    p.add_argument("--horizon", type=float, default=5.0, help="s (default 5)")
-    p.add_argument("--particles", type=int, default=1000)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--t0", type=_finite_float, help="forecast origin in the run's clock, s (default: the trip's last sample)")
+    p.add_argument("--horizon", type=_horizon, default=5.0,
+                   help=f"s, a multiple of {DEFAULT_GRID.dt:g} s up to {DEFAULT_GRID.max_horizon_s:g} s (default 5)")
+    p.add_argument("--particles", type=_positive_int, default=1000)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--deterministic", action="store_true", help="the most probable trajectory (f_d) instead of particles")
     p.add_argument("--variant", default="All", choices=["All", "NoFV", "NoTL", "NoFVTL"])
     p.add_argument("--fallback", default="sample", choices=["sample", "hold", "error"],
                    help="when the signal timeline does not cover the horizon (default: sample switch times)")
     p.add_argument("--models", help="model directory (default: the shipped models)")
-    p.add_argument("--out", required=True, help="forecast file: .nc (netCDF) or .parquet")
-    p.add_argument("--plot", help="fan chart PNG")
+    p.add_argument("--out", required=True, type=_forecast_file, help="forecast file: .nc (netCDF) or .parquet")
+    p.add_argument("--plot", type=_figure_file, help="fan chart PNG")
     p.set_defaults(func=_forecast)
 
     def evaluation_options(p, max_windows=3000, prob_windows=300, particles=200, median_particles=100):
         p.add_argument("--corpus", help="corpus directory (default: the embedded corpus)")
         p.add_argument("--models", help="model directory (default: the shipped models)")
-        p.add_argument("--max-windows", type=int, default=max_windows, help="point-forecast windows per scenario")
-        p.add_argument("--prob-windows", type=int, default=prob_windows, help="particle-forecast windows per scenario")
-        p.add_argument("--particles", type=int, default=particles, help="particles per probabilistic forecast")
-        p.add_argument("--median-particles", type=int, default=median_particles,
+        p.add_argument("--max-windows", type=_positive_int, default=max_windows, help="point-forecast windows per scenario")
+        p.add_argument("--prob-windows", type=_positive_int, default=prob_windows, help="particle-forecast windows per scenario")
+        p.add_argument("--particles", type=_positive_int, default=particles, help="particles per probabilistic forecast")
+        p.add_argument("--median-particles", type=_positive_int, default=median_particles,
                        help="particles of the MDN median point forecasts (mdn_<variant>)")
-        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--seed", type=_seed, default=0)
         p.add_argument("--calibration-corpus", help="an independent corpus (tlprob simulate --runs 192 --seed 7) to fit the "
                        "recalibration on (its training split) and to score on as well (its test split)")
         p.add_argument("--quiet", action="store_true", help="no progress bars")
 
     p = sub.add_parser("evaluate", help="the paper's ablation, baselines, calibration and pass/stop scores on the test split")
     evaluation_options(p)
-    p.add_argument("--out", help="write the per-window errors, coverage and pass/stop tables here")
+    p.add_argument("--out", type=_output_dir, help="write the per-window errors, coverage and pass/stop tables here")
     p.set_defaults(func=_evaluate)
 
     p = sub.add_parser("report", help="evaluate and write a self-contained HTML report and its JSON")
     evaluation_options(p)
-    p.add_argument("--out", default="out/report", help="output directory (default out/report)")
+    p.add_argument("--out", type=_output_dir, default="out/report", help="output directory (default out/report)")
     p.set_defaults(func=_report)
 
     p = sub.add_parser("demo", help="the main job on the embedded corpus: summary, evaluation and report")
     evaluation_options(p, max_windows=1000, prob_windows=300, particles=200, median_particles=50)
-    p.add_argument("--out", default="out/demo", help="output directory (default out/demo)")
+    p.add_argument("--out", type=_output_dir, default="out/demo", help="output directory (default out/demo)")
     p.set_defaults(func=_demo)
     return parser
 
@@ -309,14 +404,16 @@ def main(argv: list[str] | None = None) -> int:
         argv: the arguments after the program name; None reads ``sys.argv[1:]``.
 
     Returns:
-        The exit status: the subcommand's (0 on success), or 2 after printing a :class:`DataError` to stderr.
-        Invalid arguments exit through argparse (``SystemExit``).
+        The exit status: the subcommand's (0 on success), or 2 after printing one line to stderr for bad
+        input data (:class:`DataError`), a refused request (:class:`UsageError`) or file-system trouble
+        (``OSError``: permission, not a directory, disk full). Invalid arguments exit through argparse
+        (``SystemExit``, status 2); any other exception is a bug and shows its traceback.
     """
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
         return args.func(args)
-    except DataError as exc:
+    except (DataError, UsageError, OSError) as exc:
         print(f"tlprob: error: {exc}", file=sys.stderr)
         return 2
 

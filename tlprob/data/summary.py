@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
 
 from tlprob.data.events import TTS_BINS, TTS_BINS_FINE, stop_fraction_table, yellow_onset_events
-from tlprob.data.io import Corpus
+from tlprob.data.io import Corpus, atomic_write
 from tlprob.data.windows import WindowSpec, Windows, assign_splits, build_grid, extract_windows
 
 #: Seed of the train/validation/test assignment of the default corpus.
@@ -43,6 +45,15 @@ class CorpusSummary:
                  f"dilemma zone: {len(self.events)} yellow-onset events of vehicles > 5 m/s ({self.undecided} undecided left out)",
                  self.dilemma.to_string(float_format=lambda x: f"{x:.2f}"), "", self.dilemma_fine.to_string(float_format=lambda x: f"{x:.2f}")]
         return "\n".join(lines)
+
+    def save_json(self, path: str | os.PathLike) -> Path:
+        """Write size, windows and the dilemma-zone table as JSON to ``path``, atomically; returns the path."""
+        path = Path(path)
+        text = json.dumps({"trips": self.trips, "rows": self.rows, "runs": self.runs, "vehicle_hours": self.vehicle_hours,
+                           "windows": self.windows.to_dict(), "dilemma": self.dilemma.to_dict(orient="index")},
+                          indent=2, default=float)
+        atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+        return path
 
 
 def default_windows(corpus: Corpus, spec: WindowSpec = WindowSpec()) -> tuple[Windows, Windows]:
@@ -87,9 +98,34 @@ def plot_dilemma(summary: CorpusSummary, path: str | Path) -> Path:
            title="Dilemma zone of the corpus (vehicles > 5 m/s)")
     ax.legend(loc="lower right")
     ax.grid(alpha=0.3)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return save_figure(fig, path, dpi=120)
+
+
+def figure_format(path: str | os.PathLike) -> str:
+    """The image format that ``path``'s suffix names (``png`` for ``x.png``).
+
+    Raises:
+        ValueError: matplotlib writes no such format.
+    """
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    fmt = Path(path).suffix[1:].lower()
+    formats = FigureCanvasBase.get_supported_filetypes()
+    if fmt not in formats:
+        raise ValueError(f"{path}: not an image format matplotlib writes (use one of {', '.join(sorted(formats))})")
+    return fmt
+
+
+def save_figure(fig, path: str | os.PathLike, **savefig_kwargs) -> Path:
+    """Write a matplotlib figure to ``path`` atomically (a temporary file beside it, then a rename), in the
+    format its suffix names (:func:`figure_format`), and close the figure; returns the path."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    try:
+        fmt = figure_format(path)
+        atomic_write(path, lambda tmp: fig.savefig(tmp, format=fmt, **savefig_kwargs))
+    finally:
+        plt.close(fig)
     return path

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from tlprob.data.io import atomic_write
 from tlprob.data.windows import SCENARIOS
 from tlprob.evaluation.calibration import LEVELS
 from tlprob.evaluation.evaluate import (PASSSTOP_COLUMNS, Evaluation, evaluated_splits, format_passstop_counts, passstop_counts,
@@ -154,10 +155,8 @@ def build_figures(ev: Evaluation) -> dict:
     return figs
 
 
-def write_report(ev: Evaluation, out_dir: str | Path, title: str = "tlprob evaluation") -> Path:
-    """Write ``report.html`` and ``report.json`` into ``out_dir``; returns the HTML path."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+def render_report(ev: Evaluation, title: str = "tlprob evaluation") -> tuple[str, dict]:
+    """The report of ``ev``: the self-contained HTML page and the JSON-ready data behind its figures and tables."""
     figs = build_figures(ev)
     tables = {
         "Position errors per scenario and model, m (the paper's Table II; best in bold). All, NoFV, NoTL, NoFVTL: the "
@@ -193,8 +192,6 @@ def write_report(ev: Evaluation, out_dir: str | Path, title: str = "tlprob evalu
     style = ("<style>body{font-family:sans-serif;max-width:1100px;margin:auto}table{border-collapse:collapse;font-size:12px}"
              "td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}figure{margin:1.5em 0}img{max-width:100%}</style>")
     page = f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>{style}</head><body>{''.join(parts)}{script}</body></html>"
-    path = out / "report.html"
-    path.write_text(page, encoding="utf-8")
     payload = {"config": ev.config.to_dict(), "counts": ev.counts.to_dict(),
                "tables": {k: json.loads(v.to_json(orient="split")) for k, v in ev.tables.items()},
                "probabilistic": json.loads(ev.probabilistic.to_json(orient="records")),
@@ -202,5 +199,15 @@ def write_report(ev: Evaluation, out_dir: str | Path, title: str = "tlprob evalu
                "passstop": {split: json.loads(t.to_json(orient="index")) for split, t in scores.items()},
                "passstop_counts": {split: passstop_counts(ev.passstop, split) for split in splits},
                "idm_params": ev.idm_params, "figures": {k: {"caption": c, "data": d} for k, (c, _, d) in figs.items()}}
-    (out / "report.json").write_text(json.dumps(payload, indent=1, default=float))
-    return path
+    return page, payload
+
+
+def write_report(ev: Evaluation, out_dir: str | Path, title: str = "tlprob evaluation") -> Path:
+    """Write ``report.html`` and ``report.json`` (:func:`render_report`) into ``out_dir``, each atomically (a
+    temporary file beside it, then a rename); returns the HTML path."""
+    page, payload = render_report(ev, title)
+    out = Path(out_dir)
+    text = json.dumps(payload, indent=1, default=float)
+    atomic_write(out / "report.html", lambda tmp: Path(tmp).write_text(page, encoding="utf-8"))
+    atomic_write(out / "report.json", lambda tmp: Path(tmp).write_text(text))
+    return out / "report.html"

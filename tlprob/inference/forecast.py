@@ -14,15 +14,20 @@ the line falls in a red is a red-light violation.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from tlprob.data.events import EventSpec
+from tlprob.data.io import atomic_write
 from tlprob.data.schema import Phase
 
 _EVENTS = EventSpec()
+#: The file types :meth:`Forecast.save` writes: netCDF and parquet.
+FILE_SUFFIXES = (".nc", ".parquet")
 #: Smallest kernel bandwidth of the density estimates: metres for d, m/s for v.
 BANDWIDTH_FLOOR = {"d": 0.05, "v": 0.05}
 
@@ -85,6 +90,28 @@ class Forecast:
             data["fv_v"] = (("vehicle", "particle", "time"), self.fv_v, {"units": "m/s"})
         attrs = {k: str(v) for k, v in self.meta.items()}
         return xr.Dataset(data, coords=coords, attrs=attrs | {"time_units": "s after t0"})
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write :meth:`dataset` to ``path`` atomically (a temporary file beside it, then a rename): netCDF for
+        ``.nc`` (h5netcdf), parquet for ``.parquet`` (one row per vehicle, particle and time); returns the path.
+
+        The netCDF file is made in memory and written in one go, so that a full disk is an ``OSError``: HDF5
+        writing to a full disk itself ends in a ``RuntimeError`` as it closes the file (and crashed Python).
+
+        Raises:
+            ValueError: ``path`` ends in neither (:data:`FILE_SUFFIXES`).
+            OSError: the file system refused the write (the earlier file at ``path`` is kept).
+        """
+        path = Path(path)
+        if path.suffix == ".nc":
+            data = self.dataset().to_netcdf(engine="h5netcdf")
+            atomic_write(path, lambda tmp: Path(tmp).write_bytes(data))
+        elif path.suffix == ".parquet":
+            table = self.dataset().to_dataframe().reset_index()
+            atomic_write(path, lambda tmp: table.to_parquet(tmp, index=False))
+        else:
+            raise ValueError(f"The 'path' of Forecast.save must end in {' or '.join(FILE_SUFFIXES)}. Got {str(path)!r} instead.")
+        return path
 
     def to_inference_data(self):
         """ArviZ InferenceData: ``posterior_predictive`` d, v, a with dims (chain=1, draw=particle, vehicle, time)."""
@@ -189,7 +216,8 @@ class Forecast:
 
         Args:
             vehicle: which vehicle of the batch.
-            path: write the figure to this file (PNG, SVG, ...) and close it.
+            path: write the figure to this file (PNG, SVG, ...: the format its suffix names), atomically,
+                and close it.
             truth: ``(d, v)`` observed over the horizon, drawn dashed.
             by_mode: one fan per mode (pass green, stop red: 50% and 90% bands of that mode's particles)
                 instead of one fan over all particles (50/80/95% bands).
@@ -238,6 +266,7 @@ class Forecast:
         if ax is None:
             fig.tight_layout()
         if path is not None:
-            fig.savefig(path, dpi=120)
-            plt.close(fig)
+            from tlprob.data.summary import save_figure
+
+            save_figure(fig, path, dpi=120)
         return fig

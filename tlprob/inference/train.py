@@ -14,7 +14,10 @@ the loss is minimised by.
 Each epoch ends with a checkpoint directory written under a temporary name and renamed into place,
 so a killed run leaves only complete checkpoints; :func:`train_policy` with ``resume=True`` starts
 from the newest one. Every epoch's data order comes from ``(seed, epoch)``, so a resumed run
-continues exactly as the uninterrupted one would have.
+continues exactly as the uninterrupted one would have. A checkpoint records the architecture and the
+training settings, and resuming with any other (:func:`resume_conflicts`) is refused: the learning
+rate's schedule follows ``epochs``, so even more epochs would give a model that no uninterrupted run
+gives, and its model file would record settings it was not trained with.
 """
 
 from __future__ import annotations
@@ -32,6 +35,8 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
+from tlprob.data.io import atomic_write
+from tlprob.data.sumo.simulate import die_with_parent
 from tlprob.inference.model import TeacherBatch, step_log_likelihood, step_squared_error
 from tlprob.policy.features import Normaliser
 from tlprob.policy.modelfile import save_policy
@@ -135,6 +140,31 @@ def _save_checkpoint(directory: Path, epoch: int, net: PolicyNet, opt: torch.opt
         shutil.rmtree(old, ignore_errors=True)
 
 
+def _resume_conflict(work: Path, config: PolicyConfig, train: TrainConfig) -> str | None:
+    """Why the newest checkpoint in ``work`` cannot be resumed as ``config`` trained with ``train`` (resolved
+    for its head): the settings that differ, old and new; None where they agree or there is no checkpoint."""
+    if not _checkpoints(work):
+        return None
+    latest = _checkpoints(work)[-1]
+    saved = json.loads((latest / "state.json").read_text())
+    now = {**config.to_dict(), **train.to_dict()}
+    was = {key: "unrecorded" for key in now} | saved.get("config", {}) | saved.get("train", {})
+    differ = [key for key in now if was[key] != now[key]]
+    if not differ:
+        return None
+    return (f"cannot resume {config.name} from {latest}: it was trained with "
+            f"{', '.join(f'{k}={was[k]}' for k in differ)}, not {', '.join(f'{k}={now[k]}' for k in differ)}; "
+            "resume with those settings, or train without --resume to start afresh")
+
+
+def resume_conflicts(work_dir: str | os.PathLike, configs: list[PolicyConfig], train: TrainConfig) -> list[str]:
+    """What stops :func:`train_all` from resuming ``configs`` with ``train`` from the checkpoints in ``work_dir``:
+    one message per model whose newest checkpoint was made with another architecture or other training
+    settings (naming them); empty where every model can resume or starts afresh."""
+    conflicts = (_resume_conflict(Path(work_dir) / c.name, c, train.for_head(c.head)) for c in configs)
+    return [c for c in conflicts if c is not None]
+
+
 def _load_checkpoint(path: Path, net: PolicyNet, opt: torch.optim.Optimizer) -> dict:
     tensors = load_file(path / "state.safetensors")
     state = json.loads((path / "state.json").read_text())
@@ -156,7 +186,8 @@ def train_policy(config: PolicyConfig, data: dict[str, list[TeacherBatch]], norm
     Args:
         data: ``train`` and ``val`` teacher-forcing sequences (a list of sets of different lengths).
         work_dir: where the checkpoints of this model go.
-        resume: continue from the newest checkpoint in ``work_dir`` if there is one.
+        resume: continue from the newest checkpoint in ``work_dir`` if there is one; ValueError if it was made
+            with another architecture or other settings (:func:`resume_conflicts`).
         progress: show a progress bar over the batches of each epoch.
         log_epochs: print one line per epoch (losses, and ``*`` for a new best).
 
@@ -168,7 +199,7 @@ def train_policy(config: PolicyConfig, data: dict[str, list[TeacherBatch]], norm
     if not resume:  # a fresh run: checkpoints of an earlier one would be resumed from, or outlive the new ones
         for old in [*work.glob("epoch-*"), *work.glob(".epoch-*.tmp")]:
             shutil.rmtree(old)
-        for old in (work / "best.safetensors", work / ".best.tmp"):
+        for old in (work / "best.safetensors", *work.glob(".best.safetensors.*.tmp")):
             old.unlink(missing_ok=True)
     train = train.for_head(config.head)
     torch.manual_seed(train.seed)
@@ -183,14 +214,12 @@ def train_policy(config: PolicyConfig, data: dict[str, list[TeacherBatch]], norm
     # the likelihood of all training sequences (long and short sets weighted by their actions)
     scale = float(train.batch_size * max(t.actions.shape[1] for t in trainsets))  # actions in a full batch
     state = {"history": [], "best_val": math.inf, "best_epoch": -1, "stale": 0, "best_state": None,
-             "config": config.to_dict()}
+             "config": config.to_dict(), "train": train.to_dict()}
     start = 0
     if resume and _checkpoints(work):
+        if conflict := _resume_conflict(work, config, train):
+            raise ValueError(conflict)
         latest = _checkpoints(work)[-1]
-        saved = json.loads((latest / "state.json").read_text()).get("config")
-        if saved != config.to_dict():
-            raise ValueError(f"cannot resume {config.name} from {latest}: it was trained with {saved}, not {config.to_dict()}; "
-                             "train without resume to start afresh")
         state = _load_checkpoint(latest, net, opt)
         start = state["epoch"] + 1
         if log_epochs:
@@ -229,8 +258,7 @@ def train_policy(config: PolicyConfig, data: dict[str, list[TeacherBatch]], norm
         if val < state["best_val"] - 1e-5:
             state.update(best_val=val, best_epoch=epoch, stale=0)
             best_tensors = {k: v.detach().clone().contiguous() for k, v in net.state_dict().items()}
-            save_file(best_tensors, work / ".best.tmp")
-            os.replace(work / ".best.tmp", work / "best.safetensors")
+            atomic_write(work / "best.safetensors", lambda tmp: save_file(best_tensors, tmp))
         else:
             state["stale"] += 1
         _save_checkpoint(work, epoch, net, opt, state)
@@ -247,8 +275,7 @@ def train_policy(config: PolicyConfig, data: dict[str, list[TeacherBatch]], norm
 def _save_sequences(path: Path, data: dict[str, list[TeacherBatch]]) -> None:
     tensors = {f"{split}.{i}.{f}": getattr(b, f).contiguous() for split, sets in data.items() for i, b in enumerate(sets)
                for f in TeacherBatch.__dataclass_fields__}
-    save_file(tensors, str(path) + ".tmp")
-    os.replace(str(path) + ".tmp", path)
+    atomic_write(path, lambda tmp: save_file(tensors, tmp))
 
 
 def _load_sequences(path: Path) -> dict[str, list[TeacherBatch]]:
@@ -297,9 +324,11 @@ def train_all(tracked, out_dir: str | os.PathLike, configs: list[PolicyConfig], 
     if not (resume and stamp.is_file() and json.loads(stamp.read_text()).get("fingerprint") == fp):
         data = training_sequences(tracked, spec)
         _save_sequences(work / "sequences.safetensors", data)
-        (work / "normaliser.json").write_text(json.dumps(fit_normaliser(data["train"][0], spec.grid.dt).to_dict()))
-        stamp.write_text(json.dumps({"fingerprint": fp, "spec": asdict(spec),
-                                     "sizes": {k: [len(b.actions) for b in v] for k, v in data.items()}}, default=str))
+        normaliser = json.dumps(fit_normaliser(data["train"][0], spec.grid.dt).to_dict())
+        atomic_write(work / "normaliser.json", lambda tmp: Path(tmp).write_text(normaliser))
+        sizes = {k: [len(b.actions) for b in v] for k, v in data.items()}
+        text = json.dumps({"fingerprint": fp, "spec": asdict(spec), "sizes": sizes}, default=str)
+        atomic_write(stamp, lambda tmp: Path(tmp).write_text(text))
     jobs = [(c, str(work), str(out), spec.grid.dt, fp, train, resume) for c in configs]
     bar = tqdm(total=len(jobs), desc="training policies", unit="model", disable=not progress)
     results = []
@@ -308,7 +337,7 @@ def train_all(tracked, out_dir: str | os.PathLike, configs: list[PolicyConfig], 
             results.append(_train_job(job))
             bar.update()
     else:
-        with mp.get_context("spawn").Pool(workers) as pool:
+        with mp.get_context("spawn").Pool(workers, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
             for res in pool.imap_unordered(_train_job, jobs):
                 results.append(res)
                 bar.update()

@@ -7,14 +7,21 @@ trips still see traffic). Per step and recorded vehicle inside ``record_from >= 
 distance to its stop line, speed, acceleration, its leader within radar range (range, range rate,
 id) and its signal group. The signal timeline is read from the traffic light every step.
 
-libsumo holds one simulation per process, so :func:`simulate_runs` runs several in worker processes.
+libsumo holds one simulation per process, so :func:`simulate_runs` runs several in worker processes,
+which end with the process that started them (:func:`die_with_parent`).
 """
 
 from __future__ import annotations
 
+import ctypes
 import math
 import multiprocessing as mp
+import os
+import signal
+import sys
 import tempfile
+import threading
+import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -264,6 +271,40 @@ def _worker(args):
     return simulate_run(spec, config)
 
 
+#: prctl(2) option: the signal the kernel sends this process when its parent ends.
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent(parent: int) -> None:
+    """Pool initializer: make this worker end when its parent, process ``parent``, ends however it ends
+    (a SIGKILL included), instead of running on as an orphan.
+
+    On Linux the kernel sends the worker SIGKILL (``prctl(PR_SET_PDEATHSIG)``); elsewhere a daemon thread
+    checks every second whether the worker has been handed to another parent. If the parent died before
+    this ran, the worker exits at once.
+    """
+    if not _kernel_kills_orphan():
+        threading.Thread(target=_exit_when_orphaned, args=(parent,), daemon=True).start()
+    if os.getppid() != parent:
+        os._exit(1)
+
+
+def _kernel_kills_orphan() -> bool:
+    """Ask Linux to SIGKILL this process when its parent ends; False where that cannot be had."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        return ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def _exit_when_orphaned(parent: int) -> None:
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(1)
+
+
 def simulate_runs(specs: list[RunSpec], config: SimulationConfig = SimulationConfig(), workers: int = 1,
                   progress: bool = True) -> list[RunResult]:
     """Simulate several runs (in ``workers`` processes) and return their results in ``specs`` order."""
@@ -277,7 +318,7 @@ def simulate_runs(specs: list[RunSpec], config: SimulationConfig = SimulationCon
                 bar.update()
                 bar.set_postfix(trips=sum(r.info["trips_recorded"] for r in results))
         else:
-            with mp.get_context("spawn").Pool(workers) as pool:
+            with mp.get_context("spawn").Pool(workers, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
                 for res in pool.imap(_worker, jobs):
                     results.append(res)
                     bar.update()
