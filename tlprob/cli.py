@@ -285,8 +285,8 @@ def _forecast_file(text: str) -> str:
 
 
 def _figure_file(text: str) -> str:
-    """An image file to write, in a format matplotlib writes (:func:`tlprob.data.summary.figure_format`)."""
-    from tlprob.data.summary import figure_format
+    """An image file to write, in a format matplotlib writes (:func:`tlprob.data.io.figure_format`)."""
+    from tlprob.data.io import figure_format
 
     try:
         figure_format(text)

@@ -1,7 +1,8 @@
 """The one error type tlprob raises for bad input data.
 
 Every loader and validator raises :class:`DataError` when input breaks a documented rule, so users
-catch one type. Its message names the file, the row (and CSV line), the column and the rule broken.
+catch one type. Its message, always one line, names the file, the row (and CSV line), the column and
+the rule broken.
 """
 
 from __future__ import annotations
@@ -68,4 +69,5 @@ class DataError(ValueError):
             where.append(f"row {self.row}")
         if self.column is not None:
             where.append(f"column {self.column!r}")
-        return f"{', '.join(where)}: {self.detail} [rule: {self.rule}]"
+        text = f"{', '.join(where)}: {self.detail} [rule: {self.rule}]"
+        return text.replace("\r", "\\r").replace("\n", "\\n")  # always one line, whatever a file name or value holds

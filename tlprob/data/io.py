@@ -166,6 +166,35 @@ def atomic_write(path: Path, write) -> None:
         raise
 
 
+def figure_format(path: str | os.PathLike) -> str:
+    """The image format that ``path``'s suffix names (``png`` for ``x.png``).
+
+    Raises:
+        ValueError: matplotlib writes no such format.
+    """
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    fmt = Path(path).suffix[1:].lower()
+    formats = FigureCanvasBase.get_supported_filetypes()
+    if fmt not in formats:
+        raise ValueError(f"{path}: not an image format matplotlib writes (use one of {', '.join(sorted(formats))})")
+    return fmt
+
+
+def save_figure(fig, path: str | os.PathLike, **savefig_kwargs) -> Path:
+    """Write a matplotlib figure to ``path`` atomically (a temporary file beside it, then a rename), in the
+    format its suffix names (:func:`figure_format`), and close the figure; returns the path."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    try:
+        fmt = figure_format(path)
+        atomic_write(path, lambda tmp: fig.savefig(tmp, format=fmt, **savefig_kwargs))
+    finally:
+        plt.close(fig)
+    return path
+
+
 def tracks_to_arrow(tracks: pd.DataFrame) -> pa.Table:
     """Compact Arrow form of a tracks table: float32 measurements, int8 phase codes, float64 time."""
     cols = {}

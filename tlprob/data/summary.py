@@ -10,7 +10,7 @@ from pathlib import Path
 import pandas as pd
 
 from tlprob.data.events import TTS_BINS, TTS_BINS_FINE, stop_fraction_table, yellow_onset_events
-from tlprob.data.io import Corpus, atomic_write
+from tlprob.data.io import Corpus, atomic_write, save_figure
 from tlprob.data.windows import WindowSpec, Windows, assign_splits, build_grid, extract_windows
 
 #: Seed of the train/validation/test assignment of the default corpus.
@@ -100,32 +100,3 @@ def plot_dilemma(summary: CorpusSummary, path: str | Path) -> Path:
     ax.grid(alpha=0.3)
     fig.tight_layout()
     return save_figure(fig, path, dpi=120)
-
-
-def figure_format(path: str | os.PathLike) -> str:
-    """The image format that ``path``'s suffix names (``png`` for ``x.png``).
-
-    Raises:
-        ValueError: matplotlib writes no such format.
-    """
-    from matplotlib.backend_bases import FigureCanvasBase
-
-    fmt = Path(path).suffix[1:].lower()
-    formats = FigureCanvasBase.get_supported_filetypes()
-    if fmt not in formats:
-        raise ValueError(f"{path}: not an image format matplotlib writes (use one of {', '.join(sorted(formats))})")
-    return fmt
-
-
-def save_figure(fig, path: str | os.PathLike, **savefig_kwargs) -> Path:
-    """Write a matplotlib figure to ``path`` atomically (a temporary file beside it, then a rename), in the
-    format its suffix names (:func:`figure_format`), and close the figure; returns the path."""
-    import matplotlib.pyplot as plt
-
-    path = Path(path)
-    try:
-        fmt = figure_format(path)
-        atomic_write(path, lambda tmp: fig.savefig(tmp, format=fmt, **savefig_kwargs))
-    finally:
-        plt.close(fig)
-    return path

@@ -22,7 +22,7 @@ import numpy as np
 import pandas as pd
 
 from tlprob.data.events import EventSpec
-from tlprob.data.io import atomic_write
+from tlprob.data.io import atomic_write, save_figure
 from tlprob.data.schema import Phase
 
 _EVENTS = EventSpec()
@@ -266,7 +266,5 @@ class Forecast:
         if ax is None:
             fig.tight_layout()
         if path is not None:
-            from tlprob.data.summary import save_figure
-
             save_figure(fig, path, dpi=120)
         return fig

@@ -36,11 +36,11 @@ from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
 from tlprob.data.io import atomic_write
-from tlprob.data.sumo.simulate import die_with_parent
 from tlprob.inference.model import TeacherBatch, step_log_likelihood, step_squared_error
 from tlprob.policy.features import Normaliser
 from tlprob.policy.modelfile import save_policy
 from tlprob.policy.networks import PolicyConfig, PolicyNet
+from tlprob.workers import die_with_parent
 
 
 #: Default ``TrainConfig.signal_weight`` per head. The MSE-trained f_d gains from it: its yellow-light

@@ -8,20 +8,15 @@ distance to its stop line, speed, acceleration, its leader within radar range (r
 id) and its signal group. The signal timeline is read from the traffic light every step.
 
 libsumo holds one simulation per process, so :func:`simulate_runs` runs several in worker processes,
-which end with the process that started them (:func:`die_with_parent`).
+which end with the process that started them (:func:`tlprob.workers.die_with_parent`).
 """
 
 from __future__ import annotations
 
-import ctypes
 import math
 import multiprocessing as mp
 import os
-import signal
-import sys
 import tempfile
-import threading
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -35,6 +30,7 @@ from tlprob.data.sumo.drivers import DriverPopulation, sample_drivers, vtype_xml
 from tlprob.data.sumo.network import APPROACHES, TLS_ID, IntersectionSpec, Network, _binary, build_network
 from tlprob.data.sumo.signal_plan import SignalPlan, write_program
 from tlprob.data.sumo.signal_response import SignalResponse
+from tlprob.workers import die_with_parent
 
 #: SUMO step, s: recording at 10 Hz.
 SUMO_STEP = 0.1
@@ -269,40 +265,6 @@ def _record(ls, spec, config, network, recorded, drivers, t_rec1, t_stop):
 def _worker(args):
     spec, config = args
     return simulate_run(spec, config)
-
-
-#: prctl(2) option: the signal the kernel sends this process when its parent ends.
-_PR_SET_PDEATHSIG = 1
-
-
-def die_with_parent(parent: int) -> None:
-    """Pool initializer: make this worker end when its parent, process ``parent``, ends however it ends
-    (a SIGKILL included), instead of running on as an orphan.
-
-    On Linux the kernel sends the worker SIGKILL (``prctl(PR_SET_PDEATHSIG)``); elsewhere a daemon thread
-    checks every second whether the worker has been handed to another parent. If the parent died before
-    this ran, the worker exits at once.
-    """
-    if not _kernel_kills_orphan():
-        threading.Thread(target=_exit_when_orphaned, args=(parent,), daemon=True).start()
-    if os.getppid() != parent:
-        os._exit(1)
-
-
-def _kernel_kills_orphan() -> bool:
-    """Ask Linux to SIGKILL this process when its parent ends; False where that cannot be had."""
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        return ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0
-    except (OSError, AttributeError):
-        return False
-
-
-def _exit_when_orphaned(parent: int) -> None:
-    while os.getppid() == parent:
-        time.sleep(1.0)
-    os._exit(1)
 
 
 def simulate_runs(specs: list[RunSpec], config: SimulationConfig = SimulationConfig(), workers: int = 1,

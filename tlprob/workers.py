@@ -1,0 +1,48 @@
+"""Worker processes that end with the process that started them.
+
+:func:`die_with_parent` is the initializer of tlprob's process pools (simulation, training): a worker
+whose parent is killed (SIGKILL included) ends too, instead of running on as an orphan.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import sys
+import threading
+import time
+
+
+#: prctl(2) option: the signal the kernel sends this process when its parent ends.
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent(parent: int) -> None:
+    """Pool initializer: make this worker end when its parent, process ``parent``, ends however it ends
+    (a SIGKILL included), instead of running on as an orphan.
+
+    On Linux the kernel sends the worker SIGKILL (``prctl(PR_SET_PDEATHSIG)``); elsewhere a daemon thread
+    checks every second whether the worker has been handed to another parent. If the parent died before
+    this ran, the worker exits at once.
+    """
+    if not _kernel_kills_orphan():
+        threading.Thread(target=_exit_when_orphaned, args=(parent,), daemon=True).start()
+    if os.getppid() != parent:
+        os._exit(1)
+
+
+def _kernel_kills_orphan() -> bool:
+    """Ask Linux to SIGKILL this process when its parent ends; False where that cannot be had."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        return ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def _exit_when_orphaned(parent: int) -> None:
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(1)
