@@ -31,6 +31,8 @@ REFUSALS = [
     (f"{FORECAST} --horizon 0.3 --out {{tmp}}/f.nc", "--horizon"),
     (f"{FORECAST} --particles 0 --out {{tmp}}/f.nc", "--particles"),
     (f"{FORECAST} --seed -1 --out {{tmp}}/f.nc", "--seed"),
+    (f"{FORECAST} --seed {2**64} --out {{tmp}}/f.nc", "--seed"),
+    (f"{FORECAST} --particles 1000000000 --out {{tmp}}/f.nc", "--particles"),
     (f"{FORECAST} --t0 nan --out {{tmp}}/f.nc", "--t0"),
     (f"{FORECAST} --t0 1e9 --out {{tmp}}/f.nc", "t0"),
     (f"{FORECAST} --trip 5 --out {{tmp}}/f.nc", "trip 5 is not in"),

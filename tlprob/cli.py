@@ -220,7 +220,13 @@ def _positive_int(text: str) -> int:
 
 
 def _seed(text: str) -> int:
-    return _checked(int, text, "an integer >= 0", lambda value: value >= 0)
+    return _checked(int, text, "an integer in [0, 2**63)", lambda value: 0 <= value < 2**63)
+
+
+def _particles(text: str) -> int:
+    from tlprob.inference.forecaster import MAX_PARTICLES
+
+    return _checked(int, text, f"an integer in [1, {MAX_PARTICLES}]", lambda value: 1 <= value <= MAX_PARTICLES)
 
 
 def _positive_float(text: str) -> float:
@@ -356,7 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--t0", type=_finite_float, help="forecast origin in the run's clock, s (default: the trip's last sample)")
     p.add_argument("--horizon", type=_horizon, default=5.0,
                    help=f"s, a multiple of {DEFAULT_GRID.dt:g} s up to {DEFAULT_GRID.max_horizon_s:g} s (default 5)")
-    p.add_argument("--particles", type=_positive_int, default=1000)
+    p.add_argument("--particles", type=_particles, default=1000)
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--deterministic", action="store_true", help="the most probable trajectory (f_d) instead of particles")
     p.add_argument("--variant", default="All", choices=["All", "NoFV", "NoTL", "NoFVTL"])
@@ -372,8 +378,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--models", help="model directory (default: the shipped models)")
         p.add_argument("--max-windows", type=_positive_int, default=max_windows, help="point-forecast windows per scenario")
         p.add_argument("--prob-windows", type=_positive_int, default=prob_windows, help="particle-forecast windows per scenario")
-        p.add_argument("--particles", type=_positive_int, default=particles, help="particles per probabilistic forecast")
-        p.add_argument("--median-particles", type=_positive_int, default=median_particles,
+        p.add_argument("--particles", type=_particles, default=particles, help="particles per probabilistic forecast")
+        p.add_argument("--median-particles", type=_particles, default=median_particles,
                        help="particles of the MDN median point forecasts (mdn_<variant>)")
         p.add_argument("--seed", type=_seed, default=0)
         p.add_argument("--calibration-corpus", help="an independent corpus (tlprob simulate --runs 192 --seed 7) to fit the "
