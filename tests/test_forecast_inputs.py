@@ -181,3 +181,22 @@ def test_speeds_and_accelerations_stay_physical_at_the_longest_horizon(forecaste
     v_max = forecaster._net("mdn", "All").normaliser.v_max
     assert (fc.v <= np.maximum(v[:, -1], v_max)[:, None, None] + 1e-4).all() and (fc.v >= 0).all()
     assert (fc.a >= A_MIN - 1e-3).all() and (fc.a <= A_MAX + 1e-3).all()
+
+
+def test_forecasts_run_on_their_own_threads_and_restore_the_process_settings(forecaster):
+    from threadpoolctl import threadpool_info
+
+    phase, elapsed = _green()
+    req = ForecastRequest.from_arrays(*_cruising(), 8.0, tl_phase=phase, tl_elapsed=elapsed)
+    before_torch = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        before_pools = [p["num_threads"] for p in threadpool_info()]
+        forecaster.forecast(req, n_particles=20)
+        Forecaster(threads=None).most_probable(req)
+        assert torch.get_num_threads() == 2
+        assert [p["num_threads"] for p in threadpool_info()] == before_pools
+    finally:
+        torch.set_num_threads(before_torch)
+    with pytest.raises(ValueError, match="'threads'"):
+        Forecaster(threads=0)

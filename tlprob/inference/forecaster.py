@@ -20,6 +20,7 @@ observation sites), resamples and re-forecasts.
 
 from __future__ import annotations
 
+import functools
 import threading
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
@@ -31,6 +32,7 @@ import pyro
 import torch
 from pyro import poutine
 from pyro.poutine.util import site_is_subsample
+from threadpoolctl import ThreadpoolController
 
 from tlprob.config import DEFAULT_GRID, TimeGrid
 from tlprob.data.schema import Phase, _first
@@ -248,6 +250,11 @@ class Forecaster:
             P(stop) (``models_dir/decision.json``); False: the rollout's own mode shares. Only the
             TL-aware variants (All, NoFV) can: the decision model reads the signal.
 
+        threads: torch, BLAS and OpenMP threads a forecast runs on (restored after it); None: the
+            process's settings. The default, 1, suits the small batches of a rollout, and keeps
+            processes that forecast side by side from spinning threads on each other's cores
+            (``benchmarks/bench_threads.py``).
+
     Forecasts draw from torch's CPU random stream under their own seed and give the caller's stream
     back unchanged. Threads may share a forecaster: their draws take turns (a lock), so each call
     returns the particles it returns alone.
@@ -259,14 +266,16 @@ class Forecaster:
 
     def __init__(self, models_dir: str | Path | None = None, variant: str = "All", fv_variant: str = "NoFV",
                  fallback: str = "sample", grid: TimeGrid = DEFAULT_GRID, tracker: TrackerParams = TrackerParams(),
-                 decision: bool = True):
+                 decision: bool = True, threads: int | None = 1):
         if variant not in VARIANTS or fv_variant not in VARIANTS:
             raise ValueError(f"The 'variant' and 'fv_variant' parameters of Forecaster must be in {VARIANTS}. "
                              f"Got {variant!r}, {fv_variant!r} instead.")
         if fallback not in FALLBACKS:
             raise ValueError(f"The 'fallback' parameter of Forecaster must be one of {FALLBACKS}. Got {fallback!r} instead.")
         self.models_dir, self.variant, self.fv_variant = models_dir, variant, fv_variant
-        self.fallback, self.grid, self.tracker = fallback, grid, tracker
+        if threads is not None and not (isinstance(threads, int) and threads >= 1):
+            raise ValueError(f"The 'threads' parameter of Forecaster must be an int >= 1 or None. Got {threads!r} instead.")
+        self.fallback, self.grid, self.tracker, self.threads = fallback, grid, tracker, threads
         self._nets: dict[str, torch.nn.Module] = {}
         self._packed: dict = {}
         self._decision = StopDecisionModel.load(self._models_dir()) if decision and variant_blocks(variant)[1] else None
@@ -362,7 +371,7 @@ class Forecaster:
                 inputs = replace(inputs, tl_phase=inputs.tl_phase.repeat(k, 1, 1), tl_elapsed=inputs.tl_elapsed.repeat(k, 1, 1))
         hv, fv = self._net(head, self.variant), self._net(head, self.fv_variant)
         model = trajectory_model if condition is None else poutine.condition(trajectory_model, data=condition)
-        with _seeded(seed), torch.inference_mode(), pyro.validation_enabled(False):
+        with _seeded(seed), _threads(self.threads), torch.inference_mode(), pyro.validation_enabled(False):
             if compiled and condition is None:
                 out = compiled_rollout(hv, inputs, steps, self.grid.dt, fv=fv, particles=particles, cache=self._packed)
             else:
@@ -455,7 +464,7 @@ class Forecaster:
         data: dict[str, torch.Tensor] = {}
         ess = np.full(request.batch, float(n_particles))
         for i, k in enumerate(seen):
-            with _seeded(seed + 1 + i), torch.inference_mode(), pyro.validation_enabled(False):
+            with _seeded(seed + 1 + i), _threads(self.threads), torch.inference_mode(), pyro.validation_enabled(False):
                 tr = poutine.trace(poutine.condition(trajectory_model, data=data)).get_trace(
                     hv, inputs, int(k) + 1, self.grid.dt, fv=fv, particles=n_particles, observations=obs_t[:, :k + 1], obs_sigma=sigma)
                 tr.compute_log_prob(site_filter=lambda name, site: name == f"obs_{k}")
@@ -511,6 +520,27 @@ def _seeded(seed: int):
     with _RNG_LOCK, torch.random.fork_rng(devices=[]):
         torch.default_generator.manual_seed(seed)  # the CPU stream only: torch.manual_seed also seeds lazy GPU state
         yield
+
+
+@contextmanager
+def _threads(n: int | None):
+    """Run torch, BLAS and OpenMP on ``n`` threads (None: as they are), and restore them after."""
+    if n is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        with _thread_pools().limit(limits=n):
+            yield
+    finally:
+        torch.set_num_threads(before)
+
+
+@functools.cache
+def _thread_pools() -> ThreadpoolController:
+    """The BLAS and OpenMP libraries of this process (found once: numpy's, scipy's and torch's are loaded by then)."""
+    return ThreadpoolController()
 
 
 def _check_count(n_particles, seed) -> None:

@@ -1,0 +1,61 @@
+"""Forecasting under load: two processes forecasting at once, with the forecaster's threads at 1 or as the process has them.
+
+Run: ``.venv/bin/python benchmarks/bench_threads.py`` (or ``make bench``); writes
+``benchmarks/results/threads.json``.
+
+Each process makes 20 forecasts of one vehicle (1000 particles, 5 s) after a warm-up, through the
+compiled kernel and through the Pyro model, with ``Forecaster(threads=1)`` (the default) and with
+``Forecaster(threads=None)`` (torch, BLAS and OpenMP at their process defaults: one thread per core).
+The two processes run side by side, as a service with two workers would; the cost of one forecast
+alone, with either setting, is measured too.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+_WORKER = """
+import sys, time
+import numpy as np
+from tlprob import Forecaster, ForecastRequest
+threads = None if sys.argv[1] == "None" else int(sys.argv[1])
+compiled = sys.argv[2] == "kernel"
+forecaster = Forecaster(threads=threads)
+d, v = 45.0 + 3.0 * np.arange(9, -1, -1), np.full(10, 15.0)
+request = ForecastRequest.from_arrays(d, v, 8.0, x0_cov=np.diag([0.04, 0.01]), tl_phase=np.zeros((1, 25), int),
+                                      tl_elapsed=20.0 + 0.2 * np.arange(25)[None])
+forecaster.forecast(request, n_particles=1000, compiled=compiled)
+started = time.perf_counter()
+for seed in range(20):
+    forecaster.forecast(request, n_particles=1000, seed=seed, compiled=compiled)
+print((time.perf_counter() - started) / 20 * 1e3)
+"""
+
+
+def _ms_per_forecast(threads: str, path: str, processes: int) -> list[float]:
+    procs = [subprocess.Popen([sys.executable, "-c", _WORKER, threads, path], stdout=subprocess.PIPE, text=True)
+             for _ in range(processes)]
+    return [round(float(p.communicate()[0]), 2) for p in procs]
+
+
+def main() -> None:
+    result = {"cores": os.cpu_count(), "unit": "ms per forecast (1 vehicle, 1000 particles, 5 s)"}
+    for path in ("kernel", "pyro"):
+        for threads in ("1", "None"):
+            row = {"alone": _ms_per_forecast(threads, path, 1)[0], "two_processes_at_once": _ms_per_forecast(threads, path, 2)}
+            result[f"{path}_threads_{threads}"] = row
+            print(path, threads, row, flush=True)
+        one, default = result[f"{path}_threads_1"], result[f"{path}_threads_None"]
+        result[f"{path}_slowdown_under_load_without_the_limit"] = round(
+            sum(default["two_processes_at_once"]) / sum(one["two_processes_at_once"]), 1)
+    out = Path(__file__).parent / "results" / "threads.json"
+    out.write_text(json.dumps(result, indent=2))
+    print(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
