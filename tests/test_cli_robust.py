@@ -54,6 +54,7 @@ REFUSALS = [
     ("simulate --out {tmp}/sim --duration nan", "--duration"),
     ("simulate --out {tmp}/sim --seed -1", "--seed"),
     ("simulate --out {tmp}/afile", "not a directory"),
+    ("track {tmp}/empty", "tracks.csv"),
     ("track {tmp}/empty --out {tmp}/afile", "not a directory"),
     ("train --epochs 0", "--epochs"),
     ("train --max-train 0", "--max-train"),
