@@ -12,8 +12,10 @@ import pytest
 from tlprob import DataError, Forecaster, ForecastRequest
 from tlprob.data import SignalTimeline
 from tlprob.data.schema import Phase
+from tlprob.inference.signal_future import MIN_SAMPLED_PHASE_S
 
 G, Y, R = int(Phase.G), int(Phase.Y), int(Phase.R)
+NEXT = {G: Y, Y: R, R: G}  # the order of the phases
 
 
 @pytest.fixture(scope="module")
@@ -125,16 +127,42 @@ def test_bad_input_gives_clear_errors(forecaster, tmp_path):
 
 
 def test_missing_v2i_samples_switch_times_from_the_signal_history(forecaster, corpus):
+    """The timeline of run 18's group N ends 0.5 s after t0, 9.5 s into a green; its past greens lasted
+    10-15 s, its yellows 4 s: each particle's future goes G -> Y -> R, switching where a past duration of
+    each phase puts it, and the particles draw every first switch those durations allow."""
     sig = corpus.signals.to_frame()
-    run, group = 12, "E"
-    own = sig[(sig.run_id == run) & (sig.signal_group == group)]
-    cut = own.start.iloc[12]
+    run, group = 18, "N"
+    own = sig[(sig.run_id == run) & (sig.signal_group == group)].reset_index(drop=True)
+    cut = own.start.iloc[26]
     timeline = SignalTimeline.from_frame(sig[(sig.run_id != run) | (sig.signal_group != group) | (sig.start < cut)])
+    t0 = cut - 0.5
+    past = own[own.end <= t0].iloc[1:]  # the intervals the fallback reads (the first may predate the record)
+    durations = {int(Phase[p]): np.maximum((g.end - g.start).to_numpy(), MIN_SAMPLED_PHASE_S)
+                 for p, g in past.groupby("phase")}
+    now = own[(own.start <= t0) & (own.end > t0)].iloc[0]
+    phase0, elapsed0 = int(Phase[now.phase]), t0 - now.start
+    assert np.ptp(durations[phase0]) > 1.0  # the past greens vary
     d, v = _cruising(d0=150.0)
-    req = ForecastRequest.from_arrays(d, v, 12.5, run_id=[run], signal_group=[group], t0=[cut - 1.0])
+    req = ForecastRequest.from_arrays(d, v, 12.5, run_id=[run], signal_group=[group], t0=[t0])
     fc = forecaster.forecast(req, timeline, horizon=5.0, n_particles=200, seed=1)
     assert fc.signal_status[0] == "sampled" and fc.tl_phase.shape == (1, 200, 25)
-    assert len(np.unique(fc.tl_phase[0, :, -1])) >= 1 and (fc.tl_phase[0, :, 0] == fc.tl_phase[0, 0, 0]).all()
+    phases = fc.tl_phase[0]  # (P, F): the phase at t0 + k·dt, k = 0..F-1
+    steps = 0.2 * np.arange(phases.shape[1])
+    first_switch = set()
+    for row in phases:
+        k = np.flatnonzero(np.diff(row)) + 1  # the steps where a new phase shows
+        assert row[0] == phase0 and all(NEXT[a] == b for a, b in zip(row[k - 1], row[k]))
+        # a phase that shows from step i to step j - 1 started in (steps[i-1], steps[i]] and ended in
+        # (steps[j-1], steps[j]], the last one after steps[-1]: some past duration of it fits between
+        starts = np.r_[-elapsed0, steps[k - 1]], np.r_[-elapsed0, steps[k]]
+        ends = np.r_[steps[k - 1], steps[-1]], np.r_[steps[k], np.inf]
+        for p, start_lo, start_hi, end_lo, end_hi in zip(row[np.r_[0, k]], *starts, *ends):
+            past_d = durations[int(p)]
+            assert ((past_d > end_lo - start_hi - 1e-9) & (past_d < end_hi - start_lo + 1e-9)).any()
+        first_switch.add(int(k[0]) if k.size else len(steps))
+    longer = durations[phase0][durations[phase0] > elapsed0] - elapsed0  # the first switch, s after t0
+    assert first_switch == {int(np.searchsorted(steps, s)) for s in longer}
+    assert len(first_switch) > 1 and len(np.unique(phases, axis=0)) > 1
 
 
 def test_cli_forecast_writes_netcdf_and_a_fan_chart(corpus, tmp_path):

@@ -2,8 +2,10 @@
 
 Particles are arrays ``(vehicle, particle, time)``; ``time`` is seconds after the origin t0
 (``dt, 2·dt, .., T``). :meth:`Forecast.dataset` gives them as an xarray Dataset with exactly those
-dims; :meth:`Forecast.to_inference_data` as ArviZ ``InferenceData`` (``posterior_predictive``,
-``chain`` = 1, ``draw`` = particle) so ArviZ's summaries and HDIs work on them.
+dims, named by trip id, with each vehicle's t0, signal status and mode probabilities and each
+particle's outcome (:meth:`Forecast.save` writes it as netCDF or parquet);
+:meth:`Forecast.to_inference_data` as ArviZ ``InferenceData`` (``chain`` = 1, ``draw`` = particle),
+with the truth as ``observed_data`` where it is known, so ArviZ's summaries and plots work on them.
 
 Pass/stop modes (:meth:`Forecast.modes`), defined as for observed yellow-onset events
 (:class:`tlprob.data.events.EventSpec`): a particle *stops* if it comes to rest before it is
@@ -14,6 +16,7 @@ the line falls in a red is a red-light violation.
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +33,21 @@ _EVENTS = EventSpec()
 FILE_SUFFIXES = (".nc", ".parquet")
 #: Smallest kernel bandwidth of the density estimates: metres for d, m/s for v.
 BANDWIDTH_FLOOR = {"d": 0.05, "v": 0.05}
+#: Units and long names of the particles' variables.
+_PARTICLE_VARS = {"d": ("m", "distance to the stop line"), "v": ("m/s", "speed"),
+                  "a": ("m/s^2", "applied acceleration"),
+                  "fv_d": ("m", "front vehicle's distance to the stop line (NaN: none)"),
+                  "fv_v": ("m/s", "front vehicle's speed (NaN: none)")}
+#: The columns of :meth:`Forecast.modes` in :meth:`Forecast.dataset`, with their long names.
+_MODE_VARS = {"approaching": "short of the stop line at t0 (one past it trivially passes)",
+              "p_pass": "share of particles that pass", "p_stop": "share of particles that stop",
+              "p_undecided": "share of particles undecided at the end of the horizon",
+              "p_stop_bound": "share of particles not past the line at the end of the horizon (p_stop + p_undecided)",
+              "red_violation_rate": "share of particles that pass and cross the line in red",
+              "decision_applied": "the decision model's P(stop) weighted the modes",
+              "p_stop_rollout": "stop-bound share of the rollout before the decision model weighted it"}
+#: Codes of :meth:`Forecast.outcomes`, in the order of the ``flag_meanings`` of ``outcome``.
+_OUTCOME_CODES = {"undecided": -1, "stop": 0, "pass": 1}
 
 
 @dataclass
@@ -44,6 +62,8 @@ class Forecast:
         tl_phase: (B, F) or (B, P, F) signal phases used over the horizon (int codes).
         signal_status: (B,) where the signal future came from (see :mod:`signal_future`).
         fv_d, fv_v: (B, P, F) the rolled-out front vehicle (NaN where there is none), or None.
+        vehicle: (B,) ids: the request's trip ids where it named them, else 0..B-1.
+        t0: (B,) forecast origins, s in the run's clock; NaN where the request gave none.
         meta: models, seed, particles, whether deterministic.
     """
 
@@ -57,7 +77,14 @@ class Forecast:
     signal_status: np.ndarray
     fv_d: np.ndarray | None = None
     fv_v: np.ndarray | None = None
+    vehicle: np.ndarray | None = None
+    t0: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        B = self.n_vehicles
+        self.vehicle = np.arange(B) if self.vehicle is None else np.asarray(self.vehicle)
+        self.t0 = np.full(B, np.nan) if self.t0 is None else np.asarray(self.t0, float)
 
     @property
     def n_vehicles(self) -> int:
@@ -74,26 +101,66 @@ class Forecast:
         pick = lambda x: None if x is None else np.take_along_axis(x, ancestors[..., None], axis=1)
         return Forecast(times=self.times, d=pick(self.d), v=pick(self.v), a=pick(self.a), d0=self.d0, v0=self.v0,
                         tl_phase=pick(self.tl_phase) if self.tl_phase.ndim == 3 else self.tl_phase,
-                        signal_status=self.signal_status, fv_d=pick(self.fv_d), fv_v=pick(self.fv_v), meta=dict(self.meta))
+                        signal_status=self.signal_status, fv_d=pick(self.fv_d), fv_v=pick(self.fv_v),
+                        vehicle=self.vehicle, t0=self.t0, meta=dict(self.meta))
 
     # ------------------------------------------------------------------ views
     def dataset(self):
-        """Particles as an xarray Dataset with dims ``(vehicle, particle, time)``."""
+        """Particles as an xarray Dataset with dims ``(vehicle, particle, time)``, netCDF-safe.
+
+        Coordinates: ``vehicle`` (:attr:`vehicle`, the trip ids), ``particle`` and ``time`` (s after t0,
+        rounded to 1e-9 s, so that ``sel(time=0.6)`` finds the grid's 0.6000000000000001). Variables,
+        with ``units`` (``1``: a share) and ``long_name``: the particles ``d``, ``v``, ``a`` (and ``fv_d``,
+        ``fv_v``); per vehicle ``t0``, ``d0``, ``v0``, ``signal_status``, the columns of :meth:`modes` and
+        ``p_stop_decision`` (the decision model's P(stop), NaN where it did not apply); per particle
+        ``outcome`` (the codes of :meth:`outcomes`, named by CF ``flag_values``/``flag_meanings``) and
+        ``red_violation``; ``tl_phase``, the signal phase the step to ``time`` was driven under (the phase
+        at ``time - dt``; per particle where the future was sampled). Attributes: :attr:`meta`, numbers
+        and strings as they are, bools as 0/1, dicts and lists as JSON strings named ``<key>_json``
+        (``decision_json``).
+        """
         import xarray as xr
 
-        coords = {"vehicle": np.arange(self.n_vehicles), "particle": np.arange(self.n_particles), "time": self.times}
-        data = {"d": (("vehicle", "particle", "time"), self.d, {"units": "m", "long_name": "distance to stop line"}),
-                "v": (("vehicle", "particle", "time"), self.v, {"units": "m/s", "long_name": "speed"}),
-                "a": (("vehicle", "particle", "time"), self.a, {"units": "m/s^2", "long_name": "acceleration"})}
-        if self.fv_d is not None:
-            data["fv_d"] = (("vehicle", "particle", "time"), self.fv_d, {"units": "m"})
-            data["fv_v"] = (("vehicle", "particle", "time"), self.fv_v, {"units": "m/s"})
-        attrs = {k: str(v) for k, v in self.meta.items()}
-        return xr.Dataset(data, coords=coords, attrs=attrs | {"time_units": "s after t0"})
+        described = lambda units, long_name: {"units": units, "long_name": long_name}
+        particles, vehicles = ("vehicle", "particle", "time"), ("vehicle",)
+        data = {name: (particles, x, described(*_PARTICLE_VARS[name])) for name in _PARTICLE_VARS
+                if (x := getattr(self, name)) is not None}
+        data |= {"t0": (vehicles, self.t0, described("s", "forecast origin in the run's clock (NaN: not given)")),
+                 "d0": (vehicles, self.d0, described("m", "distance to the stop line at t0 (the origin's mean)")),
+                 "v0": (vehicles, self.v0, described("m/s", "speed at t0 (the origin's mean)")),
+                 "signal_status": (vehicles, self.signal_status, {
+                     "long_name": "where the signal over the horizon came from: v2i, given, sampled, held or none"})}
+        modes = self.modes()
+        data |= {name: (vehicles, modes[name].to_numpy(),
+                        {"long_name": long_name} | ({} if modes[name].dtype == bool else {"units": "1"}))
+                 for name, long_name in _MODE_VARS.items()}
+        p_stop = self.meta.get("decision", {}).get("p_stop", [None] * self.n_vehicles)
+        data["p_stop_decision"] = (vehicles, np.array(p_stop, float),
+                                   described("1", "the decision model's P(stop) (NaN: not applied)"))
+        outcome, red = self.outcomes()
+        data["outcome"] = (("vehicle", "particle"), outcome.astype(np.int8),
+                           {"long_name": "how the particle ends the horizon",
+                            "flag_values": np.array(list(_OUTCOME_CODES.values()), np.int8),
+                            "flag_meanings": " ".join(_OUTCOME_CODES)})
+        data["red_violation"] = (("vehicle", "particle"), red,
+                                 {"long_name": "the particle passes, crossing the line in red"})
+        phase_dims = particles if self.tl_phase.ndim == 3 else ("vehicle", "time")
+        data["tl_phase"] = (phase_dims, self.tl_phase.astype(np.int8),
+                            {"long_name": "signal phase the step to time was driven under (the phase at time - dt)",
+                             "flag_values": np.array([int(p) for p in Phase], np.int8),
+                             "flag_meanings": " ".join(p.name for p in Phase)})
+        coords = {"vehicle": ("vehicle", self.vehicle, {"long_name": "trip id (0..B-1 where the request named none)"}),
+                  "particle": ("particle", np.arange(self.n_particles), {"long_name": "particle (exchangeable draws)"}),
+                  "time": ("time", np.round(self.times, 9), described("s", "time after t0"))}
+        return xr.Dataset(data, coords=coords, attrs=_netcdf_attrs(self.meta))
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Write :meth:`dataset` to ``path`` atomically (a temporary file beside it, then a rename): netCDF for
-        ``.nc`` (h5netcdf), parquet for ``.parquet`` (one row per vehicle, particle and time); returns the path.
+        """Write :meth:`dataset` to ``path`` atomically (a temporary file beside it, then a rename); returns the path.
+
+        ``.nc``: netCDF (h5netcdf), the Dataset as it is. ``.parquet``: one row per vehicle, particle and
+        time (per-vehicle and per-particle variables repeat along the rows); the Dataset's attributes are
+        the table's pandas ``attrs`` (``pd.read_parquet(path).attrs``), with each column's own (units,
+        long names, flags) under ``column_attrs``.
 
         The netCDF file is made in memory and written in one go, so that a full disk is an ``OSError``: HDF5
         writing to a full disk itself ends in a ``RuntimeError`` as it closes the file (and crashed Python).
@@ -103,24 +170,52 @@ class Forecast:
             OSError: the file system refused the write (the earlier file at ``path`` is kept).
         """
         path = Path(path)
+        ds = self.dataset()
         if path.suffix == ".nc":
-            data = self.dataset().to_netcdf(engine="h5netcdf")
+            data = ds.to_netcdf(engine="h5netcdf")
             atomic_write(path, lambda tmp: Path(tmp).write_bytes(data))
         elif path.suffix == ".parquet":
-            table = self.dataset().to_dataframe().reset_index()
+            table = ds.to_dataframe().reset_index()
+            attrs = ds.attrs | {"column_attrs": {name: ds[name].attrs for name in ds.variables}}
+            table.attrs = json.loads(json.dumps(attrs, default=_listed))
             atomic_write(path, lambda tmp: table.to_parquet(tmp, index=False))
         else:
             raise ValueError(f"The 'path' of Forecast.save must end in {' or '.join(FILE_SUFFIXES)}. Got {str(path)!r} instead.")
         return path
 
-    def to_inference_data(self):
-        """ArviZ InferenceData: ``posterior_predictive`` d, v, a with dims (chain=1, draw=particle, vehicle, time)."""
-        import arviz as az
+    def to_inference_data(self, truth: dict[str, np.ndarray] | None = None):
+        """ArviZ InferenceData of the particles d (m), v (m/s) and a (m/s²), dims (chain = 1, draw = particle,
+        vehicle, time), with the coordinates, units and attributes of :meth:`dataset`.
 
-        move = lambda x: np.moveaxis(x, 1, 0)[None]  # (1, P, B, F)
-        return az.from_dict(posterior_predictive={"d": move(self.d), "v": move(self.v), "a": move(self.a)},
-                            coords={"vehicle": np.arange(self.n_vehicles), "time": self.times},
-                            dims={k: ["vehicle", "time"] for k in ("d", "v", "a")})
+        The same particles fill the three groups ArviZ reads them from: ``predictions`` (forecasts of
+        what is not observed yet), ``posterior`` (read by ``az.summary``, ``plot_posterior`` and
+        ``plot_forest``) and ``posterior_predictive`` (``plot_ppc``, against ``observed_data``).
+        ``predictions_constant_data`` holds each vehicle's t0 (s), d0 (m) and v0 (m/s).
+
+        Args:
+            truth: what happened, for ``observed_data``: (B, F) arrays of any of ``d``, ``v``, ``a`` at
+                :attr:`times` after t0, in the units above.
+
+        Raises:
+            ValueError: ``truth`` names another variable or holds another shape.
+        """
+        import arviz as az
+        import xarray as xr
+
+        ds = self.dataset()
+        draws = ds[["d", "v", "a"]].rename(particle="draw").expand_dims(chain=[0])
+        draws = draws.transpose("chain", "draw", "vehicle", "time")
+        groups = {"posterior": draws, "posterior_predictive": draws, "predictions": draws,
+                  "predictions_constant_data": ds[["t0", "d0", "v0"]]}
+        if truth is not None:
+            shape = (self.n_vehicles, len(self.times))
+            bad = {name: np.shape(x) for name, x in truth.items() if name not in draws.data_vars or np.shape(x) != shape}
+            if bad:
+                raise ValueError(f"The 'truth' of Forecast.to_inference_data must map d, v or a to {shape} arrays. "
+                                 f"Got {bad} instead.")
+            observed = {name: (("vehicle", "time"), np.asarray(x, float), ds[name].attrs) for name, x in truth.items()}
+            groups["observed_data"] = xr.Dataset(observed, coords={"vehicle": ds["vehicle"], "time": ds["time"]})
+        return az.InferenceData(**groups)
 
     def mean(self, var: str = "d") -> np.ndarray:
         """Mean (B, F) of ``var`` (``d`` m, ``v`` m/s, ``a`` m/s²) over particles."""
@@ -201,7 +296,7 @@ class Forecast:
 
     def mode_mean(self, mode: str, var: str = "d") -> np.ndarray:
         """Mean trajectory (B, F) of the particles in ``mode`` (``pass``, ``stop``, ``undecided``); NaN if none."""
-        code = {"pass": 1, "stop": 0, "undecided": -1}[mode]
+        code = _OUTCOME_CODES[mode]
         outcome, _ = self.outcomes()
         x = getattr(self, var)
         w = (outcome == code)[..., None]
@@ -261,10 +356,29 @@ class Forecast:
         axes[0].legend(fontsize=7, loc="best")
         axes[1].set_xlabel("time after t0, s")
         bands = "per mode: 50/90% bands" if by_mode else "50/80/95% bands"
-        axes[0].set_title(title or f"vehicle {vehicle}: {self.n_particles} particles, {bands}, signal {self.signal_status[vehicle]}",
+        axes[0].set_title(title or f"vehicle {self.vehicle[vehicle]}: {self.n_particles} particles, {bands}, signal {self.signal_status[vehicle]}",
                           fontsize=9)
         if ax is None:
             fig.tight_layout()
         if path is not None:
             save_figure(fig, path, dpi=120)
         return fig
+
+
+def _netcdf_attrs(meta: dict) -> dict:
+    """netCDF-safe attributes of ``meta``: numbers and strings as they are, bools as 0/1, anything else
+    (dicts, lists, None) as a JSON string under ``<key>_json``."""
+    attrs = {}
+    for key, value in meta.items():
+        if isinstance(value, (bool, np.bool_)):
+            attrs[key] = int(value)
+        elif isinstance(value, (int, float, str, np.number)):
+            attrs[key] = value.item() if isinstance(value, np.number) else value
+        else:
+            attrs[f"{key}_json"] = json.dumps(value, default=_listed)
+    return attrs
+
+
+def _listed(x):
+    """A numpy array or scalar as JSON can hold it (for ``json.dumps``)."""
+    return x.tolist()

@@ -61,6 +61,7 @@ class ForecastRequest:
         x0_cov: (B, 2, 2) covariance of ``[d, v]`` at t0, or None (start from the point estimate).
         run_id, signal_group, t0: where to read the signal timeline (t0 in the run's clock, s).
         tl_phase, tl_elapsed: (B, F) or longer: the signal over the horizon given directly.
+        trip_id: (B,) the vehicles' ids, which name them in the forecast (:attr:`Forecast.vehicle`).
     """
 
     d_hist: np.ndarray
@@ -75,6 +76,7 @@ class ForecastRequest:
     t0: np.ndarray | None = None
     tl_phase: np.ndarray | None = None
     tl_elapsed: np.ndarray | None = None
+    trip_id: np.ndarray | None = None
 
     @property
     def batch(self) -> int:
@@ -94,7 +96,7 @@ class ForecastRequest:
         """Validate arrays (one vehicle's 1-d histories or a batch's 2-d) into a request.
 
         ``where`` takes ``run_id``, ``signal_group`` and ``t0`` (B,), or ``tl_phase`` and ``tl_elapsed``
-        (B, F) (1-d for one vehicle).
+        (B, F) (1-d for one vehicle); and ``trip_id`` (B,).
 
         Raises:
             DataError: naming the vehicle (``row``) where there is one: no vehicle (``empty``); a
@@ -157,37 +159,15 @@ class ForecastRequest:
                             _first(bad))
         return cls(d, v, tod, present, fv_d, fv_v, x0_cov, **_where_arrays(where, B, error))
 
-    @classmethod
-    def from_windows(cls, windows, index: np.ndarray, with_signal: bool = True) -> "ForecastRequest":
-        """Requests for corpus windows (evaluation): history of the windows' input source, the
-        tracker's covariance at t0 where the corpus has it, and the signal from the window itself."""
-        H = windows.history_steps
-        x = windows.inputs(index)
-        cov = None
-        if "cov_filt_dd" in windows.grid.columns:
-            c = windows.take(["cov_filt_dd", "cov_filt_dv", "cov_filt_vv"], index)
-            cov = np.stack([np.stack([c["cov_filt_dd"][:, H - 1], c["cov_filt_dv"][:, H - 1]], -1),
-                            np.stack([c["cov_filt_dv"][:, H - 1], c["cov_filt_vv"][:, H - 1]], -1)], -2)
-        present = x["fv_present"][:, H - 1]
-        fv_d = np.where(x["fv_present"][:, :H], x["fv_d"][:, :H], np.nan)
-        fv_v = np.where(x["fv_present"][:, :H], x["fv_v"][:, :H], np.nan)
-        meta = windows.meta.iloc[index]
-        signal = {"tl_phase": x["tl_phase"][:, H - 1:], "tl_elapsed": x["tl_elapsed"][:, H - 1:]} if with_signal else {}
-        req = cls.from_arrays(x["d"][:, :H], x["v"][:, :H], x["tod"][:, H - 1], np.where(present[:, None], fv_d, np.nan),
-                              np.where(present[:, None], fv_v, np.nan), cov, grid=windows.spec.grid,
-                              run_id=meta["run_id"].to_numpy(), signal_group=meta["signal_group"].astype(str).to_numpy(),
-                              t0=meta["t0"].to_numpy(), **signal)
-        return req
-
 
 def _where_arrays(where: dict, B: int, error) -> dict:
-    """The signal arguments of :meth:`ForecastRequest.from_arrays`, checked: (B,) run_id,
-    signal_group and t0; (B, F) tl_phase and tl_elapsed."""
-    unknown = set(where) - {"run_id", "signal_group", "t0", "tl_phase", "tl_elapsed"}
+    """The signal arguments and trip ids of :meth:`ForecastRequest.from_arrays`, checked: (B,) run_id,
+    signal_group, t0 and trip_id; (B, F) tl_phase and tl_elapsed."""
+    unknown = set(where) - {"run_id", "signal_group", "t0", "tl_phase", "tl_elapsed", "trip_id"}
     if unknown:
         raise TypeError(f"ForecastRequest.from_arrays() got unexpected arguments {sorted(unknown)}")
     out = {}
-    for name in ("run_id", "signal_group", "t0"):
+    for name in ("run_id", "signal_group", "t0", "trip_id"):
         if where.get(name) is not None:
             out[name] = np.broadcast_to(np.asarray(where[name]), (B,)).copy() if np.ndim(where[name]) == 0 else np.asarray(where[name])
             if out[name].shape != (B,):
@@ -385,6 +365,7 @@ class Forecaster:
             d0=request.d_hist[:, -1].copy(), v0=request.v_hist[:, -1].copy(), tl_phase=phase_out, signal_status=status,
             fv_d=np.where(fv_mask, to_np(out["fv_d"]), np.nan) if has_fv else None,
             fv_v=np.where(fv_mask, to_np(out["fv_v"]), np.nan) if has_fv else None,
+            vehicle=request.trip_id, t0=request.t0,
             meta={"model": f"{head}_{self.variant}", "fv_model": f"{head}_{self.fv_variant}", "seed": seed,
                   "particles": particles or 1, "deterministic": head == "det", "horizon_s": horizon})
         if p_stop is not None:
@@ -578,7 +559,8 @@ def _concat_forecasts(parts: list[Forecast], index: np.ndarray) -> Forecast:
         meta["decision"] = {key: [values[i] for i in order] for key, values in meta["decision"].items()}
         meta["decision"]["oversample"] = Forecaster.DECISION_OVERSAMPLE
     return Forecast(times=parts[0].times, d=cat("d"), v=cat("v"), a=cat("a"), d0=cat("d0"), v0=cat("v0"), tl_phase=cat("tl_phase"),
-                    signal_status=cat("signal_status"), fv_d=cat("fv_d"), fv_v=cat("fv_v"), meta=meta)
+                    signal_status=cat("signal_status"), fv_d=cat("fv_d"), fv_v=cat("fv_v"), vehicle=cat("vehicle"),
+                    t0=cat("t0"), meta=meta)
 
 
 def _systematic_resample(w: np.ndarray, rng: np.random.Generator, n: int | None = None) -> np.ndarray:

@@ -99,4 +99,4 @@ def requests_from_tracks(tracks: pd.DataFrame, trip_ids, t0, grid: TimeGrid = DE
         where["run_id"] = tracks["run_id"].to_numpy()[lo_row]
     if "signal_group" in tracks:
         where["signal_group"] = tracks["signal_group"].astype(str).to_numpy()[lo_row]
-    return ForecastRequest.from_arrays(d, v, tod, fv_d, fv_v, cov, grid=grid, t0=t0, **where)
+    return ForecastRequest.from_arrays(d, v, tod, fv_d, fv_v, cov, grid=grid, t0=t0, trip_id=trip_ids, **where)
