@@ -5,11 +5,10 @@ MDN policies maximise the log-likelihood of the observed actions under the gener
 deterministic policies minimise the squared error of the most probable action. Adam, gradient
 clipping, early stopping on the validation loss.
 
-The signal-aware f_d weight the steps at a yellow light, or a red one under 5 s old, six-fold
-(``TrainConfig.signal_weight``): they are about 5 % of the training steps, and unweighted the f_d
-that read the signal predicted the yellow-to-red windows worse than the one that does not. The
-weight is a function of the policy's inputs, so it changes where the fit spends its effort, not what
-the loss is minimised by.
+The loss of the steps where the policy's context shows a yellow light, or a red one under 5 s old,
+is weighted by ``TrainConfig.signal_weight`` (default :data:`SIGNAL_WEIGHT` per head). The weight is
+a function of the policy's inputs, so it changes where the fit spends its effort, not what the loss
+is minimised by. What it does to the scores: ``docs/results/policy-seeds.md``.
 
 Each epoch ends with a checkpoint directory written under a temporary name and renamed into place,
 so a killed run leaves only complete checkpoints; :func:`train_policy` with ``resume=True`` starts

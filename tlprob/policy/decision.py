@@ -1,10 +1,9 @@
 """The pass/stop decision at a yellow light: a logistic model of P(stop) on the state at t0.
 
 A particle rollout of the per-step MDN policy has no persistent intent: whether a particle stops
-emerges from some 40 independent action draws, and the share of stopping particles ranks yellow-light
-drivers worse than a logistic model on their time to the stop line and speed (AUC 0.86 against 0.90
-on 529 held-out events). The forecaster therefore mixes the rollout's trajectories of each mode with
-the probabilities of this *decision model* (:meth:`tlprob.Forecaster.forecast`):
+emerges from many independent action draws. For a driver deciding at a yellow light the forecaster
+therefore mixes the rollout's trajectories of each mode with the probabilities of this *decision
+model* (:meth:`tlprob.Forecaster.forecast`):
 ``p(trajectory) = P(stop)·p_MDN(trajectory | stop) + P(pass)·p_MDN(trajectory | pass)``.
 
 It applies while the light is yellow at t0 and the vehicle approaches the line (``d > 0``) faster than
@@ -13,11 +12,10 @@ drivers who are deciding, or have just decided. Its features (:data:`FEATURES`) 
 forecaster knows at t0: the tracker's ``d``, ``v`` and recent acceleration, the needed deceleration of
 the stop-line feature, the time since yellow onset and the time left until it ends (both from SPaT:
 yellow durations differ between intersections, so the elapsed time alone does not say how soon red
-comes). It reads the signal, so only the
-TL-aware variants (All, NoFV) use it, and no front vehicle, so both use the same one (a front vehicle
-at onset did not improve the fit: Brier 0.1256 with it and without on 529 held-out events).
-It is fitted by penalised maximum likelihood on yellow-light samples of the training split
-(:func:`tlprob.inference.train.fit_decision`) and stored as JSON beside the policies.
+comes). It reads the signal, so only the TL-aware variants (All, NoFV) use it, and no front vehicle,
+so both use the same one. It is fitted by penalised maximum likelihood on yellow-light samples of the
+training split (:func:`tlprob.inference.train.fit_decision`) and stored as JSON beside the policies.
+How it scores against the rollout alone: ``docs/results/passstop.md``.
 """
 
 from __future__ import annotations

@@ -17,19 +17,15 @@ time of day (TOD)            2   sin and cos of 2π·tod/24
 An absent FV is the flag plus zeros, never a magic gap; a phase without V2I data is the flag plus
 zeros. Once the vehicle has crossed its stop line (``d <= BEHIND_LINE = 0``) the signal is behind it
 and no longer governs it: the TL block is then the behind-the-line flag plus zeros, whatever the
-phase. Without the flag the policy must tell ``d = -2 m`` from ``d = +5 m`` through a standardised
-distance that differs by 0.07, and it learns to brake past the line in red. (A threshold 4.5 m past
-the line, the overshoot that still counts as a stop, was tried: the policies trained with it
-over-predicted stopping at 2-3 s from the line.)
+phase.
 
 The stop-line block is a function of ``[d, v]``, which the LSTM reads anyway; it makes explicit
-what the dilemma zone turns on: whether the vehicle *can* still stop. Without it the TL-aware
-policies predicted braking at red for the drivers 10-25 m from the line at 16 m/s, who cannot stop
-(they need 5-13 m/s²) and run the red. It is the HV's own state, not the signal's, so every variant
-has it and the ablation still removes only the FV and TL blocks: ``NoFV`` (SL, TL, TOD), ``NoTL``
-(FV, SL, TOD), ``NoFVTL`` (SL, TOD). The FV and SL blocks change along a rollout with the states
-(the *dynamic* columns, first); TL and TOD are known in advance through V2I (the *static* ones).
-The normaliser is fitted on training data and saved with the model.
+what the dilemma zone turns on: whether the vehicle *can* still stop. It is the HV's own state, not
+the signal's, so every variant has it and the ablation still removes only the FV and TL blocks:
+``NoFV`` (SL, TL, TOD), ``NoTL`` (FV, SL, TOD), ``NoFVTL`` (SL, TOD). The FV and SL blocks change
+along a rollout with the states (the *dynamic* columns, first); TL and TOD are known in advance
+through V2I (the *static* ones). The normaliser is fitted on training data and saved with the model.
+Why these encodings: ``docs/design/model.md``.
 """
 
 from __future__ import annotations
