@@ -7,9 +7,9 @@ split's 1,000). Writes ``benchmarks/results/policy_seeds.json`` (``policy_seeds_
 
 Run, after training the extra seeds (about 6 min per seed on 2 cores)::
 
-    for s in 1 2; do .venv/bin/tlprob train --heads det --seed $s --out runs/seeds/s$s --work runs/seeds/work$s; done
-    .venv/bin/python benchmarks/bench_policy_seeds.py tlprob/assets/models runs/seeds/s1 runs/seeds/s2
-    .venv/bin/python benchmarks/bench_policy_seeds.py --corpus runs/calibration tlprob/assets/models runs/seeds/s1 runs/seeds/s2
+    for s in 1 2; do .venv/bin/tlprob train --heads det --seed $s --out runs/seeds/w6_s$s --work runs/seeds/w6_work$s; done
+    .venv/bin/python benchmarks/bench_policy_seeds.py tlprob/assets/models runs/seeds/w6_s1 runs/seeds/w6_s2
+    .venv/bin/python benchmarks/bench_policy_seeds.py --corpus runs/calibration tlprob/assets/models runs/seeds/w6_s1 runs/seeds/w6_s2
 """
 
 from __future__ import annotations
@@ -23,13 +23,10 @@ import numpy as np
 import pandas as pd
 import torch
 
-from tlprob.data import default_corpus, load_corpus
-from tlprob.data.summary import default_windows
-from tlprob.data.windows import WindowSpec
-from tlprob.evaluation.metrics import cluster_bootstrap_ci
-from tlprob.inference.scoring import one_step_scores, scenario_windows
-from tlprob.policy import load_policy
-from tlprob.policy.features import VARIANTS
+from tlprob.data import WindowSpec, default_corpus, default_windows, load_corpus
+from tlprob.evaluation import cluster_bootstrap_ci
+from tlprob.inference import one_step_scores, scenario_windows
+from tlprob.policy import VARIANTS, load_policy
 from tlprob.tracking import track
 
 from bench_policy import tl_aware_wins  # a sibling script: benchmarks/ is on the path when run as one

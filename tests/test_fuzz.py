@@ -1,6 +1,6 @@
 """Fuzzing the loaders: every mutated tracks or signals file gives a documented DataError or a canonical table.
 
-Hypothesis builds files from the README's example tables and mutates them: cell values (types, NaN/inf,
+Hypothesis builds files from the example tables (``examples/``, a synthetic trip) and mutates them: cell values (types, NaN/inf,
 huge and negative numbers, unicode), columns (shuffled, duplicated, extra, missing, renamed), units
 (km/h, mph, feet, ms), rows (duplicated, truncated file, extra or missing fields), encodings (BOM,
 CRLF) and, for parquet, odd Arrow types (float16, uint64 beyond int64, lists, structs, binary,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import re
 from pathlib import Path
 
@@ -139,9 +140,13 @@ def test_unreadable_and_unknown_files(tmp_path):
 def test_every_rule_in_messages_is_documented():
     with pytest.raises(ValueError, match="not documented"):
         DataError("made_up_rule", "x")
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
-    for rule in RULES:
-        assert f"`{rule}`" in readme, f"rule {rule} is not documented in the README"
+    docs = Path(__file__).resolve().parents[1] / "docs"
+    spec = importlib.util.spec_from_file_location("docs_hooks", docs / "hooks.py")
+    hooks = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(hooks)
+    page = hooks.render((docs / "guide" / "data.md").read_text(encoding="utf-8"))
+    for rule, meaning in RULES.items():
+        assert f"`{rule}`" in page and meaning.split("(")[0].strip() in page, f"rule {rule} is not on the schema page"
 
 
 # --------------------------------------------------------------------------- property-based

@@ -10,8 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 
-#: The rules a :class:`DataError` may name, with what each one means. The README's schema section
-#: documents the same list; ``tests/test_schema.py`` checks that every rule raised is listed here.
+#: The rules a :class:`DataError` may name, with what each one means. The schema page of the docs
+#: (``docs/guide/data.md``) is generated from it; a DataError with a rule not listed here is refused.
 RULES: dict[str, str] = {
     "unreadable": "the file cannot be read or parsed as CSV/parquet",
     "field_count": "a CSV line has more or fewer fields than the header",
