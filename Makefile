@@ -6,13 +6,13 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: install demo test corpus models calibrated-report bench clean
+.PHONY: install demo test docs corpus models calibrated-report bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet -e '.[sim,test,docs]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -22,6 +22,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 -q $(PYTEST_ARGS)
+
+# The documentation site, built strict (warnings are errors) into out/site; tests/test_docs.py builds it too.
+docs: $(STAMP)
+	$(BIN)/mkdocs build --strict --site-dir out/site
 
 corpus: $(STAMP)
 	$(BIN)/tlprob simulate --out tlprob/assets/corpus
