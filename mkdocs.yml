@@ -70,7 +70,7 @@ markdown_extensions:
 # Math is typeset in the browser by MathJax where it can be reached; offline the TeX source shows.
 extra_javascript:
   - javascripts/mathjax.js
-  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+  - javascripts/mathjax/tex-chtml.js
 
 nav:
   - Home: index.md

@@ -182,6 +182,13 @@ def test_site_builds_strict(tmp_path):
         shown = set(NUMBER.findall(text_of(html)))
         rendered = set(NUMBER.findall(h.render((DOCS / page).read_text(encoding="utf-8"))))
         assert rendered <= shown, f"{page} shows other numbers than its JSON gives: {sorted(rendered - shown)[:10]}"
+    if shutil.which("chromium"):  # the equations typeset offline, from the vendored MathJax
+        model = site / "design" / "model" / "index.html"
+        shown = subprocess.run(["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                                "--no-first-run", f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=8000",
+                                "--dump-dom", model.as_uri()], capture_output=True, text=True, timeout=120).stdout
+        equations = model.read_text(encoding="utf-8").count('class="arithmatex"')
+        assert equations >= 5 and shown.count("<mjx-container") == equations
 
 
 def test_every_result_has_a_page():
