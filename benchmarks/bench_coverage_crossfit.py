@@ -26,12 +26,9 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from tlprob.data import load_corpus
-from tlprob.data.schema import Phase
-from tlprob.data.summary import default_windows
-from tlprob.evaluation.calibration import LEVELS, Recalibrator
-from tlprob.evaluation.inputs import causal_requests
-from tlprob.inference.forecaster import Forecaster
+from tlprob.data import Phase, default_windows, load_corpus
+from tlprob.evaluation import LEVELS, Recalibrator, causal_requests
+from tlprob.inference import Forecaster
 
 
 def main() -> None:

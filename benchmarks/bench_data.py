@@ -11,10 +11,8 @@ import platform
 import time
 from pathlib import Path
 
-from tlprob.data import default_corpus
-from tlprob.data.sumo.corpus import CorpusSpec, plan_runs
-from tlprob.data.sumo.simulate import simulate_run
-from tlprob.data.windows import WindowSpec, build_grid, extract_windows
+from tlprob.data import WindowSpec, build_grid, default_corpus, extract_windows
+from tlprob.data.sumo import CorpusSpec, plan_runs, simulate_run
 
 
 def bench_simulation() -> dict:

@@ -31,8 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tlprob.inference.forecaster import Forecaster, ForecastRequest
-from tlprob.inference.model import kinematics
+from tlprob.inference import Forecaster, ForecastRequest, kinematics
 
 
 def median_ms(fn, repeats: int) -> float:

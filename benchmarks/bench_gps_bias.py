@@ -25,14 +25,17 @@ from pathlib import Path
 import numpy as np
 
 from tlprob import Forecaster
-from tlprob.data import default_corpus
-from tlprob.data.noise import SensorNoise, add_sensor_noise
-from tlprob.data.summary import SPLIT_SEED, default_windows
-from tlprob.data.windows import SCENARIOS, assign_splits
-from tlprob.evaluation.ablation import evaluation_sets
-from tlprob.evaluation.metrics import central_interval_coverage
-from tlprob.tracking import TrackerParams, estimate_params, track_corpus
-from tlprob.tracking.assess import nees_test, rmse_table
+from tlprob.data import (
+    SCENARIOS,
+    SPLIT_SEED,
+    SensorNoise,
+    add_sensor_noise,
+    assign_splits,
+    default_corpus,
+    default_windows,
+)
+from tlprob.evaluation import central_interval_coverage, evaluation_sets
+from tlprob.tracking import TrackerParams, estimate_params, nees_test, rmse_table, track_corpus
 
 BIAS = {"d_bias_sigma": 1.2, "d_bias_tau": 20.0}
 WINDOWS, PARTICLES = 300, 200

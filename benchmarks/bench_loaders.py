@@ -20,8 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from tlprob.data import default_corpus
-from tlprob.data.io import save_tracks
+from tlprob.data import default_corpus, save_tracks
 
 _PROBE = """
 import re, sys, time

@@ -18,9 +18,8 @@ import json
 import time
 from pathlib import Path
 
-from tlprob.data import default_corpus, load_corpus
-from tlprob.data.summary import default_windows
-from tlprob.evaluation.evaluate import EvaluationConfig, _pass_stop, passstop_counts, passstop_scores
+from tlprob.data import default_corpus, default_windows, load_corpus
+from tlprob.evaluation import EvaluationConfig, pass_stop, passstop_counts, passstop_scores
 
 
 def main() -> None:
@@ -30,7 +29,7 @@ def main() -> None:
     corpus, calibration = default_corpus(), load_corpus(args.calibration_corpus)
     config = EvaluationConfig()
     started = time.perf_counter()
-    table = _pass_stop(corpus, default_windows(corpus)[0], None, config, calibration, default_windows(calibration)[0])
+    table = pass_stop(corpus, default_windows(corpus)[0], None, config, calibration, default_windows(calibration)[0])
     result = {"config": config.to_dict(), "calibration_corpus": calibration.meta.get("spec", {}).get("seed"),
               "seconds": time.perf_counter() - started, "splits": {}}
     for split in ("test", "calibration test"):

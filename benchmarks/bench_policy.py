@@ -13,12 +13,9 @@ from pathlib import Path
 
 import torch
 
-from tlprob.data import default_corpus
-from tlprob.data.summary import default_windows
-from tlprob.inference.scoring import dilemma_mixtures, one_step_table
-from tlprob.policy import default_models_dir, load_policy
-from tlprob.policy.features import VARIANTS
-from tlprob.data.windows import WindowSpec
+from tlprob.data import WindowSpec, default_corpus, default_windows
+from tlprob.inference import dilemma_mixtures, one_step_table
+from tlprob.policy import VARIANTS, default_models_dir, load_policy
 from tlprob.tracking import track
 
 

@@ -22,14 +22,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import torch
+from bench_policy import tl_aware_wins  # a sibling script: benchmarks/ is on the path when run as one
 
 from tlprob.data import WindowSpec, default_corpus, default_windows, load_corpus
 from tlprob.evaluation import cluster_bootstrap_ci
 from tlprob.inference import one_step_scores, scenario_windows
 from tlprob.policy import VARIANTS, load_policy
 from tlprob.tracking import track
-
-from bench_policy import tl_aware_wins  # a sibling script: benchmarks/ is on the path when run as one
 
 TL_AWARE, NON_TL = ("All", "NoFV"), ("NoTL", "NoFVTL")
 

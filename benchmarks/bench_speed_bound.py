@@ -20,10 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from tlprob import Forecaster, ForecastRequest
-from tlprob.data import default_corpus
-from tlprob.data.summary import default_windows
-from tlprob.evaluation.ablation import ablation_tables, evaluation_sets, point_errors
-from tlprob.policy.features import VARIANTS
+from tlprob.data import default_corpus, default_windows
+from tlprob.evaluation import ablation_tables, evaluation_sets, point_errors
+from tlprob.policy import VARIANTS
 
 
 def unbounded(variant: str) -> Forecaster:

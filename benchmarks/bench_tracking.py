@@ -21,12 +21,17 @@ from pathlib import Path
 
 import numpy as np
 
-from tlprob.data import default_corpus
-from tlprob.data.summary import SPLIT_SEED
-from tlprob.data.windows import assign_splits
-from tlprob.tracking import TrackerParams, estimate_params, run_track, track_corpus
-from tlprob.tracking.assess import nees_test, rmse_table
-from tlprob.tracking.savgol import savgol_column, select_savgol
+from tlprob.data import SPLIT_SEED, assign_splits, default_corpus
+from tlprob.tracking import (
+    TrackerParams,
+    estimate_params,
+    nees_test,
+    rmse_table,
+    run_track,
+    savgol_column,
+    select_savgol,
+    track_corpus,
+)
 
 
 def main() -> None:

@@ -9,9 +9,9 @@ import math
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
-from tlprob.config import DEFAULT_GRID
 from tlprob.errors import DataError
 
 
@@ -21,8 +21,8 @@ class UsageError(Exception):
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from tlprob.data.sumo.corpus import CorpusSpec, generate_corpus
-    from tlprob.data.summary import summarize
+    from tlprob.data import summarize
+    from tlprob.data.sumo import CorpusSpec, generate_corpus
 
     spec = CorpusSpec(seed=args.seed, n_runs=args.runs, duration=args.duration)
     started = time.perf_counter()
@@ -74,8 +74,7 @@ def _train(args: argparse.Namespace) -> int:
     from tlprob.policy.networks import PolicyConfig
     from tlprob.tracking import track
 
-    heads = {"det": "deterministic", "mdn": "mdn"}
-    configs = [PolicyConfig(variant=v, head=heads[h]) for h in args.heads for v in args.variants]
+    configs = [PolicyConfig(variant=v, head=_HEADS[h]) for h in args.heads for v in args.variants]
     train = TrainConfig(epochs=args.epochs, seed=args.seed, max_train=args.max_train, signal_weight=args.signal_weight)
     if args.resume and (conflicts := resume_conflicts(args.work, configs, train)):
         raise UsageError("; ".join(conflicts))
@@ -134,8 +133,13 @@ def _evaluation(args: argparse.Namespace):
 
 
 def _print_evaluation(ev) -> None:
-    from tlprob.evaluation.evaluate import (evaluated_splits, format_passstop_counts, passstop_counts, passstop_scores,
-                                            worst_coverage_deviation)
+    from tlprob.evaluation.evaluate import (
+        evaluated_splits,
+        format_passstop_counts,
+        passstop_counts,
+        passstop_scores,
+        worst_coverage_deviation,
+    )
 
     for var, table in ev.tables.items():
         print(f"\n{var} errors (MAE, TWAE, ADN) per scenario and model:")
@@ -197,10 +201,49 @@ def _demo(args: argparse.Namespace) -> int:
 
 class _Parser(argparse.ArgumentParser):
     """An argument parser whose errors are one line ``tlprob: error: ...`` on stderr and exit status 2, as a
-    DataError's are."""
+    DataError's are.
+
+    ``options``: a function that adds the parser's arguments, called once, when the parser first parses
+    or formats its help or usage (a subcommand's options import what they read their defaults from).
+    """
+
+    def __init__(self, *args, options=None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._options = options
+
+    def _add_options(self) -> None:
+        if self._options is not None:
+            options, self._options = self._options, None
+            options(self)
+
+    def parse_known_args(self, args=None, namespace=None):
+        self._add_options()
+        return super().parse_known_args(args, namespace)
+
+    def format_usage(self) -> str:
+        self._add_options()
+        return super().format_usage()
+
+    def format_help(self) -> str:
+        self._add_options()
+        return super().format_help()
 
     def error(self, message: str):
         self.exit(2, f"tlprob: error: {message} (see {self.prog} --help)\n")
+
+
+class _Version(argparse.Action):
+    """``--version``: print ``tlprob <version>`` and exit; the installed distribution's version is read from
+    its metadata only when asked, so that building the parser reads nothing."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        import tlprob
+
+        print(f"tlprob {tlprob.__version__}")
+        parser.exit()
 
 
 def _checked(convert, text: str, rule: str, ok=lambda value: True):
@@ -239,7 +282,7 @@ def _finite_float(text: str) -> float:
 
 def _horizon(text: str) -> float:
     """A forecast horizon, s: what :meth:`TimeGrid.steps_for` of the default grid accepts."""
-    grid = DEFAULT_GRID
+    from tlprob.config import DEFAULT_GRID as grid
 
     def convert(t: str) -> float:
         grid.steps_for(float(t))
@@ -301,33 +344,44 @@ def _figure_file(text: str) -> str:
     return _output_file(text)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The ``tlprob`` argument parser.
+def _default(function, name: str):
+    """The default of ``function``'s parameter ``name``: where the CLI's default is the API's, it is read
+    from there."""
+    import inspect
 
-    One subcommand each for simulate, corpus, track, train, forecast, evaluate, report and demo; each sets
-    ``func``, the handler that :func:`main` calls with the parsed namespace.
-    """
-    parser = _Parser(prog="tlprob", description=__doc__)
-    parser.add_argument("-v", "--verbose", action="store_true", help="log what loaders drop and why")
-    sub = parser.add_subparsers(dest="command", required=True)
+    return inspect.signature(function).parameters[name].default
 
-    p = sub.add_parser("simulate", help="generate a SUMO corpus (tracks, signals, drivers, meta)")
+
+def _simulate_options(p: argparse.ArgumentParser) -> None:
+    """The options of ``tlprob simulate``, with :class:`CorpusSpec`'s defaults; without SUMO (the ``sim``
+    extra), exit 2 with one line saying how to install it."""
+    from tlprob.data.sumo import SumoNotInstalled
+
+    try:
+        from tlprob.data.sumo import CorpusSpec, generate_corpus
+    except SumoNotInstalled as exc:
+        p.exit(2, f"tlprob: error: {exc}\n")
+    spec = CorpusSpec()
     p.add_argument("--out", required=True, type=_output_dir, help="corpus directory to write")
-    p.add_argument("--runs", type=_positive_int, default=24, help="simulation runs, spread over the day (default 24)")
-    p.add_argument("--duration", type=_positive_float, default=720.0, help="recorded departures per run, s (default 720)")
-    p.add_argument("--seed", type=_seed, default=20261214, help="root seed (default: the embedded corpus's)")
-    p.add_argument("--workers", type=_positive_int, default=2, help="parallel SUMO processes (default 2)")
+    p.add_argument("--runs", type=_positive_int, default=spec.n_runs,
+                   help="simulation runs, spread over the day (default %(default)s)")
+    p.add_argument("--duration", type=_positive_float, default=spec.duration,
+                   help="recorded departures per run, s (default %(default)g)")
+    p.add_argument("--seed", type=_seed, default=spec.seed,
+                   help="root seed (default %(default)s: the embedded corpus's)")
+    p.add_argument("--workers", type=_positive_int, default=_default(generate_corpus, "workers"),
+                   help="parallel SUMO processes (default %(default)s)")
     p.add_argument("--format", choices=("parquet", "csv"), default="parquet")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_simulate)
 
-    p = sub.add_parser("corpus", help="summarise a corpus: windows per scenario and split, dilemma-zone table")
+
+def _corpus_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("path", nargs="?", help="corpus directory (default: the embedded corpus)")
     p.add_argument("--plot", type=_figure_file, help="write the dilemma-zone plot to this PNG")
     p.add_argument("--json", type=_output_file, help="write the summary as JSON")
-    p.set_defaults(func=_corpus)
 
-    p = sub.add_parser("track", help="Kalman-filter and RTS-smooth every trip and lead track of a corpus")
+
+def _track_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("path", nargs="?", help="corpus directory (default: the embedded corpus)")
     p.add_argument("--out", type=_output_dir,
                    help="write the tracked corpus (tracks with *_est, *_filt, cov_filt_* columns) here")
@@ -335,71 +389,133 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fit-trips", type=_positive_int, default=100, help="trips used by --fit (default 100)")
     p.add_argument("--known-sensors", action="store_true", help="with --fit: keep the measurement sigmas, fit the process only")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_track)
 
-    p = sub.add_parser("train", help="train the policy models (variants x heads) by behaviour cloning")
+
+#: The policy heads by their names on the command line (values: :data:`tlprob.policy.networks.HEADS`).
+_HEADS = {"det": "deterministic", "mdn": "mdn"}
+
+
+def _train_options(p: argparse.ArgumentParser) -> None:
+    """The options of ``tlprob train``: variants from :data:`VARIANTS`, defaults from :class:`TrainConfig`
+    and :func:`train_all`."""
+    from tlprob.inference import TrainConfig, train_all
+    from tlprob.policy import VARIANTS
+
+    train = TrainConfig()
     p.add_argument("--corpus", help="corpus directory (default: the embedded corpus)")
     p.add_argument("--out", type=_output_dir, default="runs/models",
                    help="where the model files go (default runs/models; make models writes the shipped tlprob/assets/models)")
     p.add_argument("--work", type=_output_dir, default="runs/train", help="checkpoints and prepared sequences (default runs/train)")
-    p.add_argument("--variants", nargs="+", default=["All", "NoFV", "NoTL", "NoFVTL"], choices=["All", "NoFV", "NoTL", "NoFVTL"])
-    p.add_argument("--heads", nargs="+", default=["det", "mdn"], choices=["det", "mdn"])
-    p.add_argument("--epochs", type=_positive_int, default=10)
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS,
+                   help="context variants (default: all)")
+    p.add_argument("--heads", nargs="+", default=list(_HEADS), choices=list(_HEADS), help="policy heads (default: both)")
+    p.add_argument("--epochs", type=_positive_int, default=train.epochs,
+                   help="at most this many epochs (default %(default)s)")
     p.add_argument("--max-train", type=_positive_int, help="use at most this many training sequences")
-    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--seed", type=_seed, default=train.seed, help="default %(default)s")
     p.add_argument("--signal-weight", type=_positive_float, help="loss weight of the steps at a yellow light or a red one under 5 s old, "
                    "for the TL-aware variants (default: 6 for det, 1 for mdn)")
-    p.add_argument("--workers", type=_positive_int, default=2, help="models trained in parallel, one thread each (default 2)")
+    p.add_argument("--workers", type=_positive_int, default=_default(train_all, "workers"),
+                   help="models trained in parallel, one thread each (default %(default)s)")
     p.add_argument("--resume", action="store_true",
                    help="continue from the checkpoints in --work (refused if they were made with other settings)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.set_defaults(func=_train)
 
-    p = sub.add_parser("forecast", help="forecast a trip from a canonical tracks file (CSV/parquet)")
+
+def _forecast_options(p: argparse.ArgumentParser) -> None:
+    """The options of ``tlprob forecast``: choices from :data:`VARIANTS` and :data:`FALLBACKS`, defaults from
+    :class:`Forecaster` and :meth:`Forecaster.forecast`."""
+    from tlprob.config import DEFAULT_GRID
+    from tlprob.inference import FALLBACKS, Forecaster
+    from tlprob.policy import VARIANTS
+
     p.add_argument("tracks", help="tracks table (canonical schema)")
     p.add_argument("--signals", help="signal timeline (SPaT) of the trip's run")
     p.add_argument("--trip", type=int, help="trip_id to forecast (default: the first)")
     p.add_argument("--t0", type=_finite_float, help="forecast origin in the run's clock, s (default: the trip's last sample)")
-    p.add_argument("--horizon", type=_horizon, default=5.0,
-                   help=f"s, a multiple of {DEFAULT_GRID.dt:g} s up to {DEFAULT_GRID.max_horizon_s:g} s (default 5)")
-    p.add_argument("--particles", type=_particles, default=1000)
-    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--horizon", type=_horizon, default=_default(Forecaster.forecast, "horizon"),
+                   help=f"s, a multiple of {DEFAULT_GRID.dt:g} s up to {DEFAULT_GRID.max_horizon_s:g} s "
+                   "(default %(default)g)")
+    p.add_argument("--particles", type=_particles, default=_default(Forecaster.forecast, "n_particles"),
+                   help="default %(default)s")
+    p.add_argument("--seed", type=_seed, default=_default(Forecaster.forecast, "seed"), help="default %(default)s")
     p.add_argument("--deterministic", action="store_true", help="the most probable trajectory (f_d) instead of particles")
-    p.add_argument("--variant", default="All", choices=["All", "NoFV", "NoTL", "NoFVTL"])
-    p.add_argument("--fallback", default="sample", choices=["sample", "hold", "error"],
-                   help="when the signal timeline does not cover the horizon (default: sample switch times)")
+    p.add_argument("--variant", default=_default(Forecaster, "variant"), choices=VARIANTS,
+                   help="context variant (default %(default)s)")
+    p.add_argument("--fallback", default=_default(Forecaster, "fallback"), choices=FALLBACKS,
+                   help="when the signal timeline does not cover the horizon: sample the switch times from the signal's "
+                   "history, hold the phase, or refuse (default %(default)s)")
     p.add_argument("--models", help="model directory (default: the shipped models)")
     p.add_argument("--out", required=True, type=_forecast_file, help="forecast file: .nc (netCDF) or .parquet")
     p.add_argument("--plot", type=_figure_file, help="fan chart PNG")
-    p.set_defaults(func=_forecast)
 
-    def evaluation_options(p, max_windows=3000, prob_windows=300, particles=200, median_particles=100):
-        p.add_argument("--corpus", help="corpus directory (default: the embedded corpus)")
-        p.add_argument("--models", help="model directory (default: the shipped models)")
-        p.add_argument("--max-windows", type=_positive_int, default=max_windows, help="point-forecast windows per scenario")
-        p.add_argument("--prob-windows", type=_positive_int, default=prob_windows, help="particle-forecast windows per scenario")
-        p.add_argument("--particles", type=_particles, default=particles, help="particles per probabilistic forecast")
-        p.add_argument("--median-particles", type=_particles, default=median_particles,
-                       help="particles of the MDN median point forecasts (mdn_<variant>)")
-        p.add_argument("--seed", type=_seed, default=0)
-        p.add_argument("--calibration-corpus", help="an independent corpus (tlprob simulate --runs 192 --seed 7) to fit the "
-                       "recalibration on (its training split) and to score on as well (its test split)")
-        p.add_argument("--quiet", action="store_true", help="no progress bars")
 
-    p = sub.add_parser("evaluate", help="the paper's ablation, baselines, calibration and pass/stop scores on the test split")
-    evaluation_options(p)
+def _evaluation_options(p: argparse.ArgumentParser, **overrides) -> None:
+    """The options of evaluate, report and demo: defaults from :class:`~tlprob.evaluation.EvaluationConfig`,
+    with ``overrides`` (field -> value) in their place."""
+    from tlprob.evaluation import EvaluationConfig
+
+    config = replace(EvaluationConfig(), **overrides)
+    p.add_argument("--corpus", help="corpus directory (default: the embedded corpus)")
+    p.add_argument("--models", help="model directory (default: the shipped models)")
+    p.add_argument("--max-windows", type=_positive_int, default=config.max_point_windows,
+                   help="point-forecast windows per scenario (default %(default)s)")
+    p.add_argument("--prob-windows", type=_positive_int, default=config.prob_windows,
+                   help="particle-forecast windows per scenario (default %(default)s)")
+    p.add_argument("--particles", type=_particles, default=config.particles,
+                   help="particles per probabilistic forecast (default %(default)s)")
+    p.add_argument("--median-particles", type=_particles, default=config.median_particles,
+                   help="particles of the MDN median point forecasts, mdn_<variant> (default %(default)s)")
+    p.add_argument("--seed", type=_seed, default=config.seed, help="default %(default)s")
+    p.add_argument("--calibration-corpus", help="an independent corpus (tlprob simulate --runs 192 --seed 7) to fit the "
+                   "recalibration on (its training split) and to score on as well (its test split)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _evaluate_options(p: argparse.ArgumentParser) -> None:
+    _evaluation_options(p)
     p.add_argument("--out", type=_output_dir, help="write the per-window errors, coverage and pass/stop tables here")
-    p.set_defaults(func=_evaluate)
 
-    p = sub.add_parser("report", help="evaluate and write a self-contained HTML report and its JSON")
-    evaluation_options(p)
+
+def _report_options(p: argparse.ArgumentParser) -> None:
+    _evaluation_options(p)
     p.add_argument("--out", type=_output_dir, default="out/report", help="output directory (default out/report)")
-    p.set_defaults(func=_report)
 
-    p = sub.add_parser("demo", help="the main job on the embedded corpus: summary, evaluation and report")
-    evaluation_options(p, max_windows=1000, prob_windows=300, particles=200, median_particles=50)
+
+def _demo_options(p: argparse.ArgumentParser) -> None:
+    _evaluation_options(p, max_point_windows=1000, median_particles=50)
     p.add_argument("--out", type=_output_dir, default="out/demo", help="output directory (default out/demo)")
-    p.set_defaults(func=_demo)
+
+
+#: The subcommands: name, help, the function that adds its options, its handler.
+_COMMANDS = (
+    ("simulate", "generate a SUMO corpus (tracks, signals, drivers, meta); needs pip install 'tlprob[sim]'",
+     _simulate_options, _simulate),
+    ("corpus", "summarise a corpus: windows per scenario and split, dilemma-zone table", _corpus_options, _corpus),
+    ("track", "Kalman-filter and RTS-smooth every trip and lead track of a corpus", _track_options, _track),
+    ("train", "train the policy models (variants x heads) by behaviour cloning", _train_options, _train),
+    ("forecast", "forecast a trip from a canonical tracks file (CSV/parquet)", _forecast_options, _forecast),
+    ("evaluate", "the paper's ablation, baselines, calibration and pass/stop scores on the test split",
+     _evaluate_options, _evaluate),
+    ("report", "evaluate and write a self-contained HTML report and its JSON", _report_options, _report),
+    ("demo", "the main job on the embedded corpus: summary, evaluation and report", _demo_options, _demo),
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``tlprob`` argument parser.
+
+    One subcommand each for simulate, corpus, track, train, forecast, evaluate, report and demo; each sets
+    ``func``, the handler that :func:`main` calls with the parsed namespace. A subcommand's options are
+    added when it is parsed or its help shown (:class:`_Parser`): they read their choices and defaults
+    from the modules that define them, and only that subcommand's modules are imported.
+    """
+    parser = _Parser(prog="tlprob", description=__doc__)
+    parser.add_argument("--version", action=_Version, help="print the version (tlprob <version>) and exit")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log what loaders drop and why")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, help_text, options, handler in _COMMANDS:
+        sub.add_parser(name, help=help_text, options=options).set_defaults(func=handler)
     return parser
 
 

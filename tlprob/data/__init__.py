@@ -1,4 +1,20 @@
-"""Data: the canonical schema, signal timelines, loaders, the SUMO corpus and forecast windows."""
+"""Data: the canonical schema, signal timelines, loaders, forecast windows, events and sensor noise.
+
+* Loaders and writers: :func:`load_tracks`, :func:`load_signals`, :func:`load_corpus` (one
+  :class:`Corpus`: tracks, signals, drivers, meta), :func:`save_tracks`, :func:`save_signals`;
+  :func:`default_corpus`, the embedded corpus. Bad input raises :class:`tlprob.DataError`.
+* The schema: :data:`TRACK_COLUMNS` (SI units), :class:`Phase` codes, :func:`validate_tracks`,
+  :class:`LoadReport`; :class:`SignalTimeline`, the SPaT intervals of each signal group.
+* Windows: :func:`build_grid`, :func:`extract_windows` (:class:`WindowSpec` -> :class:`Windows`),
+  :data:`SCENARIOS`, :func:`assign_splits`; :func:`default_windows`, the 5 s and 15 s windows of a
+  corpus split with :data:`SPLIT_SEED`.
+* Events: :func:`yellow_onset_events` (:class:`EventSpec`), :func:`summarize` (:class:`CorpusSummary`)
+  and :func:`plot_dilemma`.
+* Sensor noise: :class:`SensorNoise`, :func:`add_sensor_noise`.
+
+Simulating a corpus with SUMO is :mod:`tlprob.data.sumo` (``pip install 'tlprob[sim]'``); nothing here
+imports SUMO.
+"""
 
 from __future__ import annotations
 
@@ -6,9 +22,12 @@ from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 
+from tlprob.data.events import EventSpec, yellow_onset_events
 from tlprob.data.io import Corpus, load_corpus, load_signals, load_tracks, save_signals, save_tracks
+from tlprob.data.noise import SensorNoise, add_sensor_noise
 from tlprob.data.schema import TRACK_COLUMNS, LoadReport, Phase, validate_tracks
 from tlprob.data.signals import SignalTimeline
+from tlprob.data.summary import SPLIT_SEED, CorpusSummary, default_windows, plot_dilemma, summarize
 from tlprob.data.windows import SCENARIOS, Windows, WindowSpec, assign_splits, build_grid, extract_windows
 
 
@@ -23,6 +42,8 @@ def default_corpus() -> Corpus:
     return load_corpus(default_corpus_path())
 
 
-__all__ = ["Corpus", "LoadReport", "Phase", "SCENARIOS", "SignalTimeline", "TRACK_COLUMNS", "Windows", "WindowSpec",
-           "assign_splits", "build_grid", "default_corpus", "default_corpus_path", "extract_windows", "load_corpus",
-           "load_signals", "load_tracks", "save_signals", "save_tracks", "validate_tracks"]
+__all__ = ["Corpus", "CorpusSummary", "EventSpec", "LoadReport", "Phase", "SCENARIOS", "SPLIT_SEED", "SensorNoise",
+           "SignalTimeline", "TRACK_COLUMNS", "Windows", "WindowSpec", "add_sensor_noise", "assign_splits",
+           "build_grid", "default_corpus", "default_corpus_path", "default_windows", "extract_windows", "load_corpus",
+           "load_signals", "load_tracks", "plot_dilemma", "save_signals", "save_tracks", "summarize", "validate_tracks",
+           "yellow_onset_events"]

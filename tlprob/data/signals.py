@@ -108,11 +108,6 @@ class SignalTimeline:
         """The (run_id, signal_group) pairs this timeline describes."""
         return sorted(self._groups)
 
-    def span(self, run_id: int, group: str) -> tuple[float, float]:
-        """First start and last end of a group's intervals, s."""
-        g = self._group(run_id, group)
-        return float(g.start[0]), float(g.end[-1])
-
     def state_at(self, run_id: int, group: str, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Phase and elapsed time at ``times``.
 

@@ -19,7 +19,7 @@ into connected components of shared run or vehicle, and whole components go to a
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
@@ -241,12 +241,6 @@ class Windows:
 
     def __len__(self) -> int:
         return len(self.start)
-
-    def select(self, mask: np.ndarray | pd.Series) -> "Windows":
-        """The windows where ``mask`` is true (boolean mask or integer index)."""
-        mask = np.asarray(mask)
-        return replace(self, start=self.start[mask], meta=self.meta.iloc[mask].reset_index(drop=True)
-                       if mask.dtype != bool else self.meta.loc[mask].reset_index(drop=True))
 
     def every_nth_origin(self, index: np.ndarray, stride: int) -> np.ndarray:
         """The windows of ``index`` whose origin t0 is on every ``stride``-th grid step (5 at 5 Hz = one

@@ -13,10 +13,11 @@ more likely mode.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pandas as pd
+from tqdm.auto import tqdm
 
 from tlprob.data.windows import SCENARIOS, Windows
 from tlprob.evaluation.metrics import METRICS
@@ -75,12 +76,14 @@ def evaluation_sets(tracks: pd.DataFrame, short: Windows, long: Windows, split: 
 class ParticleMedian:
     """Point forecasts from a probabilistic policy: the per-step median of ``particles`` particles of
     ``forecaster.forecast`` (d in m, v in m/s, a in m/s²), behind the ``most_probable`` interface of
-    the other point forecasts."""
+    the other point forecasts. The vehicles are forecast ``chunk`` at a time (vehicle ``i`` with seed
+    ``seed`` plus the start of its chunk); ``bar``, a progress bar, advances by each chunk's vehicles."""
 
     forecaster: object
     particles: int = 100
     seed: int = 0
     chunk: int = 500
+    bar: tqdm | None = field(default=None, repr=False, compare=False)
 
     def most_probable(self, request: ForecastRequest, signals=None, horizon: float = 5.0):
         """The median forecast of every vehicle of ``request``, a :class:`Forecast` with one particle."""
@@ -90,17 +93,28 @@ class ParticleMedian:
                                          n_particles=self.particles, seed=self.seed + lo)
             med = {k: np.median(getattr(f, k), axis=1, keepdims=True) for k in ("d", "v", "a")}
             parts.append(replace(f, **med, tl_phase=f.tl_phase if f.tl_phase.ndim == 2 else f.tl_phase[:, 0], fv_d=None, fv_v=None))
+            if self.bar is not None:
+                self.bar.update(f.d.shape[0])
         cat = lambda name: np.concatenate([getattr(p, name) for p in parts])
         return replace(parts[0], **{k: cat(k) for k in ("d", "v", "a", "d0", "v0", "tl_phase", "signal_status")},
                        meta=parts[0].meta | {"point_forecast": f"median of {self.particles} particles"})
 
 
-def point_errors(models: dict, sets: dict[str, EvaluationSet]) -> pd.DataFrame:
-    """Per window, model and scenario: MAE, TWAE, ADN of position and velocity (long format)."""
+def point_errors(models: dict, sets: dict[str, EvaluationSet], bar: tqdm | None = None) -> pd.DataFrame:
+    """Per window, model and scenario: MAE, TWAE, ADN of position and velocity (long format).
+
+    ``bar``, a progress bar of windows x models, advances by the windows of each forecast: of each
+    model's call, or of each chunk for a :class:`ParticleMedian`, the slow ones.
+    """
     rows = []
     for scenario, es in sets.items():
         for name, model in models.items():
-            fc = model.most_probable(es.request, horizon=es.horizon)
+            if isinstance(model, ParticleMedian):
+                fc = replace(model, bar=bar).most_probable(es.request, horizon=es.horizon)
+            else:
+                fc = model.most_probable(es.request, horizon=es.horizon)
+                if bar is not None:
+                    bar.update(len(es.index))
             for var, truth in (("position", es.truth_d), ("velocity", es.truth_v)):
                 pred = (fc.d if var == "position" else fc.v)[:, 0]
                 for metric, fn in METRICS.items():

@@ -22,8 +22,16 @@ from tlprob.errors import DataError
 from tlprob.evaluation.ablation import EvaluationSet, ParticleMedian, ablation_tables, evaluation_sets, point_errors
 from tlprob.evaluation.baselines import IDM, ConstantAcceleration, ConstantVelocity, fit_idm
 from tlprob.evaluation.calibration import LEVELS, LogisticStopModel, Recalibrator, apply_platt, fit_platt
-from tlprob.evaluation.metrics import (auc, brier, central_interval_coverage, cluster_bootstrap_ci, crps, energy_score,
-                                       expected_calibration_error, pit)
+from tlprob.evaluation.metrics import (
+    auc,
+    brier,
+    central_interval_coverage,
+    cluster_bootstrap_ci,
+    crps,
+    energy_score,
+    expected_calibration_error,
+    pit,
+)
 from tlprob.inference.forecaster import Forecaster
 from tlprob.inference.history import requests_from_tracks
 from tlprob.policy.features import VARIANTS
@@ -79,12 +87,21 @@ class Evaluation:
     examples: dict = field(default_factory=dict)
 
 
-def _particles(forecaster: Forecaster, es: EvaluationSet, index: np.ndarray, particles: int, seed: int, chunk: int = 40):
+def _bar(progress: bool, desc: str, total: int = 0, unit: str = "window") -> tqdm:
+    """A progress bar inside a stage of :func:`run_evaluation`, below the stages' bar and cleared when closed."""
+    return tqdm(total=total, desc=desc, unit=unit, leave=False, disable=not progress)
+
+
+def _particles(forecaster: Forecaster, es: EvaluationSet, index: np.ndarray, particles: int, seed: int, bar: tqdm,
+               chunk: int = 40):
+    """Particles ``d, v`` (B, P, F) of the windows ``index`` of ``es``, forecast ``chunk`` windows at a
+    time (seed ``seed`` plus the chunk's start), each chunk advancing ``bar``."""
     parts_d, parts_v = [], []
     for lo in range(0, len(index), chunk):
         fc = forecaster.forecast(es.request.take(index[lo:lo + chunk]), horizon=es.horizon, n_particles=particles, seed=seed + lo)
         parts_d.append(fc.d)
         parts_v.append(fc.v)
+        bar.update(len(fc.d))
     return np.concatenate(parts_d), np.concatenate(parts_v)
 
 
@@ -115,6 +132,10 @@ def run_evaluation(corpus: Corpus, models_dir=None, config: EvaluationConfig = E
     --seed 7``: splits are by run, so the validation split of the 24-run default corpus is only a few runs),
     on that corpus's training split; its test split is then scored too (``split == "calibration test"``
     in the coverage, probabilistic and pass/stop tables).
+
+    ``progress`` shows a bar over the six stages and, inside the long ones (point forecasts, particle
+    forecasts, their scores and recalibration, pass/stop), a bar of the windows (events) done, advanced
+    by each forecast batch.
     """
     rng = np.random.default_rng(config.seed)
     short, long = default_windows(corpus)
@@ -141,7 +162,8 @@ def run_evaluation(corpus: Corpus, models_dir=None, config: EvaluationConfig = E
     models = {v: Forecaster(models_dir, variant=v) for v in VARIANTS}
     models |= {f"mdn_{v}": ParticleMedian(models[v], config.median_particles, config.seed) for v in VARIANTS}
     models |= {"CV": ConstantVelocity(), "CA": ConstantAcceleration(), "IDM": IDM(idm_params)}
-    errors = point_errors(models, test)
+    with _bar(progress, "point forecasts", len(models) * sum(len(e.index) for e in test.values())) as inner:
+        errors = point_errors(models, test, inner)
     tables = ablation_tables(errors)
     bar.update()
 
@@ -154,19 +176,27 @@ def run_evaluation(corpus: Corpus, models_dir=None, config: EvaluationConfig = E
         fit_sets = evaluation_sets(calibration.tracks, cal_short, cal_long, "train", config.stride, config.prob_windows, config.seed + 3)
         scored = {"test": test, "calibration test": evaluation_sets(calibration.tracks, cal_short, cal_long, "test", config.stride,
                                                                     config.prob_windows, config.seed + 4)}
+    n_windows = {"All": config.prob_windows, "NoFV": max(1, config.prob_windows // 3)}  # per scenario and split
+    splits = {"fit": fit_sets, **scored}
+    picks = {(variant, split_name, scenario): np.sort(rng.choice(len(es.index), min(n, len(es.index)), replace=False))
+             for variant, n in n_windows.items()
+             for split_name, sets in splits.items()
+             for scenario, es in sets.items()}
+    groups = [g for g in (tuple(s for s in SCENARIOS if s != "GYR"), ("GYR",)) if any(s in fit_sets for s in g)]
+    n_scored = sum(len(picks[(variant, split_name, s)])
+                   for variant in n_windows for g in groups for split_name, sets in scored.items() for s in g if s in sets)
+    forecast_bar = _bar(progress, "particle forecasts", sum(len(idx) for idx in picks.values()))
+    score_bar = _bar(progress, "scores, recalibration", 2 * n_scored)  # raw and recalibrated
     prob_rows, cover_rows, pit_store = [], [], {}
-    for variant in ("All", "NoFV"):
+    for variant in n_windows:
         forecaster = Forecaster(models_dir, variant=variant)
-        n = config.prob_windows if variant == "All" else max(1, config.prob_windows // 3)
         draws = {}
-        for split_name, sets in {"fit": fit_sets, **scored}.items():
+        for split_name, sets in splits.items():
             for scenario, es in sets.items():
-                idx = np.sort(rng.choice(len(es.index), min(n, len(es.index)), replace=False))
-                draws[(split_name, scenario)] = (idx, *_particles(forecaster, es, idx, config.particles, config.seed))
-        for group in (tuple(s for s in SCENARIOS if s != "GYR"), ("GYR",)):
+                idx = picks[(variant, split_name, scenario)]
+                draws[(split_name, scenario)] = (idx, *_particles(forecaster, es, idx, config.particles, config.seed, forecast_bar))
+        for group in groups:
             fit = [(fit_sets[s], *draws[("fit", s)]) for s in group if ("fit", s) in draws]
-            if not fit:
-                continue
             recal = {"d": Recalibrator.fit(np.concatenate([d for _, _, d, _ in fit]),
                                            np.concatenate([e.truth_d[idx] for e, idx, _, _ in fit])),
                      "v": Recalibrator.fit(np.concatenate([v for _, _, _, v in fit]),
@@ -196,13 +226,17 @@ def run_evaluation(corpus: Corpus, models_dir=None, config: EvaluationConfig = E
                                 cover_rows.append(pd.DataFrame({"model": f"mdn_{variant}", "split": split_name, "scenario": scenario,
                                                                 "stage": stage, "variable": var, "level": level,
                                                                 "step": np.arange(1, hit.shape[1] + 1), "hits": hit.sum(0), "n": len(hit)}))
+                        score_bar.update(len(idx))
+    forecast_bar.close()
+    score_bar.close()
     probabilistic = pd.DataFrame(prob_rows)
     coverage = pd.concat(cover_rows, ignore_index=True)
     coverage["coverage"] = coverage["hits"] / coverage["n"]
     bar.update()
 
     # 5. pass/stop at yellow onset: the MDN forecast against the logistic dilemma-zone model
-    passstop = _pass_stop(corpus, short, models_dir, config, calibration, None if calibration is None else cal_short)
+    with _bar(progress, "pass/stop", unit="event") as inner:
+        passstop = pass_stop(corpus, short, models_dir, config, calibration, None if calibration is None else cal_short, inner)
     bar.update()
 
     # 6. examples for the report (the paper's Fig. 6: RG, YR, GYR) and figure data
@@ -231,7 +265,8 @@ DROP_REASONS = {
 }
 
 
-def _event_probabilities(corpus: Corpus, short, forecaster: Forecaster, config: EvaluationConfig, forecast_splits) -> pd.DataFrame:
+def _event_probabilities(corpus: Corpus, short, forecaster: Forecaster, config: EvaluationConfig, forecast_splits,
+                         bar: tqdm | None = None) -> pd.DataFrame:
     """The yellow-onset events of ``corpus`` within ``max_tts`` of the line, one row each with ``split,
     tts, v, stop`` (observed) and ``p_model``, P(stop) of the MDN forecast (NaN outside ``forecast_splits``).
 
@@ -242,13 +277,14 @@ def _event_probabilities(corpus: Corpus, short, forecaster: Forecaster, config: 
     goes has passed it by then), after the forecaster's decision model mixed the modes; ``p_rollout`` is
     the rollout's own share before it. Only the history needs to be recorded: an event's outcome is known
     once the vehicle has stopped or passed, however soon its record ends after that. The events left out
-    are counted per split and reason (:data:`DROP_REASONS`) in ``attrs["dropped"]``.
+    are counted per split and reason (:data:`DROP_REASONS`) in ``attrs["dropped"]``. ``bar``, a progress
+    bar of events, has the events to forecast added to its total and advances by each forecast batch.
     """
     events, _ = yellow_onset_events(corpus, with_undecided=True)
     split_of = short.meta.drop_duplicates("trip_id").set_index("trip_id")["split"]
     events = events.assign(split=events["trip_id"].map(split_of).to_numpy())
     spec = WindowSpec()
-    rows, dropped = [], {}
+    scored, dropped = {}, {}  # per split: the events kept and their windows' meta
     for name in ("train", "val", "test"):
         ev = events[events.split == name].reset_index(drop=True)
         far = ev["tts"].to_numpy() > config.max_tts
@@ -256,15 +292,23 @@ def _event_probabilities(corpus: Corpus, short, forecaster: Forecaster, config: 
         ev = ev[~far & ~undecided].reset_index(drop=True)
         windows, found = windows_at(short.grid, spec, ev["trip_id"].to_numpy(), ev["t_onset"].to_numpy(), 0)
         dropped[name] = {"beyond_max_tts": int(far.sum()), "undecided": int(undecided.sum()), "short_history": int((~found).sum())}
-        ev = ev[found].reset_index(drop=True).drop(columns="decided")
+        scored[name] = (ev[found].reset_index(drop=True).drop(columns="decided"), windows.meta)
+    if bar is not None:
+        bar.total += sum(len(ev) for name, (ev, _) in scored.items() if name in forecast_splits)
+        bar.refresh()
+    rows = []
+    for name, (ev, meta) in scored.items():
         if name not in forecast_splits:
             rows.append(ev.assign(p_model=np.nan, p_rollout=np.nan))
             continue
-        meta = windows.meta
         request = requests_from_tracks(corpus.tracks, meta["trip_id"].to_numpy(), meta["t0"].to_numpy(), spec.grid,
                                        lookback=10.0)
-        modes = [forecaster.forecast(request.take(slice(lo, lo + 40)), corpus.signals, horizon=config.passstop_horizon,
-                                     n_particles=config.particles, seed=config.seed + lo).modes() for lo in range(0, len(ev), 40)]
+        modes = []
+        for lo in range(0, len(ev), 40):
+            modes.append(forecaster.forecast(request.take(slice(lo, lo + 40)), corpus.signals, horizon=config.passstop_horizon,
+                                             n_particles=config.particles, seed=config.seed + lo).modes())
+            if bar is not None:
+                bar.update(len(modes[-1]))
         pick = lambda col: np.concatenate([m[col].to_numpy() for m in modes]) if modes else np.empty(0)
         rows.append(ev.assign(p_model=pick("p_stop_bound"), p_rollout=pick("p_stop_rollout")))
     table = pd.concat(rows, ignore_index=True)
@@ -272,8 +316,8 @@ def _event_probabilities(corpus: Corpus, short, forecaster: Forecaster, config: 
     return table
 
 
-def _pass_stop(corpus: Corpus, short, models_dir, config: EvaluationConfig, calibration: Corpus | None = None,
-               calibration_short=None) -> pd.DataFrame:
+def pass_stop(corpus: Corpus, short, models_dir, config: EvaluationConfig, calibration: Corpus | None = None,
+              calibration_short=None, bar: tqdm | None = None) -> pd.DataFrame:
     """P(stop) at the yellow-onset events (:func:`_event_probabilities`) of ``corpus`` (validation and
     test splits; ``split`` as in the corpus) and, given a ``calibration`` corpus, of its training and test
     splits (``split`` ``calibration train`` / ``calibration test``), with ``p_logistic`` from the logistic
@@ -282,12 +326,15 @@ def _pass_stop(corpus: Corpus, short, models_dir, config: EvaluationConfig, cali
     one, on the corpus's validation split. Where those events cannot support a Platt fit
     (:func:`~tlprob.evaluation.calibration.fit_platt` refuses too few events or a single outcome),
     ``p_model_recalibrated`` is NaN and ``attrs["platt_refused"]`` says why.
+
+    ``short``, ``calibration_short``: the 5 s windows of the two corpora (:func:`tlprob.data.default_windows`),
+    which assign the splits; ``bar``: a progress bar of the events forecast (:func:`_event_probabilities`).
     """
     forecaster = Forecaster(models_dir)
-    table = _event_probabilities(corpus, short, forecaster, config, ("val", "test"))
+    table = _event_probabilities(corpus, short, forecaster, config, ("val", "test"), bar)
     dropped = dict(table.attrs["dropped"])
     if calibration is not None:
-        cal = _event_probabilities(calibration, calibration_short, forecaster, config, ("train", "test"))
+        cal = _event_probabilities(calibration, calibration_short, forecaster, config, ("train", "test"), bar)
         dropped |= {f"calibration {name}": n for name, n in cal.attrs["dropped"].items()}
         cal = cal[cal.split != "val"]  # not forecast: neither fitted on nor scored
         table = pd.concat([table, cal.assign(split="calibration " + cal["split"])], ignore_index=True)

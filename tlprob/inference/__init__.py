@@ -1,1 +1,26 @@
-"""Inference: the Pyro generative model, training, forecasting and conditioning on measurements."""
+"""Inference: the Pyro generative model, training, forecasting and conditioning on measurements.
+
+* :class:`Forecaster`: forecasts from the shipped (or your) policies, particles or the most probable
+  trajectory; :class:`ForecastRequest` is what it forecasts from, :class:`Forecast` what it returns.
+* :func:`requests_from_tracks`: causal requests (tracked histories) for many vehicles of a tracks table.
+* :func:`trajectory_model`: the Pyro model itself; :class:`RolloutInputs` its inputs and
+  :func:`kinematics` its eq. 6-7 step (m, m/s, m/s²).
+* :class:`SignalFuture` / :func:`signal_future`: the signal over the horizon, from the SPaT timeline or
+  by a fallback of :data:`FALLBACKS`.
+* :func:`train_all` / :class:`TrainConfig`, :func:`fit_decision`: behaviour cloning of the policies and
+  the yellow-light decision model.
+* :func:`one_step_scores`, :func:`one_step_table`, :func:`scenario_windows`, :func:`dilemma_mixtures`:
+  one-step scores of the policies on corpus windows.
+"""
+
+from tlprob.inference.forecast import Forecast
+from tlprob.inference.forecaster import MAX_PARTICLES, Forecaster, ForecastRequest
+from tlprob.inference.history import requests_from_tracks
+from tlprob.inference.model import RolloutInputs, kinematics, trajectory_model
+from tlprob.inference.scoring import dilemma_mixtures, one_step_scores, one_step_table, scenario_windows
+from tlprob.inference.signal_future import FALLBACKS, SignalFuture, signal_future
+from tlprob.inference.train import TrainConfig, fit_decision, train_all
+
+__all__ = ["FALLBACKS", "Forecast", "ForecastRequest", "Forecaster", "MAX_PARTICLES", "RolloutInputs", "SignalFuture",
+           "TrainConfig", "dilemma_mixtures", "fit_decision", "kinematics", "one_step_scores", "one_step_table",
+           "requests_from_tracks", "scenario_windows", "signal_future", "train_all", "trajectory_model"]

@@ -19,9 +19,12 @@ known over the horizon.
 
 from __future__ import annotations
 
+import logging
+
 import numba
 import numpy as np
 import torch
+from numba.core import event as numba_event
 
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
 from tlprob.inference.model import A_MAX, A_MIN, RolloutInputs, lstm_start, rollout_plates, start_state, static_shares
@@ -43,6 +46,34 @@ _ONE = _F32(1.0)
 # error_model="numpy": a float division never raises, so the loops vectorise.
 _jit = numba.njit(cache=True, error_model="numpy")
 _inline = numba.njit(cache=True, error_model="numpy", inline="always")
+
+log = logging.getLogger(__name__)
+
+#: What the first compilation of a kernel in a process logs (warning level, so that it shows by default).
+COMPILING = "compiling the rollout kernel (first use only, up to a minute; cached afterwards)"
+
+
+class _CompileNotice(numba_event.Listener):
+    """Logs :data:`COMPILING` once per process, when numba starts compiling a kernel of this module.
+
+    numba compiles only where its cache has no entry (``cache=True``: ``__pycache__`` beside this file,
+    or ``NUMBA_CACHE_DIR``) for the kernel, its argument types and this CPU: a warm cache loads in
+    milliseconds and says nothing.
+    """
+
+    said = False
+
+    def on_start(self, event) -> None:
+        function = getattr(event.data.get("dispatcher"), "py_func", None)
+        if not self.said and getattr(function, "__module__", None) == __name__:
+            self.said = True
+            log.warning(COMPILING)
+
+    def on_end(self, event) -> None:
+        pass
+
+
+numba_event.register("numba:compile", _CompileNotice())
 
 
 @_inline

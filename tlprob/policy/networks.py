@@ -216,7 +216,3 @@ class PolicyNet(nn.Module):
             return out["accel"]
         return (F.softmax(out["logits"], dim=-1) * out["loc"]).sum(-1)
 
-
-def n_parameters(net: nn.Module) -> int:
-    """Number of scalar parameters of ``net`` (trainable or not)."""
-    return sum(p.numel() for p in net.parameters())

@@ -13,8 +13,10 @@ import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
-import sumo
-import sumolib
+from tlprob.data.sumo import import_sumo
+
+sumo = import_sumo("sumo")
+sumolib = import_sumo("sumolib")
 
 #: Signal groups: one per approach, named by the arm the traffic comes from.
 APPROACHES: tuple[str, ...] = ("N", "E", "S", "W")

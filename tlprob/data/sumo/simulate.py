@@ -25,6 +25,7 @@ import pandas as pd
 from tqdm.auto import tqdm
 
 from tlprob.data.schema import Phase
+from tlprob.data.sumo import import_sumo
 from tlprob.data.sumo.demand import DemandProfile
 from tlprob.data.sumo.drivers import DriverPopulation, sample_drivers, vtype_xml
 from tlprob.data.sumo.network import APPROACHES, TLS_ID, IntersectionSpec, Network, _binary, build_network
@@ -143,7 +144,7 @@ def _routes_xml(network: Network, departures: list[tuple[float, str]], drivers: 
 
 def simulate_run(spec: RunSpec, config: SimulationConfig = SimulationConfig(), workdir: str | Path | None = None) -> RunResult:
     """Simulate one run and return its noise-free tracks and signal timeline. Deterministic given ``spec``."""
-    import libsumo
+    libsumo = import_sumo("libsumo")
 
     with tempfile.TemporaryDirectory(prefix=f"tlprob_run{spec.run_id}_") as tmp:
         work = Path(workdir or tmp)
