@@ -21,7 +21,7 @@ from tqdm.auto import tqdm
 
 from tlprob.data.windows import SCENARIOS, Windows
 from tlprob.evaluation.metrics import METRICS
-from tlprob.inference.forecaster import ForecastRequest
+from tlprob.inference.request import ForecastRequest
 from tlprob.tracking import TrackerParams
 
 

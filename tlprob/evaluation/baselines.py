@@ -21,7 +21,7 @@ import numpy as np
 from tlprob.config import DEFAULT_GRID, TimeGrid
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH, Phase
 from tlprob.inference.forecast import Forecast
-from tlprob.inference.forecaster import ForecastRequest
+from tlprob.inference.request import ForecastRequest
 from tlprob.inference.model import A_MAX, A_MIN
 
 

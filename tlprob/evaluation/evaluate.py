@@ -150,7 +150,7 @@ def run_evaluation(corpus: Corpus, models_dir=None, config: EvaluationConfig = E
     # 2. the IDM fitted on training windows (all scenarios, 5 s)
     train = evaluation_sets(corpus.tracks, short, long, "train", config.stride, config.idm_windows // 5, config.seed + 2)
     fit_set = [e for s, e in train.items() if s != "GYR"]
-    from tlprob.inference.forecaster import ForecastRequest
+    from tlprob.inference.request import ForecastRequest
 
     cat = lambda name: np.concatenate([getattr(e.request, name) for e in fit_set])
     fit_request = ForecastRequest(cat("d_hist"), cat("v_hist"), cat("tod"), cat("fv_present"), cat("fv_d_hist"), cat("fv_v_hist"),

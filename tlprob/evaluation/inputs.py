@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 
 from tlprob.data.windows import Windows
-from tlprob.inference.forecaster import ForecastRequest
+from tlprob.inference.request import ForecastRequest
 from tlprob.inference.history import requests_from_tracks
 from tlprob.tracking import TrackerParams
 

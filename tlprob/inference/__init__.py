@@ -14,7 +14,8 @@
 """
 
 from tlprob.inference.forecast import Forecast
-from tlprob.inference.forecaster import MAX_PARTICLES, Forecaster, ForecastRequest
+from tlprob.inference.forecaster import MAX_PARTICLES, Forecaster
+from tlprob.inference.request import ForecastRequest
 from tlprob.inference.history import requests_from_tracks
 from tlprob.inference.model import RolloutInputs, kinematics, trajectory_model
 from tlprob.inference.scoring import dilemma_mixtures, one_step_scores, one_step_table, scenario_windows

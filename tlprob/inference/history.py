@@ -14,7 +14,7 @@ import pandas as pd
 from tlprob.config import DEFAULT_GRID, TimeGrid
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
 from tlprob.errors import DataError
-from tlprob.inference.forecaster import ForecastRequest
+from tlprob.inference.request import ForecastRequest
 from tlprob.tracking import TrackerParams, track_corpus
 
 #: The measured columns the tracker reads (the rest of a tracks table is never looked at).

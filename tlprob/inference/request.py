@@ -1,0 +1,182 @@
+"""What to forecast: :class:`ForecastRequest`, the validated inputs of B vehicles' forecasts.
+
+Built from arrays (:meth:`ForecastRequest.from_arrays`) or from measured tracks
+(:func:`tlprob.inference.history.requests_from_tracks`, :meth:`tlprob.Forecaster.request_from_tracks`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tlprob.config import DEFAULT_GRID, TimeGrid
+from tlprob.data.schema import Phase, _first
+from tlprob.errors import DataError
+
+
+@dataclass
+class ForecastRequest:
+    """What to forecast, for B vehicles (numpy arrays, SI units).
+
+    Attributes:
+        d_hist, v_hist: (B, H) distance to the stop line and speed over the last 2 s, oldest first.
+        tod: (B,) time of day, h.
+        fv_present: (B,) a front vehicle at t0.
+        fv_d_hist, fv_v_hist: (B, H) its front bumper's distance to the line and its speed (NaN
+            where it was not seen: filled assuming constant speed).
+        x0_cov: (B, 2, 2) covariance of ``[d, v]`` at t0, or None (start from the point estimate).
+        run_id, signal_group, t0: where to read the signal timeline (t0 in the run's clock, s).
+        tl_phase, tl_elapsed: (B, F) or longer: the signal over the horizon given directly.
+        trip_id: (B,) the vehicles' ids, which name them in the forecast (:attr:`Forecast.vehicle`).
+    """
+
+    d_hist: np.ndarray
+    v_hist: np.ndarray
+    tod: np.ndarray
+    fv_present: np.ndarray
+    fv_d_hist: np.ndarray
+    fv_v_hist: np.ndarray
+    x0_cov: np.ndarray | None = None
+    run_id: np.ndarray | None = None
+    signal_group: np.ndarray | None = None
+    t0: np.ndarray | None = None
+    tl_phase: np.ndarray | None = None
+    tl_elapsed: np.ndarray | None = None
+    trip_id: np.ndarray | None = None
+
+    @property
+    def batch(self) -> int:
+        """B, the vehicles in the request."""
+        return len(self.d_hist)
+
+    def take(self, index) -> "ForecastRequest":
+        """The request of the vehicles ``index`` (slice, integer or boolean array)."""
+        from dataclasses import fields
+
+        pick = lambda x: None if x is None else x[index]
+        return ForecastRequest(**{f.name: pick(getattr(self, f.name)) for f in fields(self)})
+
+    @classmethod
+    def from_arrays(cls, d_hist, v_hist, tod, fv_d_hist=None, fv_v_hist=None, x0_cov=None, grid: TimeGrid = DEFAULT_GRID,
+                    **where) -> "ForecastRequest":
+        """Validate arrays (one vehicle's 1-d histories or a batch's 2-d) into a request.
+
+        ``where`` takes ``run_id``, ``signal_group`` and ``t0`` (B,), or ``tl_phase`` and ``tl_elapsed``
+        (B, F) (1-d for one vehicle); and ``trip_id`` (B,).
+
+        Raises:
+            DataError: naming the vehicle (``row``) where there is one: no vehicle (``empty``); a
+                history shorter than ``grid.history_steps`` (``too_short``); NaN or infinite
+                histories or t0 (``nan``, ``out_of_range``); negative speeds; a time of day outside
+                [0, 24) h; FV histories of another shape than the HV's, or infinite; a covariance
+                that is not positive definite; unknown phase codes, or negative or missing elapsed
+                times at a known phase.
+        """
+        error = lambda rule, detail, column, row=None: DataError(rule, detail, source="forecast request", row=row, column=column)
+        d = np.atleast_2d(np.asarray(d_hist, float))
+        v = np.atleast_2d(np.asarray(v_hist, float))
+        H = grid.history_steps
+        if d.ndim != 2 or d.shape != v.shape:
+            raise error("out_of_range", f"d_hist {d.shape} and v_hist {v.shape} must be one (B, H) shape", "d_hist")
+        B = len(d)
+        if B == 0:
+            raise error("empty", "the request holds no vehicle", "d_hist")
+        if d.shape[1] < H:
+            raise error("too_short", f"a forecast needs {H} history samples ({grid.history_s:.1f} s at {grid.dt} s); "
+                        f"got {d.shape[1]}", "d_hist")
+        d, v = d[:, -H:], v[:, -H:]
+        for name, x in (("d_hist", d), ("v_hist", v)):
+            bad = ~np.isfinite(x).all(1)
+            if bad.any():
+                raise error("nan", f"{name} of vehicle {_first(bad)} has NaN or infinite values", name, _first(bad))
+        if (v < 0).any():
+            raise error("negative_speed", "v_hist has speeds below 0 m/s", "v_hist", _first((v < 0).any(1)))
+        try:
+            tod = np.broadcast_to(np.asarray(tod, float), (B,)).copy()
+        except ValueError:
+            raise error("out_of_range", f"tod must be one value or one per vehicle ({B}); got shape {np.shape(tod)}", "tod") from None
+        bad = ~((tod >= 0) & (tod < 24))
+        if bad.any():
+            raise error("out_of_range", f"tod = {tod[_first(bad)]} h is outside [0, 24)", "tod", _first(bad))
+        if fv_d_hist is None and fv_v_hist is None:
+            fv_d, fv_v, present = np.zeros((B, H)), np.zeros((B, H)), np.zeros(B, bool)  # never read (masked)
+        else:
+            fv_d = np.atleast_2d(np.asarray(fv_d_hist if fv_d_hist is not None else np.nan, float))
+            fv_v = np.atleast_2d(np.asarray(fv_v_hist if fv_v_hist is not None else np.nan, float))
+            if fv_d.shape[0] != B or fv_d.shape != fv_v.shape or fv_d.ndim != 2 or fv_d.shape[1] < H:
+                raise error("out_of_range", f"fv_d_hist {fv_d.shape} and fv_v_hist {fv_v.shape} must both be (B, >= H) = "
+                            f"({B}, >= {H})", "fv_d_hist")
+            fv_d, fv_v = fv_d[:, -H:], fv_v[:, -H:]
+            bad = np.isinf(fv_d).any(1) | np.isinf(fv_v).any(1)
+            if bad.any():
+                raise error("out_of_range", f"the FV history of vehicle {_first(bad)} is infinite (NaN marks 'not seen')",
+                            "fv_d_hist", _first(bad))
+            present = np.isfinite(fv_d[:, -1]) & np.isfinite(fv_v[:, -1])
+            fv_d, fv_v = _backfill(fv_d, fv_v, grid.dt)
+        if x0_cov is not None:
+            try:
+                x0_cov = np.broadcast_to(np.asarray(x0_cov, float), (B, 2, 2)).copy()
+            except ValueError:
+                raise error("out_of_range", f"x0_cov must be (2, 2) or (B, 2, 2); got {np.shape(x0_cov)}", "x0_cov") from None
+            finite = np.isfinite(x0_cov).all((1, 2))
+            bad = ~finite | ~(np.linalg.eigvalsh(np.where(finite[:, None, None], x0_cov, 1.0)) > 0).all(1)
+            if bad.any():
+                raise error("out_of_range", f"x0_cov of vehicle {_first(bad)} must be finite and positive definite", "x0_cov",
+                            _first(bad))
+        return cls(d, v, tod, present, fv_d, fv_v, x0_cov, **_where_arrays(where, B, error))
+
+
+def _where_arrays(where: dict, B: int, error) -> dict:
+    """The signal arguments and trip ids of :meth:`ForecastRequest.from_arrays`, checked: (B,) run_id,
+    signal_group, t0 and trip_id; (B, F) tl_phase and tl_elapsed."""
+    unknown = set(where) - {"run_id", "signal_group", "t0", "tl_phase", "tl_elapsed", "trip_id"}
+    if unknown:
+        raise TypeError(f"ForecastRequest.from_arrays() got unexpected arguments {sorted(unknown)}")
+    out = {}
+    for name in ("run_id", "signal_group", "t0", "trip_id"):
+        if where.get(name) is not None:
+            out[name] = np.broadcast_to(np.asarray(where[name]), (B,)).copy() if np.ndim(where[name]) == 0 else np.asarray(where[name])
+            if out[name].shape != (B,):
+                raise error("out_of_range", f"{name} must hold one value per vehicle ({B}); got shape {out[name].shape}", name)
+    if "t0" in out and not np.isfinite(out["t0"].astype(float)).all():
+        raise error("nan", "t0 must be finite", "t0", _first(~np.isfinite(out["t0"].astype(float))))
+    phase, elapsed = where.get("tl_phase"), where.get("tl_elapsed")
+    if (phase is None) != (elapsed is None):
+        raise error("nan", "tl_phase and tl_elapsed must be given together", "tl_elapsed" if elapsed is None else "tl_phase")
+    if phase is not None:
+        phase, elapsed = np.asarray(phase), np.asarray(elapsed, float)
+        if B == 1 and phase.ndim == 1:
+            phase, elapsed = phase[None], elapsed[None] if elapsed.ndim == 1 else elapsed
+        if phase.ndim != 2 or phase.shape[0] != B or elapsed.shape != phase.shape:
+            raise error("out_of_range", f"tl_phase {phase.shape} and tl_elapsed {elapsed.shape} must both be (B, F) with "
+                        f"B = {B}", "tl_phase")
+        codes = [int(p) for p in Phase]
+        bad = ~np.isin(phase, codes).all(1)
+        if bad.any():
+            raise error("unknown_phase", f"tl_phase of vehicle {_first(bad)} holds codes outside {codes}",
+                        "tl_phase", _first(bad))
+        timed = np.isin(phase, [int(p) for p in Phase.known()])
+        bad = (timed & ~(np.isfinite(elapsed) & (elapsed >= 0))).any(1)
+        if bad.any():
+            raise error("out_of_range", f"tl_elapsed of vehicle {_first(bad)} is negative or missing at a "
+                        "G, Y or R phase", "tl_elapsed", _first(bad))
+        out["tl_phase"], out["tl_elapsed"] = phase.astype(np.int64), elapsed
+    return out
+
+
+def _backfill(fv_d: np.ndarray, fv_v: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Fill the samples before an FV was first seen by constant-speed extrapolation backwards."""
+    fv_d, fv_v = fv_d.copy(), fv_v.copy()
+    for b in range(len(fv_d)):
+        seen = np.flatnonzero(np.isfinite(fv_d[b]) & np.isfinite(fv_v[b]))
+        if seen.size == 0:
+            fv_d[b], fv_v[b] = 0.0, 0.0  # no FV: never read (masked)
+            continue
+        first = seen[0]
+        k = np.arange(first)
+        fv_v[b, :first] = fv_v[b, first]
+        fv_d[b, :first] = fv_d[b, first] + fv_v[b, first] * (first - k) * dt
+        bad = ~(np.isfinite(fv_d[b]) & np.isfinite(fv_v[b]))
+        fv_d[b, bad], fv_v[b, bad] = np.interp(np.flatnonzero(bad), seen, fv_d[b, seen]), np.interp(np.flatnonzero(bad), seen, fv_v[b, seen])
+    return fv_d, fv_v
