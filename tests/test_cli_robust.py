@@ -135,8 +135,8 @@ def _scratch(tmp: Path) -> None:
     checkpoint = tmp / "work" / "det_All" / "epoch-0"
     checkpoint.mkdir(parents=True)
     (checkpoint / "state.json").write_text(json.dumps({
-        "config": PolicyConfig(variant="All", head="deterministic").to_dict(),
-        "train": TrainConfig().for_head("deterministic").to_dict(), "epoch": 0}))
+        "config": PolicyConfig(variant="All", head="det").to_dict(),
+        "train": TrainConfig().for_head("det").to_dict(), "epoch": 0}))
 
 
 @pytest.fixture(scope="module")
@@ -177,7 +177,7 @@ def test_resume_with_the_same_settings_is_allowed(tmp_path):
     from tlprob.policy.networks import PolicyConfig
 
     _scratch(tmp_path)
-    det, mdn = PolicyConfig(variant="All", head="deterministic"), PolicyConfig(variant="All", head="mdn")
+    det, mdn = PolicyConfig(variant="All", head="det"), PolicyConfig(variant="All", head="mdn")
     assert resume_conflicts(tmp_path / "work", [det, mdn], TrainConfig()) == []  # mdn has no checkpoint: starts afresh
     assert resume_conflicts(tmp_path / "work", [det], TrainConfig(signal_weight=6.0)) == []  # det's default, spelt out
 

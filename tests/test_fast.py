@@ -20,16 +20,16 @@ def _inputs(near_line: bool = False, x0_cov: bool = False, particle_signals: int
     """Five vehicles, three with an FV; optionally near the line (they cross it), with a tracker
     covariance at t0, or with one signal future per particle (as the sampling fallback makes)."""
     b = _batch(B=5, F=30, seed=4)
-    d = b.hist_d
+    d = b.d_hist
     if near_line:
-        d = b.hist_d - b.hist_d[:, -1:] + torch.tensor([[8.0], [2.0], [15.0], [30.0], [-5.0]])  # m before the line at t0
+        d = b.d_hist - b.d_hist[:, -1:] + torch.tensor([[8.0], [2.0], [15.0], [30.0], [-5.0]])  # m before the line at t0
     phase, elapsed = b.tl_phase, b.tl_elapsed
     if particle_signals:
         g = torch.Generator().manual_seed(9)
         phase = torch.randint(0, 4, (particle_signals, 5, 30), generator=g)
         elapsed = 30 * torch.rand(particle_signals, 5, 30, generator=g)
     cov = torch.tensor([[0.3, 0.02], [0.02, 0.05]]).expand(5, 2, 2) if x0_cov else None
-    return RolloutInputs(d, b.hist_v, phase, elapsed, b.tod, FV_PRESENT, d - 10.0, b.hist_v + 1.0, x0_cov=cov)
+    return RolloutInputs(d, b.v_hist, phase, elapsed, b.tod, FV_PRESENT, d - 10.0, b.v_hist + 1.0, x0_cov=cov)
 
 
 def _both(hv, fv, inputs, particles=None, seed=3):
@@ -54,7 +54,7 @@ def test_the_compiled_tanh_is_torchs_to_float32_precision():
 
 @pytest.mark.parametrize("variant", ["All", "NoTL"])
 def test_compiled_deterministic_rollout_equals_the_pyro_model(variant):
-    hv, fv = _net(variant, head="deterministic", seed=0), _net("NoFV", head="deterministic", seed=1)
+    hv, fv = _net(variant, head="det", seed=0), _net("NoFV", head="det", seed=1)
     _assert_same(*_both(hv, fv, _inputs()))
     no_fv = _inputs()
     no_fv.fv_present = torch.zeros(5, dtype=torch.bool)
@@ -64,7 +64,7 @@ def test_compiled_deterministic_rollout_equals_the_pyro_model(variant):
 
 
 def test_compiled_rollout_switches_the_signal_off_behind_the_line_like_the_model():
-    hv, fv = _net("All", head="deterministic", seed=0), _net("NoFV", head="deterministic", seed=1)
+    hv, fv = _net("All", head="det", seed=0), _net("NoFV", head="det", seed=1)
     ref, fast = _both(hv, fv, _inputs(near_line=True))
     assert (ref["d"][:, -1] < BEHIND_LINE).sum() >= 3 and (ref["fv_d"][:, 0] < BEHIND_LINE).any()  # they get through
     _assert_same(ref, fast)

@@ -199,7 +199,7 @@ POLICY_CASES = {
     # architecture against the weights
     "hidden_in_bounds_but_not_the_weights": config("config", "lstm_hidden", value=1024),
     "variant_of_another_size": config("config", "variant", value="NoFVTL"),
-    "head_of_another_size": config("config", "head", value="deterministic"),
+    "head_of_another_size": config("config", "head", value="det"),
     # weights, the hash rewritten
     "weight_nan": weights(_poke(float("nan"))),
     "weight_inf": weights(_poke(float("-inf"))),
@@ -366,7 +366,7 @@ SCALARS = st.one_of(
     st.integers(-10**6, 10**6), st.integers(-10**400, 10**400), st.floats(allow_nan=True, allow_infinity=True),
     st.floats(-1e7, 1e7), st.booleans(), st.none(), st.text(max_size=12),
     st.sampled_from([0, 1, 2, 3, 24, 48, 1024, 1025, -1, 0.0, 1e-3, 1e-12, 1e6, 1e300, "All", "NoFV", "NoTL", "NoFVTL",
-                     "mdn", "deterministic", ""]))
+                     "mdn", "det", ""]))
 VALUES = st.one_of(SCALARS, st.lists(SCALARS, max_size=3), st.dictionaries(st.text(max_size=4), SCALARS, max_size=2))
 
 

@@ -30,10 +30,10 @@ def _net(variant="All", head="mdn", seed=0):
 
 def _batch(B=6, H=10, F=12, seed=0):
     g = torch.Generator().manual_seed(seed)
-    hist_v = 5 + 5 * torch.rand(B, H, generator=g)
-    hist_d = 120 - torch.cumsum(hist_v * 0.2, 1)
-    return TeacherBatch(hist_d, hist_v, 0.8 * torch.randn(B, F, generator=g), torch.rand(B, F, generator=g) > 0.4,
-                        hist_d[:, -1:] - 25 - torch.arange(F) * 1.0, torch.full((B, F), 6.0),
+    v_hist = 5 + 5 * torch.rand(B, H, generator=g)
+    d_hist = 120 - torch.cumsum(v_hist * 0.2, 1)
+    return TeacherBatch(d_hist, v_hist, 0.8 * torch.randn(B, F, generator=g), torch.rand(B, F, generator=g) > 0.4,
+                        d_hist[:, -1:] - 25 - torch.arange(F) * 1.0, torch.full((B, F), 6.0),
                         torch.randint(0, 4, (B, F), generator=g), 30 * torch.rand(B, F, generator=g), 24 * torch.rand(B, generator=g))
 
 
@@ -100,7 +100,7 @@ def test_signal_change_marks_yellow_and_fresh_red_ahead_of_the_line_from_the_con
         assert marked.tolist() == (expected.float() if variant in ("All", "NoFV") else torch.zeros_like(d)).tolist()
 
 
-@pytest.mark.parametrize("head", ["mdn", "deterministic"])
+@pytest.mark.parametrize("head", ["mdn", "det"])
 def test_signal_weight_weighs_only_the_marked_steps_of_tl_aware_policies(head):
     from tlprob.inference.train import SIGNAL_WEIGHT, TrainConfig, loss_sum
 
@@ -157,7 +157,7 @@ def test_mixture_log_prob_is_stable_and_correct():
 @pytest.mark.parametrize("d0", [110.0, 6.0])  # far from the line, and crossing it during the sequence
 def test_pyro_log_likelihood_equals_the_training_objective(d0):
     net, batch = _net(), _batch()
-    batch.hist_d = batch.hist_d - batch.hist_d[:, -1:] + d0
+    batch.d_hist = batch.d_hist - batch.d_hist[:, -1:] + d0
     trace = poutine.trace(trajectory_model).get_trace(net, batch.inputs(), batch.actions.shape[1], 0.2, actions=batch.actions)
     sites = [n for n, s in trace.nodes.items() if s["type"] == "sample" and not site_is_subsample(s)]
     assert sites == [f"a_{k}" for k in range(batch.actions.shape[1])] and all(trace.nodes[s]["is_observed"] for s in sites)
@@ -203,15 +203,15 @@ def test_shipped_policies_keep_speeds_physical_at_any_horizon(v0, d0, variant, s
 
 def test_deterministic_rollout_equals_the_closed_form_of_eq_8():
     """With a constant action the paper's eq. 8 sums to d_N = d_0 - v_0 T - a T²/2, v_N = v_0 + a T."""
-    net = _net(head="deterministic")
+    net = _net(head="det")
     with torch.no_grad():
         net.mlp[-1].weight.zero_()
         net.mlp[-1].bias.fill_((-1.5 - NORM.a_mean) / NORM.a_std)  # f_d = -1.5 m/s² everywhere
     b = _batch(B=2, F=20)
-    inputs = RolloutInputs(b.hist_d, b.hist_v, b.tl_phase, b.tl_elapsed, b.tod, torch.zeros(2, dtype=torch.bool))
+    inputs = RolloutInputs(b.d_hist, b.v_hist, b.tl_phase, b.tl_elapsed, b.tod, torch.zeros(2, dtype=torch.bool))
     out = trajectory_model(net, inputs, 20, 0.2)
     T = 0.2 * torch.arange(1, 21)
-    d0, v0 = b.hist_d[:, -1:], b.hist_v[:, -1:]
+    d0, v0 = b.d_hist[:, -1:], b.v_hist[:, -1:]
     v_expected = torch.clamp(v0 - 1.5 * T, min=0)
     t_stop = v0 / 1.5
     d_expected = torch.where(T < t_stop, d0 - v0 * T + 0.75 * T**2, d0 - v0 * t_stop + 0.75 * t_stop**2)
@@ -224,8 +224,8 @@ def test_deterministic_rollout_equals_the_closed_form_of_eq_8():
 def test_particles_and_fv_rollout_shapes_and_physics():
     net, fv = _net(), _net("NoFV", seed=1)
     b = _batch(B=3, F=15)
-    inputs = RolloutInputs(b.hist_d, b.hist_v, b.tl_phase, b.tl_elapsed, b.tod, torch.tensor([True, False, True]),
-                           b.hist_d - 30, b.hist_v, x0_cov=torch.diag(torch.tensor([0.04, 0.01])).expand(3, 2, 2))
+    inputs = RolloutInputs(b.d_hist, b.v_hist, b.tl_phase, b.tl_elapsed, b.tod, torch.tensor([True, False, True]),
+                           b.d_hist - 30, b.v_hist, x0_cov=torch.diag(torch.tensor([0.04, 0.01])).expand(3, 2, 2))
     trace = poutine.trace(trajectory_model).get_trace(net, inputs, 15, 0.2, fv=fv, particles=50)
     out = trace.nodes["_RETURN"]["value"]
     assert out["d"].shape == out["fv_d"].shape == (50, 3, 15)

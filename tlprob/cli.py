@@ -74,7 +74,7 @@ def _train(args: argparse.Namespace) -> int:
     from tlprob.policy.networks import PolicyConfig
     from tlprob.tracking import track
 
-    configs = [PolicyConfig(variant=v, head=_HEADS[h]) for h in args.heads for v in args.variants]
+    configs = [PolicyConfig(variant=v, head=h) for h in args.heads for v in args.variants]
     train = TrainConfig(epochs=args.epochs, seed=args.seed, max_train=args.max_train, signal_weight=args.signal_weight)
     if args.resume and (conflicts := resume_conflicts(args.work, configs, train)):
         raise UsageError("; ".join(conflicts))
@@ -391,8 +391,6 @@ def _track_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-#: The policy heads by their names on the command line (values: :data:`tlprob.policy.networks.HEADS`).
-_HEADS = {"det": "deterministic", "mdn": "mdn"}
 
 
 def _train_options(p: argparse.ArgumentParser) -> None:
@@ -400,6 +398,7 @@ def _train_options(p: argparse.ArgumentParser) -> None:
     and :func:`train_all`."""
     from tlprob.inference import TrainConfig, train_all
     from tlprob.policy import VARIANTS
+    from tlprob.policy.networks import HEADS
 
     train = TrainConfig()
     p.add_argument("--corpus", help="corpus directory (default: the embedded corpus)")
@@ -408,7 +407,7 @@ def _train_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--work", type=_output_dir, default="runs/train", help="checkpoints and prepared sequences (default runs/train)")
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS,
                    help="context variants (default: all)")
-    p.add_argument("--heads", nargs="+", default=list(_HEADS), choices=list(_HEADS), help="policy heads (default: both)")
+    p.add_argument("--heads", nargs="+", default=list(HEADS), choices=HEADS, help="policy heads (default: both)")
     p.add_argument("--epochs", type=_positive_int, default=train.epochs,
                    help="at most this many epochs (default %(default)s)")
     p.add_argument("--max-train", type=_positive_int, help="use at most this many training sequences")

@@ -9,7 +9,7 @@ prediction window ``[t0, t0 + T]`` (``G, Y, R, GY, YR, RG, GYR``, others possibl
 sub-labels the paper names: ``d0`` (departure from zero speed) and ``a0`` (arrival to zero speed).
 
 Every window carries, at each of its steps, the HV state, the front-vehicle (FV) range and range
-rate and the FV's own derived state (``fv_d = d - fv_range - fv_length``, ``fv_v = v +
+rate and the FV's own derived state (``fv_d = d - fv_range - NOMINAL_VEHICLE_LENGTH``, ``fv_v = v +
 fv_range_rate``) so that the FV can be rolled out too, and the signal phase and elapsed time read
 from the signal timeline, i.e. known over the future as through V2I.
 
@@ -48,7 +48,6 @@ class WindowSpec:
         source: which columns feed the model inputs: ``"measured"``, ``"truth"``, ``"tracked"``
             (the RTS-smoothed estimates ``<q>_est`` of :mod:`tlprob.tracking`) or ``"filtered"``
             (its online estimates ``<q>_filt``, what a live tracker knows at each time).
-        fv_length: length assumed for the front vehicle when deriving its position, m.
         max_gap: raw samples further apart than this, s, break a trip (no window spans a dropout).
         stop_speed: speeds below this count as standing, m/s (sub-labels d0 and a0).
         move_speed: a departure (d0) must reach, and an arrival (a0) start from, at least this
@@ -58,7 +57,6 @@ class WindowSpec:
     grid: TimeGrid = DEFAULT_GRID
     stride: int = 1
     source: str = "measured"
-    fv_length: float = NOMINAL_VEHICLE_LENGTH
     max_gap: float = 0.5
     stop_speed: float = 0.5
     move_speed: float = 3.0
@@ -161,7 +159,7 @@ def build_grid(corpus: Corpus, spec: WindowSpec = WindowSpec()) -> Grid:
     # Derived front-vehicle state per source: position of its front bumper and its speed.
     for suffix in SOURCES.values():
         if f"d{suffix}" in cols and f"fv_range{suffix}" in cols:
-            cols[f"fv_d{suffix}"] = cols[f"d{suffix}"] - cols[f"fv_range{suffix}"] - spec.fv_length
+            cols[f"fv_d{suffix}"] = cols[f"d{suffix}"] - cols[f"fv_range{suffix}"] - NOMINAL_VEHICLE_LENGTH
             cols[f"fv_v{suffix}"] = cols[f"v{suffix}"] + cols[f"fv_range_rate{suffix}"]
     for c, x in cols.items():
         if x.dtype == np.float64 and c != "time":

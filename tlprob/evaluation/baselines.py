@@ -129,8 +129,8 @@ class IDM:
 
     name = "IDM"
 
-    def __init__(self, params: IDMParams = IDMParams(), grid: TimeGrid = DEFAULT_GRID, fv_length: float = NOMINAL_VEHICLE_LENGTH):
-        self.params, self.grid, self.fv_length = params, grid, fv_length
+    def __init__(self, params: IDMParams = IDMParams(), grid: TimeGrid = DEFAULT_GRID):
+        self.params, self.grid = params, grid
 
     def _line_gap(self, phase_k, d, v, committed):
         """Gap to the virtual vehicle on the line (inf where none): red, or yellow that the driver can stop for."""
@@ -157,7 +157,7 @@ class IDM:
 
         def accel(k, d, v):
             ph = phase[:, k]
-            gap_fv = np.where(present, d - state["fd"] - self.fv_length, np.inf)
+            gap_fv = np.where(present, d - state["fd"] - NOMINAL_VEHICLE_LENGTH, np.inf)
             gap_line = self._line_gap(ph, d, v, committed)
             use_fv = gap_fv < gap_line
             gap = np.where(use_fv, gap_fv, gap_line)

@@ -18,8 +18,9 @@ from tlprob.evaluation.calibration import LEVELS
 from tlprob.evaluation.evaluate import (PASSSTOP_COLUMNS, Evaluation, evaluated_splits, format_passstop_counts, passstop_counts,
                                         passstop_scores, pooled_coverage, worst_coverage_deviation)
 from tlprob.evaluation.metrics import reliability
+from tlprob.policy.features import VARIANTS
 
-PAPER_MODELS = ("All", "NoFV", "NoTL", "NoFVTL")
+PAPER_MODELS = VARIANTS
 
 
 def _png(fig) -> str:

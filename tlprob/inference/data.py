@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from tlprob.config import DEFAULT_GRID, TimeGrid
+from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
 from tlprob.data.io import Corpus
 from tlprob.data.summary import SPLIT_SEED
 from tlprob.data.windows import SOURCES, SPLITS, Windows, WindowSpec, assign_splits, build_grid, extract_windows
@@ -50,7 +51,7 @@ def teacher_batch(windows: Windows, index: np.ndarray | None = None) -> TeacherB
     sl = slice(H - 1, H - 1 + F)
     t = lambda a, dtype=torch.float32: torch.as_tensor(np.ascontiguousarray(a), dtype=dtype)
     return TeacherBatch(
-        hist_d=t(x["d"][:, :H]), hist_v=t(x["v"][:, :H]), actions=t(actions),
+        d_hist=t(x["d"][:, :H]), v_hist=t(x["v"][:, :H]), actions=t(actions),
         fv_present=t(x["fv_present"][:, sl], torch.bool), fv_d=t(x["fv_d"][:, sl]), fv_v=t(x["fv_v"][:, sl]),
         tl_phase=t(x["tl_phase"][:, sl], torch.long), tl_elapsed=t(x["tl_elapsed"][:, sl]), tod=t(x["tod"][:, H - 1]))
 
@@ -68,16 +69,16 @@ def training_sequences(tracked: Corpus, spec: SequenceSpec = SequenceSpec()) -> 
     return out
 
 
-def fit_normaliser(batch: TeacherBatch, dt: float, fv_length: float = 4.5) -> Normaliser:
+def fit_normaliser(batch: TeacherBatch, dt: float) -> Normaliser:
     """Standardisation of the inputs and actions, from training sequences (FV at the origin) on a grid
     of step ``dt`` s; ``v_max`` spans the histories and the future speeds the actions lead to, so that
     the speed bound of :func:`tlprob.inference.model.kinematics` never binds on the training data."""
     present = batch.fv_present[:, 0].numpy()
-    d0, v0 = batch.hist_d[:, -1].numpy(), batch.hist_v[:, -1].numpy()
+    d0, v0 = batch.d_hist[:, -1].numpy(), batch.v_hist[:, -1].numpy()
     future_v = v0[:, None] + np.cumsum(batch.actions.numpy().astype(np.float64), axis=1) * dt
     return Normaliser.fit(
-        d=batch.hist_d.numpy(), v=batch.hist_v.numpy(), v_max=float(max(batch.hist_v.max(), future_v.max())),
-        fv_range=np.where(present, d0 - batch.fv_d[:, 0].numpy() - fv_length, np.nan),
+        d=batch.d_hist.numpy(), v=batch.v_hist.numpy(), v_max=float(max(batch.v_hist.max(), future_v.max())),
+        fv_range=np.where(present, d0 - batch.fv_d[:, 0].numpy() - NOMINAL_VEHICLE_LENGTH, np.nan),
         fv_range_rate=np.where(present, batch.fv_v[:, 0].numpy() - v0, np.nan),
         tl_elapsed=batch.tl_elapsed.numpy(), accel=batch.actions.numpy())
 

@@ -29,7 +29,7 @@ from numba.core import event as numba_event
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
 from tlprob.inference.model import A_MAX, A_MIN, RolloutInputs, lstm_start, rollout_plates, start_state, static_shares
 from tlprob.policy.distributions import GaussianMixture
-from tlprob.policy.features import A_REQ_CAP, BEHIND_LINE, D_FLOOR, dynamic_size, variant_blocks
+from tlprob.policy.features import A_REQ_CAP, BEHIND_LINE, D_FLOOR, Variant, dynamic_size
 from tlprob.policy.networks import PolicyNet
 
 _F32 = np.float32
@@ -292,13 +292,13 @@ def _rollout(hv, hv_uses_tl, state, ahead, behind, noise, present, fv_norm, fv, 
     return out
 
 
-def _prepare(net: PolicyNet, fused, hist_d, hist_v, d0, v0, inputs: RolloutInputs, steps: int, N: int) -> tuple:
+def _prepare(net: PolicyNet, fused, d_hist, v_hist, d0, v0, inputs: RolloutInputs, steps: int, N: int) -> tuple:
     """The kernel's inputs for one agent, by the model's own code: its state ``(d, v, h1, c1, h2, c2)``
     after the history and the origin ``d0, v0`` (particle x vehicle tensors), in the kernel's layout
     (copies: the kernel updates them in place), and the projected TL/TOD context ``(F, M, S)`` ahead of
     and behind the stop line. ``fused``: the net's :meth:`PolicyNet.fused_lstm` for SI states."""
     H = net.config.lstm_hidden
-    _, (hs, cs) = lstm_start(net, hist_d[:, :-1], hist_v[:, :-1], d0, v0, fused)
+    _, (hs, cs) = lstm_start(net, d_hist[:, :-1], v_hist[:, :-1], d0, v0, fused)
     rows = lambda x: np.array(x.reshape(N).numpy(), dtype=np.float32)
     features_first = lambda x: np.array(x.reshape(N, H).numpy().T, dtype=np.float32, order="C")
     state = (rows(d0), rows(v0), features_first(hs[0]), features_first(cs[0]), features_first(hs[1]), features_first(cs[1]))
@@ -328,7 +328,7 @@ def _draw_noise(nets: list[PolicyNet], shape: tuple[int, ...], steps: int) -> li
 
 
 def compiled_rollout(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float, fv: PolicyNet | None = None,
-                     particles: int | None = None, fv_length: float = NOMINAL_VEHICLE_LENGTH,
+                     particles: int | None = None,
                      cache: dict | None = None) -> dict[str, torch.Tensor]:
     """``trajectory_model(hv, inputs, steps, dt, fv=fv, particles=particles)`` evaluated by the kernel:
     the same outputs (``d``, ``v``, ``a`` and, with an FV rolled out, ``fv_d``, ``fv_v``, each
@@ -342,7 +342,7 @@ def compiled_rollout(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
     if inputs.fv_future is not None:
         raise ValueError("the compiled rollout rolls the FV out; with a known FV future use trajectory_model")
     roll_fv = fv is not None and bool(inputs.fv_present.any())
-    if roll_fv and variant_blocks(fv.config.variant)[0]:
+    if roll_fv and Variant(fv.config.variant).reads_fv:
         raise ValueError("the compiled rollout rolls the FV out with a policy that has no FV block (NoFV or NoFVTL)")
     cache = cache if cache is not None else {}
     B = inputs.batch
@@ -358,19 +358,19 @@ def compiled_rollout(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
                 lstm = net.fused_lstm(raw_state=True)
                 cache[id(net)] = (lstm, pack(net, lstm))
         fused, packed = zip(*(cache[id(net)] for net in agents))
-        prepared = [_prepare(hv, fused[0], inputs.hist_d, inputs.hist_v, d0, v0, inputs, steps, N)]
+        prepared = [_prepare(hv, fused[0], inputs.d_hist, inputs.v_hist, d0, v0, inputs, steps, N)]
         if roll_fv:
-            fv_d0, fv_v0 = inputs.fv_hist_d[:, -1].expand(shape), inputs.fv_hist_v[:, -1].expand(shape)
-            prepared.append(_prepare(fv, fused[1], inputs.fv_hist_d, inputs.fv_hist_v, fv_d0, fv_v0, inputs, steps, N))
+            fv_d0, fv_v0 = inputs.fv_d_hist[:, -1].expand(shape), inputs.fv_v_hist[:, -1].expand(shape)
+            prepared.append(_prepare(fv, fused[1], inputs.fv_d_hist, inputs.fv_v_hist, fv_d0, fv_v0, inputs, steps, N))
         noise = _draw_noise(agents, shape, steps)
     # without an FV, the HV's arrays stand in for the FV's (never read; the state a copy, as it is written)
     f = 1 if roll_fv else 0
     fv_state = prepared[1][0] if roll_fv else tuple(x.copy() for x in prepared[0][0])
     n = hv.normaliser
     fv_norm = np.array([n.r_mean, n.r_std, n.rr_mean, n.rr_std], np.float32)
-    res = _rollout(packed[0], variant_blocks(hv.config.variant)[1], *prepared[0], noise[0], inputs.fv_present.numpy().astype(np.bool_),
-                   fv_norm, packed[f], variant_blocks(agents[f].config.variant)[1], fv_state, *prepared[f][1:], noise[f], roll_fv,
-                   np.float32(dt), np.float32(fv_length), np.float32(A_MIN), np.float32(A_MAX),
+    res = _rollout(packed[0], Variant(hv.config.variant).reads_tl, *prepared[0], noise[0], inputs.fv_present.numpy().astype(np.bool_),
+                   fv_norm, packed[f], Variant(agents[f].config.variant).reads_tl, fv_state, *prepared[f][1:], noise[f], roll_fv,
+                   np.float32(dt), np.float32(NOMINAL_VEHICLE_LENGTH), np.float32(A_MIN), np.float32(A_MAX),
                    np.array([hv.normaliser.v_max, agents[f].normaliser.v_max], np.float32),
                    np.array([BEHIND_LINE, A_REQ_CAP, D_FLOOR], np.float32))  # constants as arguments: numba's cache would keep old globals
     names = ("d", "v", "a", "fv_d", "fv_v") if roll_fv else ("d", "v", "a")

@@ -45,7 +45,7 @@ from tlprob.inference.model import RolloutInputs, trajectory_model
 from tlprob.inference.request import ForecastRequest
 from tlprob.inference.signal_future import FALLBACKS, signal_future
 from tlprob.policy.decision import StopDecisionModel, deciding, request_features, yellow_remaining
-from tlprob.policy.features import VARIANTS, variant_blocks
+from tlprob.policy.features import VARIANTS, Variant
 from tlprob.policy.modelfile import load_policy
 from tlprob.tracking.models import TrackerParams
 
@@ -93,7 +93,7 @@ class Forecaster:
         self.fallback, self.grid, self.tracker, self.threads = fallback, grid, tracker, threads
         self._nets: dict[str, torch.nn.Module] = {}
         self._packed: dict = {}
-        self._decision = StopDecisionModel.load(self._models_dir()) if decision and variant_blocks(variant)[1] else None
+        self._decision = StopDecisionModel.load(self._models_dir()) if decision and Variant(variant).reads_tl else None
 
     def _models_dir(self) -> Path:
         from tlprob.policy import default_models_dir
@@ -129,9 +129,9 @@ class Forecaster:
                             "or a signal timeline with run_id, signal_group and t0", source="forecast request")
         t = lambda x, dtype=torch.float32: torch.as_tensor(np.ascontiguousarray(x), dtype=dtype)
         inputs = RolloutInputs(
-            hist_d=t(request.d_hist), hist_v=t(request.v_hist), tl_phase=t(phase, torch.long), tl_elapsed=t(np.nan_to_num(elapsed)),
-            tod=t(request.tod), fv_present=t(request.fv_present, torch.bool), fv_hist_d=t(request.fv_d_hist),
-            fv_hist_v=t(request.fv_v_hist), x0_cov=None if request.x0_cov is None else t(request.x0_cov))
+            d_hist=t(request.d_hist), v_hist=t(request.v_hist), tl_phase=t(phase, torch.long), tl_elapsed=t(np.nan_to_num(elapsed)),
+            tod=t(request.tod), fv_present=t(request.fv_present, torch.bool), fv_d_hist=t(request.fv_d_hist),
+            fv_v_hist=t(request.fv_v_hist), x0_cov=None if request.x0_cov is None else t(request.x0_cov))
         return inputs, phase, status
 
     # ------------------------------------------------------------------ forecasts
@@ -159,7 +159,7 @@ class Forecaster:
         return self._run(request, signals, horizon, "det", None, 0, compiled=self._compiled(compiled))
 
     def _compiled(self, compiled: bool | None) -> bool:
-        return not variant_blocks(self.fv_variant)[0] if compiled is None else compiled
+        return not Variant(self.fv_variant).reads_fv if compiled is None else compiled
 
     def _run(self, request, signals, horizon, head, particles, seed, condition: dict | None = None,
              prepared: tuple | None = None, compiled: bool = False):
@@ -372,9 +372,9 @@ def _take_prepared(prepared: tuple, index: np.ndarray) -> tuple:
     at = torch.as_tensor(index, dtype=torch.long)
     pick = lambda x, dim=0: None if x is None else x.index_select(dim, at)
     per_particle = inputs.tl_phase.dim() == 3  # (P, B, F): the vehicles are dim 1
-    inputs = replace(inputs, hist_d=pick(inputs.hist_d), hist_v=pick(inputs.hist_v), tod=pick(inputs.tod),
+    inputs = replace(inputs, d_hist=pick(inputs.d_hist), v_hist=pick(inputs.v_hist), tod=pick(inputs.tod),
                      tl_phase=pick(inputs.tl_phase, int(per_particle)), tl_elapsed=pick(inputs.tl_elapsed, int(per_particle)),
-                     fv_present=pick(inputs.fv_present), fv_hist_d=pick(inputs.fv_hist_d), fv_hist_v=pick(inputs.fv_hist_v),
+                     fv_present=pick(inputs.fv_present), fv_d_hist=pick(inputs.fv_d_hist), fv_v_hist=pick(inputs.fv_v_hist),
                      x0_cov=pick(inputs.x0_cov))
     return inputs, (phase[:, index] if per_particle else phase[index]), status[index]
 

@@ -28,7 +28,7 @@ import torch
 from pyro import poutine
 
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
-from tlprob.policy.features import dynamic_size, select_behind_line, variant_blocks
+from tlprob.policy.features import Variant, dynamic_size, select_behind_line
 from tlprob.policy.networks import PolicyNet
 
 #: Physical bounds of an action, m/s²: emergency braking and the strongest acceleration.
@@ -59,9 +59,9 @@ def kinematics(d: torch.Tensor, v: torch.Tensor, a: torch.Tensor, dt: float, v_m
     return d_next, v_next, (v_next - v) / dt
 
 
-def hv_context(net: PolicyNet, d, v, fv_present, fv_d, fv_v, tl_phase, tl_elapsed, tod, fv_length=NOMINAL_VEHICLE_LENGTH):
+def hv_context(net: PolicyNet, d, v, fv_present, fv_d, fv_v, tl_phase, tl_elapsed, tod):
     """Context features of the HV at one step from its state and the FV's (range = d - fv_d - length)."""
-    r = d - fv_d - fv_length
+    r = d - fv_d - NOMINAL_VEHICLE_LENGTH
     rr = fv_v - v
     return net.normaliser.context(net.config.variant, d, v, fv_present, r, rr, tl_phase, tl_elapsed, tod)
 
@@ -71,40 +71,40 @@ class RolloutInputs:
     """What a rollout of B vehicles starts from (tensors, SI units).
 
     Attributes:
-        hist_d, hist_v: (B, H) HV history, oldest first; the last sample is the origin t0.
+        d_hist, v_hist: (B, H) HV history, oldest first; the last sample is the origin t0.
         tl_phase, tl_elapsed: (B, F) signal phase (int codes) and elapsed time at t0 + k·dt, or
             (P, B, F) with one signal future per particle (when V2I data is missing and switch times
             are sampled).
         tod: (B,) time of day, h.
         fv_present: (B,) an FV at t0, or (B, F) per step when ``fv_future`` is given.
-        fv_hist_d, fv_hist_v: (B, H) the FV's own history (any values where absent).
+        fv_d_hist, fv_v_hist: (B, H) the FV's own history (any values where absent).
         fv_future: optional ``(fv_d, fv_v)`` (B, F) known FV states at t0 + k·dt (teacher forcing).
         x0_cov: optional (B, 2, 2) covariance of ``[d, v]`` at t0 (the tracker's); the rollout then
             starts from a draw of it (site ``x0``), shifting the whole history.
     """
 
-    hist_d: torch.Tensor
-    hist_v: torch.Tensor
+    d_hist: torch.Tensor
+    v_hist: torch.Tensor
     tl_phase: torch.Tensor
     tl_elapsed: torch.Tensor
     tod: torch.Tensor
     fv_present: torch.Tensor
-    fv_hist_d: torch.Tensor | None = None
-    fv_hist_v: torch.Tensor | None = None
+    fv_d_hist: torch.Tensor | None = None
+    fv_v_hist: torch.Tensor | None = None
     fv_future: tuple[torch.Tensor, torch.Tensor] | None = None
     x0_cov: torch.Tensor | None = None
 
     @property
     def batch(self) -> int:
         """B, the vehicles rolled out."""
-        return self.hist_d.shape[0]
+        return self.d_hist.shape[0]
 
 
-def lstm_start(net: PolicyNet, hist_d: torch.Tensor, hist_v: torch.Tensor, d0: torch.Tensor, v0: torch.Tensor, fused):
+def lstm_start(net: PolicyNet, d_hist: torch.Tensor, v_hist: torch.Tensor, d0: torch.Tensor, v0: torch.Tensor, fused):
     """LSTM state after the history: ``hist`` (B, H-1) read once per vehicle, then the origin state
     ``d0, v0`` (..., B) (one per particle when the start is drawn) read by every particle."""
-    B, n = hist_d.shape
-    _, (h, c) = net.encode(net.normaliser.state(hist_d, hist_v))  # (2, B, H)
+    B, n = d_hist.shape
+    _, (h, c) = net.encode(net.normaliser.state(d_hist, v_hist))  # (2, B, H)
     shape = d0.shape
     lift = (2,) + (1,) * (len(shape) - 1) + (B, h.shape[-1])  # (2, [1,] B, H) broadcasts over particles
     hc = (h.reshape(lift).expand((2,) + shape + h.shape[-1:]), c.reshape(lift).expand((2,) + shape + c.shape[-1:]))
@@ -121,7 +121,7 @@ def start_state(inputs: "RolloutInputs", shape: tuple[int, ...]) -> tuple[torch.
     """``(d, v)`` at t0 of shape ``shape`` (``(P, B)`` or ``(B,)``), inside :func:`rollout_plates`: the last
     history sample, or with ``inputs.x0_cov`` a draw of the tracker's state distribution (site ``x0``)."""
     B = inputs.batch
-    d, v = inputs.hist_d[:, -1].expand(shape), inputs.hist_v[:, -1].expand(shape)
+    d, v = inputs.d_hist[:, -1].expand(shape), inputs.v_hist[:, -1].expand(shape)
     if inputs.x0_cov is not None:
         x0 = pyro.sample("x0", dist.MultivariateNormal(torch.zeros(B, 2), covariance_matrix=inputs.x0_cov))
         d, v = d + x0[..., 0], torch.clamp(v + x0[..., 1], min=0.0)
@@ -141,8 +141,7 @@ def static_shares(net: PolicyNet, inputs: "RolloutInputs") -> tuple[torch.Tensor
 
 def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float, fv: PolicyNet | None = None,
                      actions: torch.Tensor | None = None, observations: torch.Tensor | None = None,
-                     obs_sigma: tuple[float, float] = (1.0, 0.1), particles: int | None = None,
-                     fv_length: float = NOMINAL_VEHICLE_LENGTH) -> dict[str, torch.Tensor]:
+                     obs_sigma: tuple[float, float] = (1.0, 0.1), particles: int | None = None) -> dict[str, torch.Tensor]:
     """The sequential generative model of HV (and FV) trajectories.
 
     Args:
@@ -167,18 +166,18 @@ def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
         d, v = start_state(inputs, shape)
         fused = hv.fused_lstm(raw_state=True)  # the LSTM reads [d, v] in SI units: no per-step normalisation
         v_start = v
-        h, hc = lstm_start(hv, inputs.hist_d[:, :-1], inputs.hist_v[:, :-1], d, v, fused)
-        uses_tl = variant_blocks(hv.config.variant)[1]
+        h, hc = lstm_start(hv, inputs.d_hist[:, :-1], inputs.v_hist[:, :-1], d, v, fused)
+        uses_tl = Variant(hv.config.variant).reads_tl
         weights = hv.head_weights()
         ahead, behind = static_shares(hv, inputs)
 
         rolled_fv = inputs.fv_future is None and fv is not None and bool(inputs.fv_present.any())
         if rolled_fv:
             f_fused = fv.fused_lstm(raw_state=True)
-            f_d, f_v = inputs.fv_hist_d[:, -1].expand(shape), inputs.fv_hist_v[:, -1].expand(shape)
-            fh, fhc = lstm_start(fv, inputs.fv_hist_d[:, :-1], inputs.fv_hist_v[:, :-1], f_d, f_v, f_fused)
+            f_d, f_v = inputs.fv_d_hist[:, -1].expand(shape), inputs.fv_v_hist[:, -1].expand(shape)
+            fh, fhc = lstm_start(fv, inputs.fv_d_hist[:, :-1], inputs.fv_v_hist[:, :-1], f_d, f_v, f_fused)
             # the FV's own front vehicle is unknown: its FV block (if it has one) is the flag and zeros
-            f_uses_tl = variant_blocks(fv.config.variant)[1]
+            f_uses_tl = Variant(fv.config.variant).reads_tl
             f_weights = fv.head_weights()
             f_ahead, f_behind = static_shares(fv, inputs)
         out = {"d": [], "v": [], "fv_d": [], "fv_v": []}
@@ -192,7 +191,7 @@ def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
                 present, f_d_k, f_v_k = inputs.fv_present.expand(shape), f_d, f_v
             else:  # no front vehicle anywhere: its block is the flag and zeros (the states are not read)
                 present, f_d_k, f_v_k = no_fv, d, v
-            dynamic = hv.normaliser.context_dynamic(hv.config.variant, d, v, present, d - f_d_k - fv_length, f_v_k - v)
+            dynamic = hv.normaliser.context_dynamic(hv.config.variant, d, v, present, d - f_d_k - NOMINAL_VEHICLE_LENGTH, f_v_k - v)
             share = share + hv.project_context(dynamic, bias=False, weights=weights)
             a = pyro.sample(f"a_{k}", hv.distribution(h, projected=share, weights=weights),
                             obs=None if actions is None else actions[..., k])
@@ -226,13 +225,13 @@ class TeacherBatch:
     """Training sequences (tensors): history, observed actions and the context over the horizon.
 
     Attributes:
-        hist_d, hist_v: (B, H) HV history (m, m/s); actions: (B, F) a_k = (v_{k+1} - v_k)/dt, m/s².
+        d_hist, v_hist: (B, H) HV history (m, m/s); actions: (B, F) a_k = (v_{k+1} - v_k)/dt, m/s².
         fv_present, fv_d, fv_v: (B, F) the FV at t0 + k·dt from the data.
         tl_phase, tl_elapsed: (B, F); tod: (B,).
     """
 
-    hist_d: torch.Tensor
-    hist_v: torch.Tensor
+    d_hist: torch.Tensor
+    v_hist: torch.Tensor
     actions: torch.Tensor
     fv_present: torch.Tensor
     fv_d: torch.Tensor
@@ -243,7 +242,7 @@ class TeacherBatch:
 
     def inputs(self) -> RolloutInputs:
         """The same sequences as rollout inputs with the FV known (teacher forcing)."""
-        return RolloutInputs(self.hist_d, self.hist_v, self.tl_phase, self.tl_elapsed, self.tod, self.fv_present,
+        return RolloutInputs(self.d_hist, self.v_hist, self.tl_phase, self.tl_elapsed, self.tod, self.fv_present,
                              fv_future=(self.fv_d, self.fv_v))
 
     def index(self, idx) -> "TeacherBatch":
@@ -251,7 +250,7 @@ class TeacherBatch:
         return TeacherBatch(*(getattr(self, f)[idx] for f in self.__dataclass_fields__))
 
 
-def teacher_forced_outputs(net: PolicyNet, batch: TeacherBatch, dt: float, fv_length: float = NOMINAL_VEHICLE_LENGTH):
+def teacher_forced_outputs(net: PolicyNet, batch: TeacherBatch, dt: float):
     """LSTM outputs and contexts of every step of ``batch``, vectorised over steps.
 
     The future states are integrated from the observed actions with :func:`kinematics`, exactly as
@@ -260,20 +259,20 @@ def teacher_forced_outputs(net: PolicyNet, batch: TeacherBatch, dt: float, fv_le
     Returns:
         ``(h, context)``: ``(B, F, H)`` and ``(B, F, C)``.
     """
-    d, v = batch.hist_d[:, -1], batch.hist_v[:, -1]
+    d, v = batch.d_hist[:, -1], batch.v_hist[:, -1]
     ds, vs = [d], [v]
     for k in range(batch.actions.shape[1] - 1):
         d, v, _ = kinematics(d, v, batch.actions[:, k], dt, net.normaliser.v_max)
         ds.append(d)
         vs.append(v)
     fut_d, fut_v = torch.stack(ds, 1), torch.stack(vs, 1)  # (B, F): states at t0 + k·dt
-    seq_d = torch.cat([batch.hist_d[:, :-1], fut_d], 1)
-    seq_v = torch.cat([batch.hist_v[:, :-1], fut_v], 1)
+    seq_d = torch.cat([batch.d_hist[:, :-1], fut_d], 1)
+    seq_v = torch.cat([batch.v_hist[:, :-1], fut_v], 1)
     out, _ = net.encode(net.normaliser.state(seq_d, seq_v))
-    H = batch.hist_d.shape[1]
+    H = batch.d_hist.shape[1]
     h = out[:, H - 1:]
     ctx = hv_context(net, fut_d, fut_v, batch.fv_present, batch.fv_d, batch.fv_v, batch.tl_phase, batch.tl_elapsed,
-                     batch.tod[:, None].expand_as(fut_d), fv_length)
+                     batch.tod[:, None].expand_as(fut_d))
     return h, ctx
 
 

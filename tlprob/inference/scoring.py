@@ -37,7 +37,7 @@ def _first_step(batch):
     from tlprob.inference.model import TeacherBatch
 
     cut = lambda x: x[:, :1]
-    return TeacherBatch(batch.hist_d, batch.hist_v, cut(batch.actions), cut(batch.fv_present), cut(batch.fv_d),
+    return TeacherBatch(batch.d_hist, batch.v_hist, cut(batch.actions), cut(batch.fv_present), cut(batch.fv_d),
                         cut(batch.fv_v), cut(batch.tl_phase), cut(batch.tl_elapsed), batch.tod)
 
 

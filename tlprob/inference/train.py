@@ -44,7 +44,7 @@ from tlprob.workers import die_with_parent
 
 #: Default ``TrainConfig.signal_weight`` per head. The MSE-trained f_d gains from it: its yellow-light
 #: mistakes were bias, not noise (docs/results/policy-seeds.md); the MDN beat the non-TL variants without it.
-SIGNAL_WEIGHT = {"deterministic": 6.0, "mdn": 1.0}
+SIGNAL_WEIGHT = {"det": 6.0, "mdn": 1.0}
 
 
 @dataclass(frozen=True)

@@ -33,12 +33,47 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
+from enum import StrEnum
+
 import numpy as np
 import torch
 
 from tlprob.data.schema import Phase
 
-VARIANTS = ("All", "NoFV", "NoTL", "NoFVTL")
+
+
+class Variant(StrEnum):
+    """A context variant of the policies (the paper's four): which optional blocks its context holds.
+
+    A ``StrEnum``: each member equals its name as written in configs, files and the CLI (``"All"``).
+    """
+
+    ALL = "All"
+    NO_FV = "NoFV"
+    NO_TL = "NoTL"
+    NO_FV_TL = "NoFVTL"
+
+    @classmethod
+    def of(cls, name: str) -> "Variant":
+        """The variant called ``name``; ValueError for any other name."""
+        try:
+            return cls(name)
+        except ValueError:
+            raise ValueError(f"The 'variant' parameter must be one of {VARIANTS}. Got {name!r} instead.") from None
+
+    @property
+    def reads_fv(self) -> bool:
+        """The context holds the front-vehicle block."""
+        return self in (Variant.ALL, Variant.NO_TL)
+
+    @property
+    def reads_tl(self) -> bool:
+        """The context holds the traffic-light block."""
+        return self in (Variant.ALL, Variant.NO_FV)
+
+
+#: The variants' names, in the paper's order.
+VARIANTS: tuple[str, ...] = tuple(v.value for v in Variant)
 #: Elapsed time in a phase is capped here before standardising, s.
 ELAPSED_CAP = 120.0
 #: Size of the TL block of the context: G, Y, R, elapsed, no-data flag, behind-the-line flag.
@@ -68,21 +103,14 @@ def select_behind_line(d: torch.Tensor, behind: torch.Tensor, ahead: torch.Tenso
     return torch.where((d <= BEHIND_LINE).unsqueeze(-1), behind, ahead)
 
 
-def variant_blocks(variant: str) -> tuple[bool, bool]:
-    """``(uses_fv, uses_tl)`` of a context variant."""
-    if variant not in VARIANTS:
-        raise ValueError(f"The 'variant' parameter must be one of {VARIANTS}. Got {variant!r} instead.")
-    return variant in ("All", "NoTL"), variant in ("All", "NoFV")
-
-
 def dynamic_size(variant: str) -> int:
     """Number of dynamic context features (FV 3 where used, SL 1), the first columns of the context."""
-    return 3 * variant_blocks(variant)[0] + 1
+    return 3 * Variant.of(variant).reads_fv + 1
 
 
 def context_size(variant: str) -> int:
     """Number of context features C of ``variant``: FV 3 and TL 6 where used, SL 1 and TOD 2; ValueError if unknown."""
-    return dynamic_size(variant) + TL_FEATURES * variant_blocks(variant)[1] + 2
+    return dynamic_size(variant) + TL_FEATURES * Variant.of(variant).reads_tl + 2
 
 
 @dataclass(frozen=True)
@@ -153,7 +181,7 @@ class Normaliser:
 
     def context_fv(self, variant: str, fv_present: torch.Tensor, fv_range: torch.Tensor, fv_range_rate: torch.Tensor) -> torch.Tensor:
         """The FV block of the context ``(..., 3)`` (``(..., 0)`` for variants without it)."""
-        uses_fv, _ = variant_blocks(variant)
+        uses_fv = Variant.of(variant).reads_fv
         if not uses_fv:
             return fv_range.new_zeros(fv_range.shape + (0,))
         p = fv_present.to(fv_range.dtype)
@@ -165,7 +193,7 @@ class Normaliser:
         """The TL and TOD blocks ``(..., 6 + 2)`` or ``(..., 2)`` of a vehicle still before its stop
         line: known in advance over a whole forecast (through V2I), so a rollout computes them once and
         applies :meth:`behind_line` at every step."""
-        _, uses_tl = variant_blocks(variant)
+        uses_tl = Variant.of(variant).reads_tl
         tl_phase, tl_elapsed, tod = torch.broadcast_tensors(tl_phase, tl_elapsed, tod)
         parts = []
         if uses_tl:
@@ -185,7 +213,7 @@ class Normaliser:
 
         It reads only the context, so a loss weighted by it still has the conditional mean (or density)
         of the action given the policy's inputs as its minimiser (see ``TrainConfig.signal_weight``)."""
-        if not variant_blocks(variant)[1]:
+        if not Variant.of(variant).reads_tl:
             return context.new_zeros(context.shape[:-1])
         tl = context[..., dynamic_size(variant):dynamic_size(variant) + TL_FEATURES]  # G, Y, R, elapsed, ...
         elapsed = tl[..., 3] * self.elapsed_std + self.elapsed_mean
@@ -195,7 +223,7 @@ class Normaliser:
     def behind_static(variant: str, static: torch.Tensor) -> torch.Tensor:
         """``static`` (:meth:`context_static`, ``(..., C)``) as seen from behind the stop line: the TL
         block becomes zeros and the behind-the-line flag, the TOD block is kept."""
-        if not variant_blocks(variant)[1]:
+        if not Variant.of(variant).reads_tl:
             return static
         out = static.clone()
         out[..., :TL_FEATURES - 1] = 0.0
@@ -206,6 +234,6 @@ class Normaliser:
     def behind_line(cls, variant: str, static: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
         """``static`` with the behind-the-line encoding where ``d <= BEHIND_LINE`` (m): the vehicle has
         crossed its stop line. ``d`` broadcasts against ``static``'s leading dimensions."""
-        if not variant_blocks(variant)[1]:
+        if not Variant.of(variant).reads_tl:
             return static
         return select_behind_line(d, cls.behind_static(variant, static), static)

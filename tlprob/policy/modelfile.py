@@ -35,7 +35,8 @@ from tlprob.policy.networks import HEADS, PolicyConfig, PolicyNet
 
 #: Version 2: the TL block of the context has the behind-the-line flag (6 features instead of 5).
 #: Version 3: every variant's context has the stop-line block (needed deceleration) after the FV block.
-FORMAT_VERSION = 3
+#: Version 4: the deterministic head is named ``"det"`` in the config, as in the file names.
+FORMAT_VERSION = 4
 #: Largest JSON file read, bytes (the shipped configs are about 3 KB, a decision model under 1 KB).
 MAX_JSON_BYTES = 1_000_000
 #: Allowed hidden units of the LSTM and MLP layers (shipped: 24 and 48). The bound keeps the largest

@@ -17,9 +17,9 @@ from torch import nn
 from torch.nn import functional as F
 
 from tlprob.policy.distributions import GaussianMixture
-from tlprob.policy.features import Normaliser, context_size, variant_blocks
+from tlprob.policy.features import Normaliser, Variant, context_size
 
-HEADS = ("deterministic", "mdn")
+HEADS = ("det", "mdn")
 
 
 @dataclass(frozen=True)
@@ -28,7 +28,7 @@ class PolicyConfig:
 
     Attributes:
         variant: context variant, one of All, NoFV, NoTL, NoFVTL.
-        head: ``"deterministic"`` (MLP -> acceleration) or ``"mdn"`` (mixture density network).
+        head: ``"det"``, deterministic (MLP -> acceleration), or ``"mdn"`` (mixture density network).
         components: mixture components K of the MDN head.
         lstm_hidden: hidden units of each of the two LSTM layers.
         mlp_hidden: hidden units of the two MLP layers after the concatenation with the context.
@@ -44,7 +44,7 @@ class PolicyConfig:
     scale_floor: float = 0.05
 
     def __post_init__(self) -> None:
-        variant_blocks(self.variant)
+        Variant.of(self.variant)
         if self.head not in HEADS:
             raise ValueError(f"The 'head' parameter of PolicyConfig must be one of {HEADS}. Got {self.head!r} instead.")
         if self.components < 1 or (self.head == "mdn" and self.components < 2):
@@ -55,7 +55,7 @@ class PolicyConfig:
     @property
     def name(self) -> str:
         """File stem, e.g. ``mdn_NoFV``."""
-        return f"{'mdn' if self.head == 'mdn' else 'det'}_{self.variant}"
+        return f"{self.head}_{self.variant}"
 
     def to_dict(self) -> dict:
         """JSON-ready dict of the fields; ``PolicyConfig(**d)`` is the inverse."""
@@ -151,7 +151,7 @@ class PolicyNet(nn.Module):
             z = F.linear(h, w1[:, :self.config.lstm_hidden]) + projected
         z = F.silu(F.linear(F.silu(z), w2, b2))
         out = F.linear(z, w3, b3)  # the output standardisation is folded into (w3, b3)
-        if self.config.head == "deterministic":
+        if self.config.head == "det":
             return {"accel": out[..., 0]}
         logits, loc, raw_scale = out.chunk(3, dim=-1)
         return {"logits": logits, "loc": loc, "scale": self.config.scale_floor + self.normaliser.a_std * F.softplus(raw_scale)}
@@ -182,7 +182,7 @@ class PolicyNet(nn.Module):
             return cache[1]
         n = self.normaliser
         w3, b3 = lin[2].weight, lin[2].bias
-        if self.config.head == "deterministic":
+        if self.config.head == "det":
             w3, b3 = n.a_std * w3, n.a_std * b3 + n.a_mean
         else:
             K = self.config.components
@@ -201,7 +201,7 @@ class PolicyNet(nn.Module):
         """The action prior: a Gaussian mixture (MDN) or a point mass at the most probable action (MLP);
         arguments as for :meth:`head`."""
         out = self.head(h, context, projected, weights)
-        if self.config.head == "deterministic":
+        if self.config.head == "det":
             return dist.Delta(out["accel"])
         return GaussianMixture(out["logits"], out["loc"], out["scale"])
 
@@ -212,7 +212,7 @@ class PolicyNet(nn.Module):
     def mean_action(self, h: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
         """The most probable (MLP) or mean (MDN) acceleration, m/s²."""
         out = self.head(h, context)
-        if self.config.head == "deterministic":
+        if self.config.head == "det":
             return out["accel"]
         return (F.softmax(out["logits"], dim=-1) * out["loc"]).sum(-1)
 

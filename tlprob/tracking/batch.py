@@ -12,9 +12,9 @@ import numpy as np
 from scipy.special import log_ndtr
 
 from tlprob.tracking.kalman import TrackResult, check_measurements, project
-from tlprob.tracking.models import Model, censored_pseudo_measurement
+from tlprob.tracking.models import StateSpace, censored_pseudo_measurement
 
-def _transitions(model: Model, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _transitions(model: StateSpace, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``F, Q`` (B, dim, dim) for a vector of step lengths (cached per distinct step)."""
     uniq, inverse = np.unique(np.round(dt, 6), return_inverse=True)
     m = model.dim
@@ -24,7 +24,7 @@ def _transitions(model: Model, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return F, Q
 
 
-def _filter_batch(model: Model, t: np.ndarray, z: np.ndarray, valid: np.ndarray):
+def _filter_batch(model: StateSpace, t: np.ndarray, z: np.ndarray, valid: np.ndarray):
     """Forward pass over B padded tracks: t (B, L), z (B, L, 3), valid (B, L) (left-aligned)."""
     B, L = valid.shape
     m, H = model.dim, model.H
@@ -93,12 +93,12 @@ def _filter_batch(model: Model, t: np.ndarray, z: np.ndarray, valid: np.ndarray)
     return xs, Ps, Fs, Qs, rejected, start, loglik
 
 
-def _initial(model: Model, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _initial(model: StateSpace, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     x, P = zip(*(model.initial(row) for row in z))
     return np.stack(x), np.stack(P)
 
 
-def _smooth_batch(model: Model, xs, Ps, Fs, Qs, valid, start):
+def _smooth_batch(model: StateSpace, xs, Ps, Fs, Qs, valid, start):
     """Backward RTS pass (filterpy's rts_smoother, stretch by stretch between restarts)."""
     B, L = valid.shape
     eye = np.eye(model.dim)
@@ -116,7 +116,7 @@ def _smooth_batch(model: Model, xs, Ps, Fs, Qs, valid, start):
     return x_s, P_s
 
 
-def run_tracks(model: Model, times: list[np.ndarray], z: list[np.ndarray], smooth: bool = True,
+def run_tracks(model: StateSpace, times: list[np.ndarray], z: list[np.ndarray], smooth: bool = True,
                batch_size: int = 512, progress=None) -> list[TrackResult]:
     """Filter (and smooth) many tracks; the same results as :func:`run_track` on each.
 

@@ -23,7 +23,7 @@ from filterpy.kalman import KalmanFilter
 from scipy.special import log_ndtr
 
 from tlprob.errors import DataError
-from tlprob.tracking.models import Model, TrackerParams, censored_pseudo_measurement
+from tlprob.tracking.models import StateSpace, TrackerParams, censored_pseudo_measurement
 
 @dataclass
 class TrackResult:
@@ -61,7 +61,7 @@ def check_measurements(times: np.ndarray, z: np.ndarray, source: str = "track") 
         raise DataError("out_of_range", "a measurement is infinite", source=source, row=int(bad[0, 0]))
 
 
-def _start(model: Model, z: np.ndarray) -> KalmanFilter:
+def _start(model: StateSpace, z: np.ndarray) -> KalmanFilter:
     """A new filterpy filter initialised from measurement ``z``."""
     kf = KalmanFilter(dim_x=model.dim, dim_z=1)
     x0, P0 = model.initial(z)
@@ -69,7 +69,7 @@ def _start(model: Model, z: np.ndarray) -> KalmanFilter:
     return kf
 
 
-def _step(kf: KalmanFilter, model: Model, F: np.ndarray, Q: np.ndarray, z: np.ndarray,
+def _step(kf: KalmanFilter, model: StateSpace, F: np.ndarray, Q: np.ndarray, z: np.ndarray,
           streak: np.ndarray) -> tuple[np.ndarray, float]:
     """Predict with ``F, Q``, then update with each measured component of ``z`` in turn.
 
@@ -105,7 +105,7 @@ def _step(kf: KalmanFilter, model: Model, F: np.ndarray, Q: np.ndarray, z: np.nd
     return rejected, loglik
 
 
-def project(x: np.ndarray, model: Model) -> np.ndarray:
+def project(x: np.ndarray, model: StateSpace) -> np.ndarray:
     """Estimates (..., dim) clipped to what is physically possible (ego speed >= 0)."""
     if model.nonnegative_rate:
         x = x.copy()
@@ -113,7 +113,7 @@ def project(x: np.ndarray, model: Model) -> np.ndarray:
     return x
 
 
-def run_track(model: Model, times: np.ndarray, z: np.ndarray) -> TrackResult:
+def run_track(model: StateSpace, times: np.ndarray, z: np.ndarray) -> TrackResult:
     """Filter and smooth one track with filterpy.
 
     Args:
@@ -239,7 +239,7 @@ class OnlineTracker:
                                        ("fv_range", "fv_range_rate", None))
         return self
 
-    def _advance(self, key: str, model: Model, kf: KalmanFilter | None, dt: float | None, z: np.ndarray,
+    def _advance(self, key: str, model: StateSpace, kf: KalmanFilter | None, dt: float | None, z: np.ndarray,
                  names: tuple) -> KalmanFilter:
         if kf is None or dt is None:
             self._streak[key][:] = 0

@@ -98,25 +98,25 @@ class TrackerParams:
         """JSON-ready dict of the fields; ``TrackerParams(**d)`` is the inverse."""
         return asdict(self)
 
-    def ego(self) -> "Model":
-        """The ego tracker's :class:`Model`: ``[d, v, a]`` (and the GPS bias ``b``) with ``d' = -v``;
+    def ego(self) -> "StateSpace":
+        """The ego tracker's :class:`StateSpace`: ``[d, v, a]`` (and the GPS bias ``b``) with ``d' = -v``;
         GPS/IMU sigmas, censored speed kept >= 0."""
-        return Model(sign=-1.0, tau=self.ego_tau, accel_sigma=self.ego_accel_sigma, rate_noise=self.ego_rate_noise,
+        return StateSpace(sign=-1.0, tau=self.ego_tau, accel_sigma=self.ego_accel_sigma, rate_noise=self.ego_rate_noise,
                      sigmas=(self.d_sigma, self.v_sigma, self.a_sigma), gate=self.gate, reinit_after=self.reinit_after,
                      censor=self.censor_speed, init_accel_sigma=self.init_accel_sigma, nonnegative_rate=True,
                      bias_sigma=self.gps_bias_sigma, bias_tau=self.gps_bias_tau)
 
-    def lead(self) -> "Model":
-        """The lead tracker's :class:`Model`: ``[r, ṙ, a_r]`` with ``r' = ṙ``; radar range and range rate, a_r unmeasured."""
-        return Model(sign=1.0, tau=self.lead_tau, accel_sigma=self.lead_accel_sigma, rate_noise=self.lead_rate_noise,
+    def lead(self) -> "StateSpace":
+        """The lead tracker's :class:`StateSpace`: ``[r, ṙ, a_r]`` with ``r' = ṙ``; radar range and range rate, a_r unmeasured."""
+        return StateSpace(sign=1.0, tau=self.lead_tau, accel_sigma=self.lead_accel_sigma, rate_noise=self.lead_rate_noise,
                      sigmas=(self.range_sigma, self.range_rate_sigma, np.inf), gate=self.gate,
                      reinit_after=self.lead_reinit_after, censor=None, init_accel_sigma=self.init_accel_sigma,
                      nonnegative_rate=False)
 
 
 @dataclass(frozen=True)
-class Model:
-    """One tracker's model: ``x = [p, p', a]`` with ``dp/dt = sign · v``, and with ``bias_sigma > 0`` a
+class StateSpace:
+    """One tracker's linear-Gaussian state-space model: ``x = [p, p', a]`` with ``dp/dt = sign · v``, and with ``bias_sigma > 0`` a
     fourth component, a Gauss-Markov bias of the measured position (``z_p = p + b + e``).
 
     Attributes:
