@@ -5,6 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
+LINTED := tlprob tests benchmarks docs
 
 .PHONY: install demo test docs corpus models calibrated-report bench clean
 
@@ -13,6 +14,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet torch==2.13.0
 	$(BIN)/python -m pip install --quiet -e '.[sim,test,docs]'
+	$(BIN)/python -c "from tlprob.inference.fast import compile_ahead; compile_ahead()"
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -20,7 +22,10 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/tlprob demo --out out/demo
 
+# Lint and format check first (seconds), then the suite.
 test: $(STAMP)
+	$(BIN)/ruff check $(LINTED)
+	$(BIN)/ruff format --check $(LINTED)
 	$(BIN)/python -m pytest -n 2 -q $(PYTEST_ARGS)
 
 # The documentation site, built strict (warnings are errors) into out/site; tests/test_docs.py builds it too.

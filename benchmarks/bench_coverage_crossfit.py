@@ -50,15 +50,22 @@ def main() -> None:
     H = long.history_steps
     truth = long.truth(idx)
     truth = {"d": truth["d"][:, H:], "v": truth["v"][:, H:]}
-    phase = long.take(["tl_phase"], idx)["tl_phase"][:, H - 1:]
+    phase = long.take(["tl_phase"], idx)["tl_phase"][:, H - 1 :]
     onset = meta["t0"].to_numpy() + long.spec.grid.dt * (phase == int(Phase.Y)).argmax(1)
-    cycle = np.unique(np.column_stack([meta["run_id"].to_numpy(), meta["signal_group"].astype("category").cat.codes,
-                                       np.round(onset)]), axis=0, return_inverse=True)[1].ravel()
+    cycle = np.unique(
+        np.column_stack(
+            [meta["run_id"].to_numpy(), meta["signal_group"].astype("category").cat.codes, np.round(onset)]
+        ),
+        axis=0,
+        return_inverse=True,
+    )[1].ravel()
     request = causal_requests(corpus.tracks, long, idx)
     forecaster = Forecaster()
     d, v = [], []
     for lo in tqdm(range(0, len(idx), 40), desc="GYR forecasts", unit="batch"):
-        fc = forecaster.forecast(request.take(slice(lo, lo + 40)), horizon=15.0, n_particles=args.particles, seed=args.seed + lo)
+        fc = forecaster.forecast(
+            request.take(slice(lo, lo + 40)), horizon=15.0, n_particles=args.particles, seed=args.seed + lo
+        )
         d.append(fc.d)
         v.append(fc.v)
     samples = {"d": np.concatenate(d), "v": np.concatenate(v)}
@@ -73,8 +80,15 @@ def main() -> None:
             for level in LEVELS:
                 lo_, hi_ = recal.interval(samples[var][held], level)
                 hits[(var, level)][held] = (truth[var][held] >= lo_) & (truth[var][held] <= hi_)
-    out = {"corpus": args.corpus, "windows": len(idx), "runs": len(runs), "signal_cycles": int(cycle.max() + 1),
-           "particles": args.particles, "folds": args.folds, "levels": {}}
+    out = {
+        "corpus": args.corpus,
+        "windows": len(idx),
+        "runs": len(runs),
+        "signal_cycles": int(cycle.max() + 1),
+        "particles": args.particles,
+        "folds": args.folds,
+        "levels": {},
+    }
     members = [np.flatnonzero(cycle == c) for c in range(cycle.max() + 1)]
     per_fold_cycles = int(round(len(members) / args.folds))
     for (var, level), h in hits.items():
@@ -89,9 +103,14 @@ def main() -> None:
             "fold_worst_abs_deviation": [round(x, 4) for x in fold_worst],
             "chance_worst_abs_deviation_median": round(float(np.median(chance)), 4),
             "chance_worst_abs_deviation_90pct": round(float(np.quantile(chance, 0.9)), 4),
-            "chance_share_within_0.03": round(float(np.mean(np.array(chance) <= 0.03)), 3)}
-    np.savez_compressed(Path(args.corpus) / "crossfit_hits.npz", fold=fold, cycle=cycle,
-                        **{f"{var}_{level}": h for (var, level), h in hits.items()})
+            "chance_share_within_0.03": round(float(np.mean(np.array(chance) <= 0.03)), 3),
+        }
+    np.savez_compressed(
+        Path(args.corpus) / "crossfit_hits.npz",
+        fold=fold,
+        cycle=cycle,
+        **{f"{var}_{level}": h for (var, level), h in hits.items()},
+    )
     out["seconds"] = round(time.perf_counter() - started, 1)
     path = Path(__file__).parent / "results" / "coverage_crossfit.json"
     path.write_text(json.dumps(out, indent=2))

@@ -27,9 +27,14 @@ def bench_simulation() -> dict:
         sim_seconds += result.info["simulated_s"]
         steps += len(tr)
     wall = time.perf_counter() - started
-    return {"runs": len(runs), "wall_s": round(wall, 2), "recorded_vehicle_hours": round(vehicle_hours, 2),
-            "vehicle_hours_per_wall_minute": round(vehicle_hours / wall * 60.0, 1),
-            "simulated_s_per_wall_s": round(sim_seconds / wall, 1), "recorded_rows_per_s": round(steps / wall)}
+    return {
+        "runs": len(runs),
+        "wall_s": round(wall, 2),
+        "recorded_vehicle_hours": round(vehicle_hours, 2),
+        "vehicle_hours_per_wall_minute": round(vehicle_hours / wall * 60.0, 1),
+        "simulated_s_per_wall_s": round(sim_seconds / wall, 1),
+        "recorded_rows_per_s": round(steps / wall),
+    }
 
 
 def bench_windows() -> dict:
@@ -43,15 +48,25 @@ def bench_windows() -> dict:
     started = time.perf_counter()
     batch = windows.inputs(index=slice(0, 100_000))
     t_take = time.perf_counter() - started
-    return {"corpus_rows": len(corpus.tracks), "grid_rows": len(grid), "windows": len(windows),
-            "grid_s": round(t_grid, 2), "extract_s": round(t_win, 2),
-            "windows_per_s": round(len(windows) / (t_grid + t_win)),
-            "materialise_100k_windows_s": round(t_take, 3), "materialised_arrays": len(batch)}
+    return {
+        "corpus_rows": len(corpus.tracks),
+        "grid_rows": len(grid),
+        "windows": len(windows),
+        "grid_s": round(t_grid, 2),
+        "extract_s": round(t_win, 2),
+        "windows_per_s": round(len(windows) / (t_grid + t_win)),
+        "materialise_100k_windows_s": round(t_take, 3),
+        "materialised_arrays": len(batch),
+    }
 
 
 def main() -> None:
-    out = {"machine": platform.processor() or platform.machine(), "python": platform.python_version(),
-           "simulation": bench_simulation(), "windows": bench_windows()}
+    out = {
+        "machine": platform.processor() or platform.machine(),
+        "python": platform.python_version(),
+        "simulation": bench_simulation(),
+        "windows": bench_windows(),
+    }
     path = Path(__file__).parent / "results" / "data.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=2))

@@ -50,16 +50,21 @@ def naive_paper_loop(net, request, particles: int, steps: int, dt: float) -> np.
     H = request.d_hist.shape[1]
     out = np.empty((particles, steps))
     with torch.inference_mode():
-        static = net.normaliser.context_static(net.config.variant, torch.as_tensor(request.tl_phase[:, :steps]),
-                                               torch.as_tensor(request.tl_elapsed[:, :steps], dtype=torch.float32),
-                                               torch.as_tensor(request.tod[:, None], dtype=torch.float32))
+        static = net.normaliser.context_static(
+            net.config.variant,
+            torch.as_tensor(request.tl_phase[:, :steps]),
+            torch.as_tensor(request.tl_elapsed[:, :steps], dtype=torch.float32),
+            torch.as_tensor(request.tod[:, None], dtype=torch.float32),
+        )
         fv_none, fv_zero = torch.zeros(1, dtype=torch.bool), torch.zeros(1)
         for p in range(particles):
             d = torch.as_tensor(request.d_hist[:1], dtype=torch.float32)
             v = torch.as_tensor(request.v_hist[:1], dtype=torch.float32)
             for k in range(steps):
                 seq, _ = net.encode(net.normaliser.state(d[:, -H:], v[:, -H:]))
-                dynamic = net.normaliser.context_dynamic(net.config.variant, d[:, -1], v[:, -1], fv_none, fv_zero, fv_zero)
+                dynamic = net.normaliser.context_dynamic(
+                    net.config.variant, d[:, -1], v[:, -1], fv_none, fv_zero, fv_zero
+                )
                 ctx = torch.cat([dynamic, net.normaliser.behind_line(net.config.variant, static[:, k], d[:, -1])], -1)
                 a = net.distribution(seq[:, -1], ctx).sample()
                 d_new, v_new, _ = kinematics(d[:, -1], v[:, -1], a, dt)
@@ -79,16 +84,28 @@ def main() -> None:
     one = ForecastRequest.from_arrays(d, v, 8.0, x0_cov=np.diag([0.02, 0.003]), tl_phase=phase, tl_elapsed=elapsed)
     yellow_phase = np.where(np.arange(75) < 18, 1, 2)[None]  # yellow for 3.6 s from t0, then red
     yellow_elapsed = np.where(np.arange(75) < 18, 0.0, -3.6)[None] + dt * np.arange(75)[None]
-    deciding = ForecastRequest.from_arrays(d, v, 8.0, x0_cov=np.diag([0.02, 0.003]), tl_phase=yellow_phase,
-                                           tl_elapsed=yellow_elapsed)
-    many = ForecastRequest.from_arrays(np.repeat(d[None], 1000, 0), np.repeat(v[None], 1000, 0), np.full(1000, 8.0),
-                                       tl_phase=np.repeat(phase, 1000, 0), tl_elapsed=np.repeat(elapsed, 1000, 0))
+    deciding = ForecastRequest.from_arrays(
+        d, v, 8.0, x0_cov=np.diag([0.02, 0.003]), tl_phase=yellow_phase, tl_elapsed=yellow_elapsed
+    )
+    many = ForecastRequest.from_arrays(
+        np.repeat(d[None], 1000, 0),
+        np.repeat(v[None], 1000, 0),
+        np.full(1000, 8.0),
+        tl_phase=np.repeat(phase, 1000, 0),
+        tl_elapsed=np.repeat(elapsed, 1000, 0),
+    )
     results = {
         "particles_1000_x_5s_with_modes_ms": median_ms(lambda: f.forecast(one, n_particles=1000).modes(), 30),
-        "particles_1000_x_5s_with_modes_pyro_model_ms": median_ms(lambda: f.forecast(one, n_particles=1000, compiled=False).modes(), 30),
-        "particles_1000_x_5s_deciding_at_yellow_ms": median_ms(lambda: f.forecast(deciding, n_particles=1000).modes(), 30),
+        "particles_1000_x_5s_with_modes_pyro_model_ms": median_ms(
+            lambda: f.forecast(one, n_particles=1000, compiled=False).modes(), 30
+        ),
+        "particles_1000_x_5s_deciding_at_yellow_ms": median_ms(
+            lambda: f.forecast(deciding, n_particles=1000).modes(), 30
+        ),
         "particles_1000_x_15s_ms": median_ms(lambda: f.forecast(one, horizon=15.0, n_particles=1000), 10),
-        "particles_1000_x_15s_pyro_model_ms": median_ms(lambda: f.forecast(one, horizon=15.0, n_particles=1000, compiled=False), 10),
+        "particles_1000_x_15s_pyro_model_ms": median_ms(
+            lambda: f.forecast(one, horizon=15.0, n_particles=1000, compiled=False), 10
+        ),
         "deterministic_1_x_5s_ms": median_ms(lambda: f.most_probable(one), 200),
         "deterministic_1_x_5s_pyro_model_ms": median_ms(lambda: f.most_probable(one, compiled=False), 50),
         "deterministic_1000_x_5s_ms": median_ms(lambda: f.most_probable(many), 20),
@@ -98,13 +115,24 @@ def main() -> None:
     started = time.perf_counter()
     naive_paper_loop(mdn, one, 1000, 25, dt)
     results["naive_paper_loop_1000_x_5s_ms"] = (time.perf_counter() - started) * 1000
-    results["speedup_over_naive_loop"] = results["naive_paper_loop_1000_x_5s_ms"] / results["particles_1000_x_5s_with_modes_ms"]
-    results["speedup_of_kernel_over_pyro_model_1000_x_5s"] = (results["particles_1000_x_5s_with_modes_pyro_model_ms"]
-                                                              / results["particles_1000_x_5s_with_modes_ms"])
-    out = {"machine": platform.processor() or platform.machine(), "torch_threads": 1, "blas_threads": os.environ["OPENBLAS_NUM_THREADS"],
-           "targets_ms": {"particles_1000_x_5s_with_modes_ms": 30, "particles_1000_x_15s_ms": 100,
-                          "deterministic_1_x_5s_ms": 2, "deterministic_1000_x_5s_ms": 50},
-           "results": {k: round(v, 3) for k, v in results.items()}}
+    results["speedup_over_naive_loop"] = (
+        results["naive_paper_loop_1000_x_5s_ms"] / results["particles_1000_x_5s_with_modes_ms"]
+    )
+    results["speedup_of_kernel_over_pyro_model_1000_x_5s"] = (
+        results["particles_1000_x_5s_with_modes_pyro_model_ms"] / results["particles_1000_x_5s_with_modes_ms"]
+    )
+    out = {
+        "machine": platform.processor() or platform.machine(),
+        "torch_threads": 1,
+        "blas_threads": os.environ["OPENBLAS_NUM_THREADS"],
+        "targets_ms": {
+            "particles_1000_x_5s_with_modes_ms": 30,
+            "particles_1000_x_15s_ms": 100,
+            "deterministic_1_x_5s_ms": 2,
+            "deterministic_1000_x_5s_ms": 50,
+        },
+        "results": {k: round(v, 3) for k, v in results.items()},
+    }
     path = Path(__file__).parent / "results" / "forecast.json"
     path.write_text(json.dumps(out, indent=2))
     print(json.dumps(out, indent=2))

@@ -51,11 +51,15 @@ def coverage_at_5s(corpus, tracker: TrackerParams, forecaster: Forecaster) -> di
             continue
         es = sets[scenario]
         for lo in range(0, len(es.index), 50):
-            fc = forecaster.forecast(es.request.take(slice(lo, lo + 50)), horizon=es.horizon, n_particles=PARTICLES, seed=lo)
+            fc = forecaster.forecast(
+                es.request.take(slice(lo, lo + 50)), horizon=es.horizon, n_particles=PARTICLES, seed=lo
+            )
             for var, truth in (("d", es.truth_d), ("v", es.truth_v)):
-                hit = central_interval_coverage(getattr(fc, var), truth[lo:lo + 50], (0.9,))[0.9]
+                hit = central_interval_coverage(getattr(fc, var), truth[lo : lo + 50], (0.9,))[0.9]
                 hits[var].append(hit[:, -1])
-    return {var: float(np.concatenate(h).mean()) for var, h in hits.items()} | {"windows": int(sum(len(h) for h in hits["d"]))}
+    return {var: float(np.concatenate(h).mean()) for var, h in hits.items()} | {
+        "windows": int(sum(len(h) for h in hits["d"]))
+    }
 
 
 def main() -> None:
@@ -74,11 +78,15 @@ def main() -> None:
     for name, params in (("default (no bias state)", TrackerParams()), ("fitted (bias state)", fitted)):
         tracked, _ = track_corpus(test, params, progress=False)
         nees = nees_test(tracked)
-        result["trackers"][name] = {"nees": json.loads(nees.to_json(orient="index")),
-                                    "rmse": json.loads(rmse_table(tracked).to_json(orient="index")),
-                                    "coverage_90_at_5s": coverage_at_5s(biased, params, forecaster)}
+        result["trackers"][name] = {
+            "nees": json.loads(nees.to_json(orient="index")),
+            "rmse": json.loads(rmse_table(tracked).to_json(orient="index")),
+            "coverage_90_at_5s": coverage_at_5s(biased, params, forecaster),
+        }
         print(name, nees.round(3).to_string(), result["trackers"][name]["coverage_90_at_5s"], sep="\n")
-    result["embedded corpus (no bias), default tracker"] = {"coverage_90_at_5s": coverage_at_5s(corpus, TrackerParams(), forecaster)}
+    result["embedded corpus (no bias), default tracker"] = {
+        "coverage_90_at_5s": coverage_at_5s(corpus, TrackerParams(), forecaster)
+    }
     print(result["embedded corpus (no bias), default tracker"])
     out = Path(__file__).parent / "results" / "gps_bias.json"
     out.write_text(json.dumps(result, indent=2))

@@ -35,8 +35,9 @@ print(seconds, peak_kib / 1024, 0 if tracks is None else len(tracks))
 
 
 def _measure(path: Path | None) -> dict:
-    out = subprocess.run([sys.executable, "-c", _PROBE] + ([str(path)] if path else []), check=True, capture_output=True,
-                         text=True).stdout.split()
+    out = subprocess.run(
+        [sys.executable, "-c", _PROBE] + ([str(path)] if path else []), check=True, capture_output=True, text=True
+    ).stdout.split()
     return {"seconds": round(float(out[0]), 3), "peak_rss_mib": round(float(out[1]), 1), "rows": int(out[2])}
 
 
@@ -44,7 +45,9 @@ def _tracks(rows: int) -> pd.DataFrame:
     base = default_corpus().tracks.drop(columns=[c for c in default_corpus().tracks if c.endswith("_true")])
     copies = int(np.ceil(rows / len(base)))
     span = int(base.trip_id.max()) + 1
-    return pd.concat([base.assign(trip_id=base.trip_id + k * span) for k in range(copies)], ignore_index=True).iloc[:rows]
+    return pd.concat([base.assign(trip_id=base.trip_id + k * span) for k in range(copies)], ignore_index=True).iloc[
+        :rows
+    ]
 
 
 def main() -> None:

@@ -30,11 +30,18 @@ def main() -> None:
     config = EvaluationConfig()
     started = time.perf_counter()
     table = pass_stop(corpus, default_windows(corpus)[0], None, config, calibration, default_windows(calibration)[0])
-    result = {"config": config.to_dict(), "calibration_corpus": calibration.meta.get("spec", {}).get("seed"),
-              "seconds": time.perf_counter() - started, "splits": {}}
+    result = {
+        "config": config.to_dict(),
+        "calibration_corpus": calibration.meta.get("spec", {}).get("seed"),
+        "seconds": time.perf_counter() - started,
+        "splits": {},
+    }
     for split in ("test", "calibration test"):
         scores = passstop_scores(table, split)
-        result["splits"][split] = {"scores": json.loads(scores.to_json(orient="index")), "counts": passstop_counts(table, split)}
+        result["splits"][split] = {
+            "scores": json.loads(scores.to_json(orient="index")),
+            "counts": passstop_counts(table, split),
+        }
         print(f"\n{split}:\n{scores.round(4).to_string()}\n{result['splits'][split]['counts']}")
     out = Path(__file__).parent / "results" / "passstop.json"
     out.write_text(json.dumps(result, indent=2))

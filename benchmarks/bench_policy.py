@@ -23,8 +23,13 @@ def tl_aware_wins(score, head: str, scenarios=("R", "GY", "YR", "RG", "GYR")) ->
     """Per scenario (lower score is better): does the better TL-aware variant (All, NoFV) beat the better
     non-TL one (NoTL, NoFVTL) -- ``best`` -- and do both TL-aware variants beat both non-TL ones -- ``both``."""
     aware, blind = score[[f"{head}_All", f"{head}_NoFV"]], score[[f"{head}_NoTL", f"{head}_NoFVTL"]]
-    return {s: {"best": bool(aware.loc[s].min() < blind.loc[s].min()), "both": bool(aware.loc[s].max() < blind.loc[s].min())}
-            for s in scenarios}
+    return {
+        s: {
+            "best": bool(aware.loc[s].min() < blind.loc[s].min()),
+            "both": bool(aware.loc[s].max() < blind.loc[s].min()),
+        }
+        for s in scenarios
+    }
 
 
 def main() -> None:
@@ -45,11 +50,15 @@ def main() -> None:
     mse_mdn = table["mse"][[f"mdn_{v}" for v in VARIANTS]]  # of the MDN's mean action, for comparison
     checks = {"nll_mdn": tl_aware_wins(nll, "mdn"), "mse_det": tl_aware_wins(mse, "det")}
     out = {
-        "one_step_nll_mdn": nll.round(4).to_dict(orient="index"), "one_step_mse_det": mse.round(4).to_dict(orient="index"),
+        "one_step_nll_mdn": nll.round(4).to_dict(orient="index"),
+        "one_step_mse_det": mse.round(4).to_dict(orient="index"),
         "one_step_mse_mdn_mean": mse_mdn.round(4).to_dict(orient="index"),
-        "windows": table["n"].iloc[:, 0].astype(int).to_dict() if table["n"].ndim > 1 else table["n"].astype(int).to_dict(),
+        "windows": table["n"].iloc[:, 0].astype(int).to_dict()
+        if table["n"].ndim > 1
+        else table["n"].astype(int).to_dict(),
         "tl_aware_beats_non_tl": checks,
-        "dilemma_mdn_All": dilemma_mixtures(models["mdn_All"], short), "dilemma_mdn_NoFV": dilemma_mixtures(models["mdn_NoFV"], short),
+        "dilemma_mdn_All": dilemma_mixtures(models["mdn_All"], short),
+        "dilemma_mdn_NoFV": dilemma_mixtures(models["mdn_NoFV"], short),
         "training_seconds": {k: round(sum(h["seconds"] for h in m["metrics"]["history"]), 1) for k, m in meta.items()},
         "epochs": {k: m["metrics"]["epochs_run"] for k, m in meta.items()},
     }
@@ -59,7 +68,20 @@ def main() -> None:
     print("one-step NLL (MDN, nats):\n", nll.round(3).to_string())
     print("one-step MSE (deterministic, (m/s²)²):\n", mse.round(4).to_string())
     print("one-step MSE (MDN mean action, (m/s²)²):\n", mse_mdn.round(4).to_string())
-    print(json.dumps({k: out[k] for k in ("tl_aware_beats_non_tl", "dilemma_mdn_All", "dilemma_mdn_NoFV", "training_seconds_total_single_process")}, indent=2))
+    print(
+        json.dumps(
+            {
+                k: out[k]
+                for k in (
+                    "tl_aware_beats_non_tl",
+                    "dilemma_mdn_All",
+                    "dilemma_mdn_NoFV",
+                    "training_seconds_total_single_process",
+                )
+            },
+            indent=2,
+        )
+    )
 
 
 if __name__ == "__main__":

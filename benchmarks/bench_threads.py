@@ -1,4 +1,4 @@
-"""Forecasting under load: two processes forecasting at once, with the forecaster's threads at 1 or as the process has them.
+"""Forecasting under load: two processes at once, with the forecaster's threads at 1 or as the process has them.
 
 Run: ``.venv/bin/python benchmarks/bench_threads.py`` (or ``make bench``); writes
 ``benchmarks/results/threads.json``.
@@ -37,8 +37,10 @@ print((time.perf_counter() - started) / 20 * 1e3)
 
 
 def _ms_per_forecast(threads: str, path: str, processes: int) -> list[float]:
-    procs = [subprocess.Popen([sys.executable, "-c", _WORKER, threads, path], stdout=subprocess.PIPE, text=True)
-             for _ in range(processes)]
+    procs = [
+        subprocess.Popen([sys.executable, "-c", _WORKER, threads, path], stdout=subprocess.PIPE, text=True)
+        for _ in range(processes)
+    ]
     return [round(float(p.communicate()[0]), 2) for p in procs]
 
 
@@ -46,12 +48,16 @@ def main() -> None:
     result = {"cores": os.cpu_count(), "unit": "ms per forecast (1 vehicle, 1000 particles, 5 s)"}
     for path in ("kernel", "pyro"):
         for threads in ("1", "None"):
-            row = {"alone": _ms_per_forecast(threads, path, 1)[0], "two_processes_at_once": _ms_per_forecast(threads, path, 2)}
+            row = {
+                "alone": _ms_per_forecast(threads, path, 1)[0],
+                "two_processes_at_once": _ms_per_forecast(threads, path, 2),
+            }
             result[f"{path}_threads_{threads}"] = row
             print(path, threads, row, flush=True)
         one, default = result[f"{path}_threads_1"], result[f"{path}_threads_None"]
         result[f"{path}_slowdown_under_load_without_the_limit"] = round(
-            sum(default["two_processes_at_once"]) / sum(one["two_processes_at_once"]), 1)
+            sum(default["two_processes_at_once"]) / sum(one["two_processes_at_once"]), 1
+        )
     out = Path(__file__).parent / "results" / "threads.json"
     out.write_text(json.dumps(result, indent=2))
     print(json.dumps(result, indent=1))

@@ -69,21 +69,33 @@ def main() -> None:
         ref_rows += len(g)
         lead = g[g["fv_present"]]
         if len(lead) > 1:
-            run_track(params.lead(), lead["time"].to_numpy(),
-                      np.column_stack([lead["fv_range"], lead["fv_range_rate"], np.full(len(lead), np.nan)]))
+            run_track(
+                params.lead(),
+                lead["time"].to_numpy(),
+                np.column_stack([lead["fv_range"], lead["fv_range_rate"], np.full(len(lead), np.nan)]),
+            )
             ref_rows += len(lead)
     ref_s = time.perf_counter() - started
 
     out = {
-        "split": "test", "trips": int(test["trip_id"].nunique()), "rows": len(test),
-        "rmse": {q: {k: round(v, 4) for k, v in row.items()} for q, row in table.round(4).to_dict(orient="index").items()},
+        "split": "test",
+        "trips": int(test["trip_id"].nunique()),
+        "rows": len(test),
+        "rmse": {
+            q: {k: round(v, 4) for k, v in row.items()} for q, row in table.round(4).to_dict(orient="index").items()
+        },
         "units": {"d": "m", "v": "m/s", "a": "m/s^2", "fv_range": "m", "fv_range_rate": "m/s"},
         "savitzky_golay_choice": {q: vars(c) for q, c in choices.items()},
-        "smoother_beats_savgol": {q: bool(table.loc[q, "rts smoother"] < table.loc[q, "savitzky-golay"]) for q in table.index},
+        "smoother_beats_savgol": {
+            q: bool(table.loc[q, "rts smoother"] < table.loc[q, "savitzky-golay"]) for q in table.index
+        },
         "nees": consistency.round(4).to_dict(orient="index"),
         "report": str(report),
-        "throughput": {"vectorised_steps_per_s": round(samples / batch_s), "filterpy_steps_per_s": round(ref_rows / ref_s),
-                       "speed_ratio": round((samples / batch_s) / (ref_rows / ref_s), 1)},
+        "throughput": {
+            "vectorised_steps_per_s": round(samples / batch_s),
+            "filterpy_steps_per_s": round(ref_rows / ref_s),
+            "speed_ratio": round((samples / batch_s) / (ref_rows / ref_s), 1),
+        },
         "params": params.to_dict(),
     }
     path = Path(__file__).parent / "results" / "tracking.json"

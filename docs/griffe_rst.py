@@ -24,7 +24,7 @@ RULE = re.compile(r"^(\s*)(=+)((?:\s+=+)+)\s*$")
 def _role(match: re.Match) -> str:
     text = match[1]
     if "<" in text and text.endswith(">"):  # `Text <target>`
-        return f"`{text[:text.index('<')].strip()}`"
+        return f"`{text[: text.index('<')].strip()}`"
     if text.startswith("~"):
         return f"`{text[1:].rsplit('.', 1)[-1]}`"
     return f"`{text}`"
@@ -52,9 +52,9 @@ def _bounds(line: str, spans: list[tuple[int, int]]) -> list[int]:
 
 def _table(lines: list[str], indent: str) -> list[str]:
     """An RST simple table (rule, header, rule, rows, rule) as a Markdown table."""
-    rule = lines[0][len(indent):]
+    rule = lines[0][len(indent) :]
     spans = [(m.start(), m.end()) for m in re.finditer(r"=+", rule)]
-    body = [ln[len(indent):] if ln.startswith(indent) else ln.lstrip() for ln in lines[1:-1]]
+    body = [ln[len(indent) :] if ln.startswith(indent) else ln.lstrip() for ln in lines[1:-1]]
     rows: list[list[str]] = []
     header: list[str] | None = None
     for ln in body:
@@ -109,7 +109,7 @@ def rst_to_markdown(text: str) -> str:
             if len(rules) == 3:
                 if out and out[-1].strip():
                     out.append("")
-                out += _table(lines[i:rules[2] + 1], indent)
+                out += _table(lines[i : rules[2] + 1], indent)
                 out.append("")
                 i = rules[2] + 1
                 continue
@@ -117,7 +117,7 @@ def rst_to_markdown(text: str) -> str:
             indent = line[:depth]
             block = []
             while i < len(lines) and lines[i].strip() and lines[i].startswith(indent):
-                block.append(lines[i][len(indent):])
+                block.append(lines[i][len(indent) :])
                 i += 1
             # under a Google section's title ("Example:") its content follows at once
             heading = out and re.fullmatch(r"\s*[A-Z][A-Za-z ]*:", out[-1])

@@ -39,8 +39,11 @@ MINUS = "\u2212"
 #: The results pages: page, the JSON files it renders (stems), and the command that writes them.
 RESULT_PAGES: tuple[tuple[str, tuple[str, ...], str], ...] = (
     ("results/policy.md", ("policy",), "python benchmarks/bench_policy.py"),
-    ("results/policy-seeds.md", ("policy_seeds", "policy_seeds_calibration"),
-     "python benchmarks/bench_policy_seeds.py"),
+    (
+        "results/policy-seeds.md",
+        ("policy_seeds", "policy_seeds_calibration"),
+        "python benchmarks/bench_policy_seeds.py",
+    ),
     ("results/forecast.md", ("forecast",), "python benchmarks/bench_forecast.py"),
     ("results/threads.md", ("threads",), "python benchmarks/bench_threads.py"),
     ("results/tracking.md", ("tracking",), "python benchmarks/bench_tracking.py"),
@@ -116,20 +119,29 @@ def code_facts() -> Data:
             options.append({"flag": flag, "required": action.required, "default": default, "help": text})
         commands.append({"name": name, "help": helps.get(name, ""), "usage": usage, "options": options})
     meta = json.loads((default_corpus_path() / "meta.json").read_text(encoding="utf-8"))
-    return _wrap({
-        "track_columns": [{"name": c.name, "kind": c.kind, "unit": c.unit, "required": c.required,
-                           "description": c.description} for c in TRACK_COLUMNS],
-        "truth_quantities": list(TRUTH_QUANTITIES),
-        "signal_columns": list(SIGNAL_COLUMNS),
-        "rules": dict(RULES),
-        "phases": list(PHASE_CODES),
-        "bounds": {k: list(v) for k, v in BOUNDS.items()},
-        "unit_ratio_tolerance": UNIT_RATIO_TOLERANCE,
-        "grid": {"dt": DEFAULT_GRID.dt, "history_s": DEFAULT_GRID.history_s, "horizon_s": DEFAULT_GRID.horizon_s,
-                 "long_horizon_s": DEFAULT_GRID.long_horizon_s, "max_horizon_s": DEFAULT_GRID.max_horizon_s},
-        "commands": commands,
-        "corpus": meta,
-    })
+    return _wrap(
+        {
+            "track_columns": [
+                {"name": c.name, "kind": c.kind, "unit": c.unit, "required": c.required, "description": c.description}
+                for c in TRACK_COLUMNS
+            ],
+            "truth_quantities": list(TRUTH_QUANTITIES),
+            "signal_columns": list(SIGNAL_COLUMNS),
+            "rules": dict(RULES),
+            "phases": list(PHASE_CODES),
+            "bounds": {k: list(v) for k, v in BOUNDS.items()},
+            "unit_ratio_tolerance": UNIT_RATIO_TOLERANCE,
+            "grid": {
+                "dt": DEFAULT_GRID.dt,
+                "history_s": DEFAULT_GRID.history_s,
+                "horizon_s": DEFAULT_GRID.horizon_s,
+                "long_horizon_s": DEFAULT_GRID.long_horizon_s,
+                "max_horizon_s": DEFAULT_GRID.max_horizon_s,
+            },
+            "commands": commands,
+            "corpus": meta,
+        }
+    )
 
 
 def const(name: str):
@@ -212,8 +224,16 @@ def table(header: list[str], rows: list[list[Any]]) -> str:
     return "\n".join(lines)
 
 
-def scenario_table(values, columns, digits: int = 4, corner: str = "", names=None, sd=None, best: str | None = "min",
-                   scenarios=SCENARIOS) -> str:
+def scenario_table(
+    values,
+    columns,
+    digits: int = 4,
+    corner: str = "",
+    names=None,
+    sd=None,
+    best: str | None = "min",
+    scenarios=SCENARIOS,
+) -> str:
     """Scenario rows by model columns of ``values[scenario][column]``, the best of each row in bold.
 
     ``sd``: a second mapping of the same shape, shown as ``mean ± sd``; ``names``: column headings.
@@ -244,8 +264,11 @@ def gap_table(seeds) -> str:
         pick = min(row[v] for v in VARIANTS)
         pair, gap = worst_gap(seeds.mean, seeds.tl_aware_minus_non_tl, s)
         a, b = pair.split("-")
-        rows.append([s] + [bold(num(row[v]), row[v] == pick) for v in VARIANTS]
-                    + [f"{a} − {b} {signed(gap['mean'])} {ci(gap['ci95'])}"])
+        rows.append(
+            [s]
+            + [bold(num(row[v]), row[v] == pick) for v in VARIANTS]
+            + [f"{a} − {b} {signed(gap['mean'])} {ci(gap['ci95'])}"]
+        )
     header = ["MSE, (m/s²)², mean of seeds"] + [f"det_{v}" for v in VARIANTS] + ["worst TL-aware − best non-TL, 95 %"]
     return table(header, rows)
 
@@ -290,10 +313,14 @@ def codes(items) -> str:
 def schema_table() -> str:
     """The tracks table's columns, from ``tlprob.data.schema.TRACK_COLUMNS``."""
     facts = code_facts()
-    rows = [[f"`{c.name}`", c.unit or "–", c.kind, "yes" if c.required else "no", c.description]
-            for c in facts.track_columns]
-    rows += [[f"`{q}_true`", "as `" + q + "`", "float", "no", f"noise-free truth of `{q}` (simulated data)"]
-             for q in facts.truth_quantities]
+    rows = [
+        [f"`{c.name}`", c.unit or "–", c.kind, "yes" if c.required else "no", c.description]
+        for c in facts.track_columns
+    ]
+    rows += [
+        [f"`{q}_true`", "as `" + q + "`", "float", "no", f"noise-free truth of `{q}` (simulated data)"]
+        for q in facts.truth_quantities
+    ]
     return table(["column", "unit", "type", "required", "meaning"], rows)
 
 
@@ -305,8 +332,10 @@ def rules_table() -> str:
 def bounds_table() -> str:
     """The physical range of each checked column, from ``tlprob.data.schema.BOUNDS``."""
     units = {c.name: c.unit for c in code_facts().track_columns}
-    return table(["column", "lowest", "highest", "unit"],
-                 [[f"`{k}`", f"{lo:g}", f"{hi:g}", units.get(k, "")] for k, (lo, hi) in code_facts().bounds.items()])
+    return table(
+        ["column", "lowest", "highest", "unit"],
+        [[f"`{k}`", f"{lo:g}", f"{hi:g}", units.get(k, "")] for k, (lo, hi) in code_facts().bounds.items()],
+    )
 
 
 def _plain(text: str) -> str:
@@ -320,10 +349,14 @@ def cli_reference() -> str:
     """Every ``tlprob`` subcommand with its options, from ``tlprob.cli.build_parser``."""
     parts = []
     for c in code_facts().commands:
-        rows = [[f"`{o.flag}`", "yes" if o.required else "", f"`{o.default}`" if o.default != "" else "",
-                 _plain(o.help)] for o in c.options]
-        parts.append(f"### tlprob {c.name}\n\n{c.help[:1].upper() + c.help[1:]}.\n\n"
-                     + table(["argument", "required", "default", "what"], rows))
+        rows = [
+            [f"`{o.flag}`", "yes" if o.required else "", f"`{o.default}`" if o.default != "" else "", _plain(o.help)]
+            for o in c.options
+        ]
+        parts.append(
+            f"### tlprob {c.name}\n\n{c.help[:1].upper() + c.help[1:]}.\n\n"
+            + table(["argument", "required", "default", "what"], rows)
+        )
     return "\n\n".join(parts)
 
 
@@ -338,9 +371,33 @@ def results_index(data) -> str:
 
 
 # --------------------------------------------------------------------------- rendering
-HELPERS = {f.__name__: f for f in (
-    num, signed, pct, pct_change, ci, thousands, bold, table, scenario_table, worst_gap, gap_table, flips, which,
-    per_variant, listing, codes, const, schema_table, rules_table, bounds_table, cli_reference, results_index)}
+HELPERS = {
+    f.__name__: f
+    for f in (
+        num,
+        signed,
+        pct,
+        pct_change,
+        ci,
+        thousands,
+        bold,
+        table,
+        scenario_table,
+        worst_gap,
+        gap_table,
+        flips,
+        which,
+        per_variant,
+        listing,
+        codes,
+        const,
+        schema_table,
+        rules_table,
+        bounds_table,
+        cli_reference,
+        results_index,
+    )
+}
 
 
 def environment() -> jinja2.Environment:
@@ -352,8 +409,12 @@ def environment() -> jinja2.Environment:
 
 def render(markdown: str, data: Data | None = None) -> str:
     """Render one page's Markdown with the results ``data`` (default: the files) and the code facts."""
-    context = {"r": load_results() if data is None else data, "code": code_facts(), "SCENARIOS": SCENARIOS,
-               "VARIANTS": VARIANTS}
+    context = {
+        "r": load_results() if data is None else data,
+        "code": code_facts(),
+        "SCENARIOS": SCENARIOS,
+        "VARIANTS": VARIANTS,
+    }
     return environment().from_string(markdown).render(**context)
 
 

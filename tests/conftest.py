@@ -35,13 +35,26 @@ def synthetic_tracks(n_trips: int = 3, steps: int = 120, dt: float = 0.1, seed: 
         v = np.maximum(0.0, 14.0 - 1.0 * np.arange(steps) * dt + 0.05 * rng.standard_normal(steps))
         d = 120.0 - np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)])
         present = np.arange(steps) < steps // 2
-        rows.append(pd.DataFrame({
-            "trip_id": 100 + k, "run_id": 1, "vehicle_id": 7 + k, "signal_group": "E", "time": t,
-            "d": d, "v": v, "a": np.gradient(v, dt), "fv_present": present,
-            "fv_range": np.where(present, 30.0 - 0.2 * np.arange(steps) * dt, np.nan),
-            "fv_range_rate": np.where(present, -0.2, np.nan),
-            "tl_phase": "R", "tl_elapsed": 5.0 + t - t[0], "tod": 8.0 + t / 3600.0,
-        }))
+        rows.append(
+            pd.DataFrame(
+                {
+                    "trip_id": 100 + k,
+                    "run_id": 1,
+                    "vehicle_id": 7 + k,
+                    "signal_group": "E",
+                    "time": t,
+                    "d": d,
+                    "v": v,
+                    "a": np.gradient(v, dt),
+                    "fv_present": present,
+                    "fv_range": np.where(present, 30.0 - 0.2 * np.arange(steps) * dt, np.nan),
+                    "fv_range_rate": np.where(present, -0.2, np.nan),
+                    "tl_phase": "R",
+                    "tl_elapsed": 5.0 + t - t[0],
+                    "tod": 8.0 + t / 3600.0,
+                }
+            )
+        )
     return pd.concat(rows, ignore_index=True)
 
 

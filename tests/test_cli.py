@@ -38,8 +38,20 @@ def test_simulate_writes_a_loadable_corpus(small_corpus):
 
 def test_simulate_is_deterministic(small_corpus, tmp_path):
     out, _ = small_corpus
-    _tlprob("simulate", "--out", str(tmp_path / "again"), "--runs", "2", "--duration", "120", "--seed", "5",
-            "--workers", "2", "--quiet")
+    _tlprob(
+        "simulate",
+        "--out",
+        str(tmp_path / "again"),
+        "--runs",
+        "2",
+        "--duration",
+        "120",
+        "--seed",
+        "5",
+        "--workers",
+        "2",
+        "--quiet",
+    )
     a, b = pd.read_parquet(out / "tracks.parquet"), pd.read_parquet(tmp_path / "again" / "tracks.parquet")
     pd.testing.assert_frame_equal(a, b)
 

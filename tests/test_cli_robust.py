@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+from tlprob.inference.fast import COMPILING
+
 ROOT = Path(__file__).resolve().parents[1]
 TRIP, SIGNALS = ROOT / "examples" / "trip.csv", ROOT / "examples" / "signals.csv"
 FORECAST = f"forecast {TRIP} --signals {SIGNALS}"
@@ -63,7 +65,10 @@ REFUSALS = [
     ("train --out {tmp}/afile", "not a directory"),
     ("train --work {tmp}/afile/work", "not a directory"),
     ("train --work {tmp}/work --variants All --heads det --resume --seed 1", "seed=0, not seed=1"),
-    ("train --work {tmp}/work --variants All --heads det --resume --signal-weight 2", "signal_weight=6.0, not signal_weight=2.0"),
+    (
+        "train --work {tmp}/work --variants All --heads det --resume --signal-weight 2",
+        "signal_weight=6.0, not signal_weight=2.0",
+    ),
     ("train --work {tmp}/work --variants All --heads det --resume --epochs 20", "epochs=10, not epochs=20"),
     ("evaluate --max-windows 0", "--max-windows"),
     ("evaluate --prob-windows 0", "--prob-windows"),
@@ -134,9 +139,15 @@ def _scratch(tmp: Path) -> None:
     (tmp / "empty" / "tracks.csv").write_text(TRIP.read_text().splitlines()[0] + "\n")
     checkpoint = tmp / "work" / "det_All" / "epoch-0"
     checkpoint.mkdir(parents=True)
-    (checkpoint / "state.json").write_text(json.dumps({
-        "config": PolicyConfig(variant="All", head="det").to_dict(),
-        "train": TrainConfig().for_head("det").to_dict(), "epoch": 0}))
+    (checkpoint / "state.json").write_text(
+        json.dumps(
+            {
+                "config": PolicyConfig(variant="All", head="det").to_dict(),
+                "train": TrainConfig().for_head("det").to_dict(),
+                "epoch": 0,
+            }
+        )
+    )
 
 
 @pytest.fixture(scope="module")
@@ -146,17 +157,20 @@ def refusals(tmp_path_factory):
     _scratch(tmp)
     unwritable = _unwritable(tmp)
     argvs = [line.format(tmp=tmp, unwritable=unwritable).split() for line, _ in REFUSALS]
-    done = subprocess.run([sys.executable, "-c", RUNNER], input=json.dumps(argvs), capture_output=True, text=True,
-                          timeout=300, cwd=tmp)
+    done = subprocess.run(
+        [sys.executable, "-c", RUNNER], input=json.dumps(argvs), capture_output=True, text=True, timeout=300, cwd=tmp
+    )
     assert done.returncode == 0, done.stderr
     return {line: result for (line, _), result in zip(REFUSALS, json.loads(done.stdout))}
 
 
 def assert_refused(status: int, stderr: str, fragment: str) -> None:
-    """Exit status 2 and one line ``tlprob: error: ...`` holding ``fragment`` on stderr, no traceback."""
-    lines = [line for line in stderr.splitlines() if line.strip()]
-    assert status == 2 and len(lines) == 1 and lines[0].startswith("tlprob: error: ") and "Traceback" not in stderr, \
+    """Exit status 2 and one line ``tlprob: error: ...`` holding ``fragment`` on stderr, no traceback (beside
+    the one-time notice of a cold numba cache, which is not an error)."""
+    lines = [line for line in stderr.splitlines() if line.strip() and not line.endswith(COMPILING)]
+    assert status == 2 and len(lines) == 1 and lines[0].startswith("tlprob: error: ") and "Traceback" not in stderr, (
         f"exit {status}:\n{stderr}"
+    )
     assert fragment in lines[0], lines[0]
 
 
@@ -186,8 +200,13 @@ def test_a_full_disk_is_one_line_and_keeps_the_earlier_forecast(tmp_path):
     out = tmp_path / "f.nc"
     out.write_bytes(b"an earlier forecast")
     limit = lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (50_000, 50_000))  # the forecast is about 300 kB
-    done = subprocess.run([sys.executable, "-m", "tlprob.cli", *FORECAST.split(), "--out", str(out)], capture_output=True,
-                          text=True, timeout=300, preexec_fn=limit)
+    done = subprocess.run(
+        [sys.executable, "-m", "tlprob.cli", *FORECAST.split(), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        preexec_fn=limit,
+    )
     assert_refused(done.returncode, done.stderr, "File too large")
     assert out.read_bytes() == b"an earlier forecast" and sorted(p.name for p in tmp_path.iterdir()) == ["f.nc"]
 
@@ -214,7 +233,11 @@ def _busy_workers(parent: int, count: int, cpu_s: float, timeout: float = 120.0)
         for stat_file in Path("/proc").glob("[0-9]*/stat"):
             pid = int(stat_file.parent.name)
             stat = _stat(pid)
-            if stat is not None and int(stat[1]) == parent and b"--multiprocessing-fork" in Path(f"/proc/{pid}/cmdline").read_bytes():
+            if (
+                stat is not None
+                and int(stat[1]) == parent
+                and b"--multiprocessing-fork" in Path(f"/proc/{pid}/cmdline").read_bytes()
+            ):
                 workers.append((pid, (int(stat[11]) + int(stat[12])) / os.sysconf("SC_CLK_TCK")))
         if len(workers) == count and all(cpu >= cpu_s for _, cpu in workers):
             return [pid for pid, _ in workers]
@@ -225,9 +248,25 @@ def _busy_workers(parent: int, count: int, cpu_s: float, timeout: float = 120.0)
 @pytest.mark.skipif(sys.platform != "linux", reason="reads /proc")
 def test_killed_simulate_takes_its_workers_along(tmp_path):
     # two runs of 50 min of departures: each takes a worker far longer than the test waits
-    proc = subprocess.Popen([sys.executable, "-m", "tlprob.cli", "simulate", "--out", str(tmp_path / "sim"), "--runs", "2",
-                             "--duration", "3000", "--workers", "2", "--quiet"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tlprob.cli",
+            "simulate",
+            "--out",
+            str(tmp_path / "sim"),
+            "--runs",
+            "2",
+            "--duration",
+            "3000",
+            "--workers",
+            "2",
+            "--quiet",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     workers = []
     try:
         workers = _busy_workers(proc.pid, count=2, cpu_s=2.0)

@@ -56,7 +56,7 @@ def test_measurement_noise_matches_the_documented_sigmas(corpus):
     for q in ("d", "a", "fv_range", "fv_range_rate"):
         err = (tr[q] - tr[f"{q}_true"]).dropna()
         assert abs(err.mean()) < 0.01 and err.std() == pytest.approx(noise.sigma(q), rel=0.03), q
-    err_v = (tr.loc[moving, "v"] - tr.loc[moving, "v_true"])
+    err_v = tr.loc[moving, "v"] - tr.loc[moving, "v_true"]
     assert err_v.std() == pytest.approx(noise.v_sigma, rel=0.03) and (tr["v"] >= 0).all()
 
 
@@ -108,6 +108,7 @@ def test_a_run_regenerates_identically(corpus):
             assert np.array_equal(a, b), col
     shipped_sig = corpus.signals.to_frame().query("run_id == @run_id").reset_index(drop=True)
     from tlprob.data import SignalTimeline
+
     regen_sig = SignalTimeline.from_frame(signals).to_frame()
     pd.testing.assert_frame_equal(shipped_sig, regen_sig, check_dtype=False, check_categorical=False)
 

@@ -13,8 +13,15 @@ from scipy.special import expit
 from tlprob import DataError, Forecaster, ForecastRequest
 from tlprob.data.events import EventSpec, yellow_onset_events
 from tlprob.data.schema import Phase
-from tlprob.policy.decision import (FEATURES, REMAINING_CAP, TTS_CAP, StopDecisionModel, decision_features, fit_logistic,
-                                    yellow_remaining)
+from tlprob.policy.decision import (
+    FEATURES,
+    REMAINING_CAP,
+    TTS_CAP,
+    StopDecisionModel,
+    decision_features,
+    fit_logistic,
+    yellow_remaining,
+)
 
 G, Y, R = int(Phase.G), int(Phase.Y), int(Phase.R)
 
@@ -27,7 +34,11 @@ def test_yellow_samples_follow_each_event_through_the_yellow(corpus):
     assert first[onsets.columns].equals(onsets)  # the onset rows are the events themselves
     later = samples[samples["elapsed"] > 0]
     assert len(later) > len(onsets)  # most events are sampled again while the light is yellow
-    assert (later["elapsed"] < later["yellow"]).all() and (later["d"] > 0).all() and (later["v"] > EventSpec().min_speed).all()
+    assert (
+        (later["elapsed"] < later["yellow"]).all()
+        and (later["d"] > 0).all()
+        and (later["v"] > EventSpec().min_speed).all()
+    )
     steps = later["elapsed"] / 0.4
     assert np.abs(steps - steps.round()).max() < 0.15 / 0.4  # on the 0.4 s raster, up to the sample gap
     assert (samples.groupby(["trip_id", "t_onset"])["stop"].nunique() == 1).all()  # one outcome per event
@@ -123,8 +134,9 @@ def _request(d0, v0, phases, F=40, n=10, dt=0.2):
     for ph, k0, e0 in phases:
         phase[0, k0:] = ph
         elapsed[0, k0:] = e0 + dt * np.arange(F - k0)
-    return ForecastRequest.from_arrays(d, np.full(n, v0), 17.0, x0_cov=np.diag([0.02, 0.003]), tl_phase=phase,
-                                       tl_elapsed=elapsed)
+    return ForecastRequest.from_arrays(
+        d, np.full(n, v0), 17.0, x0_cov=np.diag([0.02, 0.003]), tl_phase=phase, tl_elapsed=elapsed
+    )
 
 
 def test_a_deciding_driver_stops_with_the_decision_models_probability():
@@ -145,12 +157,17 @@ def test_a_deciding_driver_stops_with_the_decision_models_probability():
     np.testing.assert_array_equal(again.d, result.d)  # same seed, same particles
     # the rollout's own mode shares without the decision model
     alone = Forecaster(decision=False).forecast(yellow, horizon=8.0, n_particles=4000, seed=0)
-    assert "decision" not in alone.meta and alone.modes().iloc[0].p_stop == pytest.approx(modes.p_stop_rollout, abs=0.02)
+    assert "decision" not in alone.meta and alone.modes().iloc[0].p_stop == pytest.approx(
+        modes.p_stop_rollout, abs=0.02
+    )
 
 
 def test_drivers_not_deciding_and_variants_blind_to_the_signal_are_left_to_the_rollout():
     green = _request(45.0, 15.0, [(G, 0, 10.0)], F=25)
-    a, b = Forecaster().forecast(green, n_particles=300, seed=3), Forecaster(decision=False).forecast(green, n_particles=300, seed=3)
+    a, b = (
+        Forecaster().forecast(green, n_particles=300, seed=3),
+        Forecaster(decision=False).forecast(green, n_particles=300, seed=3),
+    )
     np.testing.assert_array_equal(a.d, b.d)
     assert "decision" not in a.meta
     modes = a.modes()

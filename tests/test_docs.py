@@ -49,9 +49,11 @@ def shell_lines(body: str) -> list[list[str]]:
 
 
 def runs_something(page: Path) -> bool:
-    return any((lang == "python" and file is None)
-               or (lang == "bash" and any(argv[0] == "tlprob" for argv in shell_lines(body)))
-               for lang, file, body in blocks(page))
+    return any(
+        (lang == "python" and file is None)
+        or (lang == "bash" and any(argv[0] == "tlprob" for argv in shell_lines(body)))
+        for lang, file, body in blocks(page)
+    )
 
 
 RUNNABLE = [page for page in PAGES if runs_something(page)]
@@ -109,16 +111,22 @@ def tracking(tmp_path: Path, ns: dict) -> None:
 
 
 #: What each page's examples promise they produce, beyond running.
-PROMISES = {"README.md": first_forecast, "docs/getting-started.md": first_forecast,
-            "docs/guide/forecasting.md": forecasting, "docs/guide/conditioning.md": conditioning,
-            "docs/guide/data.md": loading, "docs/guide/tracking.md": tracking}
+PROMISES = {
+    "README.md": first_forecast,
+    "docs/getting-started.md": first_forecast,
+    "docs/guide/forecasting.md": forecasting,
+    "docs/guide/conditioning.md": conditioning,
+    "docs/guide/data.md": loading,
+    "docs/guide/tracking.md": tracking,
+}
 
 
 @pytest.mark.parametrize("page", PAGES, ids=name)
 def test_blocks_are_all_understood(page):
     for lang, file, body in blocks(page):
-        assert file is not None or lang in ("python", "bash", "text"), \
+        assert file is not None or lang in ("python", "bash", "text"), (
             f"{name(page)}: a {lang} block that no test uses:\n{body}"
+        )
         if lang == "bash":
             for argv in shell_lines(body):
                 assert argv[0] in SHELL_COMMANDS, f"{name(page)}: a shell line that no test runs: {shlex.join(argv)}"
@@ -163,8 +171,13 @@ def test_site_builds_strict(tmp_path):
     generated pages rendered (no template left, every number of a results page on the built page)."""
     site = tmp_path / "site"
     env = dict(os.environ, NO_MKDOCS_2_WARNING="1")
-    done = subprocess.run([str(BIN / "mkdocs"), "build", "--strict", "--site-dir", str(site)], cwd=ROOT, env=env,
-                          capture_output=True, text=True)
+    done = subprocess.run(
+        [str(BIN / "mkdocs"), "build", "--strict", "--site-dir", str(site)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
     log = done.stdout + done.stderr
     assert done.returncode == 0, log
     assert not [ln for ln in log.splitlines() if ln.startswith("WARNING")], log
@@ -184,9 +197,23 @@ def test_site_builds_strict(tmp_path):
         assert rendered <= shown, f"{page} shows other numbers than its JSON gives: {sorted(rendered - shown)[:10]}"
     if shutil.which("chromium"):  # the equations typeset offline, from the vendored MathJax
         model = site / "design" / "model" / "index.html"
-        shown = subprocess.run(["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                                "--no-first-run", f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=8000",
-                                "--dump-dom", model.as_uri()], capture_output=True, text=True, timeout=120).stdout
+        shown = subprocess.run(
+            [
+                "chromium",
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--disable-background-networking",
+                "--no-first-run",
+                f"--user-data-dir={tmp_path / 'profile'}",
+                "--virtual-time-budget=8000",
+                "--dump-dom",
+                model.as_uri(),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        ).stdout
         equations = model.read_text(encoding="utf-8").count('class="arithmatex"')
         assert equations >= 5 and shown.count("<mjx-container") == equations
 
@@ -260,8 +287,13 @@ def test_results_pages_take_every_number_from_their_json(page):
     leaves = _leaves(plain, {"numbers": [], "text": []})
     in_strings = set(NUMBER.findall(" ".join(leaves["text"])))
     forms = {f"{scale * x:.{n}f}".lstrip("-") for x in leaves["numbers"] for scale in (1, 100) for n in range(5)}
-    typed = sorted({t for t, stay in zip(real, stays) if stay and t not in in_strings and _significant(t) >= 3
-                    and t.replace(",", "") in forms})
+    typed = sorted(
+        {
+            t
+            for t, stay in zip(real, stays)
+            if stay and t not in in_strings and _significant(t) >= 3 and t.replace(",", "") in forms
+        }
+    )
     assert not typed, f"{page} types numbers of the JSON by hand: {typed}"
 
 
@@ -272,11 +304,13 @@ def test_dilemma_zone_notebook_runs_headless(tmp_path):
     from nbclient import NotebookClient
 
     notebook = nbformat.read(ROOT / "notebooks" / "dilemma_zone.ipynb", as_version=4)
-    client = NotebookClient(notebook, timeout=300, kernel_name="python3",
-                            resources={"metadata": {"path": str(tmp_path)}})
+    client = NotebookClient(
+        notebook, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}
+    )
     client.execute()
     outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.get("outputs", [])]
-    figures = [o for o in outputs
-               if o.output_type in ("display_data", "execute_result") and "image/png" in o.get("data", {})]
+    figures = [
+        o for o in outputs if o.output_type in ("display_data", "execute_result") and "image/png" in o.get("data", {})
+    ]
     assert len(figures) >= 4
     assert not [o for o in outputs if o.output_type == "error"]

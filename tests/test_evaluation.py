@@ -12,8 +12,19 @@ from tlprob import DataError, Forecaster, ForecastRequest
 from tlprob.data.schema import Phase
 from tlprob.evaluation.baselines import IDM, ConstantAcceleration, ConstantVelocity, IDMParams, fit_idm
 from tlprob.evaluation.calibration import LogisticStopModel, Recalibrator, apply_platt, fit_platt
-from tlprob.evaluation.metrics import (adn, auc, brier, central_interval_coverage, cluster_bootstrap_ci, crps, energy_score,
-                                       expected_calibration_error, mae, pit, twae)
+from tlprob.evaluation.metrics import (
+    adn,
+    auc,
+    brier,
+    central_interval_coverage,
+    cluster_bootstrap_ci,
+    crps,
+    energy_score,
+    expected_calibration_error,
+    mae,
+    pit,
+    twae,
+)
 
 
 def test_paper_metrics_by_hand():
@@ -33,7 +44,10 @@ def test_crps_and_energy_score_of_gaussian_ensembles():
     truth = np.zeros((2, 3))
     # CRPS of N(0, 1) at its mean: 2φ(0) - 1/sqrt(pi) = 0.2337
     np.testing.assert_allclose(crps(samples, truth), 2 / np.sqrt(2 * np.pi) - 1 / np.sqrt(np.pi), atol=0.01)
-    assert energy_score(samples, truth).shape == (2,) and energy_score(samples, truth + 3.0)[0] > energy_score(samples, truth)[0]
+    assert (
+        energy_score(samples, truth).shape == (2,)
+        and energy_score(samples, truth + 3.0)[0] > energy_score(samples, truth)[0]
+    )
 
 
 def test_coverage_and_pit_of_a_calibrated_forecast():
@@ -111,14 +125,21 @@ def test_idm_stops_for_red_and_goes_on_green():
     green = IDM().most_probable(_request(60.0, 14.0, np.zeros((1, 75), np.int64)), horizon=15.0)
     assert green.d[0, 0, -1] < -100.0
     yellow_close = np.full((1, 25), int(Phase.Y))
-    assert IDM(IDMParams(b_yellow=3.0)).most_probable(_request(15.0, 15.0, yellow_close)).d[0, 0, -1] < -30  # too close: goes
+    assert (
+        IDM(IDMParams(b_yellow=3.0)).most_probable(_request(15.0, 15.0, yellow_close)).d[0, 0, -1] < -30
+    )  # too close: goes
 
 
 def test_fit_idm_lowers_the_error():
     phase = np.full((4, 25), int(Phase.R))
     d0, v0 = np.array([40.0, 60.0, 80.0, 100.0]), np.array([12.0, 14.0, 15.0, 16.0])
-    req = ForecastRequest.from_arrays(d0[:, None] + v0[:, None] * 0.2 * np.arange(9, -1, -1), np.repeat(v0[:, None], 10, 1),
-                                      np.full(4, 8.0), tl_phase=phase, tl_elapsed=np.zeros((4, 25)))
+    req = ForecastRequest.from_arrays(
+        d0[:, None] + v0[:, None] * 0.2 * np.arange(9, -1, -1),
+        np.repeat(v0[:, None], 10, 1),
+        np.full(4, 8.0),
+        tl_phase=phase,
+        tl_elapsed=np.zeros((4, 25)),
+    )
     truth = IDM(IDMParams(v0=15.0, T=1.5, s0=3.0, a_max=1.2, b=3.0)).most_probable(req).d[:, 0]
     start = IDMParams()
     fitted = fit_idm(req, truth, 5.0, start=start)
@@ -210,11 +231,28 @@ def test_report_renders_in_headless_chromium_with_every_figure(small_evaluation,
     path = write_report(small_evaluation, tmp_path)
     payload = json.loads((tmp_path / "report.json").read_text())
     figures = payload["figures"]
-    assert {"adn_boxplots", "coverage", "pit", "reliability"} <= set(figures) and all(f["data"] for f in figures.values())
-    done = subprocess.run(["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                           "--disable-component-update", "--disable-sync", "--no-first-run", f"--user-data-dir={tmp_path / 'profile'}",
-                           "--virtual-time-budget=5000", "--dump-dom", path.resolve().as_uri()],
-                          capture_output=True, text=True, timeout=120)
+    assert {"adn_boxplots", "coverage", "pit", "reliability"} <= set(figures) and all(
+        f["data"] for f in figures.values()
+    )
+    done = subprocess.run(
+        [
+            "chromium",
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--no-first-run",
+            f"--user-data-dir={tmp_path / 'profile'}",
+            "--virtual-time-budget=5000",
+            "--dump-dom",
+            path.resolve().as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     dom = done.stdout
     assert 'data-images-ok="true"' in dom, done.stderr[-2000:]
     assert f'data-images="{len(figures)}"' in dom
@@ -226,23 +264,34 @@ def test_particle_median_is_the_per_step_median_of_the_particles():
     from tlprob.inference.forecaster import Forecaster
 
     dt = 0.2
-    request = ForecastRequest.from_arrays(np.array([[60.0], [30.0], [-5.0]]) + 14 * dt * np.arange(9, -1, -1), np.full((3, 10), 14.0),
-                                          12.0, tl_phase=np.full((3, 25), int(Phase.Y)), tl_elapsed=np.tile(dt * np.arange(25), (3, 1)))
+    request = ForecastRequest.from_arrays(
+        np.array([[60.0], [30.0], [-5.0]]) + 14 * dt * np.arange(9, -1, -1),
+        np.full((3, 10), 14.0),
+        12.0,
+        tl_phase=np.full((3, 25), int(Phase.Y)),
+        tl_elapsed=np.tile(dt * np.arange(25), (3, 1)),
+    )
     forecaster = Forecaster()
     point = ParticleMedian(forecaster, particles=101, seed=3, chunk=2).most_probable(request, horizon=5.0)
     assert point.d.shape == (3, 1, 25) and point.n_particles == 1
     for lo in (0, 2):  # chunks of two vehicles, each with seed + its first index
         full = forecaster.forecast(request.take(slice(lo, lo + 2)), horizon=5.0, n_particles=101, seed=3 + lo)
-        np.testing.assert_array_equal(point.d[lo:lo + 2, 0], np.median(full.d, axis=1))
-        np.testing.assert_array_equal(point.v[lo:lo + 2, 0], np.median(full.v, axis=1))
+        np.testing.assert_array_equal(point.d[lo : lo + 2, 0], np.median(full.d, axis=1))
+        np.testing.assert_array_equal(point.v[lo : lo + 2, 0], np.median(full.v, axis=1))
 
 
 def test_evaluation_with_an_independent_calibration_corpus_scores_its_test_split(corpus, tmp_path):
     """``run_evaluation(..., calibration=C)`` fits the recalibration on C's training split and scores C's
     test split beside the corpus's; the report shows both."""
     from tlprob.data.sumo.corpus import CorpusSpec, generate_corpus
-    from tlprob.evaluation.evaluate import (EvaluationConfig, evaluated_splits, passstop_counts, passstop_scores, run_evaluation,
-                                            worst_coverage_deviation)
+    from tlprob.evaluation.evaluate import (
+        EvaluationConfig,
+        evaluated_splits,
+        passstop_counts,
+        passstop_scores,
+        run_evaluation,
+        worst_coverage_deviation,
+    )
     from tlprob.evaluation.report import write_report
 
     calibration = generate_corpus(CorpusSpec(seed=11, n_runs=8, duration=240.0), workers=1, progress=False)
@@ -262,7 +311,9 @@ def test_evaluation_with_an_independent_calibration_corpus_scores_its_test_split
     # scaling on: it is refused, said so, and nothing is recalibrated
     counts = passstop_counts(ps, "calibration test")
     assert counts["platt_fitted_on"]["split"] == "calibration train" and counts["platt_fitted_on"]["events"] < 30
-    assert "Platt scaling needs at least 30 events" in counts["platt_refused"] and ps["p_model_recalibrated"].isna().all()
+    assert (
+        "Platt scaling needs at least 30 events" in counts["platt_refused"] and ps["p_model_recalibrated"].isna().all()
+    )
     scores = passstop_scores(ps, "calibration test")
     scored = (ps.split == "calibration test").sum()
     assert counts["scored"] == scored == counts["stops"] + counts["passes"]

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
+from tests.test_policy import _batch, _net
 from tlprob.inference.fast import _tanh, compiled_rollout
 from tlprob.inference.forecaster import Forecaster, ForecastRequest
 from tlprob.inference.model import RolloutInputs, trajectory_model
 from tlprob.policy.features import BEHIND_LINE
-from tests.test_policy import _batch, _net
 
 FV_PRESENT = torch.tensor([True, False, True, True, False])
 
@@ -22,7 +22,9 @@ def _inputs(near_line: bool = False, x0_cov: bool = False, particle_signals: int
     b = _batch(B=5, F=30, seed=4)
     d = b.d_hist
     if near_line:
-        d = b.d_hist - b.d_hist[:, -1:] + torch.tensor([[8.0], [2.0], [15.0], [30.0], [-5.0]])  # m before the line at t0
+        d = (
+            b.d_hist - b.d_hist[:, -1:] + torch.tensor([[8.0], [2.0], [15.0], [30.0], [-5.0]])
+        )  # m before the line at t0
     phase, elapsed = b.tl_phase, b.tl_elapsed
     if particle_signals:
         g = torch.Generator().manual_seed(9)
@@ -87,9 +89,20 @@ def test_forecaster_gives_the_same_forecast_compiled_and_through_the_pyro_model(
     f = Forecaster()
     d = 40 + 14 * 0.2 * np.arange(9, -1, -1)
     phase = np.array([[0] * 5 + [1] * 15 + [2] * 5])
-    request = ForecastRequest.from_arrays(d, np.full(10, 14.0), 8.0, d + 20.0, np.full(10, 13.0), x0_cov=np.diag([0.05, 0.01]),
-                                          tl_phase=phase, tl_elapsed=np.arange(25)[None] * 0.2)
-    fast, model = f.forecast(request, n_particles=300, seed=5), f.forecast(request, n_particles=300, seed=5, compiled=False)
+    request = ForecastRequest.from_arrays(
+        d,
+        np.full(10, 14.0),
+        8.0,
+        d + 20.0,
+        np.full(10, 13.0),
+        x0_cov=np.diag([0.05, 0.01]),
+        tl_phase=phase,
+        tl_elapsed=np.arange(25)[None] * 0.2,
+    )
+    fast, model = (
+        f.forecast(request, n_particles=300, seed=5),
+        f.forecast(request, n_particles=300, seed=5, compiled=False),
+    )
     np.testing.assert_allclose(fast.d, model.d, atol=2e-4)
     np.testing.assert_allclose(fast.fv_d, model.fv_d, atol=2e-4)
     assert fast.modes().equals(model.modes())

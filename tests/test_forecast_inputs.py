@@ -1,4 +1,4 @@
-"""Forecast inputs: every bad request is refused with its documented error, and forecasts leave the caller's RNG alone."""
+"""Forecast inputs: every bad request is refused with its documented error; forecasts leave the caller's RNG alone."""
 
 from __future__ import annotations
 
@@ -60,7 +60,9 @@ def test_signal_inputs_are_checked():
     _refused("out_of_range", tl_phase=phase, tl_elapsed=-elapsed)
     _refused("out_of_range", tl_phase=phase, tl_elapsed=np.where(np.arange(25) == 3, np.nan, elapsed))
     _refused("nan", tl_phase=phase)
-    one = ForecastRequest.from_arrays(*_cruising(), 8.0, tl_phase=phase[0], tl_elapsed=elapsed[0])  # 1-d for one vehicle
+    one = ForecastRequest.from_arrays(
+        *_cruising(), 8.0, tl_phase=phase[0], tl_elapsed=elapsed[0]
+    )  # 1-d for one vehicle
     assert one.tl_phase.shape == one.tl_elapsed.shape == (1, 25)
     d, v = _cruising()
     with pytest.raises(DataError, match="must both be"):
@@ -112,7 +114,9 @@ def test_a_forecast_origin_long_after_the_last_measurement_is_refused(forecaster
 
 def test_forecasts_leave_the_callers_torch_stream_alone(forecaster):
     phase, elapsed = _green()
-    req = ForecastRequest.from_arrays(*_cruising(), 8.0, x0_cov=np.diag([0.04, 0.01]), tl_phase=phase, tl_elapsed=elapsed)
+    req = ForecastRequest.from_arrays(
+        *_cruising(), 8.0, x0_cov=np.diag([0.04, 0.01]), tl_phase=phase, tl_elapsed=elapsed
+    )
     torch.manual_seed(123)
     expected = torch.rand(5)
     torch.manual_seed(123)
@@ -125,12 +129,17 @@ def test_forecasts_leave_the_callers_torch_stream_alone(forecaster):
 
 def test_threads_forecasting_at_once_get_the_serial_particles(forecaster):
     phase, elapsed = _green()
-    req = ForecastRequest.from_arrays(*_cruising(), 8.0, x0_cov=np.diag([0.04, 0.01]), tl_phase=phase, tl_elapsed=elapsed)
+    req = ForecastRequest.from_arrays(
+        *_cruising(), 8.0, x0_cov=np.diag([0.04, 0.01]), tl_phase=phase, tl_elapsed=elapsed
+    )
     serial = {seed: forecaster.forecast(req, n_particles=100, seed=seed, compiled=False).d for seed in range(4)}
     got = {}
-    threads = [threading.Thread(target=lambda s=s: got.__setitem__(s, forecaster.forecast(req, n_particles=100, seed=s,
-                                                                                           compiled=False).d))
-               for s in range(4)]
+    threads = [
+        threading.Thread(
+            target=lambda s=s: got.__setitem__(s, forecaster.forecast(req, n_particles=100, seed=s, compiled=False).d)
+        )
+        for s in range(4)
+    ]
     for t in threads:
         t.start()
     for t in threads:
@@ -143,11 +152,18 @@ def test_only_the_deciding_driver_draws_extra_particles(forecaster):
     """A batch with one driver at yellow onset and one at green: each gets the particles it gets alone."""
     at_yellow = _cruising(d0=45.0, v0=15.0)
     at_green = _cruising(d0=80.0, v0=12.0)
-    yellow = np.where(np.arange(40) < 18, Y, R)[None], np.where(np.arange(40) < 18, 0.2 * np.arange(40), 0.2 * (np.arange(40) - 18))[None]
+    yellow = (
+        np.where(np.arange(40) < 18, Y, R)[None],
+        np.where(np.arange(40) < 18, 0.2 * np.arange(40), 0.2 * (np.arange(40) - 18))[None],
+    )
     green = _green(F=40)
-    batch = ForecastRequest.from_arrays(np.stack([at_green[0], at_yellow[0]]), np.stack([at_green[1], at_yellow[1]]), 17.0,
-                                        tl_phase=np.concatenate([green[0], yellow[0]]),
-                                        tl_elapsed=np.concatenate([green[1], yellow[1]]))
+    batch = ForecastRequest.from_arrays(
+        np.stack([at_green[0], at_yellow[0]]),
+        np.stack([at_green[1], at_yellow[1]]),
+        17.0,
+        tl_phase=np.concatenate([green[0], yellow[0]]),
+        tl_elapsed=np.concatenate([green[1], yellow[1]]),
+    )
     both = forecaster.forecast(batch, horizon=8.0, n_particles=200, seed=4)
     for b in (0, 1):
         alone = forecaster.forecast(batch.take([b]), horizon=8.0, n_particles=200, seed=4)
@@ -160,8 +176,9 @@ def test_only_the_deciding_driver_draws_extra_particles(forecaster):
 
 def test_a_timeline_of_millisecond_phases_asked_past_its_end_is_quick(forecaster):
     starts = np.arange(3000) * 0.001
-    timeline = SignalTimeline.from_frame(pd.DataFrame({"start": starts, "end": starts + 0.001,
-                                                       "phase": np.array(["G", "Y", "R"])[np.arange(3000) % 3]}))
+    timeline = SignalTimeline.from_frame(
+        pd.DataFrame({"start": starts, "end": starts + 0.001, "phase": np.array(["G", "Y", "R"])[np.arange(3000) % 3]})
+    )
     req = ForecastRequest.from_arrays(*_cruising(), 8.0, run_id=[0], signal_group=["main"], t0=[2.9995])
     started = time.perf_counter()
     fc = forecaster.forecast(req, timeline, horizon=5.0, n_particles=500, seed=0)
@@ -177,7 +194,11 @@ def test_speeds_and_accelerations_stay_physical_at_the_longest_horizon(forecaste
     d = np.stack([_cruising(d0=d0, v0=v0)[0] for d0, v0 in ((900.0, 19.0), (600.0, 25.0), (300.0, 5.0))])
     v = np.stack([np.full(10, v0) for v0 in (19.0, 25.0, 5.0)])
     req = ForecastRequest.from_arrays(d, v, 13.0, tl_phase=phase, tl_elapsed=elapsed)
-    fc = forecaster.most_probable(req, horizon=horizon) if deterministic else forecaster.forecast(req, horizon=horizon, n_particles=100)
+    fc = (
+        forecaster.most_probable(req, horizon=horizon)
+        if deterministic
+        else forecaster.forecast(req, horizon=horizon, n_particles=100)
+    )
     v_max = forecaster._net("mdn", "All").normaliser.v_max
     assert (fc.v <= np.maximum(v[:, -1], v_max)[:, None, None] + 1e-4).all() and (fc.v >= 0).all()
     assert (fc.a >= A_MIN - 1e-3).all() and (fc.a <= A_MAX + 1e-3).all()

@@ -92,7 +92,9 @@ def test_conditioning_moves_the_forecast_toward_the_measurement(forecaster):
 def test_results_work_with_xarray_and_arviz(forecaster, tmp_path):
     d, v = _cruising()
     phase, elapsed = _signal([(G, 0, 5.0)])
-    fc = forecaster.forecast(ForecastRequest.from_arrays(d, v, 8.0, tl_phase=phase, tl_elapsed=elapsed), n_particles=100)
+    fc = forecaster.forecast(
+        ForecastRequest.from_arrays(d, v, 8.0, tl_phase=phase, tl_elapsed=elapsed), n_particles=100
+    )
     ds = fc.dataset()
     assert ds["d"].dims == ("vehicle", "particle", "time") and ds["d"].attrs["units"] == "m"
     assert np.allclose(ds["d"].quantile(0.5, dim="particle").values, fc.quantiles(0.5)[0])
@@ -121,7 +123,9 @@ def test_bad_input_gives_clear_errors(forecaster, tmp_path):
     held = Forecaster(fallback="hold").most_probable(req, short)
     assert held.signal_status[0] == "held"
     with pytest.raises(DataError, match="rule: bad_model_file"):
-        Forecaster(models_dir=tmp_path).forecast(ForecastRequest.from_arrays(d, v, 8.0, tl_phase=phase, tl_elapsed=elapsed))
+        Forecaster(models_dir=tmp_path).forecast(
+            ForecastRequest.from_arrays(d, v, 8.0, tl_phase=phase, tl_elapsed=elapsed)
+        )
     with pytest.raises(ValueError, match="'n_particles' parameter"):
         forecaster.forecast(req, short, n_particles=0)
 
@@ -137,8 +141,9 @@ def test_missing_v2i_samples_switch_times_from_the_signal_history(forecaster, co
     timeline = SignalTimeline.from_frame(sig[(sig.run_id != run) | (sig.signal_group != group) | (sig.start < cut)])
     t0 = cut - 0.5
     past = own[own.end <= t0].iloc[1:]  # the intervals the fallback reads (the first may predate the record)
-    durations = {int(Phase[p]): np.maximum((g.end - g.start).to_numpy(), MIN_SAMPLED_PHASE_S)
-                 for p, g in past.groupby("phase")}
+    durations = {
+        int(Phase[p]): np.maximum((g.end - g.start).to_numpy(), MIN_SAMPLED_PHASE_S) for p, g in past.groupby("phase")
+    }
     now = own[(own.start <= t0) & (own.end > t0)].iloc[0]
     phase0, elapsed0 = int(Phase[now.phase]), t0 - now.start
     assert np.ptp(durations[phase0]) > 1.0  # the past greens vary
@@ -175,9 +180,28 @@ def test_cli_forecast_writes_netcdf_and_a_fan_chart(corpus, tmp_path):
     save_tracks(one.drop(columns=[c for c in one.columns if c.endswith("_true")]), tracks_path)
     save_signals(corpus.signals, tmp_path / "signals.parquet")
     t0 = float(one.time.iloc[150])
-    done = subprocess.run([sys.executable, "-m", "tlprob.cli", "forecast", str(tracks_path), "--signals", str(tmp_path / "signals.parquet"),
-                           "--t0", str(t0), "--particles", "300", "--out", str(tmp_path / "f.nc"), "--plot", str(tmp_path / "fan.png")],
-                          capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tlprob.cli",
+            "forecast",
+            str(tracks_path),
+            "--signals",
+            str(tmp_path / "signals.parquet"),
+            "--t0",
+            str(t0),
+            "--particles",
+            "300",
+            "--out",
+            str(tmp_path / "f.nc"),
+            "--plot",
+            str(tmp_path / "fan.png"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr
     assert "P(pass)=" in done.stdout and (tmp_path / "fan.png").stat().st_size > 20_000
     import xarray as xr
@@ -198,4 +222,6 @@ def test_conditioning_on_a_long_window_of_precise_measurements_keeps_its_particl
     post, ess = forecaster.condition(req, obs, corpus.signals, horizon=8.0, n_particles=1000, seed=0)
     assert ess[0] > 50  # of 1000: one-shot importance weights over these 20 measurements left about 2
     assert post.modes().p_stop[0] > prior.modes().p_stop[0] + 0.05
-    np.testing.assert_allclose(post.mean("v")[0, 9], trip.v_true.to_numpy()[np.searchsorted(trip.time, seen[-1] - 1e-6)], atol=1.0)
+    np.testing.assert_allclose(
+        post.mean("v")[0, 9], trip.v_true.to_numpy()[np.searchsorted(trip.time, seen[-1] - 1e-6)], atol=1.0
+    )

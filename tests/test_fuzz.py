@@ -1,11 +1,10 @@
 """Fuzzing the loaders: every mutated tracks or signals file gives a documented DataError or a canonical table.
 
-Hypothesis builds files from the example tables (``examples/``, a synthetic trip) and mutates them: cell values (types, NaN/inf,
-huge and negative numbers, unicode), columns (shuffled, duplicated, extra, missing, renamed), units
-(km/h, mph, feet, ms), rows (duplicated, truncated file, extra or missing fields), encodings (BOM,
-CRLF) and, for parquet, odd Arrow types (float16, uint64 beyond int64, lists, structs, binary,
-dictionaries, all-null columns, timestamps, decimals). Each file must load within
-``FUZZ_BUDGET_S`` seconds.
+Hypothesis builds files from the example tables (``examples/``, a synthetic trip) and mutates them: cell
+values (types, NaN/inf, huge and negative numbers, unicode), columns (shuffled, duplicated, extra, missing,
+renamed), units (km/h, mph, feet, ms), rows (duplicated, truncated file, extra or missing fields), encodings
+(BOM, CRLF) and, for parquet, odd Arrow types (float16, uint64 beyond int64, lists, structs, binary,
+dictionaries, all-null columns, timestamps, decimals). Each file must load within ``FUZZ_BUDGET_S`` seconds.
 
 ``FUZZ_EXAMPLES`` (default 150 per format and loader) sets the number of files; a long run::
 
@@ -28,10 +27,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from tests.conftest import synthetic_tracks
 from tlprob.data import load_signals, load_tracks
 from tlprob.data.schema import BOUNDS, TRACK_COLUMNS
 from tlprob.errors import RULES, DataError
-from tests.conftest import synthetic_tracks
 
 EXAMPLES = int(os.environ.get("FUZZ_EXAMPLES", "150"))
 BUDGET_S = float(os.environ.get("FUZZ_BUDGET_S", "2.0"))
@@ -50,11 +49,39 @@ LOADERS = {"tracks": load_tracks, "signals": load_signals}
 
 _JUNK_TEXT = st.one_of(
     st.text(max_size=8),
-    st.sampled_from(["", "nan", "NaN", "inf", "-inf", "1e999", "-1e308", "G", "y", "NO_DATA", "-0", "true", "False",
-                     "0x1F", "1,5", "١٢", "½", "None", "null", "<NA>", "9" * 30, "-9223372036854775809", "\x00", "\"",
-                     "1e-400", " 3 ", "3.0.1"]),
+    st.sampled_from(
+        [
+            "",
+            "nan",
+            "NaN",
+            "inf",
+            "-inf",
+            "1e999",
+            "-1e308",
+            "G",
+            "y",
+            "NO_DATA",
+            "-0",
+            "true",
+            "False",
+            "0x1F",
+            "1,5",
+            "١٢",
+            "½",
+            "None",
+            "null",
+            "<NA>",
+            "9" * 30,
+            "-9223372036854775809",
+            "\x00",
+            '"',
+            "1e-400",
+            " 3 ",
+            "3.0.1",
+        ]
+    ),
     st.floats(allow_nan=True, allow_infinity=True).map(repr),
-    st.integers(-10**20, 10**20).map(str),
+    st.integers(-(10**20), 10**20).map(str),
 )
 
 
@@ -64,8 +91,25 @@ def mutated_tables(draw, kind: str) -> pd.DataFrame:
     table = BASES[kind].copy()
     columns = list(table.columns)
     for _ in range(draw(st.integers(0, 4))):
-        op = draw(st.sampled_from(["cell", "drop_col", "dup_col", "extra_col", "shuffle_cols", "rename", "scale",
-                                   "negate", "drop_rows", "dup_rows", "swap_rows", "column_text", "empty"]))
+        op = draw(
+            st.sampled_from(
+                [
+                    "cell",
+                    "drop_col",
+                    "dup_col",
+                    "extra_col",
+                    "shuffle_cols",
+                    "rename",
+                    "scale",
+                    "negate",
+                    "drop_rows",
+                    "dup_rows",
+                    "swap_rows",
+                    "column_text",
+                    "empty",
+                ]
+            )
+        )
         col = draw(st.sampled_from(columns))
         if col not in table.columns and op not in ("extra_col", "shuffle_cols", "drop_rows", "dup_rows", "empty"):
             continue
@@ -92,7 +136,7 @@ def mutated_tables(draw, kind: str) -> pd.DataFrame:
             factor = draw(st.sampled_from([3.6, 1 / 3.6, 2.237, 3.281, 1000.0, 1e-3])) if op == "scale" else -1.0
             table[col] = x * factor
         elif op == "drop_rows" and len(table):
-            table = table.iloc[draw(st.integers(0, len(table))):]
+            table = table.iloc[draw(st.integers(0, len(table))) :]
         elif op == "dup_rows" and len(table):
             i = draw(st.integers(0, len(table) - 1))
             table = pd.concat([table, table.iloc[[i] * draw(st.integers(1, 3))]], ignore_index=True)
@@ -115,8 +159,11 @@ def csv_files(draw, kind: str) -> bytes:
     text = table.to_csv(index=False)
     lines = text.splitlines()
     for _ in range(draw(st.integers(0, 2))):
-        op = draw(st.sampled_from(["extra_fields", "missing_fields", "truncate", "blank_line", "quote", "bom", "crlf",
-                                   "unicode", "nul"]))
+        op = draw(
+            st.sampled_from(
+                ["extra_fields", "missing_fields", "truncate", "blank_line", "quote", "bom", "crlf", "unicode", "nul"]
+            )
+        )
         if op in ("extra_fields", "missing_fields", "blank_line", "quote") and len(lines) > 1:
             i = draw(st.integers(1, len(lines) - 1))
             if op == "extra_fields":
@@ -147,9 +194,31 @@ def _odd_array(draw, values: pd.Series) -> pa.Array:
     """The column as one of the Arrow types a user's tool might write."""
     numeric = pd.to_numeric(values.astype(object), errors="coerce").to_numpy(np.float64)
     n = len(values)
-    choice = draw(st.sampled_from(["float16", "float32", "uint64", "uint64_huge", "int8", "int64", "bool", "string",
-                                   "large_string", "dictionary", "binary", "list", "struct", "null", "timestamp",
-                                   "decimal", "date", "duration", "keep"]))
+    choice = draw(
+        st.sampled_from(
+            [
+                "float16",
+                "float32",
+                "uint64",
+                "uint64_huge",
+                "int8",
+                "int64",
+                "bool",
+                "string",
+                "large_string",
+                "dictionary",
+                "binary",
+                "list",
+                "struct",
+                "null",
+                "timestamp",
+                "decimal",
+                "date",
+                "duration",
+                "keep",
+            ]
+        )
+    )
     finite = np.nan_to_num(numeric, nan=0.0, posinf=0.0, neginf=0.0)
     if choice == "float16":
         return pa.array(numeric.astype(np.float16))
@@ -163,7 +232,7 @@ def _odd_array(draw, values: pd.Series) -> pa.Array:
     if choice == "int8":
         return pa.array(np.clip(finite, -128, 127).astype(np.int8))
     if choice == "int64":
-        return pa.array(np.clip(finite, -2**62, 2**62).astype(np.int64))
+        return pa.array(np.clip(finite, -(2**62), 2**62).astype(np.int64))
     if choice == "bool":
         return pa.array(finite != 0)
     if choice in ("string", "large_string"):
@@ -248,9 +317,12 @@ def _load(kind: str, data: bytes, suffix: str, tmp_path_factory) -> None:
     assert elapsed < BUDGET_S, f"{path.name} ({len(data)} B) took {elapsed:.1f} s"
 
 
-_SETTINGS = settings(max_examples=EXAMPLES, deadline=None, database=None,
-                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
-                                            HealthCheck.function_scoped_fixture])
+_SETTINGS = settings(
+    max_examples=EXAMPLES,
+    deadline=None,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.function_scoped_fixture],
+)
 
 
 @pytest.mark.parametrize("suffix", [".csv", ".parquet"])

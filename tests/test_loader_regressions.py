@@ -10,9 +10,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from tests.conftest import synthetic_tracks
 from tlprob.data import load_signals, load_tracks
 from tlprob.errors import DataError
-from tests.conftest import synthetic_tracks
 
 
 def _parquet(path, table: pd.DataFrame, **override: pa.Array):
@@ -36,7 +36,9 @@ def test_list_column_with_an_exact_duplicate_row(tmp_path):
     notes = pa.array([[x] for x in table["d"]], type=pa.list_(pa.float64()))  # the duplicate row repeats its list too
     tracks, report = load_tracks(_parquet(tmp_path / "extra.parquet", table, notes=notes))  # an extra column is carried
     assert report.dropped == {"exact duplicate row": 1} and "notes" in tracks
-    err = _refused(_parquet(tmp_path / "known.parquet", table, d=pa.array([[x] for x in table["d"]])), "unsupported_type")
+    err = _refused(
+        _parquet(tmp_path / "known.parquet", table, d=pa.array([[x] for x in table["d"]])), "unsupported_type"
+    )
     assert err.column == "d"
     struct = pa.array([{"x": x} for x in table["v"]], type=pa.struct([("x", pa.float64())]))
     _refused(_parquet(tmp_path / "struct.parquet", table, v=struct), "unsupported_type")
@@ -50,7 +52,9 @@ def test_all_null_signal_group_means_absent(tmp_path):
 
 def test_float16_signal_group_reads_as_labels(tmp_path):
     table = synthetic_tracks(n_trips=2, steps=30)
-    tracks, _ = load_tracks(_parquet(tmp_path / "t.parquet", table, signal_group=pa.array(np.full(len(table), 3, np.float16))))
+    tracks, _ = load_tracks(
+        _parquet(tmp_path / "t.parquet", table, signal_group=pa.array(np.full(len(table), 3, np.float16)))
+    )
     assert set(tracks["signal_group"]) == {"3.0"}
 
 
@@ -134,8 +138,9 @@ def _small_corpus(seed: int):
     from tlprob.data.signals import SignalTimeline
 
     tracks, _ = validate_tracks(synthetic_tracks(n_trips=2, steps=30, seed=seed))
-    signals = SignalTimeline.from_frame(pd.DataFrame({"run_id": 1, "signal_group": "E", "start": [0.0], "end": [100.0],
-                                                      "phase": ["R"]}))
+    signals = SignalTimeline.from_frame(
+        pd.DataFrame({"run_id": 1, "signal_group": "E", "start": [0.0], "end": [100.0], "phase": ["R"]})
+    )
     return Corpus(tracks=tracks, signals=signals, meta={"seed": seed})
 
 

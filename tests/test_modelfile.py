@@ -55,12 +55,14 @@ def _set(body, keys: tuple, value) -> None:
 
 def _json_edit(name: str, keys: tuple, value, raw: str | None = None):
     """An edit of the folder: ``name``'s value at ``keys`` set to ``value`` (or to the raw JSON ``raw``)."""
+
     def edit(folder: Path) -> None:
         path = folder / name
         body = json.loads(path.read_text())
         _set(body, keys, RAW if raw is not None else value)
         text = json.dumps(body, indent=2)
         path.write_text(text.replace(f'"{RAW}"', raw) if raw is not None else text)
+
     return edit
 
 
@@ -74,8 +76,10 @@ def decision(*keys, value=None, raw=None):
 
 def text(name: str, change):
     """An edit: the bytes of ``name`` replaced by ``change(bytes)``."""
+
     def edit(folder: Path) -> None:
         (folder / name).write_bytes(change((folder / name).read_bytes()))
+
     return edit
 
 
@@ -87,19 +91,23 @@ def _rehash(folder: Path) -> None:
 
 def weights(change):
     """An edit: the tensors rewritten as ``change(tensors)`` with safetensors, and the config's hash with them."""
+
     def edit(folder: Path) -> None:
         path = folder / f"{STEM}.safetensors"
         tensors = change(load_file(path))
         save_file(tensors, path, metadata={"format_version": str(modelfile.FORMAT_VERSION)})
         _rehash(folder)
+
     return edit
 
 
 def weight_bytes(change):
     """An edit: the safetensors file's bytes replaced by ``change(bytes)``, and the config's hash with them."""
+
     def edit(folder: Path) -> None:
         text(f"{STEM}.safetensors", change)(folder)
         _rehash(folder)
+
     return edit
 
 
@@ -112,6 +120,7 @@ def _poke(value: float):
         w = tensors["mlp.2.weight"].clone()
         w[3, 5] = value
         return _with(tensors, "mlp.2.weight", w)
+
     return change
 
 
@@ -313,8 +322,9 @@ def test_a_small_json_cannot_force_a_large_allocation(models, monkeypatch):
     assert devices == ["meta"]
 
 
-@pytest.mark.parametrize("std, mean", [(modelfile.MIN_STD, modelfile.MAX_NORMALISER),
-                                       (modelfile.MAX_NORMALISER, -modelfile.MAX_NORMALISER)])
+@pytest.mark.parametrize(
+    "std, mean", [(modelfile.MIN_STD, modelfile.MAX_NORMALISER), (modelfile.MAX_NORMALISER, -modelfile.MAX_NORMALISER)]
+)
 def test_models_at_the_bounds_forecast_finite_values(models, std, mean):
     """The bounds are safe: every normaliser at a corner of its range and every weight at +-MAX_ABS_WEIGHT
     (random signs) still give finite particles and most probable paths."""
@@ -325,7 +335,10 @@ def test_models_at_the_bounds_forecast_finite_values(models, std, mean):
         body["normaliser"] = {k: std if k.endswith("_std") else mean for k in body["normaliser"] if k != "v_max"}
         weights_path = path.with_suffix(".safetensors")
         shapes = {k: v.shape for k, v in load_file(weights_path).items()}
-        save_file({k: MAX_ABS_WEIGHT * torch.sign(torch.randn(shape, generator=g)) for k, shape in shapes.items()}, weights_path)
+        save_file(
+            {k: MAX_ABS_WEIGHT * torch.sign(torch.randn(shape, generator=g)) for k, shape in shapes.items()},
+            weights_path,
+        )
         body["weights_sha256"] = hashlib.sha256(weights_path.read_bytes()).hexdigest()
         path.write_text(json.dumps(body))
     forecaster = Forecaster(models_dir=models)
@@ -346,7 +359,14 @@ def test_a_decision_model_at_the_bounds_gives_finite_probabilities(models):
 
 def test_every_config_field_is_checked():
     """The checks of :mod:`tlprob.policy.modelfile` name each field; a new field needs a check too."""
-    assert {f.name for f in fields(PolicyConfig)} == {"variant", "head", "components", "lstm_hidden", "mlp_hidden", "scale_floor"}
+    assert {f.name for f in fields(PolicyConfig)} == {
+        "variant",
+        "head",
+        "components",
+        "lstm_hidden",
+        "mlp_hidden",
+        "scale_floor",
+    }
     assert all(f.name == "v_max" or f.name.endswith(("_mean", "_std")) for f in fields(Normaliser))
 
 
@@ -363,10 +383,39 @@ def _leaves(body, prefix=()):
 BASE = json.loads((default_models_dir() / f"{STEM}.json").read_text())
 LEAVES = _leaves(BASE)
 SCALARS = st.one_of(
-    st.integers(-10**6, 10**6), st.integers(-10**400, 10**400), st.floats(allow_nan=True, allow_infinity=True),
-    st.floats(-1e7, 1e7), st.booleans(), st.none(), st.text(max_size=12),
-    st.sampled_from([0, 1, 2, 3, 24, 48, 1024, 1025, -1, 0.0, 1e-3, 1e-12, 1e6, 1e300, "All", "NoFV", "NoTL", "NoFVTL",
-                     "mdn", "det", ""]))
+    st.integers(-(10**6), 10**6),
+    st.integers(-(10**400), 10**400),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.floats(-1e7, 1e7),
+    st.booleans(),
+    st.none(),
+    st.text(max_size=12),
+    st.sampled_from(
+        [
+            0,
+            1,
+            2,
+            3,
+            24,
+            48,
+            1024,
+            1025,
+            -1,
+            0.0,
+            1e-3,
+            1e-12,
+            1e6,
+            1e300,
+            "All",
+            "NoFV",
+            "NoTL",
+            "NoFVTL",
+            "mdn",
+            "det",
+            "",
+        ]
+    ),
+)
 VALUES = st.one_of(SCALARS, st.lists(SCALARS, max_size=3), st.dictionaries(st.text(max_size=4), SCALARS, max_size=2))
 
 

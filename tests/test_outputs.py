@@ -62,8 +62,17 @@ def test_dataset_says_what_it_forecasts(forecast):
     assert ds.vehicle.values.tolist() == TRIPS.tolist() and ds.sizes == {"vehicle": 2, "particle": 200, "time": 25}
     assert ds.sel(time=0.6, vehicle=8000433)["d"].shape == (200,)
     np.testing.assert_array_equal(ds.time, np.round(0.2 * np.arange(1, 26), 9))
-    units = {"d": "m", "v": "m/s", "a": "m/s^2", "time": "s", "t0": "s", "d0": "m", "v0": "m/s", "p_pass": "1",
-             "p_stop_decision": "1"}
+    units = {
+        "d": "m",
+        "v": "m/s",
+        "a": "m/s^2",
+        "time": "s",
+        "t0": "s",
+        "d0": "m",
+        "v0": "m/s",
+        "p_pass": "1",
+        "p_stop_decision": "1",
+    }
     assert {name: ds[name].attrs["units"] for name in units} == units
     assert all("long_name" in ds[name].attrs for name in ds.variables)
     assert ds.t0.sel(vehicle=8000433) == 633.0 and ds.signal_status.values.tolist() == ["v2i", "v2i"]

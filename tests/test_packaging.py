@@ -18,8 +18,15 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Where users import from: the package and its subpackages' faces.
-FACES = ("tlprob", "tlprob.data", "tlprob.data.sumo", "tlprob.evaluation", "tlprob.inference", "tlprob.policy",
-         "tlprob.tracking")
+FACES = (
+    "tlprob",
+    "tlprob.data",
+    "tlprob.data.sumo",
+    "tlprob.evaluation",
+    "tlprob.inference",
+    "tlprob.policy",
+    "tlprob.tracking",
+)
 HEAVY = ("filterpy", "matplotlib", "numba", "numpy", "pandas", "pyarrow", "pyro", "scipy", "torch")
 SUMO = ("libsumo", "sumo", "sumolib", "traci")
 #: Prepended to a subprocess's code: every import of a SUMO module fails as if it were not installed.
@@ -35,12 +42,19 @@ sys.meta_path.insert(0, _NoSumo())
 
 def python(code: str, cwd: Path, env: dict | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
     """Run ``code`` in a fresh interpreter of this environment, from ``cwd`` (not the repository)."""
-    return subprocess.run([sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True, timeout=timeout,
-                          env={**os.environ, **(env or {})})
+    return subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, **(env or {})},
+    )
 
 
 def test_import_tlprob_help_and_version_load_nothing_heavy(tmp_path):
-    done = python(f"""
+    done = python(
+        f"""
 import sys
 import tlprob
 from tlprob.cli import main
@@ -49,11 +63,14 @@ try:
 except SystemExit as exc:
     assert exc.code == 0, exc.code
 print(sorted(m for m in {HEAVY!r} if m in sys.modules), file=sys.stderr)
-""", tmp_path)
+""",
+        tmp_path,
+    )
     assert done.returncode == 0, done.stderr
     assert done.stderr.strip() == "[]" and "forecast" in done.stdout
-    done = subprocess.run([sys.executable, "-m", "tlprob.cli", "--version"], cwd=tmp_path, capture_output=True,
-                          text=True)
+    done = subprocess.run(
+        [sys.executable, "-m", "tlprob.cli", "--version"], cwd=tmp_path, capture_output=True, text=True
+    )
     assert done.returncode == 0 and done.stdout == f"tlprob {version('tlprob')}\n", done.stderr
 
 
@@ -108,8 +125,13 @@ def test_point_errors_advance_the_bar_per_batch():
 
     dt, B = 0.2, 3
     d_hist = np.array([[60.0], [30.0], [-5.0]]) + 14 * dt * np.arange(9, -1, -1)
-    request = ForecastRequest.from_arrays(d_hist, np.full((B, 10), 14.0), 12.0, tl_phase=np.full((B, 25), int(Phase.G)),
-                                          tl_elapsed=np.tile(dt * np.arange(25), (B, 1)))
+    request = ForecastRequest.from_arrays(
+        d_hist,
+        np.full((B, 10), 14.0),
+        12.0,
+        tl_phase=np.full((B, 25), int(Phase.G)),
+        tl_elapsed=np.tile(dt * np.arange(25), (B, 1)),
+    )
     truth = np.zeros((B, 25))
     es = EvaluationSet("G", None, np.arange(B), request, truth, truth, 5.0)
     bar = Bar()
@@ -124,7 +146,9 @@ def test_csv_forecast_and_evaluation_run_without_sumo(tmp_path):
     """With every SUMO import failing (the ``sim`` extra not installed): every module but the simulator
     imports, a CSV loads, a trip is forecast, a small evaluation runs with its progress bars, and
     ``tlprob simulate`` refuses with one line."""
-    done = python(WITHOUT_SUMO + f"""
+    done = python(
+        WITHOUT_SUMO
+        + f"""
 import importlib, pkgutil
 import tlprob
 for info in pkgutil.walk_packages(tlprob.__path__, "tlprob."):
@@ -141,15 +165,21 @@ config = EvaluationConfig(max_point_windows=20, prob_windows=10, particles=20, m
 ev = run_evaluation(tlprob.default_corpus(), config=config, progress=True)
 assert len(ev.probabilistic) and len(passstop_scores(ev.passstop))
 print(sorted(m for m in sys.modules if m.partition(".")[0] in {SUMO!r}))
-""", tmp_path)
+""",
+        tmp_path,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.strip() == "[]"
     for bar in ("evaluating", "point forecasts", "particle forecasts", "scores, recalibration", "pass/stop"):
         assert bar in done.stderr, bar
-    done = python(WITHOUT_SUMO + f"""
+    done = python(
+        WITHOUT_SUMO
+        + f"""
 from tlprob.cli import main
 raise SystemExit(main(["simulate", "--out", {str(tmp_path / "corpus")!r}]))
-""", tmp_path)
+""",
+        tmp_path,
+    )
     assert done.returncode == 2, done.stderr
     assert done.stderr == "tlprob: error: SUMO is not installed: pip install 'tlprob[sim]'\n", done.stderr
     assert not (tmp_path / "corpus").exists()

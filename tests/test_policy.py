@@ -14,9 +14,24 @@ from pyro.poutine.util import site_is_subsample
 
 from tlprob.data.schema import Phase
 from tlprob.errors import DataError
-from tlprob.inference.model import (A_MIN, RolloutInputs, TeacherBatch, kinematics, sequence_log_likelihood,
-                                    sequence_squared_error, trajectory_model)
-from tlprob.policy.features import A_REQ_CAP, D_FLOOR, RED_ONSET_S, VARIANTS, Normaliser, context_size, stop_line_feature
+from tlprob.inference.model import (
+    A_MIN,
+    RolloutInputs,
+    TeacherBatch,
+    kinematics,
+    sequence_log_likelihood,
+    sequence_squared_error,
+    trajectory_model,
+)
+from tlprob.policy.features import (
+    A_REQ_CAP,
+    D_FLOOR,
+    RED_ONSET_S,
+    VARIANTS,
+    Normaliser,
+    context_size,
+    stop_line_feature,
+)
 from tlprob.policy.modelfile import load_policy, save_policy
 from tlprob.policy.networks import PolicyConfig, PolicyNet
 
@@ -32,9 +47,17 @@ def _batch(B=6, H=10, F=12, seed=0):
     g = torch.Generator().manual_seed(seed)
     v_hist = 5 + 5 * torch.rand(B, H, generator=g)
     d_hist = 120 - torch.cumsum(v_hist * 0.2, 1)
-    return TeacherBatch(d_hist, v_hist, 0.8 * torch.randn(B, F, generator=g), torch.rand(B, F, generator=g) > 0.4,
-                        d_hist[:, -1:] - 25 - torch.arange(F) * 1.0, torch.full((B, F), 6.0),
-                        torch.randint(0, 4, (B, F), generator=g), 30 * torch.rand(B, F, generator=g), 24 * torch.rand(B, generator=g))
+    return TeacherBatch(
+        d_hist,
+        v_hist,
+        0.8 * torch.randn(B, F, generator=g),
+        torch.rand(B, F, generator=g) > 0.4,
+        d_hist[:, -1:] - 25 - torch.arange(F) * 1.0,
+        torch.full((B, F), 6.0),
+        torch.randint(0, 4, (B, F), generator=g),
+        30 * torch.rand(B, F, generator=g),
+        24 * torch.rand(B, generator=g),
+    )
 
 
 @pytest.mark.parametrize("variant, size", [("All", 12), ("NoFV", 9), ("NoTL", 6), ("NoFVTL", 3)])
@@ -43,9 +66,17 @@ def test_context_variants_and_explicit_absence(variant, size):
     red, no_data = int(Phase.R), int(Phase.NO_DATA)
     nan = float("nan")
     d, v = torch.tensor([40.0, 25.0, -8.0, -2.0]), torch.tensor([16.0, 10.0, 12.0, 3.0])
-    ctx = NORM.context(variant, d, v, torch.tensor([True, False, False, False]),
-                       torch.tensor([30.0, nan, nan, nan]), torch.tensor([-2.0, nan, nan, nan]), torch.tensor([red, no_data, red, red]),
-                       torch.tensor([10.0, nan, 10.0, 10.0]), torch.tensor([8.0, 8.0, 8.0, 8.0]))
+    ctx = NORM.context(
+        variant,
+        d,
+        v,
+        torch.tensor([True, False, False, False]),
+        torch.tensor([30.0, nan, nan, nan]),
+        torch.tensor([-2.0, nan, nan, nan]),
+        torch.tensor([red, no_data, red, red]),
+        torch.tensor([10.0, nan, 10.0, 10.0]),
+        torch.tensor([8.0, 8.0, 8.0, 8.0]),
+    )
     assert ctx.shape == (4, size) and torch.isfinite(ctx).all()
     n_fv = 3 if variant in ("All", "NoTL") else 0
     if n_fv:  # absent FV: the flag and zeros, not a gap that looks real
@@ -53,7 +84,7 @@ def test_context_variants_and_explicit_absence(variant, size):
     # stop line: v²/(2d) over the cap ahead of the line (16²/80 = 3.2 m/s², 10²/50 = 2 m/s²), 0 behind it
     torch.testing.assert_close(ctx[:, n_fv], torch.tensor([3.2, 2.0, 0.0, 0.0]) / A_REQ_CAP)
     if variant in ("All", "NoFV"):
-        tl = ctx[:, n_fv + 1:n_fv + 7]
+        tl = ctx[:, n_fv + 1 : n_fv + 7]
         assert tl[0].tolist()[:3] == [0.0, 0.0, 1.0] and tl[0, 5] == 0.0  # red ahead
         assert tl[1].tolist() == [0.0, 0.0, 0.0, 0.0, 1.0, 0.0]  # no V2I data: the flag and zeros
         assert tl[2].tolist() == [0.0, 0.0, 0.0, 0.0, 0.0, 1.0]  # past the line: the red is behind it
@@ -76,15 +107,23 @@ def test_stop_line_feature_is_the_needed_deceleration_bounded(d, v):
     else:
         assert x == 1.0
     if d > 0:
-        faster = float(stop_line_feature(torch.tensor(d, dtype=torch.float64), torch.tensor(v + 1.0, dtype=torch.float64))[0])
+        faster = float(
+            stop_line_feature(torch.tensor(d, dtype=torch.float64), torch.tensor(v + 1.0, dtype=torch.float64))[0]
+        )
         assert faster >= x
         if d / 2 > 0:  # still before the line (the smallest subnormal d halves to 0: on it)
-            nearer = float(stop_line_feature(torch.tensor(d / 2, dtype=torch.float64), torch.tensor(v, dtype=torch.float64))[0])
+            nearer = float(
+                stop_line_feature(torch.tensor(d / 2, dtype=torch.float64), torch.tensor(v, dtype=torch.float64))[0]
+            )
             assert nearer >= x
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.lists(st.tuples(st.floats(-30.0, 200.0), st.sampled_from(list(Phase)), st.floats(0.0, 150.0)), min_size=1, max_size=8))
+@given(
+    st.lists(
+        st.tuples(st.floats(-30.0, 200.0), st.sampled_from(list(Phase)), st.floats(0.0, 150.0)), min_size=1, max_size=8
+    )
+)
 def test_signal_change_marks_yellow_and_fresh_red_ahead_of_the_line_from_the_context_alone(steps):
     """The loss weight's marker: yellow, or red that began less than RED_ONSET_S ago, for a vehicle before
     its line; read from the policy's context (so nothing the policy cannot see), absent without the TL block."""
@@ -94,8 +133,17 @@ def test_signal_change_marks_yellow_and_fresh_red_ahead_of_the_line_from_the_con
     d, phase, elapsed = (torch.tensor(x) for x in zip(*steps))
     expected = (d > 0) & ((phase == Phase.Y) | ((phase == Phase.R) & (elapsed < RED_ONSET_S)))
     for variant in VARIANTS:
-        ctx = NORM.context(variant, d, torch.full_like(d, 10.0), torch.zeros_like(d, dtype=torch.bool), torch.full_like(d, float("nan")),
-                           torch.full_like(d, float("nan")), phase, elapsed, torch.full_like(d, 8.0))
+        ctx = NORM.context(
+            variant,
+            d,
+            torch.full_like(d, 10.0),
+            torch.zeros_like(d, dtype=torch.bool),
+            torch.full_like(d, float("nan")),
+            torch.full_like(d, float("nan")),
+            phase,
+            elapsed,
+            torch.full_like(d, 8.0),
+        )
         marked = NORM.signal_change(variant, ctx)
         assert marked.tolist() == (expected.float() if variant in ("All", "NoFV") else torch.zeros_like(d)).tolist()
 
@@ -108,7 +156,9 @@ def test_signal_weight_weighs_only_the_marked_steps_of_tl_aware_policies(head):
     for variant in VARIANTS:
         net = _net(variant, head)
         plain, w3, w5 = (loss_sum(net, batch, 0.2, w).item() for w in (1.0, 3.0, 5.0))
-        objective = -sequence_log_likelihood(net, batch, 0.2) if head == "mdn" else sequence_squared_error(net, batch, 0.2)
+        objective = (
+            -sequence_log_likelihood(net, batch, 0.2) if head == "mdn" else sequence_squared_error(net, batch, 0.2)
+        )
         assert plain == objective.sum().item()  # unweighted: the training loss is eq. 4 / eq. 5 (and the Pyro model's)
         if variant in ("NoTL", "NoFVTL"):  # cannot see the signal: weighting changes nothing
             assert plain == w3 == w5
@@ -158,10 +208,16 @@ def test_mixture_log_prob_is_stable_and_correct():
 def test_pyro_log_likelihood_equals_the_training_objective(d0):
     net, batch = _net(), _batch()
     batch.d_hist = batch.d_hist - batch.d_hist[:, -1:] + d0
-    trace = poutine.trace(trajectory_model).get_trace(net, batch.inputs(), batch.actions.shape[1], 0.2, actions=batch.actions)
+    trace = poutine.trace(trajectory_model).get_trace(
+        net, batch.inputs(), batch.actions.shape[1], 0.2, actions=batch.actions
+    )
     sites = [n for n, s in trace.nodes.items() if s["type"] == "sample" and not site_is_subsample(s)]
-    assert sites == [f"a_{k}" for k in range(batch.actions.shape[1])] and all(trace.nodes[s]["is_observed"] for s in sites)
-    torch.testing.assert_close(trace.log_prob_sum(), sequence_log_likelihood(net, batch, 0.2).sum(), atol=1e-3, rtol=1e-5)
+    assert sites == [f"a_{k}" for k in range(batch.actions.shape[1])] and all(
+        trace.nodes[s]["is_observed"] for s in sites
+    )
+    torch.testing.assert_close(
+        trace.log_prob_sum(), sequence_log_likelihood(net, batch, 0.2).sum(), atol=1e-3, rtol=1e-5
+    )
 
 
 def test_kinematics_follow_eq_6_7_keep_speed_nonnegative_and_bound_actions():
@@ -190,13 +246,20 @@ def test_shipped_policies_keep_speeds_physical_at_any_horizon(v0, d0, variant, s
     from tlprob.inference.model import A_MAX
 
     H, F, dt = 10, 300, 0.2
-    request = ForecastRequest.from_arrays(d0 + v0 * dt * np.arange(H - 1, -1, -1), np.full(H, v0), 12.0,
-                                          tl_phase=np.zeros((1, F), np.int64), tl_elapsed=10.0 + dt * np.arange(F)[None])
+    request = ForecastRequest.from_arrays(
+        d0 + v0 * dt * np.arange(H - 1, -1, -1),
+        np.full(H, v0),
+        12.0,
+        tl_phase=np.zeros((1, F), np.int64),
+        tl_elapsed=10.0 + dt * np.arange(F)[None],
+    )
     forecaster = Forecaster(variant=variant)
     v_max = forecaster._net("det", variant).normaliser.v_max
     assert np.isfinite(v_max)
-    for result in (forecaster.most_probable(request, horizon=F * dt),
-                   forecaster.forecast(request, horizon=F * dt, n_particles=20, seed=seed)):
+    for result in (
+        forecaster.most_probable(request, horizon=F * dt),
+        forecaster.forecast(request, horizon=F * dt, n_particles=20, seed=seed),
+    ):
         assert result.v.max() <= max(v0, v_max) + 1e-3
         assert (result.a >= A_MIN - 1e-3).all() and (result.a <= A_MAX + 1e-3).all()
 
@@ -224,8 +287,17 @@ def test_deterministic_rollout_equals_the_closed_form_of_eq_8():
 def test_particles_and_fv_rollout_shapes_and_physics():
     net, fv = _net(), _net("NoFV", seed=1)
     b = _batch(B=3, F=15)
-    inputs = RolloutInputs(b.d_hist, b.v_hist, b.tl_phase, b.tl_elapsed, b.tod, torch.tensor([True, False, True]),
-                           b.d_hist - 30, b.v_hist, x0_cov=torch.diag(torch.tensor([0.04, 0.01])).expand(3, 2, 2))
+    inputs = RolloutInputs(
+        b.d_hist,
+        b.v_hist,
+        b.tl_phase,
+        b.tl_elapsed,
+        b.tod,
+        torch.tensor([True, False, True]),
+        b.d_hist - 30,
+        b.v_hist,
+        x0_cov=torch.diag(torch.tensor([0.04, 0.01])).expand(3, 2, 2),
+    )
     trace = poutine.trace(trajectory_model).get_trace(net, inputs, 15, 0.2, fv=fv, particles=50)
     out = trace.nodes["_RETURN"]["value"]
     assert out["d"].shape == out["fv_d"].shape == (50, 3, 15)
@@ -280,8 +352,16 @@ def test_training_reduces_the_loss_and_resumes_identically(tmp_path):
 
     data = {"train": [_batch(B=300, F=8, seed=1), _batch(B=200, F=3, seed=3)], "val": [_batch(B=60, F=8, seed=2)]}
     cfg = PolicyConfig(head="mdn", lstm_hidden=8, mlp_hidden=16)
-    full, state = train_policy(cfg, data, NORM, 0.2, tmp_path / "a", TrainConfig(epochs=4, batch_size=64, patience=10),
-                               progress=False, log_epochs=False)
+    full, state = train_policy(
+        cfg,
+        data,
+        NORM,
+        0.2,
+        tmp_path / "a",
+        TrainConfig(epochs=4, batch_size=64, patience=10),
+        progress=False,
+        log_epochs=False,
+    )
     losses = [h["train_loss"] for h in state["history"]]
     assert losses[-1] < losses[0]
     import shutil
@@ -294,11 +374,28 @@ def test_training_reduces_the_loss_and_resumes_identically(tmp_path):
     for (k, a), b in zip(full.state_dict().items(), resumed.state_dict().values()):
         torch.testing.assert_close(a, b, msg=k)
     with pytest.raises(ValueError, match="cannot resume"):  # checkpoints of another architecture
-        train_policy(PolicyConfig(head="mdn", lstm_hidden=6, mlp_hidden=16), data, NORM, 0.2, tmp_path / "b", cfg4,
-                     resume=True, progress=False, log_epochs=False)
+        train_policy(
+            PolicyConfig(head="mdn", lstm_hidden=6, mlp_hidden=16),
+            data,
+            NORM,
+            0.2,
+            tmp_path / "b",
+            cfg4,
+            resume=True,
+            progress=False,
+            log_epochs=False,
+        )
     # a fresh run in a used directory starts afresh: the same result, and only its own checkpoints are left
-    again, state = train_policy(cfg, data, NORM, 0.2, tmp_path / "b", TrainConfig(epochs=2, batch_size=64, patience=10),
-                                progress=False, log_epochs=False)
+    again, state = train_policy(
+        cfg,
+        data,
+        NORM,
+        0.2,
+        tmp_path / "b",
+        TrainConfig(epochs=2, batch_size=64, patience=10),
+        progress=False,
+        log_epochs=False,
+    )
     assert sorted(p.name for p in (tmp_path / "b").iterdir() if p.is_dir()) == ["epoch-0", "epoch-1"]
     assert len(state["history"]) == 2
 
@@ -309,7 +406,11 @@ def test_gaussian_mixture_matches_pyro_mixture_same_family():
     from tlprob.policy.distributions import GaussianMixture
 
     g = torch.Generator().manual_seed(0)
-    logits, loc, scale = torch.randn(4, 3, generator=g), torch.randn(4, 3, generator=g), 0.1 + torch.rand(4, 3, generator=g)
+    logits, loc, scale = (
+        torch.randn(4, 3, generator=g),
+        torch.randn(4, 3, generator=g),
+        0.1 + torch.rand(4, 3, generator=g),
+    )
     mine = GaussianMixture(logits, loc, scale)
     ref = dist.MixtureSameFamily(dist.Categorical(logits=logits), dist.Normal(loc, scale))
     x = torch.linspace(-3, 3, 7)[:, None].expand(7, 4)
@@ -323,10 +424,10 @@ def test_gaussian_mixture_matches_pyro_mixture_same_family():
 def test_one_step_scores_are_the_per_step_training_losses_and_see_the_signal(tracked_corpus):
     """The one-step table scores every step of a window (teacher forcing); on the shipped models the
     signal-aware MDN predicts the next action better than the signal-blind one where the light changes."""
-    from tlprob.inference.data import teacher_batch
-    from tlprob.inference.scoring import one_step_scores, one_step_table, scenario_windows
     from tlprob.data.summary import default_windows
     from tlprob.data.windows import WindowSpec
+    from tlprob.inference.data import teacher_batch
+    from tlprob.inference.scoring import one_step_scores, one_step_table, scenario_windows
     from tlprob.policy import default_models_dir
 
     short, long = default_windows(tracked_corpus, WindowSpec(source="tracked"))  # what the models were trained on
@@ -335,10 +436,18 @@ def test_one_step_scores_are_the_per_step_training_losses_and_see_the_signal(tra
     scores = one_step_scores(models["mdn_All"], short, idx)
     batch = teacher_batch(short, idx)
     steps = batch.actions.shape[1]
-    np.testing.assert_allclose(scores["nll"], -sequence_log_likelihood(models["mdn_All"], batch, short.spec.grid.dt).detach().numpy() / steps, rtol=1e-5)
+    np.testing.assert_allclose(
+        scores["nll"],
+        -sequence_log_likelihood(models["mdn_All"], batch, short.spec.grid.dt).detach().numpy() / steps,
+        rtol=1e-5,
+    )
     det = one_step_scores(models["det_All"], short, idx)
     assert det["nll"].isna().all()
-    np.testing.assert_allclose(det["se"], sequence_squared_error(models["det_All"], batch, short.spec.grid.dt).detach().numpy() / steps, rtol=1e-5)
+    np.testing.assert_allclose(
+        det["se"],
+        sequence_squared_error(models["det_All"], batch, short.spec.grid.dt).detach().numpy() / steps,
+        rtol=1e-5,
+    )
 
     table = one_step_table(models, short, long)
     assert list(table.index) == ["G", "R", "GY", "YR", "RG", "GYR"]

@@ -1,4 +1,4 @@
-"""The canonical schema: every documented rule refuses bad input with one DataError naming file, row, column and rule."""
+"""The canonical schema: each documented rule refuses bad input with one DataError naming file, row, column, rule."""
 
 from __future__ import annotations
 
@@ -12,10 +12,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from tests.conftest import synthetic_tracks
 from tlprob.data import load_tracks, validate_tracks
 from tlprob.data.schema import Phase
 from tlprob.errors import RULES, DataError
-from tests.conftest import synthetic_tracks
 
 
 def test_valid_table_round_trips_through_csv_and_parquet(tmp_path, tracks_table):
@@ -152,8 +152,12 @@ def test_every_rule_in_messages_is_documented():
 # --------------------------------------------------------------------------- property-based
 _BASE = synthetic_tracks(n_trips=2, steps=40)
 _COLUMNS = list(_BASE.columns)
-_JUNK = st.one_of(st.text(max_size=6), st.sampled_from(["", "nan", "inf", "-inf", "1e999", "G", "y", "NO_DATA", "-0", "true"]),
-                  st.floats(allow_nan=True, allow_infinity=True).map(repr), st.integers(-10**6, 10**6).map(str))
+_JUNK = st.one_of(
+    st.text(max_size=6),
+    st.sampled_from(["", "nan", "inf", "-inf", "1e999", "G", "y", "NO_DATA", "-0", "true"]),
+    st.floats(allow_nan=True, allow_infinity=True).map(repr),
+    st.integers(-(10**6), 10**6).map(str),
+)
 
 
 @st.composite
@@ -169,7 +173,7 @@ def malformed_tables(draw) -> pd.DataFrame:
         elif kind == "drop_col":
             table = table.drop(columns=[col])
         elif kind == "drop_rows":
-            table = table.iloc[draw(st.integers(0, len(table) // 2)):]
+            table = table.iloc[draw(st.integers(0, len(table) // 2)) :]
         elif kind == "swap_rows":
             i, j = draw(st.integers(0, len(table) - 1)), draw(st.integers(0, len(table) - 1))
             rows = list(range(len(table)))
@@ -177,7 +181,9 @@ def malformed_tables(draw) -> pd.DataFrame:
             table = table.iloc[rows]
         elif kind in ("scale", "negate"):
             x = pd.to_numeric(table[col], errors="coerce")
-            table[col] = (x * (draw(st.sampled_from([3.6, 0.3048, 1000.0, 1e-3])) if kind == "scale" else -1)).astype(str)
+            table[col] = (x * (draw(st.sampled_from([3.6, 0.3048, 1000.0, 1e-3])) if kind == "scale" else -1)).astype(
+                str
+            )
         else:
             table = table.rename(columns={col: col.upper()})
     return table.reset_index(drop=True)

@@ -18,7 +18,9 @@ def _timeline(rows):
 
 
 def test_state_and_elapsed_with_merged_red():
-    tl = _timeline([("E", 0, 50, "G"), ("E", 50, 53.5, "Y"), ("E", 53.5, 55, "R"), ("E", 55, 100, "R"), ("E", 100, 150, "G")])
+    tl = _timeline(
+        [("E", 0, 50, "G"), ("E", 50, 53.5, "Y"), ("E", 53.5, 55, "R"), ("E", 55, 100, "R"), ("E", 100, 150, "G")]
+    )
     phase, elapsed = tl.state_at(0, "E", np.array([0.0, 49.9, 50.0, 53.6, 99.9, 100.0, 149.99]))
     assert phase.tolist() == [Phase.G, Phase.G, Phase.Y, Phase.R, Phase.R, Phase.G, Phase.G]
     np.testing.assert_allclose(elapsed, [0.0, 49.9, 0.0, 0.1, 46.4, 0.0, 49.99], atol=1e-9)
@@ -47,8 +49,10 @@ def test_overlapping_intervals_are_refused():
     assert (info.value.rule, info.value.row, info.value.column) == ("signal_overlap", 1, "start")
 
 
-@pytest.mark.parametrize("bad, rule", [({"phase": "amber"}, "unknown_phase"), ({"end": -1.0}, "out_of_range"),
-                                       ({"start": "soon"}, "not_numeric")])
+@pytest.mark.parametrize(
+    "bad, rule",
+    [({"phase": "amber"}, "unknown_phase"), ({"end": -1.0}, "out_of_range"), ({"start": "soon"}, "not_numeric")],
+)
 def test_bad_rows_are_refused(bad, rule):
     row = {"signal_group": "N", "start": 0.0, "end": 10.0, "phase": "G"} | bad
     with pytest.raises(DataError) as info:
@@ -56,8 +60,7 @@ def test_bad_rows_are_refused(bad, rule):
     assert info.value.rule == rule
 
 
-@given(st.lists(st.tuples(st.floats(0.5, 60.0), st.sampled_from("GYR")), min_size=1, max_size=20),
-       st.floats(0.0, 1.0))
+@given(st.lists(st.tuples(st.floats(0.5, 60.0), st.sampled_from("GYR")), min_size=1, max_size=20), st.floats(0.0, 1.0))
 def test_elapsed_counts_from_the_start_of_the_merged_phase(intervals, frac):
     starts = np.concatenate([[0.0], np.cumsum([d for d, _ in intervals])])
     rows = [("g", starts[i], starts[i + 1], p) for i, (_, p) in enumerate(intervals)]

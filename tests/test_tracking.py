@@ -43,7 +43,9 @@ def test_transition_tends_to_constant_acceleration_kinematics():
     q = 0.3
     F, Q = TrackerParams(ego_tau=1e7, ego_accel_sigma=1e-9, ego_rate_noise=q).ego().transition(0.5)
     # white noise on the speed: a random walk, Q_vv = q² dt, Q_dv = -q² dt²/2, Q_dd = q² dt³/3
-    np.testing.assert_allclose(Q[:2, :2], q**2 * np.array([[0.5**3 / 3, -0.5**2 / 2], [-0.5**2 / 2, 0.5]]), rtol=1e-6)
+    np.testing.assert_allclose(
+        Q[:2, :2], q**2 * np.array([[0.5**3 / 3, -(0.5**2) / 2], [-(0.5**2) / 2, 0.5]]), rtol=1e-6
+    )
 
 
 def test_singer_stationary_variance():
@@ -85,12 +87,14 @@ def test_batch_engine_equals_filterpy_reference(corpus, which):
     T, Z = [], []
     for g in _corpus_trips(corpus, 25):
         if which != "lead":
-            T.append(g.time.to_numpy()); Z.append(g[["d", "v", "a"]].to_numpy())
+            T.append(g.time.to_numpy())
+            Z.append(g[["d", "v", "a"]].to_numpy())
         else:
             g = g[g.fv_present]
             if len(g) < 3:
                 continue
-            T.append(g.time.to_numpy()); Z.append(np.column_stack([g.fv_range, g.fv_range_rate, np.full(len(g), np.nan)]))
+            T.append(g.time.to_numpy())
+            Z.append(np.column_stack([g.fv_range, g.fv_range_rate, np.full(len(g), np.nan)]))
     ref = [run_track(model, t, z) for t, z in zip(T, Z)]
     bat = run_tracks(model, T, Z, batch_size=7)
     for r, b in zip(ref, bat):
@@ -109,7 +113,8 @@ def test_online_tracker_equals_the_offline_filter(corpus):
     means, covs = [], []
     for row in g.itertuples():
         tracker.update(row.time, d=row.d, v=row.v, a=row.a)
-        means.append(tracker.ego_mean); covs.append(tracker.ego_cov)
+        means.append(tracker.ego_mean)
+        covs.append(tracker.ego_cov)
     np.testing.assert_allclose(np.array(means), offline.x_filt, atol=1e-9)
     np.testing.assert_allclose(np.array(covs), offline.P_filt, atol=1e-9)
 
@@ -121,7 +126,8 @@ def test_filter_is_consistent_on_data_from_its_own_model_with_irregular_steps():
     for _ in range(60):
         times = np.cumsum(rng.uniform(0.05, 0.3, 150))
         truth, z = simulate_model(model, times, rng, x0=(200.0, 40.0, 0.0))  # fast enough never to stop
-        results.append(run_track(model, times, z)); truths.append(truth)
+        results.append(run_track(model, times, z))
+        truths.append(truth)
     e = np.concatenate([t - r.x_filt for t, r in zip(truths, results)])
     P = np.concatenate([r.P_filt for r in results])
     nees = np.einsum("ni,nij,nj->n", e, np.linalg.inv(P), e)
@@ -153,17 +159,22 @@ def test_estimate_params_finds_a_gps_bias():
     white noise and the bias (trips much shorter than tau would show only the bias's drift rate). The
     full fit from the defaults on a biased corpus is in ``benchmarks/bench_gps_bias.py``."""
     rng = np.random.default_rng(12)
-    true = TrackerParams(d_sigma=0.5, v_sigma=0.2, a_sigma=0.3, ego_tau=2.0, ego_accel_sigma=0.8, gps_bias_sigma=1.2,
-                         gps_bias_tau=20.0)
+    true = TrackerParams(
+        d_sigma=0.5, v_sigma=0.2, a_sigma=0.3, ego_tau=2.0, ego_accel_sigma=0.8, gps_bias_sigma=1.2, gps_bias_tau=20.0
+    )
     times = np.round(np.arange(0, 50, 0.1), 6)
-    frames = [_tracks_from(times, *simulate_model(true.ego(), times, rng, x0=(1600.0, 30.0, 0.0)), trip=k) for k in range(24)]
+    frames = [
+        _tracks_from(times, *simulate_model(true.ego(), times, rng, x0=(1600.0, 30.0, 0.0)), trip=k) for k in range(24)
+    ]
     tracks, _ = validate_tracks(pd.concat(frames, ignore_index=True))
     start = replace(true, d_sigma=1.0, gps_bias_sigma=0.0)  # the process known, the GPS error not
     fitted = estimate_params(tracks, start, max_tracks=24, only=("d_sigma", "gps_bias_sigma", "gps_bias_tau"))
     assert (fitted.v_sigma, fitted.ego_tau) == (true.v_sigma, true.ego_tau)  # only what was asked is fitted
     with pytest.raises(ValueError, match="'only' parameter of estimate_params"):
         estimate_params(tracks, only=("d_sigmaa",))
-    assert fitted.gps_bias_sigma == pytest.approx(1.2, rel=0.3) and fitted.d_sigma == pytest.approx(0.5, rel=0.15), fitted
+    assert fitted.gps_bias_sigma == pytest.approx(1.2, rel=0.3) and fitted.d_sigma == pytest.approx(0.5, rel=0.15), (
+        fitted
+    )
     assert 8.0 < fitted.gps_bias_tau < 50.0, fitted
 
 
@@ -176,11 +187,22 @@ def test_simulated_gps_bias_is_a_gauss_markov_process_per_trip():
     b = gauss_markov(trip, t, 1.2, 20.0, rng)
     assert b.std() == pytest.approx(1.2, rel=0.1)
     same = np.diff(trip, 200) == 0  # pairs 20 s apart within a trip
-    assert np.corrcoef(b[:-200][same[: len(b) - 200]], b[200:][same[: len(b) - 200]])[0, 1] == pytest.approx(np.exp(-1), abs=0.08)
+    assert np.corrcoef(b[:-200][same[: len(b) - 200]], b[200:][same[: len(b) - 200]])[0, 1] == pytest.approx(
+        np.exp(-1), abs=0.08
+    )
     irregular = np.sort(rng.uniform(0, 300, 3000))  # dropouts and jitter: the same process
     assert gauss_markov(np.zeros(3000), irregular, 1.2, 20.0, rng).std() == pytest.approx(1.2, rel=0.35)
-    frame = pd.DataFrame({"trip_id": trip[:600], "time": t[:600], "d_true": 100.0, "v_true": 10.0, "a_true": 0.0,
-                          "fv_range_true": np.nan, "fv_range_rate_true": np.nan})
+    frame = pd.DataFrame(
+        {
+            "trip_id": trip[:600],
+            "time": t[:600],
+            "d_true": 100.0,
+            "v_true": 10.0,
+            "a_true": 0.0,
+            "fv_range_true": np.nan,
+            "fv_range_rate_true": np.nan,
+        }
+    )
     plain = add_sensor_noise(frame, SensorNoise(), np.random.default_rng(1))
     drifting = add_sensor_noise(frame, SensorNoise(d_bias_sigma=1.2), np.random.default_rng(1))
     for col in ("v", "a"):  # the bias is drawn last: every other error is the same
@@ -205,9 +227,21 @@ def test_dropouts_grow_the_uncertainty_and_are_survived():
 
 def _tracks_from(times, truth, z, trip=1, fv=None):
     d = z[:, 0]
-    frame = pd.DataFrame({"trip_id": trip, "time": times, "d": d, "v": np.maximum(z[:, 1], 0), "a": z[:, 2],
-                          "fv_present": False, "fv_range": np.nan, "fv_range_rate": np.nan, "tl_phase": "G",
-                          "tl_elapsed": 1.0 + times, "tod": 10.0})
+    frame = pd.DataFrame(
+        {
+            "trip_id": trip,
+            "time": times,
+            "d": d,
+            "v": np.maximum(z[:, 1], 0),
+            "a": z[:, 2],
+            "fv_present": False,
+            "fv_range": np.nan,
+            "fv_range_rate": np.nan,
+            "tl_phase": "G",
+            "tl_elapsed": 1.0 + times,
+            "tod": 10.0,
+        }
+    )
     if fv is not None:
         frame["fv_present"], frame["fv_range"], frame["fv_range_rate"], frame["fv_id"] = True, fv[0], fv[1], fv[2]
     return frame
@@ -314,7 +348,9 @@ def test_smoother_beats_savitzky_golay_on_every_quantity(tracked_corpus):
 
     tr = tracked_corpus.tracks
     split = tr["trip_id"].map(assign_splits(tr, seed=SPLIT_SEED)).to_numpy()
-    pick = lambda name, k: tr[(split == name) & tr["trip_id"].isin(tr.loc[split == name, "trip_id"].unique()[::k])].reset_index(drop=True)
+    pick = lambda name, k: tr[
+        (split == name) & tr["trip_id"].isin(tr.loc[split == name, "trip_id"].unique()[::k])
+    ].reset_index(drop=True)
     val, test = pick("val", 8), pick("test", 4)
     sg = {q: savgol_column(test, q, c) for q, c in select_savgol(val).items()}
     table = rmse_table(test, extra={"savitzky-golay": sg})
@@ -327,6 +363,7 @@ def test_tracked_windows_use_the_estimates(tracked_corpus):
 
     sub = tracked_corpus.tracks[tracked_corpus.tracks.run_id == 3]
     from dataclasses import replace as dc_replace
+
     corpus = dc_replace(tracked_corpus, tracks=sub.reset_index(drop=True))
     for source, suffix in (("tracked", "_est"), ("filtered", "_filt")):
         spec = WindowSpec(source=source)

@@ -22,8 +22,20 @@ TRAIN = ["--variants", "All", "--heads", "det", "--epochs", "3", "--workers", "1
 
 
 def _train(corpus_dir: Path, out: Path, work: Path, *extra: str) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "tlprob.cli", "train", "--corpus", str(corpus_dir), "--out", str(out),
-           "--work", str(work), *TRAIN, *extra]
+    cmd = [
+        sys.executable,
+        "-m",
+        "tlprob.cli",
+        "train",
+        "--corpus",
+        str(corpus_dir),
+        "--out",
+        str(out),
+        "--work",
+        str(work),
+        *TRAIN,
+        *extra,
+    ]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -31,8 +43,11 @@ def _train(corpus_dir: Path, out: Path, work: Path, *extra: str) -> subprocess.P
 def small_corpus(corpus, tmp_path_factory):
     """Six runs of the embedded corpus (enough for a train, a validation and a test split)."""
     runs = sorted(corpus.tracks["run_id"].unique())[6:12]
-    small = Corpus(tracks=corpus.tracks[corpus.tracks["run_id"].isin(runs)].reset_index(drop=True),
-                   signals=corpus.signals, meta=corpus.meta)
+    small = Corpus(
+        tracks=corpus.tracks[corpus.tracks["run_id"].isin(runs)].reset_index(drop=True),
+        signals=corpus.signals,
+        meta=corpus.meta,
+    )
     return small.save(tmp_path_factory.mktemp("small_corpus"))
 
 

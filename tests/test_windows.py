@@ -8,16 +8,24 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from tests.conftest import synthetic_tracks
 from tlprob.data import Corpus, SignalTimeline, WindowSpec, assign_splits, build_grid, extract_windows, validate_tracks
 from tlprob.data.windows import scenario_labels
-from tests.conftest import synthetic_tracks
 
 
 def _corpus(tracks):
     tracks, _ = validate_tracks(tracks)
-    signals = SignalTimeline.from_frame(pd.DataFrame({
-        "run_id": 1, "signal_group": "E", "start": [0.0, 15.0, 18.0, 60.0], "end": [15.0, 18.0, 60.0, 100.0],
-        "phase": ["G", "Y", "R", "G"]}))
+    signals = SignalTimeline.from_frame(
+        pd.DataFrame(
+            {
+                "run_id": 1,
+                "signal_group": "E",
+                "start": [0.0, 15.0, 18.0, 60.0],
+                "end": [15.0, 18.0, 60.0, 100.0],
+                "phase": ["G", "Y", "R", "G"],
+            }
+        )
+    )
     return Corpus(tracks=tracks, signals=signals)
 
 
@@ -36,8 +44,9 @@ def test_grid_takes_every_second_sample_of_10hz_data_and_reads_the_timeline():
     assert (grid.columns["tl_phase"][(t >= 15) & (t < 18)] == 1).all()  # yellow from the timeline
     np.testing.assert_allclose(grid.columns["tl_elapsed"][np.isclose(t, 16.0)], [1.0], atol=1e-5)
     present = grid.columns["fv_present"]
-    np.testing.assert_allclose(grid.columns["fv_d"][present],
-                               (grid.columns["d"] - grid.columns["fv_range"] - 4.5)[present], atol=1e-4)
+    np.testing.assert_allclose(
+        grid.columns["fv_d"][present], (grid.columns["d"] - grid.columns["fv_range"] - 4.5)[present], atol=1e-4
+    )
 
 
 def test_windows_never_span_a_dropout():

@@ -103,8 +103,9 @@ from tlprob.inference.forecast import Forecast
 def forecast(k):
     rng = np.random.default_rng(k)
     shape = (1, 2000, 25)
-    return Forecast(times=0.2 * np.arange(1, 26), d=40.0 - np.cumsum(rng.uniform(0, 2, shape), -1), v=rng.uniform(0, 12, shape),
-                    a=rng.normal(size=shape), d0=np.array([40.0]), v0=np.array([10.0]), tl_phase=np.zeros((1, 25), np.int8),
+    return Forecast(times=0.2 * np.arange(1, 26), d=40.0 - np.cumsum(rng.uniform(0, 2, shape), -1),
+                    v=rng.uniform(0, 12, shape), a=rng.normal(size=shape), d0=np.array([40.0]), v0=np.array([10.0]),
+                    tl_phase=np.zeros((1, 25), np.int8),
                     signal_status=np.array(["v2i"]))
 """,
     "summary": r"""
@@ -113,7 +114,8 @@ from tlprob.data.summary import CorpusSummary, plot_dilemma
 
 def summary(k):
     dilemma = pd.DataFrame({"stop_fraction": [0.2, 0.5 + 0.1 * k], "n": [10, 20]}, index=["0.0-1.0 s", "1.0-2.0 s"])
-    return CorpusSummary(trips=10 + k, rows=100, runs=1, vehicle_hours=0.5, windows=pd.DataFrame({"train": [1, 2]}, index=["G", "R"]),
+    windows = pd.DataFrame({"train": [1, 2]}, index=["G", "R"])
+    return CorpusSummary(trips=10 + k, rows=100, runs=1, vehicle_hours=0.5, windows=windows,
                          dilemma=dilemma, dilemma_fine=dilemma, events=pd.DataFrame(), undecided=0)
 """,
 }
@@ -121,9 +123,18 @@ def summary(k):
 #: The child's ``write(k)``, how its second write stalls (``STALLS``), and the files it writes.
 CASES = {
     "forecast netCDF": (MAKERS["forecast"] + 'write = lambda k: forecast(k).save(OUT / "f.nc")', "open", ["f.nc"]),
-    "forecast parquet": (MAKERS["forecast"] + 'write = lambda k: forecast(k).save(OUT / "f.parquet")', "parquet", ["f.parquet"]),
-    "forecast fan chart": (MAKERS["forecast"] + 'write = lambda k: forecast(k).plot(0, OUT / "fan.png")', "open", ["fan.png"]),
-    "evaluate tables": (r"""
+    "forecast parquet": (
+        MAKERS["forecast"] + 'write = lambda k: forecast(k).save(OUT / "f.parquet")',
+        "parquet",
+        ["f.parquet"],
+    ),
+    "forecast fan chart": (
+        MAKERS["forecast"] + 'write = lambda k: forecast(k).plot(0, OUT / "fan.png")',
+        "open",
+        ["fan.png"],
+    ),
+    "evaluate tables": (
+        r"""
 from types import SimpleNamespace
 from tlprob.cli import _write_tables
 
@@ -131,17 +142,28 @@ from tlprob.cli import _write_tables
 def write(k):
     frame = pd.DataFrame({"model": ["All"] * 1000, "value": np.arange(1000.0) + k})
     _write_tables(SimpleNamespace(point_errors=frame, coverage=frame, passstop=frame, probabilistic=frame), OUT)
-""", "parquet", ["point_errors.parquet", "coverage.parquet", "passstop.parquet", "probabilistic.csv"]),
-    "report": (r"""
+""",
+        "parquet",
+        ["point_errors.parquet", "coverage.parquet", "passstop.parquet", "probabilistic.csv"],
+    ),
+    "report": (
+        r"""
 from tlprob.evaluation import report
 
 
 def write(k):
     report.render_report = lambda ev, title: (f"<html>{k}" + "x" * 100_000 + "</html>", {"version": k})
     report.write_report(None, OUT)
-""", "open", ["report.html", "report.json"]),
+""",
+        "open",
+        ["report.html", "report.json"],
+    ),
     "corpus json": (MAKERS["summary"] + 'write = lambda k: summary(k).save_json(OUT / "s.json")', "open", ["s.json"]),
-    "corpus plot": (MAKERS["summary"] + 'write = lambda k: plot_dilemma(summary(k), OUT / "dz.png")', "open", ["dz.png"]),
+    "corpus plot": (
+        MAKERS["summary"] + 'write = lambda k: plot_dilemma(summary(k), OUT / "dz.png")',
+        "open",
+        ["dz.png"],
+    ),
 }
 
 
@@ -153,9 +175,19 @@ def _kill_mid_write(out: Path, case: str, earlier: bool) -> tuple[dict[str, byte
     """The files in ``out`` before the second write of ``case``, and after a SIGKILL in the middle of it."""
     writer, stall, _ = CASES[case]
     out.mkdir()
-    child = subprocess.Popen([sys.executable, "-c", CHILD.format(writer=writer, stall=STALLS[stall]), str(out),
-                              "earlier" if earlier else "fresh"],
-                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    child = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            CHILD.format(writer=writer, stall=STALLS[stall]),
+            str(out),
+            "earlier" if earlier else "fresh",
+        ],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     watchdog = threading.Timer(120, child.kill)  # a child that never reports ends the readlines below
     watchdog.start()
     try:

@@ -21,11 +21,20 @@ from tlprob.errors import DataError
 
 #: The names ``tlprob`` exports and the module each one is imported from on first use.
 _EXPORTS = {
-    "DEFAULT_GRID": "tlprob.config", "TimeGrid": "tlprob.config",
-    "Corpus": "tlprob.data", "Phase": "tlprob.data", "SignalTimeline": "tlprob.data", "default_corpus": "tlprob.data",
-    "load_corpus": "tlprob.data", "load_signals": "tlprob.data", "load_tracks": "tlprob.data",
-    "OnlineTracker": "tlprob.tracking", "TrackerParams": "tlprob.tracking",
-    "Forecast": "tlprob.inference", "ForecastRequest": "tlprob.inference", "Forecaster": "tlprob.inference",
+    "DEFAULT_GRID": "tlprob.config",
+    "TimeGrid": "tlprob.config",
+    "Corpus": "tlprob.data",
+    "Phase": "tlprob.data",
+    "SignalTimeline": "tlprob.data",
+    "default_corpus": "tlprob.data",
+    "load_corpus": "tlprob.data",
+    "load_signals": "tlprob.data",
+    "load_tracks": "tlprob.data",
+    "OnlineTracker": "tlprob.tracking",
+    "TrackerParams": "tlprob.tracking",
+    "Forecast": "tlprob.inference",
+    "ForecastRequest": "tlprob.inference",
+    "Forecaster": "tlprob.inference",
 }
 
 
@@ -60,6 +69,20 @@ def __getattr__(name: str):
     return _getattr(name)
 
 
-__all__ = ["Corpus", "DEFAULT_GRID", "DataError", "Forecast", "ForecastRequest", "Forecaster", "OnlineTracker", "Phase",
-           "SignalTimeline", "TimeGrid", "TrackerParams", "default_corpus", "load_corpus", "load_signals",
-           "load_tracks"]
+__all__ = [
+    "Corpus",
+    "DEFAULT_GRID",
+    "DataError",
+    "Forecast",
+    "ForecastRequest",
+    "Forecaster",
+    "OnlineTracker",
+    "Phase",
+    "SignalTimeline",
+    "TimeGrid",
+    "TrackerParams",
+    "default_corpus",
+    "load_corpus",
+    "load_signals",
+    "load_tracks",
+]

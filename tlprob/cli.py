@@ -56,7 +56,9 @@ def _track(args: argparse.Namespace) -> int:
     params = TrackerParams()
     if args.fit:
         print(f"fitting tracker noise on {min(args.fit_trips, corpus.tracks.trip_id.nunique())} trips ...")
-        params = estimate_params(corpus.tracks, params, max_tracks=args.fit_trips, fit_measurement=not args.known_sensors)
+        params = estimate_params(
+            corpus.tracks, params, max_tracks=args.fit_trips, fit_measurement=not args.known_sensors
+        )
         print(json.dumps(params.to_dict(), indent=2))
     tracked, report = track(corpus, params, progress=not args.quiet)
     print(report)
@@ -82,14 +84,24 @@ def _train(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     tracked, report = track(corpus, progress=not args.quiet)
     print(report)
-    results = train_all(tracked, args.out, configs, args.work, train, resume=args.resume, workers=args.workers,
-                        progress=not args.quiet)
+    results = train_all(
+        tracked, args.out, configs, args.work, train, resume=args.resume, workers=args.workers, progress=not args.quiet
+    )
     for r in results:
-        print(f"{r['model']}: best validation loss {r['best_val_loss']:.4f} after {r['epochs']} epochs, {r['seconds']:.0f} s")
+        print(
+            f"{r['model']}: best validation loss {r['best_val_loss']:.4f} after {r['epochs']} epochs, "
+            f"{r['seconds']:.0f} s"
+        )
     fitted = fit_decision(tracked, args.out)
-    print(f"decision model: {fitted['samples']} yellow-light samples of {fitted['events']} training events; "
-          f"Brier {fitted.get('val_onset_brier', float('nan')):.4f} at {fitted.get('val_onset_events', 0)} validation onsets")
-    print(f"trained {len(results)} models into {args.out} in {time.perf_counter() - started:.0f} s (wall, tracking included)")
+    print(
+        f"decision model: {fitted['samples']} yellow-light samples of {fitted['events']} training events; "
+        f"Brier {fitted.get('val_onset_brier', float('nan')):.4f} at {fitted.get('val_onset_events', 0)} "
+        "validation onsets"
+    )
+    print(
+        f"trained {len(results)} models into {args.out} in {time.perf_counter() - started:.0f} s "
+        "(wall, tracking included)"
+    )
     return 0
 
 
@@ -110,10 +122,14 @@ def _forecast(args: argparse.Namespace) -> int:
         result = forecaster.forecast(request, signals, horizon=args.horizon, n_particles=args.particles, seed=args.seed)
     out = result.save(args.out)
     modes = result.modes().iloc[0]
-    print(f"trip {trip} at t0={request.t0[0]:.1f} s: d={request.d_hist[0, -1]:.1f} m, v={request.v_hist[0, -1]:.1f} m/s, "
-          f"signal {result.signal_status[0]}")
-    print(f"P(pass)={modes.p_pass:.3f} P(stop)={modes.p_stop:.3f} P(undecided)={modes.p_undecided:.3f} "
-          f"red-light violations {modes.red_violation_rate:.3f}")
+    print(
+        f"trip {trip} at t0={request.t0[0]:.1f} s: d={request.d_hist[0, -1]:.1f} m, v={request.v_hist[0, -1]:.1f} m/s, "
+        f"signal {result.signal_status[0]}"
+    )
+    print(
+        f"P(pass)={modes.p_pass:.3f} P(stop)={modes.p_stop:.3f} P(undecided)={modes.p_undecided:.3f} "
+        f"red-light violations {modes.red_violation_rate:.3f}"
+    )
     print(f"wrote {out}")
     if args.plot:
         result.plot(0, args.plot, title=f"trip {trip}, {result.meta['model']}")
@@ -127,8 +143,13 @@ def _evaluation(args: argparse.Namespace):
 
     corpus = load_corpus(args.corpus) if args.corpus else default_corpus()
     calibration = load_corpus(args.calibration_corpus) if args.calibration_corpus else None
-    config = EvaluationConfig(max_point_windows=args.max_windows, prob_windows=args.prob_windows, particles=args.particles,
-                              median_particles=args.median_particles, seed=args.seed)
+    config = EvaluationConfig(
+        max_point_windows=args.max_windows,
+        prob_windows=args.prob_windows,
+        particles=args.particles,
+        median_particles=args.median_particles,
+        seed=args.seed,
+    )
     return run_evaluation(corpus, args.models, config, progress=not args.quiet, calibration=calibration)
 
 
@@ -363,14 +384,27 @@ def _simulate_options(p: argparse.ArgumentParser) -> None:
         p.exit(2, f"tlprob: error: {exc}\n")
     spec = CorpusSpec()
     p.add_argument("--out", required=True, type=_output_dir, help="corpus directory to write")
-    p.add_argument("--runs", type=_positive_int, default=spec.n_runs,
-                   help="simulation runs, spread over the day (default %(default)s)")
-    p.add_argument("--duration", type=_positive_float, default=spec.duration,
-                   help="recorded departures per run, s (default %(default)g)")
-    p.add_argument("--seed", type=_seed, default=spec.seed,
-                   help="root seed (default %(default)s: the embedded corpus's)")
-    p.add_argument("--workers", type=_positive_int, default=_default(generate_corpus, "workers"),
-                   help="parallel SUMO processes (default %(default)s)")
+    p.add_argument(
+        "--runs",
+        type=_positive_int,
+        default=spec.n_runs,
+        help="simulation runs, spread over the day (default %(default)s)",
+    )
+    p.add_argument(
+        "--duration",
+        type=_positive_float,
+        default=spec.duration,
+        help="recorded departures per run, s (default %(default)g)",
+    )
+    p.add_argument(
+        "--seed", type=_seed, default=spec.seed, help="root seed (default %(default)s: the embedded corpus's)"
+    )
+    p.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=_default(generate_corpus, "workers"),
+        help="parallel SUMO processes (default %(default)s)",
+    )
     p.add_argument("--format", choices=("parquet", "csv"), default="parquet")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -383,14 +417,15 @@ def _corpus_options(p: argparse.ArgumentParser) -> None:
 
 def _track_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("path", nargs="?", help="corpus directory (default: the embedded corpus)")
-    p.add_argument("--out", type=_output_dir,
-                   help="write the tracked corpus (tracks with *_est, *_filt, cov_filt_* columns) here")
+    p.add_argument(
+        "--out", type=_output_dir, help="write the tracked corpus (tracks with *_est, *_filt, cov_filt_* columns) here"
+    )
     p.add_argument("--fit", action="store_true", help="first fit the noise parameters to this corpus (max likelihood)")
     p.add_argument("--fit-trips", type=_positive_int, default=100, help="trips used by --fit (default 100)")
-    p.add_argument("--known-sensors", action="store_true", help="with --fit: keep the measurement sigmas, fit the process only")
+    p.add_argument(
+        "--known-sensors", action="store_true", help="with --fit: keep the measurement sigmas, fit the process only"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-
-
 
 
 def _train_options(p: argparse.ArgumentParser) -> None:
@@ -402,22 +437,41 @@ def _train_options(p: argparse.ArgumentParser) -> None:
 
     train = TrainConfig()
     p.add_argument("--corpus", help="corpus directory (default: the embedded corpus)")
-    p.add_argument("--out", type=_output_dir, default="runs/models",
-                   help="where the model files go (default runs/models; make models writes the shipped tlprob/assets/models)")
-    p.add_argument("--work", type=_output_dir, default="runs/train", help="checkpoints and prepared sequences (default runs/train)")
-    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS,
-                   help="context variants (default: all)")
+    p.add_argument(
+        "--out",
+        type=_output_dir,
+        default="runs/models",
+        help="where the model files go (default runs/models; make models writes the shipped tlprob/assets/models)",
+    )
+    p.add_argument(
+        "--work", type=_output_dir, default="runs/train", help="checkpoints and prepared sequences (default runs/train)"
+    )
+    p.add_argument(
+        "--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS, help="context variants (default: all)"
+    )
     p.add_argument("--heads", nargs="+", default=list(HEADS), choices=HEADS, help="policy heads (default: both)")
-    p.add_argument("--epochs", type=_positive_int, default=train.epochs,
-                   help="at most this many epochs (default %(default)s)")
+    p.add_argument(
+        "--epochs", type=_positive_int, default=train.epochs, help="at most this many epochs (default %(default)s)"
+    )
     p.add_argument("--max-train", type=_positive_int, help="use at most this many training sequences")
     p.add_argument("--seed", type=_seed, default=train.seed, help="default %(default)s")
-    p.add_argument("--signal-weight", type=_positive_float, help="loss weight of the steps at a yellow light or a red one under 5 s old, "
-                   "for the TL-aware variants (default: 6 for det, 1 for mdn)")
-    p.add_argument("--workers", type=_positive_int, default=_default(train_all, "workers"),
-                   help="models trained in parallel, one thread each (default %(default)s)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue from the checkpoints in --work (refused if they were made with other settings)")
+    p.add_argument(
+        "--signal-weight",
+        type=_positive_float,
+        help="loss weight of the steps at a yellow light or a red one under 5 s old, "
+        "for the TL-aware variants (default: 6 for det, 1 for mdn)",
+    )
+    p.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=_default(train_all, "workers"),
+        help="models trained in parallel, one thread each (default %(default)s)",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the checkpoints in --work (refused if they were made with other settings)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -431,19 +485,35 @@ def _forecast_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("tracks", help="tracks table (canonical schema)")
     p.add_argument("--signals", help="signal timeline (SPaT) of the trip's run")
     p.add_argument("--trip", type=int, help="trip_id to forecast (default: the first)")
-    p.add_argument("--t0", type=_finite_float, help="forecast origin in the run's clock, s (default: the trip's last sample)")
-    p.add_argument("--horizon", type=_horizon, default=_default(Forecaster.forecast, "horizon"),
-                   help=f"s, a multiple of {DEFAULT_GRID.dt:g} s up to {DEFAULT_GRID.max_horizon_s:g} s "
-                   "(default %(default)g)")
-    p.add_argument("--particles", type=_particles, default=_default(Forecaster.forecast, "n_particles"),
-                   help="default %(default)s")
+    p.add_argument(
+        "--t0", type=_finite_float, help="forecast origin in the run's clock, s (default: the trip's last sample)"
+    )
+    p.add_argument(
+        "--horizon",
+        type=_horizon,
+        default=_default(Forecaster.forecast, "horizon"),
+        help=f"s, a multiple of {DEFAULT_GRID.dt:g} s up to {DEFAULT_GRID.max_horizon_s:g} s (default %(default)g)",
+    )
+    p.add_argument(
+        "--particles", type=_particles, default=_default(Forecaster.forecast, "n_particles"), help="default %(default)s"
+    )
     p.add_argument("--seed", type=_seed, default=_default(Forecaster.forecast, "seed"), help="default %(default)s")
-    p.add_argument("--deterministic", action="store_true", help="the most probable trajectory (f_d) instead of particles")
-    p.add_argument("--variant", default=_default(Forecaster, "variant"), choices=VARIANTS,
-                   help="context variant (default %(default)s)")
-    p.add_argument("--fallback", default=_default(Forecaster, "fallback"), choices=FALLBACKS,
-                   help="when the signal timeline does not cover the horizon: sample the switch times from the signal's "
-                   "history, hold the phase, or refuse (default %(default)s)")
+    p.add_argument(
+        "--deterministic", action="store_true", help="the most probable trajectory (f_d) instead of particles"
+    )
+    p.add_argument(
+        "--variant",
+        default=_default(Forecaster, "variant"),
+        choices=VARIANTS,
+        help="context variant (default %(default)s)",
+    )
+    p.add_argument(
+        "--fallback",
+        default=_default(Forecaster, "fallback"),
+        choices=FALLBACKS,
+        help="when the signal timeline does not cover the horizon: sample the switch times from the signal's "
+        "history, hold the phase, or refuse (default %(default)s)",
+    )
     p.add_argument("--models", help="model directory (default: the shipped models)")
     p.add_argument("--out", required=True, type=_forecast_file, help="forecast file: .nc (netCDF) or .parquet")
     p.add_argument("--plot", type=_figure_file, help="fan chart PNG")
@@ -457,17 +527,36 @@ def _evaluation_options(p: argparse.ArgumentParser, **overrides) -> None:
     config = replace(EvaluationConfig(), **overrides)
     p.add_argument("--corpus", help="corpus directory (default: the embedded corpus)")
     p.add_argument("--models", help="model directory (default: the shipped models)")
-    p.add_argument("--max-windows", type=_positive_int, default=config.max_point_windows,
-                   help="point-forecast windows per scenario (default %(default)s)")
-    p.add_argument("--prob-windows", type=_positive_int, default=config.prob_windows,
-                   help="particle-forecast windows per scenario (default %(default)s)")
-    p.add_argument("--particles", type=_particles, default=config.particles,
-                   help="particles per probabilistic forecast (default %(default)s)")
-    p.add_argument("--median-particles", type=_particles, default=config.median_particles,
-                   help="particles of the MDN median point forecasts, mdn_<variant> (default %(default)s)")
+    p.add_argument(
+        "--max-windows",
+        type=_positive_int,
+        default=config.max_point_windows,
+        help="point-forecast windows per scenario (default %(default)s)",
+    )
+    p.add_argument(
+        "--prob-windows",
+        type=_positive_int,
+        default=config.prob_windows,
+        help="particle-forecast windows per scenario (default %(default)s)",
+    )
+    p.add_argument(
+        "--particles",
+        type=_particles,
+        default=config.particles,
+        help="particles per probabilistic forecast (default %(default)s)",
+    )
+    p.add_argument(
+        "--median-particles",
+        type=_particles,
+        default=config.median_particles,
+        help="particles of the MDN median point forecasts, mdn_<variant> (default %(default)s)",
+    )
     p.add_argument("--seed", type=_seed, default=config.seed, help="default %(default)s")
-    p.add_argument("--calibration-corpus", help="an independent corpus (tlprob simulate --runs 192 --seed 7) to fit the "
-                   "recalibration on (its training split) and to score on as well (its test split)")
+    p.add_argument(
+        "--calibration-corpus",
+        help="an independent corpus (tlprob simulate --runs 192 --seed 7) to fit the "
+        "recalibration on (its training split) and to score on as well (its test split)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -488,14 +577,22 @@ def _demo_options(p: argparse.ArgumentParser) -> None:
 
 #: The subcommands: name, help, the function that adds its options, its handler.
 _COMMANDS = (
-    ("simulate", "generate a SUMO corpus (tracks, signals, drivers, meta); needs pip install 'tlprob[sim]'",
-     _simulate_options, _simulate),
+    (
+        "simulate",
+        "generate a SUMO corpus (tracks, signals, drivers, meta); needs pip install 'tlprob[sim]'",
+        _simulate_options,
+        _simulate,
+    ),
     ("corpus", "summarise a corpus: windows per scenario and split, dilemma-zone table", _corpus_options, _corpus),
     ("track", "Kalman-filter and RTS-smooth every trip and lead track of a corpus", _track_options, _track),
     ("train", "train the policy models (variants x heads) by behaviour cloning", _train_options, _train),
     ("forecast", "forecast a trip from a canonical tracks file (CSV/parquet)", _forecast_options, _forecast),
-    ("evaluate", "the paper's ablation, baselines, calibration and pass/stop scores on the test split",
-     _evaluate_options, _evaluate),
+    (
+        "evaluate",
+        "the paper's ablation, baselines, calibration and pass/stop scores on the test split",
+        _evaluate_options,
+        _evaluate,
+    ),
     ("report", "evaluate and write a self-contained HTML report and its JSON", _report_options, _report),
     ("demo", "the main job on the embedded corpus: summary, evaluation and report", _demo_options, _demo),
 )
@@ -531,7 +628,9 @@ def main(argv: list[str] | None = None) -> int:
         (``SystemExit``, status 2); any other exception is a bug and shows its traceback.
     """
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
     try:
         return args.func(args)
     except (DataError, UsageError, OSError) as exc:

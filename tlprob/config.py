@@ -70,8 +70,10 @@ class TimeGrid:
         ratio = float(horizon_s) / self.dt if real else float("nan")
         steps = round(ratio) if np.isfinite(ratio) else 0
         if not 1 <= steps <= self.max_horizon_steps or abs(steps * self.dt - float(horizon_s)) > 1e-6:
-            raise ValueError(f"The 'horizon' must be a multiple of dt={self.dt} s in [{self.dt}, {self.max_horizon_s:g}] s. "
-                             f"Got {horizon_s!r} instead.")
+            raise ValueError(
+                f"The 'horizon' must be a multiple of dt={self.dt} s in [{self.dt}, {self.max_horizon_s:g}] s. "
+                f"Got {horizon_s!r} instead."
+            )
         return steps
 
 

@@ -9,14 +9,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-
 #: The rules a :class:`DataError` may name, with what each one means. The schema page of the docs
 #: (``docs/guide/data.md``) is generated from it; a DataError with a rule not listed here is refused.
 RULES: dict[str, str] = {
     "unreadable": "the file cannot be read or parsed as CSV/parquet",
     "field_count": "a CSV line has more or fewer fields than the header",
     "duplicate_column": "a column name appears twice",
-    "unsupported_type": "a column's storage type cannot hold its values (lists, structs, bytes, dates, booleans for numbers)",
+    "unsupported_type": "a column is stored as lists, structs, bytes, dates or durations, or a number as true/false",
     "empty": "a table has no data rows",
     "missing_column": "a required column is absent",
     "not_numeric": "a numeric column holds a value that is not a number",

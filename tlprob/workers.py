@@ -13,7 +13,6 @@ import sys
 import threading
 import time
 
-
 #: prctl(2) option: the signal the kernel sends this process when its parent ends.
 _PR_SET_PDEATHSIG = 1
 

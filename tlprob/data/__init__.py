@@ -42,8 +42,33 @@ def default_corpus() -> Corpus:
     return load_corpus(default_corpus_path())
 
 
-__all__ = ["Corpus", "CorpusSummary", "EventSpec", "LoadReport", "Phase", "SCENARIOS", "SPLIT_SEED", "SensorNoise",
-           "SignalTimeline", "TRACK_COLUMNS", "Windows", "WindowSpec", "add_sensor_noise", "assign_splits",
-           "build_grid", "default_corpus", "default_corpus_path", "default_windows", "extract_windows", "load_corpus",
-           "load_signals", "load_tracks", "plot_dilemma", "save_signals", "save_tracks", "summarize", "validate_tracks",
-           "yellow_onset_events"]
+__all__ = [
+    "Corpus",
+    "CorpusSummary",
+    "EventSpec",
+    "LoadReport",
+    "Phase",
+    "SCENARIOS",
+    "SPLIT_SEED",
+    "SensorNoise",
+    "SignalTimeline",
+    "TRACK_COLUMNS",
+    "Windows",
+    "WindowSpec",
+    "add_sensor_noise",
+    "assign_splits",
+    "build_grid",
+    "default_corpus",
+    "default_corpus_path",
+    "default_windows",
+    "extract_windows",
+    "load_corpus",
+    "load_signals",
+    "load_tracks",
+    "plot_dilemma",
+    "save_signals",
+    "save_tracks",
+    "summarize",
+    "validate_tracks",
+    "yellow_onset_events",
+]

@@ -36,8 +36,13 @@ class EventSpec:
     max_sample_gap: float = 0.15
 
 
-def yellow_onset_events(corpus: Corpus, spec: EventSpec = EventSpec(), use_truth: bool = True,
-                        every: float | None = None, with_undecided: bool = False) -> tuple[pd.DataFrame, int]:
+def yellow_onset_events(
+    corpus: Corpus,
+    spec: EventSpec = EventSpec(),
+    use_truth: bool = True,
+    every: float | None = None,
+    with_undecided: bool = False,
+) -> tuple[pd.DataFrame, int]:
     """Every yellow-onset event of the corpus.
 
     Args:
@@ -78,8 +83,21 @@ def yellow_onset_events(corpus: Corpus, spec: EventSpec = EventSpec(), use_truth
                 d, v = d_all[rows_i], v_all[rows_i]
                 if d[i] <= 0 or v[i] <= spec.min_speed:
                     continue
-                row = lambda k, stop, decided: (trip_id, run, group, onsets[j], t[k], t[k] - t[i], d[k], v[k], d[k] / v[k],
-                                                bool(fv_all[rows_i][k]), durations[j], stop, decided)
+                row = lambda k, stop, decided: (
+                    trip_id,
+                    run,
+                    group,
+                    onsets[j],
+                    t[k],
+                    t[k] - t[i],
+                    d[k],
+                    v[k],
+                    d[k] / v[k],
+                    bool(fv_all[rows_i][k]),
+                    durations[j],
+                    stop,
+                    decided,
+                )
                 rest = np.flatnonzero((v[i:] < spec.stop_speed) & (d[i:] > -spec.overshoot))
                 past = np.flatnonzero(d[i:] <= -spec.overshoot)
                 if rest.size == 0 and past.size == 0:
@@ -98,8 +116,24 @@ def yellow_onset_events(corpus: Corpus, spec: EventSpec = EventSpec(), use_truth
                             break
                         samples.append(k)
                 rows.extend(row(k, stop, True) for k in samples)
-    events = pd.DataFrame(rows, columns=["trip_id", "run_id", "signal_group", "t_onset", "t", "elapsed", "d", "v", "tts",
-                                         "fv_present", "yellow", "stop", "decided"])
+    events = pd.DataFrame(
+        rows,
+        columns=[
+            "trip_id",
+            "run_id",
+            "signal_group",
+            "t_onset",
+            "t",
+            "elapsed",
+            "d",
+            "v",
+            "tts",
+            "fv_present",
+            "yellow",
+            "stop",
+            "decided",
+        ],
+    )
     return (events if with_undecided else events.drop(columns="decided")), undecided
 
 

@@ -75,7 +75,9 @@ def read_table(path: str | os.PathLike, numeric: Collection[str] = ()) -> tuple[
     seen: set[str] = set()
     for name in names:
         if name in seen:
-            raise DataError("duplicate_column", f"column {name!r} appears twice in the header", source=str(path), column=name)
+            raise DataError(
+                "duplicate_column", f"column {name!r} appears twice in the header", source=str(path), column=name
+            )
         seen.add(name)
     if fmt == "parquet":
         return table.rename_columns(names).to_pandas(), False
@@ -97,7 +99,9 @@ def _read_csv(path: Path) -> pa.Table:
     try:
         header = next(csv.reader([first.decode("utf-8-sig").rstrip("\r\n")]))
     except (UnicodeDecodeError, csv.Error) as exc:
-        raise DataError("unreadable", f"the header line is not UTF-8 CSV: {_one_line(exc)}", source=str(path), line=1) from exc
+        raise DataError(
+            "unreadable", f"the header line is not UTF-8 CSV: {_one_line(exc)}", source=str(path), line=1
+        ) from exc
     if header_only:
         return pa.table({name: pa.array([], pa.string()) for name in header})
     bad_rows: list = []
@@ -111,17 +115,24 @@ def _read_csv(path: Path) -> pa.Table:
             path,
             read_options=pacsv.ReadOptions(use_threads=False),
             parse_options=pacsv.ParseOptions(invalid_row_handler=refuse),
-            convert_options=pacsv.ConvertOptions(column_types={name: pa.string() for name in header},
-                                                 strings_can_be_null=False, quoted_strings_can_be_null=False),
+            convert_options=pacsv.ConvertOptions(
+                column_types={name: pa.string() for name in header},
+                strings_can_be_null=False,
+                quoted_strings_can_be_null=False,
+            ),
         )
     except pa.ArrowInvalid:
         if not bad_rows:
             raise
         row = bad_rows[0]
         line = None if row.number is None else int(row.number)
-        raise DataError("field_count", f"a line has {row.actual_columns} fields where the header has "
-                        f"{row.expected_columns}", source=str(path), line=line,
-                        row=None if line is None else line - 2) from None
+        raise DataError(
+            "field_count",
+            f"a line has {row.actual_columns} fields where the header has {row.expected_columns}",
+            source=str(path),
+            line=line,
+            row=None if line is None else line - 2,
+        ) from None
 
 
 def _csv_column(column: pa.ChunkedArray, numeric: bool) -> np.ndarray | pd.Series:
@@ -227,10 +238,17 @@ def save_tracks(tracks: pd.DataFrame, path: str | os.PathLike) -> None:
         return
     table = tracks_to_arrow(tracks)
     floats = [f.name for f in table.schema if pa.types.is_floating(f.type)]
-    atomic_write(path, lambda tmp: pq.write_table(
-        table, tmp, compression="zstd", compression_level=19, use_byte_stream_split=floats,
-        use_dictionary=[f.name for f in table.schema if not pa.types.is_floating(f.type)],
-    ))
+    atomic_write(
+        path,
+        lambda tmp: pq.write_table(
+            table,
+            tmp,
+            compression="zstd",
+            compression_level=19,
+            use_byte_stream_split=floats,
+            use_dictionary=[f.name for f in table.schema if not pa.types.is_floating(f.type)],
+        ),
+    )
 
 
 def save_signals(signals: SignalTimeline, path: str | os.PathLike) -> None:
@@ -240,8 +258,9 @@ def save_signals(signals: SignalTimeline, path: str | os.PathLike) -> None:
     if _format(path) == "csv":
         atomic_write(path, lambda tmp: frame.to_csv(tmp, index=False))
     else:
-        atomic_write(path, lambda tmp: pq.write_table(pa.Table.from_pandas(frame, preserve_index=False), tmp,
-                                                        compression="zstd"))
+        atomic_write(
+            path, lambda tmp: pq.write_table(pa.Table.from_pandas(frame, preserve_index=False), tmp, compression="zstd")
+        )
 
 
 @dataclass
@@ -269,8 +288,11 @@ class Corpus:
         used = set(zip(pairs["run_id"].astype(int), pairs["signal_group"].astype(str)))
         missing = sorted(used - keys)
         if missing:
-            raise DataError("signal_coverage", f"tracks use (run_id, signal_group) {missing[:3]} that the signal "
-                            "timeline does not describe", source="corpus")
+            raise DataError(
+                "signal_coverage",
+                f"tracks use (run_id, signal_group) {missing[:3]} that the signal timeline does not describe",
+                source="corpus",
+            )
 
     def save(self, directory: str | os.PathLike, fmt: str = "parquet") -> Path:
         """Write ``tracks.<fmt>``, ``signals.<fmt>``, ``drivers.parquet`` (simulated corpora) and
@@ -313,12 +335,18 @@ def _check_manifest(directory: Path) -> None:
         return  # a corpus assembled by hand: nothing to check against
     manifest = _read_json(path)
     if not (isinstance(manifest, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in manifest.items())):
-        raise DataError("unreadable", "the manifest is not a mapping of file names to SHA-256 digests", source=str(path))
+        raise DataError(
+            "unreadable", "the manifest is not a mapping of file names to SHA-256 digests", source=str(path)
+        )
     for name, digest in manifest.items():
         member = directory / Path(name).name
         if not member.is_file() or _sha256(member) != digest:
-            raise DataError("unreadable", f"{name} does not match the manifest (a save that did not finish, or a file "
-                            "changed by hand); save the corpus again", source=str(directory))
+            raise DataError(
+                "unreadable",
+                f"{name} does not match the manifest (a save that did not finish, or a file "
+                "changed by hand); save the corpus again",
+                source=str(directory),
+            )
 
 
 def _read_json(path: Path):
@@ -354,5 +382,7 @@ def load_corpus(directory: str | os.PathLike) -> Corpus:
         try:
             drivers = pq.read_table(drivers_path).to_pandas().set_index("trip_id")
         except (pa.ArrowException, OSError, KeyError) as exc:
-            raise DataError("unreadable", f"cannot read the drivers table: {_one_line(exc)}", source=str(drivers_path)) from exc
+            raise DataError(
+                "unreadable", f"cannot read the drivers table: {_one_line(exc)}", source=str(drivers_path)
+            ) from exc
     return Corpus(tracks=tracks, signals=signals, meta=meta, report=report, drivers=drivers)

@@ -30,7 +30,13 @@ import numpy as np
 import pandas as pd
 
 #: The measured columns and the truth columns they are made from.
-MEASURED = {"d": "d_true", "v": "v_true", "a": "a_true", "fv_range": "fv_range_true", "fv_range_rate": "fv_range_rate_true"}
+MEASURED = {
+    "d": "d_true",
+    "v": "v_true",
+    "a": "a_true",
+    "fv_range": "fv_range_true",
+    "fv_range_rate": "fv_range_rate_true",
+}
 
 
 @dataclass(frozen=True)
@@ -47,12 +53,20 @@ class SensorNoise:
     d_bias_tau: float = 20.0
 
     def __post_init__(self) -> None:
-        if not (np.isfinite(self.d_bias_sigma) and self.d_bias_sigma >= 0 and np.isfinite(self.d_bias_tau) and self.d_bias_tau > 0):
-            raise ValueError(f"The GPS bias of SensorNoise must have d_bias_sigma >= 0 and d_bias_tau > 0. "
-                             f"Got {self.d_bias_sigma!r}, {self.d_bias_tau!r} instead.")
+        if not (
+            np.isfinite(self.d_bias_sigma)
+            and self.d_bias_sigma >= 0
+            and np.isfinite(self.d_bias_tau)
+            and self.d_bias_tau > 0
+        ):
+            raise ValueError(
+                f"The GPS bias of SensorNoise must have d_bias_sigma >= 0 and d_bias_tau > 0. "
+                f"Got {self.d_bias_sigma!r}, {self.d_bias_tau!r} instead."
+            )
 
     def sigma(self, quantity: str) -> float:
-        """Standard deviation of the measurement ``quantity`` (``d``, ``v``, ``a``, ``fv_range``, ``fv_range_rate``), SI units."""
+        """Standard deviation, SI units, of the measurement ``quantity``: ``d``, ``v``, ``a``, ``fv_range`` or
+        ``fv_range_rate``."""
         return float(getattr(self, f"{quantity}_sigma"))
 
     def to_dict(self) -> dict:
@@ -72,11 +86,14 @@ def add_sensor_noise(tracks: pd.DataFrame, noise: SensorNoise, rng: np.random.Ge
     """
     out = tracks.copy()
     n = len(out)
-    values = {measured: out[truth].to_numpy(np.float64) + noise.sigma(measured) * rng.standard_normal(n)
-              for measured, truth in MEASURED.items()}
+    values = {
+        measured: out[truth].to_numpy(np.float64) + noise.sigma(measured) * rng.standard_normal(n)
+        for measured, truth in MEASURED.items()
+    }
     if noise.d_bias_sigma > 0:
-        values["d"] = values["d"] + gauss_markov(out["trip_id"].to_numpy(), out["time"].to_numpy(float), noise.d_bias_sigma,
-                                                 noise.d_bias_tau, rng)
+        values["d"] = values["d"] + gauss_markov(
+            out["trip_id"].to_numpy(), out["time"].to_numpy(float), noise.d_bias_sigma, noise.d_bias_tau, rng
+        )
     for measured, x in values.items():
         if measured == "v":
             x = np.maximum(x, 0.0)
@@ -87,7 +104,9 @@ def add_sensor_noise(tracks: pd.DataFrame, noise: SensorNoise, rng: np.random.Ge
     return out
 
 
-def gauss_markov(trip_id: np.ndarray, time: np.ndarray, sigma: float, tau: float, rng: np.random.Generator) -> np.ndarray:
+def gauss_markov(
+    trip_id: np.ndarray, time: np.ndarray, sigma: float, tau: float, rng: np.random.Generator
+) -> np.ndarray:
     """(n,) a first-order Gauss-Markov process per trip: stationary std ``sigma``, correlation time
     ``tau`` (s), exact for any step, ``b_k = f_k b_{k-1} + sigma·sqrt(1 - f_k²)·e_k`` with
     ``f_k = exp(-(t_k - t_{k-1}) / tau)``, each trip started from N(0, sigma²)."""

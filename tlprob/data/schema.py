@@ -61,7 +61,7 @@ class Phase(IntEnum):
     UNKNOWN = 4
 
     @classmethod
-    def known(cls) -> tuple["Phase", ...]:
+    def known(cls) -> tuple[Phase, ...]:
         """The phases that carry timing information (G, Y, R)."""
         return (cls.G, cls.Y, cls.R)
 
@@ -192,24 +192,33 @@ def _check_storage(raw: pd.Series, name: str, kind: str, where: _Where) -> None:
         values = raw
     if pd.api.types.is_bool_dtype(dtype):
         if kind in ("float", "int"):
-            raise where.error("unsupported_type", "a numeric column stored as true/false", _first(np.ones(len(raw), bool)), name)
+            raise where.error(
+                "unsupported_type", "a numeric column stored as true/false", _first(np.ones(len(raw), bool)), name
+            )
         return
     if pd.api.types.is_numeric_dtype(dtype) and not pd.api.types.is_complex_dtype(dtype):
         return
-    if pd.api.types.is_string_dtype(dtype) and dtype != object:
+    if pd.api.types.is_string_dtype(dtype) and dtype != np.dtype(object):
         return
-    inferred = pd.api.types.infer_dtype(values, skipna=True) if dtype == object else str(dtype)
-    if dtype == object and inferred in _SCALAR_INFERRED:
+    textual = dtype == np.dtype(object)
+    inferred = pd.api.types.infer_dtype(values, skipna=True) if textual else str(dtype)
+    if textual and inferred in _SCALAR_INFERRED:
         if inferred == "boolean" and kind in ("float", "int"):
-            raise where.error("unsupported_type", "a numeric column stored as true/false", _first(raw.notna().to_numpy()), name)
+            raise where.error(
+                "unsupported_type", "a numeric column stored as true/false", _first(raw.notna().to_numpy()), name
+            )
         return
-    if dtype == object and inferred in ("mixed", "mixed-integer"):
+    if textual and inferred in ("mixed", "mixed-integer"):
         scalar = values.map(lambda x: x is None or isinstance(x, (str, int, float, np.number))).to_numpy(bool)
         if scalar.all():
             return
         bad = _first(~scalar) if values is raw else None
-        raise where.error("unsupported_type", f"a cell holds a {type(values.iloc[_first(~scalar)]).__name__}, "
-                          "not a number or text", bad, name)
+        raise where.error(
+            "unsupported_type",
+            f"a cell holds a {type(values.iloc[_first(~scalar)]).__name__}, not a number or text",
+            bad,
+            name,
+        )
     bad = _first(raw.notna().to_numpy()) if len(raw) else None
     raise where.error("unsupported_type", f"stored as {inferred}, not as numbers or text", bad, name)
 
@@ -270,7 +279,11 @@ def _to_category(raw: pd.Series, name: str, where: _Where) -> pd.Categorical:
     bad = _first((codes < 0) | (labels.to_numpy()[codes] == ""))
     if bad is not None:
         raise where.error("nan", f"{name} must not be empty", bad, name)
-    return pd.Categorical.from_codes(codes, categories=labels) if labels.is_unique else pd.Categorical(labels.to_numpy()[codes])
+    return (
+        pd.Categorical.from_codes(codes, categories=labels)
+        if labels.is_unique
+        else pd.Categorical(labels.to_numpy()[codes])
+    )
 
 
 _TRUE = {"true", "1", "1.0", "t", "yes"}
@@ -294,16 +307,18 @@ def _to_phase(raw: pd.Series, name: str, where: _Where) -> np.ndarray:
         codes = raw.to_numpy()
         bad = _first(~np.isin(codes, [int(p) for p in Phase]))
         if bad is not None:
-            raise where.error("unknown_phase", f"code {codes[bad]} is not one of "
-                              f"{', '.join(f'{int(p)}={p.name}' for p in Phase)}", bad, name)
+            raise where.error(
+                "unknown_phase",
+                f"code {codes[bad]} is not one of {', '.join(f'{int(p)}={p.name}' for p in Phase)}",
+                bad,
+                name,
+            )
         return codes.astype(np.int8)
     text = _labels(raw, lambda x: x.str.strip().str.upper())
     codes = text.map({k: int(v) for k, v in PHASE_CODES.items()})
     bad = _first(codes.isna().to_numpy())
     if bad is not None:
-        raise where.error(
-            "unknown_phase", f"{raw.iloc[bad]!r} is not one of {', '.join(PHASE_CODES)}", bad, name
-        )
+        raise where.error("unknown_phase", f"{raw.iloc[bad]!r} is not one of {', '.join(PHASE_CODES)}", bad, name)
     return codes.to_numpy(dtype=np.int8)
 
 
@@ -322,7 +337,9 @@ def check_frame(table: pd.DataFrame, where: _Where) -> pd.DataFrame:
 def convert_column(raw: pd.Series, name: str, kind: str, where: _Where):
     """A raw column in its schema type (``kind`` of :class:`Column`), after its storage type is checked."""
     _check_storage(raw, name, kind, where)
-    return {"float": _to_float, "int": _to_int, "bool": _to_bool, "phase": _to_phase, "str": _to_category}[kind](raw, name, where)
+    return {"float": _to_float, "int": _to_int, "bool": _to_bool, "phase": _to_phase, "str": _to_category}[kind](
+        raw, name, where
+    )
 
 
 def _kinematic_ratio(pos: np.ndarray, rate: np.ndarray, time: np.ndarray) -> float | None:
@@ -362,12 +379,19 @@ def validate_tracks(table: pd.DataFrame, source: str = "<table>", csv: bool = Fa
     report = LoadReport(source=source, rows_read=len(table))
     where = _Where(source, np.arange(len(table)), csv)
     table = check_frame(table, where)
-    optional_nulls = [c.name for c in TRACK_COLUMNS if not c.required and c.name in table and table[c.name].isna().all()]
+    optional_nulls = [
+        c.name for c in TRACK_COLUMNS if not c.required and c.name in table and table[c.name].isna().all()
+    ]
     table = table.drop(columns=optional_nulls)  # an all-empty optional column means "absent"
     missing = [c.name for c in TRACK_COLUMNS if c.required and c.name not in table.columns]
     if missing:
-        raise where.error("missing_column", f"required column(s) {', '.join(missing)} not found "
-                          f"(columns present: {', '.join(map(str, table.columns))})", None, missing[0])
+        raise where.error(
+            "missing_column",
+            f"required column(s) {', '.join(missing)} not found "
+            f"(columns present: {', '.join(map(str, table.columns))})",
+            None,
+            missing[0],
+        )
 
     out: dict[str, np.ndarray] = {}
     for name in table.columns:
@@ -473,13 +497,18 @@ def _check_time_order(frame: pd.DataFrame, where: _Where) -> None:
     repeat = _first(same_trip & (step == 0))
     if repeat is not None:
         pos = int(order[repeat + 1])
-        raise where.error("conflicting_duplicate", f"trip {trip[pos]} has two different rows at time {time[pos]} s",
-                          pos, "time")
+        raise where.error(
+            "conflicting_duplicate", f"trip {trip[pos]} has two different rows at time {time[pos]} s", pos, "time"
+        )
     back = _first(same_trip & (step < 0))
     if back is not None:
         pos = int(order[back + 1])
-        raise where.error("time_not_increasing", f"time goes back from {t_sorted[back]} to {time[pos]} s "
-                          f"in trip {trip[pos]}", pos, "time")
+        raise where.error(
+            "time_not_increasing",
+            f"time goes back from {t_sorted[back]} to {time[pos]} s in trip {trip[pos]}",
+            pos,
+            "time",
+        )
 
 
 def _check_units(frame: pd.DataFrame, where: _Where) -> None:
@@ -495,7 +524,8 @@ def _check_units(frame: pd.DataFrame, where: _Where) -> None:
                 "mixed_units",
                 f"trip {trip_id}: distance d changes {ratio:.2f} times as fast as speed v says{_unit_verdict(ratio)}; "
                 "d must be in m and v in m/s",
-                int(idx[0]), "v",
+                int(idx[0]),
+                "v",
             )
         # FV segments: contiguous rows with an FV present (and the same fv_id where given).
         seg_key = present[idx].astype(np.int64) if fv_id is None else np.where(present[idx], fv_id[idx], -1)
@@ -509,5 +539,6 @@ def _check_units(frame: pd.DataFrame, where: _Where) -> None:
                     "mixed_units",
                     f"trip {trip_id}: fv_range changes {ratio:.2f} times as fast as fv_range_rate says"
                     f"{_unit_verdict(ratio)}; fv_range must be in m and fv_range_rate in m/s",
-                    int(seg[0]), "fv_range_rate",
+                    int(seg[0]),
+                    "fv_range_rate",
                 )

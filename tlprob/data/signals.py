@@ -51,7 +51,7 @@ class SignalTimeline:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_frame(cls, table: pd.DataFrame, source: str = "<signals>", csv: bool = False) -> "SignalTimeline":
+    def from_frame(cls, table: pd.DataFrame, source: str = "<signals>", csv: bool = False) -> SignalTimeline:
         """Validate a signal table and build the timeline.
 
         Raises:
@@ -72,12 +72,19 @@ class SignalTimeline:
                 raise where.error("nan", f"{name} must not be empty", bad, name)
         phase = convert_column(table["phase"], "phase", "phase", where)
         given = lambda name: name in table and not table[name].isna().all()  # an all-empty column means "absent"
-        run = convert_column(table["run_id"], "run_id", "int", where) if given("run_id") else np.zeros(n, dtype=np.int64)
-        group = (np.asarray(convert_column(table["signal_group"], "signal_group", "str", where), dtype=object)
-                 if given("signal_group") else np.full(n, "main", dtype=object))
+        run = (
+            convert_column(table["run_id"], "run_id", "int", where) if given("run_id") else np.zeros(n, dtype=np.int64)
+        )
+        group = (
+            np.asarray(convert_column(table["signal_group"], "signal_group", "str", where), dtype=object)
+            if given("signal_group")
+            else np.full(n, "main", dtype=object)
+        )
         bad = _first(end <= start)
         if bad is not None:
-            raise where.error("out_of_range", f"interval end {end[bad]} s is not after start {start[bad]} s", bad, "end")
+            raise where.error(
+                "out_of_range", f"interval end {end[bad]} s is not after start {start[bad]} s", bad, "end"
+            )
 
         groups: dict[tuple[int, str], _Group] = {}
         keys = pd.DataFrame({"run": run, "group": group})
@@ -85,8 +92,13 @@ class SignalTimeline:
             idx = idx[np.argsort(start[idx], kind="stable")]
             overlap = _first(start[idx][1:] < end[idx][:-1] - 1e-9)
             if overlap is not None:
-                raise where.error("signal_overlap", f"interval at {start[idx][overlap + 1]} s starts before the previous "
-                                  f"one ends ({end[idx][overlap]} s) in run {r}, group {g!r}", int(idx[overlap + 1]), "start")
+                raise where.error(
+                    "signal_overlap",
+                    f"interval at {start[idx][overlap + 1]} s starts before the previous "
+                    f"one ends ({end[idx][overlap]} s) in run {r}, group {g!r}",
+                    int(idx[overlap + 1]),
+                    "start",
+                )
             groups[(int(r), str(g))] = _merge(start[idx], end[idx], phase[idx])
         return cls(groups)
 
@@ -94,10 +106,17 @@ class SignalTimeline:
         """The (merged) intervals as a table with :data:`SIGNAL_COLUMNS`, phases as codes."""
         parts = []
         for (run, group), g in sorted(self._groups.items()):
-            parts.append(pd.DataFrame({
-                "run_id": run, "signal_group": group, "start": g.start, "end": g.end,
-                "phase": [Phase(p).name for p in g.phase],
-            }))
+            parts.append(
+                pd.DataFrame(
+                    {
+                        "run_id": run,
+                        "signal_group": group,
+                        "start": g.start,
+                        "end": g.end,
+                        "phase": [Phase(p).name for p in g.phase],
+                    }
+                )
+            )
         if not parts:
             return pd.DataFrame(columns=list(SIGNAL_COLUMNS))
         return pd.concat(parts, ignore_index=True)
@@ -136,8 +155,12 @@ class SignalTimeline:
         t = t_start
         while True:
             if i < 0 or i >= len(g.start) or g.start[i] > t + 1e-9 or g.phase[i] not in Phase.known():
-                raise DataError("signal_coverage", f"no known phase at t={t:.2f} s for run {run_id}, group {group!r}; "
-                                f"the forecast needs [{t_start:.2f}, {t_end:.2f}] s", source="signal timeline")
+                raise DataError(
+                    "signal_coverage",
+                    f"no known phase at t={t:.2f} s for run {run_id}, group {group!r}; "
+                    f"the forecast needs [{t_start:.2f}, {t_end:.2f}] s",
+                    source="signal timeline",
+                )
             if g.end[i] >= t_end - 1e-9:
                 return
             t = float(g.end[i])
@@ -152,8 +175,11 @@ class SignalTimeline:
         try:
             return self._groups[(int(run_id), str(group))]
         except KeyError:
-            raise DataError("signal_coverage", f"the signal timeline has no group {group!r} in run {run_id} "
-                            f"(it has {self.keys})", source="signal timeline") from None
+            raise DataError(
+                "signal_coverage",
+                f"the signal timeline has no group {group!r} in run {run_id} (it has {self.keys})",
+                source="signal timeline",
+            ) from None
 
 
 def _merge(start: np.ndarray, end: np.ndarray, phase: np.ndarray) -> _Group:
@@ -161,11 +187,15 @@ def _merge(start: np.ndarray, end: np.ndarray, phase: np.ndarray) -> _Group:
     s, e, p = [start[0]], [end[0]], [phase[0]]
     for a, b, ph in zip(start[1:], end[1:], phase[1:]):
         if a > e[-1] + 1e-9:  # a gap: nothing known in between
-            s.append(e[-1]); e.append(a); p.append(np.int8(Phase.NO_DATA))
+            s.append(e[-1])
+            e.append(a)
+            p.append(np.int8(Phase.NO_DATA))
         if ph == p[-1] and abs(a - e[-1]) <= 1e-9:
             e[-1] = b
         else:
-            s.append(a); e.append(b); p.append(ph)
+            s.append(a)
+            e.append(b)
+            p.append(ph)
     return _Group(np.asarray(s, np.float64), np.asarray(e, np.float64), np.asarray(p, np.int8))
 
 

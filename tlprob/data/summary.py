@@ -11,7 +11,7 @@ import pandas as pd
 
 from tlprob.data.events import TTS_BINS, TTS_BINS_FINE, stop_fraction_table, yellow_onset_events
 from tlprob.data.io import Corpus, atomic_write, save_figure
-from tlprob.data.windows import WindowSpec, Windows, assign_splits, build_grid, extract_windows
+from tlprob.data.windows import Windows, WindowSpec, assign_splits, build_grid, extract_windows
 
 #: Seed of the train/validation/test assignment of the default corpus.
 SPLIT_SEED = 0
@@ -40,18 +40,35 @@ class CorpusSummary:
 
     def to_text(self) -> str:
         """The summary as plain text: corpus size, windows per scenario and split, and both dilemma-zone tables."""
-        lines = [f"{self.trips} trips, {self.rows} rows at 10 Hz, {self.runs} runs, {self.vehicle_hours:.1f} vehicle-hours",
-                 "", "windows per scenario and split (GYR: 15 s windows, others 5 s):", self.windows.to_string(), "",
-                 f"dilemma zone: {len(self.events)} yellow-onset events of vehicles > 5 m/s ({self.undecided} undecided left out)",
-                 self.dilemma.to_string(float_format=lambda x: f"{x:.2f}"), "", self.dilemma_fine.to_string(float_format=lambda x: f"{x:.2f}")]
+        lines = [
+            f"{self.trips} trips, {self.rows} rows at 10 Hz, {self.runs} runs, {self.vehicle_hours:.1f} vehicle-hours",
+            "",
+            "windows per scenario and split (GYR: 15 s windows, others 5 s):",
+            self.windows.to_string(),
+            "",
+            f"dilemma zone: {len(self.events)} yellow-onset events of vehicles > 5 m/s "
+            f"({self.undecided} undecided left out)",
+            self.dilemma.to_string(float_format=lambda x: f"{x:.2f}"),
+            "",
+            self.dilemma_fine.to_string(float_format=lambda x: f"{x:.2f}"),
+        ]
         return "\n".join(lines)
 
     def save_json(self, path: str | os.PathLike) -> Path:
         """Write size, windows and the dilemma-zone table as JSON to ``path``, atomically; returns the path."""
         path = Path(path)
-        text = json.dumps({"trips": self.trips, "rows": self.rows, "runs": self.runs, "vehicle_hours": self.vehicle_hours,
-                           "windows": self.windows.to_dict(), "dilemma": self.dilemma.to_dict(orient="index")},
-                          indent=2, default=float)
+        text = json.dumps(
+            {
+                "trips": self.trips,
+                "rows": self.rows,
+                "runs": self.runs,
+                "vehicle_hours": self.vehicle_hours,
+                "windows": self.windows.to_dict(),
+                "dilemma": self.dilemma.to_dict(orient="index"),
+            },
+            indent=2,
+            default=float,
+        )
         atomic_write(path, lambda tmp: Path(tmp).write_text(text))
         return path
 
@@ -78,9 +95,17 @@ def summarize(corpus: Corpus) -> CorpusSummary:
     events, undecided = yellow_onset_events(corpus)
     tr = corpus.tracks
     hours = tr.groupby("trip_id")["time"].agg(lambda t: t.iloc[-1] - t.iloc[0]).sum() / 3600.0
-    return CorpusSummary(trips=int(tr.trip_id.nunique()), rows=len(tr), runs=int(tr.run_id.nunique()), vehicle_hours=float(hours),
-                         windows=counts, dilemma=stop_fraction_table(events, TTS_BINS),
-                         dilemma_fine=stop_fraction_table(events, TTS_BINS_FINE), events=events, undecided=undecided)
+    return CorpusSummary(
+        trips=int(tr.trip_id.nunique()),
+        rows=len(tr),
+        runs=int(tr.run_id.nunique()),
+        vehicle_hours=float(hours),
+        windows=counts,
+        dilemma=stop_fraction_table(events, TTS_BINS),
+        dilemma_fine=stop_fraction_table(events, TTS_BINS_FINE),
+        events=events,
+        undecided=undecided,
+    )
 
 
 def plot_dilemma(summary: CorpusSummary, path: str | Path) -> Path:
@@ -94,8 +119,12 @@ def plot_dilemma(summary: CorpusSummary, path: str | Path) -> Path:
     for x, (p, n) in zip(centres, table.itertuples(index=False)):
         ax.annotate(f"n={n}", (x, p), textcoords="offset points", xytext=(0, 7), ha="center", fontsize=7)
     ax.axvspan(2.5, 5.5, color="gold", alpha=0.15, label="Zegeer Type I zone (2.5-5.5 s)")
-    ax.set(xlabel="time to stop line at yellow onset, s", ylabel="share of drivers who stop", ylim=(-0.02, 1.08),
-           title="Dilemma zone of the corpus (vehicles > 5 m/s)")
+    ax.set(
+        xlabel="time to stop line at yellow onset, s",
+        ylabel="share of drivers who stop",
+        ylim=(-0.02, 1.08),
+        title="Dilemma zone of the corpus (vehicles > 5 m/s)",
+    )
     ax.legend(loc="lower right")
     ax.grid(alpha=0.3)
     fig.tight_layout()

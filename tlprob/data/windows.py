@@ -35,7 +35,13 @@ STATE_QUANTITIES = ("d", "v", "fv_range", "fv_range_rate", "fv_d", "fv_v")
 #: The six scenarios of the paper's evaluation.
 SCENARIOS = ("G", "R", "GY", "YR", "RG", "GYR")
 SPLITS = ("train", "val", "test")
-_PHASE_LETTER = {int(Phase.G): "G", int(Phase.Y): "Y", int(Phase.R): "R", int(Phase.NO_DATA): "-", int(Phase.UNKNOWN): "?"}
+_PHASE_LETTER = {
+    int(Phase.G): "G",
+    int(Phase.Y): "Y",
+    int(Phase.R): "R",
+    int(Phase.NO_DATA): "-",
+    int(Phase.UNKNOWN): "?",
+}
 
 
 @dataclass(frozen=True)
@@ -63,7 +69,9 @@ class WindowSpec:
 
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
-            raise ValueError(f"The 'source' parameter of WindowSpec must be one of {list(SOURCES)}. Got {self.source!r} instead.")
+            raise ValueError(
+                f"The 'source' parameter of WindowSpec must be one of {list(SOURCES)}. Got {self.source!r} instead."
+            )
         if not (isinstance(self.stride, int) and self.stride >= 1):
             raise ValueError(f"The 'stride' parameter of WindowSpec must be an int >= 1. Got {self.stride!r} instead.")
 
@@ -97,9 +105,23 @@ def build_grid(corpus: Corpus, spec: WindowSpec = WindowSpec()) -> Grid:
     phase and elapsed time at every grid time from the signal timeline."""
     tr = corpus.tracks
     dt = spec.grid.dt
-    floats = [c for c in tr.columns if c not in ("trip_id", "run_id", "vehicle_id", "signal_group", "time",
-                                                  "fv_present", "fv_id", "tl_phase", "tl_elapsed")
-              and pd.api.types.is_float_dtype(tr[c].dtype)]
+    floats = [
+        c
+        for c in tr.columns
+        if c
+        not in (
+            "trip_id",
+            "run_id",
+            "vehicle_id",
+            "signal_group",
+            "time",
+            "fv_present",
+            "fv_id",
+            "tl_phase",
+            "tl_elapsed",
+        )
+        and pd.api.types.is_float_dtype(tr[c].dtype)
+    ]
     time = tr["time"].to_numpy(np.float64)
     values = {c: tr[c].to_numpy(np.float64) for c in floats}
     present = tr["fv_present"].to_numpy(bool)
@@ -265,8 +287,12 @@ class Windows:
         """State and context columns of the input source under source-free names (see :data:`STATE_QUANTITIES`),
         plus ``fv_present``, ``tl_phase``, ``tl_elapsed`` and ``tod``; each (n, T)."""
         suffix = SOURCES[self.spec.source]
-        raw = self.take([f"{q}{suffix}" for q in STATE_QUANTITIES] + ["fv_present", "tl_phase", "tl_elapsed", "tod"], index)
-        return {q: raw[f"{q}{suffix}"] for q in STATE_QUANTITIES} | {k: raw[k] for k in ("fv_present", "tl_phase", "tl_elapsed", "tod")}
+        raw = self.take(
+            [f"{q}{suffix}" for q in STATE_QUANTITIES] + ["fv_present", "tl_phase", "tl_elapsed", "tod"], index
+        )
+        return {q: raw[f"{q}{suffix}"] for q in STATE_QUANTITIES} | {
+            k: raw[k] for k in ("fv_present", "tl_phase", "tl_elapsed", "tod")
+        }
 
     def truth(self, index: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Noise-free ``d`` and ``v`` (n, T) where the corpus has them, else the input source's."""
@@ -282,8 +308,12 @@ class Windows:
         return table.loc[order]
 
 
-def extract_windows(grid: Grid, spec: WindowSpec = WindowSpec(), horizon_steps: int | None = None,
-                    scenarios: tuple[str, ...] | None = None) -> Windows:
+def extract_windows(
+    grid: Grid,
+    spec: WindowSpec = WindowSpec(),
+    horizon_steps: int | None = None,
+    scenarios: tuple[str, ...] | None = None,
+) -> Windows:
     """Cut windows of ``history + horizon_steps`` grid steps from every segment of ``grid``.
 
     Args:
@@ -310,18 +340,24 @@ def extract_windows(grid: Grid, spec: WindowSpec = WindowSpec(), horizon_steps: 
     v0 = grid.columns[v_name][origin]
     future_v = grid.columns[v_name][origin[:, None] + np.arange(1, F + 1)[None, :]]
     trips = grid.trips.iloc[seg]
-    meta = pd.DataFrame({
-        "trip_id": trips["trip_id"].to_numpy(), "run_id": trips["run_id"].to_numpy(),
-        "vehicle_id": trips["vehicle_id"].to_numpy(), "signal_group": trips["signal_group"].to_numpy(),
-        "t0": grid.columns["time"][origin], "scenario": label,
-        "d0": (v0 < spec.stop_speed) & (future_v.max(axis=1) >= spec.move_speed),
-        "a0": (v0 >= spec.move_speed) & (future_v.min(axis=1) < spec.stop_speed),
-    })
+    meta = pd.DataFrame(
+        {
+            "trip_id": trips["trip_id"].to_numpy(),
+            "run_id": trips["run_id"].to_numpy(),
+            "vehicle_id": trips["vehicle_id"].to_numpy(),
+            "signal_group": trips["signal_group"].to_numpy(),
+            "t0": grid.columns["time"][origin],
+            "scenario": label,
+            "d0": (v0 < spec.stop_speed) & (future_v.max(axis=1) >= spec.move_speed),
+            "a0": (v0 >= spec.move_speed) & (future_v.min(axis=1) < spec.stop_speed),
+        }
+    )
     return Windows(grid=grid, start=start.astype(np.int64), horizon_steps=F, spec=spec, meta=meta)
 
 
-def assign_splits(tracks: pd.DataFrame, fractions: tuple[float, float, float] = (0.7, 0.15, 0.15),
-                  seed: int = 0) -> pd.Series:
+def assign_splits(
+    tracks: pd.DataFrame, fractions: tuple[float, float, float] = (0.7, 0.15, 0.15), seed: int = 0
+) -> pd.Series:
     """Assign every trip to ``train``, ``val`` or ``test`` so that no vehicle and no run spans two splits.
 
     Trips sharing a run or a vehicle form connected components; components are taken in order of
@@ -332,9 +368,12 @@ def assign_splits(tracks: pd.DataFrame, fractions: tuple[float, float, float] = 
         The split name of every trip, indexed by ``trip_id``.
     """
     if len(fractions) != 3 or min(fractions) < 0 or not np.isclose(sum(fractions), 1.0):
-        raise ValueError(f"The 'fractions' parameter of assign_splits must be 3 shares summing to 1. Got {fractions!r} instead.")
-    trips = tracks.groupby("trip_id").agg(run_id=("run_id", "first"), vehicle_id=("vehicle_id", "first"),
-                                          rows=("time", "size"), tod=("tod", "median"))
+        raise ValueError(
+            f"The 'fractions' parameter of assign_splits must be 3 shares summing to 1. Got {fractions!r} instead."
+        )
+    trips = tracks.groupby("trip_id").agg(
+        run_id=("run_id", "first"), vehicle_id=("vehicle_id", "first"), rows=("time", "size"), tod=("tod", "median")
+    )
     # union-find over runs and vehicles
     parent: dict = {}
 
@@ -364,7 +403,9 @@ def assign_splits(tracks: pd.DataFrame, fractions: tuple[float, float, float] = 
     return trips["component"].map(chosen).rename("split")
 
 
-def windows_at(grid: Grid, spec: WindowSpec, trip_ids: np.ndarray, t0: np.ndarray, horizon_steps: int) -> tuple[Windows, np.ndarray]:
+def windows_at(
+    grid: Grid, spec: WindowSpec, trip_ids: np.ndarray, t0: np.ndarray, horizon_steps: int
+) -> tuple[Windows, np.ndarray]:
     """Windows with their origin at given times (the first grid time at or after each ``t0``) of given trips.
 
     Returns:
@@ -388,8 +429,14 @@ def windows_at(grid: Grid, spec: WindowSpec, trip_ids: np.ndarray, t0: np.ndarra
     start = np.asarray(starts, dtype=np.int64)
     trips = segs.iloc[rows]
     origin = start + H - 1
-    meta = pd.DataFrame({"trip_id": trips["trip_id"].to_numpy(), "run_id": trips["run_id"].to_numpy(),
-                         "vehicle_id": trips["vehicle_id"].to_numpy(), "signal_group": trips["signal_group"].to_numpy(),
-                         "t0": time[origin] if len(origin) else np.empty(0),
-                         "scenario": _window_labels(grid.columns["tl_phase"], origin, F) if len(origin) else np.empty(0, object)})
+    meta = pd.DataFrame(
+        {
+            "trip_id": trips["trip_id"].to_numpy(),
+            "run_id": trips["run_id"].to_numpy(),
+            "vehicle_id": trips["vehicle_id"].to_numpy(),
+            "signal_group": trips["signal_group"].to_numpy(),
+            "t0": time[origin] if len(origin) else np.empty(0),
+            "scenario": _window_labels(grid.columns["tl_phase"], origin, F) if len(origin) else np.empty(0, object),
+        }
+    )
     return Windows(grid=grid, start=start, horizon_steps=F, spec=spec, meta=meta), found

@@ -46,9 +46,16 @@ class EvaluationSet:
     horizon: float
 
 
-def evaluation_sets(tracks: pd.DataFrame, short: Windows, long: Windows, split: str = "test", stride: int = 5,
-                    max_per_scenario: int | None = None, seed: int = 0, tracker: TrackerParams = TrackerParams()
-                    ) -> dict[str, EvaluationSet]:
+def evaluation_sets(
+    tracks: pd.DataFrame,
+    short: Windows,
+    long: Windows,
+    split: str = "test",
+    stride: int = 5,
+    max_per_scenario: int | None = None,
+    seed: int = 0,
+    tracker: TrackerParams = TrackerParams(),
+) -> dict[str, EvaluationSet]:
     """One :class:`EvaluationSet` per scenario of ``split``: every ``stride``-th window (5 = one per second of
     each trip), at most ``max_per_scenario`` (a seeded subset); the requests tracked with ``tracker``
     (default: the defaults)."""
@@ -67,8 +74,15 @@ def evaluation_sets(tracks: pd.DataFrame, short: Windows, long: Windows, split: 
             continue
         truth = windows.truth(idx)
         H = windows.history_steps
-        out[scenario] = EvaluationSet(scenario, windows, idx, causal_requests(tracks, windows, idx, tracker), truth["d"][:, H:],
-                                      truth["v"][:, H:], windows.horizon_steps * windows.spec.grid.dt)
+        out[scenario] = EvaluationSet(
+            scenario,
+            windows,
+            idx,
+            causal_requests(tracks, windows, idx, tracker),
+            truth["d"][:, H:],
+            truth["v"][:, H:],
+            windows.horizon_steps * windows.spec.grid.dt,
+        )
     return out
 
 
@@ -89,15 +103,27 @@ class ParticleMedian:
         """The median forecast of every vehicle of ``request``, a :class:`Forecast` with one particle."""
         parts = []
         for lo in range(0, request.batch, self.chunk):
-            f = self.forecaster.forecast(request.take(slice(lo, lo + self.chunk)), signals, horizon=horizon,
-                                         n_particles=self.particles, seed=self.seed + lo)
+            f = self.forecaster.forecast(
+                request.take(slice(lo, lo + self.chunk)),
+                signals,
+                horizon=horizon,
+                n_particles=self.particles,
+                seed=self.seed + lo,
+            )
             med = {k: np.median(getattr(f, k), axis=1, keepdims=True) for k in ("d", "v", "a")}
-            parts.append(replace(f, **med, tl_phase=f.tl_phase if f.tl_phase.ndim == 2 else f.tl_phase[:, 0], fv_d=None, fv_v=None))
+            parts.append(
+                replace(
+                    f, **med, tl_phase=f.tl_phase if f.tl_phase.ndim == 2 else f.tl_phase[:, 0], fv_d=None, fv_v=None
+                )
+            )
             if self.bar is not None:
                 self.bar.update(f.d.shape[0])
         cat = lambda name: np.concatenate([getattr(p, name) for p in parts])
-        return replace(parts[0], **{k: cat(k) for k in ("d", "v", "a", "d0", "v0", "tl_phase", "signal_status")},
-                       meta=parts[0].meta | {"point_forecast": f"median of {self.particles} particles"})
+        return replace(
+            parts[0],
+            **{k: cat(k) for k in ("d", "v", "a", "d0", "v0", "tl_phase", "signal_status")},
+            meta=parts[0].meta | {"point_forecast": f"median of {self.particles} particles"},
+        )
 
 
 def point_errors(models: dict, sets: dict[str, EvaluationSet], bar: tqdm | None = None) -> pd.DataFrame:
@@ -118,8 +144,18 @@ def point_errors(models: dict, sets: dict[str, EvaluationSet], bar: tqdm | None 
             for var, truth in (("position", es.truth_d), ("velocity", es.truth_v)):
                 pred = (fc.d if var == "position" else fc.v)[:, 0]
                 for metric, fn in METRICS.items():
-                    rows.append(pd.DataFrame({"scenario": scenario, "model": name, "variable": var, "metric": metric,
-                                              "window": np.arange(len(truth)), "value": fn(pred, truth, fc.times)}))
+                    rows.append(
+                        pd.DataFrame(
+                            {
+                                "scenario": scenario,
+                                "model": name,
+                                "variable": var,
+                                "metric": metric,
+                                "window": np.arange(len(truth)),
+                                "value": fn(pred, truth, fc.times),
+                            }
+                        )
+                    )
     return pd.concat(rows, ignore_index=True)
 
 
@@ -127,7 +163,12 @@ def ablation_tables(errors: pd.DataFrame) -> dict[str, pd.DataFrame]:
     """The paper's Tables II (position) and III (velocity): mean of each metric per scenario and model."""
     out = {}
     for var in ("position", "velocity"):
-        t = errors[errors.variable == var].groupby(["scenario", "metric", "model"])["value"].mean().unstack(["metric", "model"])
+        t = (
+            errors[errors.variable == var]
+            .groupby(["scenario", "metric", "model"])["value"]
+            .mean()
+            .unstack(["metric", "model"])
+        )
         order = [s for s in SCENARIOS if s in t.index]
         out[var] = t.loc[order]
     return out

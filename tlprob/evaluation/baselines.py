@@ -21,8 +21,8 @@ import numpy as np
 from tlprob.config import DEFAULT_GRID, TimeGrid
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH, Phase
 from tlprob.inference.forecast import Forecast
-from tlprob.inference.request import ForecastRequest
 from tlprob.inference.model import A_MAX, A_MIN
+from tlprob.inference.request import ForecastRequest
 
 
 def _roll(d0, v0, accel_fn, steps, dt):
@@ -39,10 +39,17 @@ def _roll(d0, v0, accel_fn, steps, dt):
 
 def _forecast(request: ForecastRequest, d, v, a, phase, grid: TimeGrid, name: str, horizon: float) -> Forecast:
     B, F = d.shape
-    return Forecast(times=grid.dt * np.arange(1, F + 1), d=d[:, None], v=v[:, None], a=a[:, None],
-                    d0=request.d_hist[:, -1].copy(), v0=request.v_hist[:, -1].copy(), tl_phase=phase,
-                    signal_status=np.full(B, "given", dtype=object),
-                    meta={"model": name, "deterministic": True, "particles": 1, "horizon_s": horizon})
+    return Forecast(
+        times=grid.dt * np.arange(1, F + 1),
+        d=d[:, None],
+        v=v[:, None],
+        a=a[:, None],
+        d0=request.d_hist[:, -1].copy(),
+        v0=request.v_hist[:, -1].copy(),
+        tl_phase=phase,
+        signal_status=np.full(B, "given", dtype=object),
+        meta={"model": name, "deterministic": True, "particles": 1, "horizon_s": horizon},
+    )
 
 
 def _signal(request: ForecastRequest, steps: int) -> np.ndarray:
@@ -118,7 +125,8 @@ class IDMParams:
 
 
 def idm_accel(p: IDMParams, v, gap, dv):
-    """IDM acceleration, m/s², for speed v (m/s), gap to the leader (m; inf: none) and approach rate dv = v - v_leader."""
+    """IDM acceleration, m/s², for speed v (m/s), gap to the leader (m; inf: none) and approach rate
+    dv = v - v_leader (m/s)."""
     s_star = p.s0 + np.maximum(0.0, v * p.T + v * dv / (2 * np.sqrt(p.a_max * p.b)))
     interaction = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.1)) ** 2, 0.0)
     return p.a_max * (1 - (v / p.v0) ** 4 - interaction)
@@ -174,8 +182,13 @@ class IDM:
         return _forecast(request, d, v, a, phase, self.grid, self.name, horizon)
 
 
-def fit_idm(request: ForecastRequest, truth_d: np.ndarray, horizon: float, grid: TimeGrid = DEFAULT_GRID,
-            start: IDMParams = IDMParams()) -> IDMParams:
+def fit_idm(
+    request: ForecastRequest,
+    truth_d: np.ndarray,
+    horizon: float,
+    grid: TimeGrid = DEFAULT_GRID,
+    start: IDMParams = IDMParams(),
+) -> IDMParams:
     """Fit the IDM parameters to training windows by minimising the mean position MAE (Nelder-Mead on logs)."""
     from scipy.optimize import minimize
 
@@ -186,6 +199,10 @@ def fit_idm(request: ForecastRequest, truth_d: np.ndarray, horizon: float, grid:
         pred = IDM(params, grid).most_probable(request, horizon=horizon).d[:, 0]
         return float(np.mean(np.abs(pred - truth_d)))
 
-    best = minimize(loss, np.log(list(start.to_dict().values())), method="Nelder-Mead",
-                    options={"xatol": 1e-3, "fatol": 1e-4, "maxiter": 600})
+    best = minimize(
+        loss,
+        np.log(list(start.to_dict().values())),
+        method="Nelder-Mead",
+        options={"xatol": 1e-3, "fatol": 1e-4, "maxiter": 600},
+    )
     return IDMParams(**dict(zip(names, (float(x) for x in np.exp(best.x)))))

@@ -31,9 +31,9 @@ SCALES = np.exp(np.linspace(np.log(0.3), np.log(5.0), 57))
 
 def _bounds(samples: np.ndarray, levels) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Median (B, F) and central-interval quantiles (L, B, F) of the particles (B, P, F)."""
-    q = np.quantile(samples, [0.5] + [(1 - l) / 2 for l in levels] + [(1 + l) / 2 for l in levels], axis=1)
+    q = np.quantile(samples, [0.5] + [(1 - p) / 2 for p in levels] + [(1 + p) / 2 for p in levels], axis=1)
     n = len(levels)
-    return q[0], q[1:1 + n], q[1 + n:]
+    return q[0], q[1 : 1 + n], q[1 + n :]
 
 
 @dataclass
@@ -44,7 +44,7 @@ class Recalibrator:
     margins: dict
 
     @classmethod
-    def fit(cls, samples: np.ndarray, truth: np.ndarray, levels=LEVELS) -> "Recalibrator":
+    def fit(cls, samples: np.ndarray, truth: np.ndarray, levels=LEVELS) -> Recalibrator:
         """Fit on validation particles (B, P, F) and truth (B, F)."""
         med, lo, hi = _bounds(samples, levels)
         lv = np.asarray(levels)[:, None]
@@ -90,8 +90,12 @@ def fit_platt(prob: np.ndarray, outcome: np.ndarray, source: str = "pass/stop ev
     y = np.asarray(outcome, float)
     n_true = int(y.sum())
     if len(y) < PLATT_MIN_EVENTS or min(n_true, len(y) - n_true) < PLATT_MIN_PER_OUTCOME:
-        raise DataError("too_short", f"Platt scaling needs at least {PLATT_MIN_EVENTS} events with {PLATT_MIN_PER_OUTCOME} "
-                        f"of each outcome; got {len(y)} events, {n_true} of them stops", source=source)
+        raise DataError(
+            "too_short",
+            f"Platt scaling needs at least {PLATT_MIN_EVENTS} events with {PLATT_MIN_PER_OUTCOME} "
+            f"of each outcome; got {len(y)} events, {n_true} of them stops",
+            source=source,
+        )
     z = logit(np.clip(prob, 1e-4, 1 - 1e-4))
 
     def nll(ab):
@@ -117,7 +121,7 @@ class LogisticStopModel:
     w: np.ndarray
 
     @classmethod
-    def fit(cls, tts: np.ndarray, v: np.ndarray, stop: np.ndarray, l2: float = 1e-3) -> "LogisticStopModel":
+    def fit(cls, tts: np.ndarray, v: np.ndarray, stop: np.ndarray, l2: float = 1e-3) -> LogisticStopModel:
         """Fit the weights by L2-penalised maximum likelihood (BFGS).
 
         Args:

@@ -92,13 +92,16 @@ def _bar(progress: bool, desc: str, total: int = 0, unit: str = "window") -> tqd
     return tqdm(total=total, desc=desc, unit=unit, leave=False, disable=not progress)
 
 
-def _particles(forecaster: Forecaster, es: EvaluationSet, index: np.ndarray, particles: int, seed: int, bar: tqdm,
-               chunk: int = 40):
+def _particles(
+    forecaster: Forecaster, es: EvaluationSet, index: np.ndarray, particles: int, seed: int, bar: tqdm, chunk: int = 40
+):
     """Particles ``d, v`` (B, P, F) of the windows ``index`` of ``es``, forecast ``chunk`` windows at a
     time (seed ``seed`` plus the chunk's start), each chunk advancing ``bar``."""
     parts_d, parts_v = [], []
     for lo in range(0, len(index), chunk):
-        fc = forecaster.forecast(es.request.take(index[lo:lo + chunk]), horizon=es.horizon, n_particles=particles, seed=seed + lo)
+        fc = forecaster.forecast(
+            es.request.take(index[lo : lo + chunk]), horizon=es.horizon, n_particles=particles, seed=seed + lo
+        )
         parts_d.append(fc.d)
         parts_v.append(fc.v)
         bar.update(len(fc.d))
@@ -110,8 +113,16 @@ def _prob_scores(d, v, es: EvaluationSet, index) -> dict:
     out = {}
     from tlprob.inference.forecast import Forecast
 
-    fc = Forecast(times=np.arange(1, d.shape[-1] + 1) * 0.2, d=d, v=v, a=np.zeros_like(d), d0=d[:, 0, 0], v0=v[:, 0, 0],
-                  tl_phase=np.zeros(d.shape[::2], np.int8), signal_status=np.array([]))
+    fc = Forecast(
+        times=np.arange(1, d.shape[-1] + 1) * 0.2,
+        d=d,
+        v=v,
+        a=np.zeros_like(d),
+        d0=d[:, 0, 0],
+        v0=v[:, 0, 0],
+        tl_phase=np.zeros(d.shape[::2], np.int8),
+        signal_status=np.array([]),
+    )
     for var in ("d", "v"):
         x = d if var == "d" else v
         out[f"nll_{var}"] = -fc.log_density(var, truth[var])  # (B, F)
@@ -123,8 +134,13 @@ def _prob_scores(d, v, es: EvaluationSet, index) -> dict:
     return out
 
 
-def run_evaluation(corpus: Corpus, models_dir=None, config: EvaluationConfig = EvaluationConfig(), progress: bool = True,
-                   calibration: Corpus | None = None) -> Evaluation:
+def run_evaluation(
+    corpus: Corpus,
+    models_dir=None,
+    config: EvaluationConfig = EvaluationConfig(),
+    progress: bool = True,
+    calibration: Corpus | None = None,
+) -> Evaluation:
     """Evaluate the models in ``models_dir`` (default: the shipped ones) on ``corpus``.
 
     Recalibration (interval spread and margins, Platt scaling of P(stop)) is fitted on ``corpus``'s
@@ -148,13 +164,23 @@ def run_evaluation(corpus: Corpus, models_dir=None, config: EvaluationConfig = E
     bar.update()
 
     # 2. the IDM fitted on training windows (all scenarios, 5 s)
-    train = evaluation_sets(corpus.tracks, short, long, "train", config.stride, config.idm_windows // 5, config.seed + 2)
+    train = evaluation_sets(
+        corpus.tracks, short, long, "train", config.stride, config.idm_windows // 5, config.seed + 2
+    )
     fit_set = [e for s, e in train.items() if s != "GYR"]
     from tlprob.inference.request import ForecastRequest
 
     cat = lambda name: np.concatenate([getattr(e.request, name) for e in fit_set])
-    fit_request = ForecastRequest(cat("d_hist"), cat("v_hist"), cat("tod"), cat("fv_present"), cat("fv_d_hist"), cat("fv_v_hist"),
-                                  tl_phase=cat("tl_phase"), tl_elapsed=cat("tl_elapsed"))
+    fit_request = ForecastRequest(
+        cat("d_hist"),
+        cat("v_hist"),
+        cat("tod"),
+        cat("fv_present"),
+        cat("fv_d_hist"),
+        cat("fv_v_hist"),
+        tl_phase=cat("tl_phase"),
+        tl_elapsed=cat("tl_elapsed"),
+    )
     idm_params = fit_idm(fit_request, np.concatenate([e.truth_d for e in fit_set]), horizon=5.0)
     bar.update()
 
@@ -173,18 +199,32 @@ def run_evaluation(corpus: Corpus, models_dir=None, config: EvaluationConfig = E
         fit_sets, scored = val, {"test": test}
     else:
         cal_short, cal_long = default_windows(calibration)
-        fit_sets = evaluation_sets(calibration.tracks, cal_short, cal_long, "train", config.stride, config.prob_windows, config.seed + 3)
-        scored = {"test": test, "calibration test": evaluation_sets(calibration.tracks, cal_short, cal_long, "test", config.stride,
-                                                                    config.prob_windows, config.seed + 4)}
+        fit_sets = evaluation_sets(
+            calibration.tracks, cal_short, cal_long, "train", config.stride, config.prob_windows, config.seed + 3
+        )
+        scored = {
+            "test": test,
+            "calibration test": evaluation_sets(
+                calibration.tracks, cal_short, cal_long, "test", config.stride, config.prob_windows, config.seed + 4
+            ),
+        }
     n_windows = {"All": config.prob_windows, "NoFV": max(1, config.prob_windows // 3)}  # per scenario and split
     splits = {"fit": fit_sets, **scored}
-    picks = {(variant, split_name, scenario): np.sort(rng.choice(len(es.index), min(n, len(es.index)), replace=False))
-             for variant, n in n_windows.items()
-             for split_name, sets in splits.items()
-             for scenario, es in sets.items()}
+    picks = {
+        (variant, split_name, scenario): np.sort(rng.choice(len(es.index), min(n, len(es.index)), replace=False))
+        for variant, n in n_windows.items()
+        for split_name, sets in splits.items()
+        for scenario, es in sets.items()
+    }
     groups = [g for g in (tuple(s for s in SCENARIOS if s != "GYR"), ("GYR",)) if any(s in fit_sets for s in g)]
-    n_scored = sum(len(picks[(variant, split_name, s)])
-                   for variant in n_windows for g in groups for split_name, sets in scored.items() for s in g if s in sets)
+    n_scored = sum(
+        len(picks[(variant, split_name, s)])
+        for variant in n_windows
+        for g in groups
+        for split_name, sets in scored.items()
+        for s in g
+        if s in sets
+    )
     forecast_bar = _bar(progress, "particle forecasts", sum(len(idx) for idx in picks.values()))
     score_bar = _bar(progress, "scores, recalibration", 2 * n_scored)  # raw and recalibrated
     prob_rows, cover_rows, pit_store = [], [], {}
@@ -194,13 +234,20 @@ def run_evaluation(corpus: Corpus, models_dir=None, config: EvaluationConfig = E
         for split_name, sets in splits.items():
             for scenario, es in sets.items():
                 idx = picks[(variant, split_name, scenario)]
-                draws[(split_name, scenario)] = (idx, *_particles(forecaster, es, idx, config.particles, config.seed, forecast_bar))
+                draws[(split_name, scenario)] = (
+                    idx,
+                    *_particles(forecaster, es, idx, config.particles, config.seed, forecast_bar),
+                )
         for group in groups:
             fit = [(fit_sets[s], *draws[("fit", s)]) for s in group if ("fit", s) in draws]
-            recal = {"d": Recalibrator.fit(np.concatenate([d for _, _, d, _ in fit]),
-                                           np.concatenate([e.truth_d[idx] for e, idx, _, _ in fit])),
-                     "v": Recalibrator.fit(np.concatenate([v for _, _, _, v in fit]),
-                                           np.concatenate([e.truth_v[idx] for e, idx, _, _ in fit]))}
+            recal = {
+                "d": Recalibrator.fit(
+                    np.concatenate([d for _, _, d, _ in fit]), np.concatenate([e.truth_d[idx] for e, idx, _, _ in fit])
+                ),
+                "v": Recalibrator.fit(
+                    np.concatenate([v for _, _, _, v in fit]), np.concatenate([e.truth_v[idx] for e, idx, _, _ in fit])
+                ),
+            }
             for split_name, sets in scored.items():
                 for scenario in group:
                     if (split_name, scenario) not in draws:
@@ -210,9 +257,19 @@ def run_evaluation(corpus: Corpus, models_dir=None, config: EvaluationConfig = E
                     stages = {"raw": (d, v), "recalibrated": (recal["d"].apply(d), recal["v"].apply(v))}
                     for stage, (dd, vv) in stages.items():
                         sc = _prob_scores(dd, vv, es, idx)
-                        prob_rows.append({"model": f"mdn_{variant}", "split": split_name, "scenario": scenario, "stage": stage,
-                                          "windows": len(idx),
-                                          **{k: float(np.mean(sc[k])) for k in ("nll_d", "nll_v", "crps_d", "crps_v", "es_d", "es_v")}})
+                        prob_rows.append(
+                            {
+                                "model": f"mdn_{variant}",
+                                "split": split_name,
+                                "scenario": scenario,
+                                "stage": stage,
+                                "windows": len(idx),
+                                **{
+                                    k: float(np.mean(sc[k]))
+                                    for k in ("nll_d", "nll_v", "crps_d", "crps_v", "es_d", "es_v")
+                                },
+                            }
+                        )
                         for var, raw in (("d", d), ("v", v)):
                             truth = (es.truth_d if var == "d" else es.truth_v)[idx]
                             if split_name == "test":
@@ -223,9 +280,21 @@ def run_evaluation(corpus: Corpus, models_dir=None, config: EvaluationConfig = E
                                 else:
                                     lo, hi = recal[var].interval(raw, level)
                                     hit = (truth >= lo) & (truth <= hi)
-                                cover_rows.append(pd.DataFrame({"model": f"mdn_{variant}", "split": split_name, "scenario": scenario,
-                                                                "stage": stage, "variable": var, "level": level,
-                                                                "step": np.arange(1, hit.shape[1] + 1), "hits": hit.sum(0), "n": len(hit)}))
+                                cover_rows.append(
+                                    pd.DataFrame(
+                                        {
+                                            "model": f"mdn_{variant}",
+                                            "split": split_name,
+                                            "scenario": scenario,
+                                            "stage": stage,
+                                            "variable": var,
+                                            "level": level,
+                                            "step": np.arange(1, hit.shape[1] + 1),
+                                            "hits": hit.sum(0),
+                                            "n": len(hit),
+                                        }
+                                    )
+                                )
                         score_bar.update(len(idx))
     forecast_bar.close()
     score_bar.close()
@@ -236,7 +305,9 @@ def run_evaluation(corpus: Corpus, models_dir=None, config: EvaluationConfig = E
 
     # 5. pass/stop at yellow onset: the MDN forecast against the logistic dilemma-zone model
     with _bar(progress, "pass/stop", unit="event") as inner:
-        passstop = pass_stop(corpus, short, models_dir, config, calibration, None if calibration is None else cal_short, inner)
+        passstop = pass_stop(
+            corpus, short, models_dir, config, calibration, None if calibration is None else cal_short, inner
+        )
     bar.update()
 
     # 6. examples for the report (the paper's Fig. 6: RG, YR, GYR) and figure data
@@ -244,17 +315,33 @@ def run_evaluation(corpus: Corpus, models_dir=None, config: EvaluationConfig = E
     for scenario in ("RG", "YR", "GYR"):
         if scenario in test:
             es = test[scenario]
-            adn = errors[(errors.scenario == scenario) & (errors.model == "All") & (errors.variable == "position") & (errors.metric == "ADN")]
+            adn = errors[
+                (errors.scenario == scenario)
+                & (errors.model == "All")
+                & (errors.variable == "position")
+                & (errors.metric == "ADN")
+            ]
             k = int(np.argsort(adn["value"].to_numpy())[len(adn) // 2])  # the median case
-            examples[scenario] = {"index": k, "truth_d": es.truth_d[k], "truth_v": es.truth_v[k], "horizon": es.horizon,
-                                  "forecasts": {name: model.most_probable(es.request.take(slice(k, k + 1)), horizon=es.horizon)
-                                                for name, model in models.items() if name in ("All", "NoFV", "NoTL", "IDM")},
-                                  "particles": Forecaster(models_dir).forecast(es.request.take(slice(k, k + 1)), horizon=es.horizon,
-                                                                                n_particles=500, seed=config.seed)}
+            examples[scenario] = {
+                "index": k,
+                "truth_d": es.truth_d[k],
+                "truth_v": es.truth_v[k],
+                "horizon": es.horizon,
+                "forecasts": {
+                    name: model.most_probable(es.request.take(slice(k, k + 1)), horizon=es.horizon)
+                    for name, model in models.items()
+                    if name in ("All", "NoFV", "NoTL", "IDM")
+                },
+                "particles": Forecaster(models_dir).forecast(
+                    es.request.take(slice(k, k + 1)), horizon=es.horizon, n_particles=500, seed=config.seed
+                ),
+            }
     bar.update()
     bar.close()
     figures = {"pit": {f"{a}/{b}/{c}/{d}": x for (a, b, c, d), x in pit_store.items()}}
-    return Evaluation(config, counts, errors, tables, probabilistic, coverage, passstop, idm_params.to_dict(), figures, examples)
+    return Evaluation(
+        config, counts, errors, tables, probabilistic, coverage, passstop, idm_params.to_dict(), figures, examples
+    )
 
 
 #: Why a yellow-onset event of the corpus is not scored (the keys of ``passstop.attrs["dropped"]``).
@@ -265,8 +352,9 @@ DROP_REASONS = {
 }
 
 
-def _event_probabilities(corpus: Corpus, short, forecaster: Forecaster, config: EvaluationConfig, forecast_splits,
-                         bar: tqdm | None = None) -> pd.DataFrame:
+def _event_probabilities(
+    corpus: Corpus, short, forecaster: Forecaster, config: EvaluationConfig, forecast_splits, bar: tqdm | None = None
+) -> pd.DataFrame:
     """The yellow-onset events of ``corpus`` within ``max_tts`` of the line, one row each with ``split,
     tts, v, stop`` (observed) and ``p_model``, P(stop) of the MDN forecast (NaN outside ``forecast_splits``).
 
@@ -291,7 +379,11 @@ def _event_probabilities(corpus: Corpus, short, forecaster: Forecaster, config: 
         undecided = ~far & ~ev["decided"].to_numpy(bool)
         ev = ev[~far & ~undecided].reset_index(drop=True)
         windows, found = windows_at(short.grid, spec, ev["trip_id"].to_numpy(), ev["t_onset"].to_numpy(), 0)
-        dropped[name] = {"beyond_max_tts": int(far.sum()), "undecided": int(undecided.sum()), "short_history": int((~found).sum())}
+        dropped[name] = {
+            "beyond_max_tts": int(far.sum()),
+            "undecided": int(undecided.sum()),
+            "short_history": int((~found).sum()),
+        }
         scored[name] = (ev[found].reset_index(drop=True).drop(columns="decided"), windows.meta)
     if bar is not None:
         bar.total += sum(len(ev) for name, (ev, _) in scored.items() if name in forecast_splits)
@@ -301,12 +393,20 @@ def _event_probabilities(corpus: Corpus, short, forecaster: Forecaster, config: 
         if name not in forecast_splits:
             rows.append(ev.assign(p_model=np.nan, p_rollout=np.nan))
             continue
-        request = requests_from_tracks(corpus.tracks, meta["trip_id"].to_numpy(), meta["t0"].to_numpy(), spec.grid,
-                                       lookback=10.0)
+        request = requests_from_tracks(
+            corpus.tracks, meta["trip_id"].to_numpy(), meta["t0"].to_numpy(), spec.grid, lookback=10.0
+        )
         modes = []
         for lo in range(0, len(ev), 40):
-            modes.append(forecaster.forecast(request.take(slice(lo, lo + 40)), corpus.signals, horizon=config.passstop_horizon,
-                                             n_particles=config.particles, seed=config.seed + lo).modes())
+            modes.append(
+                forecaster.forecast(
+                    request.take(slice(lo, lo + 40)),
+                    corpus.signals,
+                    horizon=config.passstop_horizon,
+                    n_particles=config.particles,
+                    seed=config.seed + lo,
+                ).modes()
+            )
             if bar is not None:
                 bar.update(len(modes[-1]))
         pick = lambda col: np.concatenate([m[col].to_numpy() for m in modes]) if modes else np.empty(0)
@@ -316,8 +416,15 @@ def _event_probabilities(corpus: Corpus, short, forecaster: Forecaster, config: 
     return table
 
 
-def pass_stop(corpus: Corpus, short, models_dir, config: EvaluationConfig, calibration: Corpus | None = None,
-              calibration_short=None, bar: tqdm | None = None) -> pd.DataFrame:
+def pass_stop(
+    corpus: Corpus,
+    short,
+    models_dir,
+    config: EvaluationConfig,
+    calibration: Corpus | None = None,
+    calibration_short=None,
+    bar: tqdm | None = None,
+) -> pd.DataFrame:
     """P(stop) at the yellow-onset events (:func:`_event_probabilities`) of ``corpus`` (validation and
     test splits; ``split`` as in the corpus) and, given a ``calibration`` corpus, of its training and test
     splits (``split`` ``calibration train`` / ``calibration test``), with ``p_logistic`` from the logistic
@@ -339,20 +446,29 @@ def pass_stop(corpus: Corpus, short, models_dir, config: EvaluationConfig, calib
         cal = cal[cal.split != "val"]  # not forecast: neither fitted on nor scored
         table = pd.concat([table, cal.assign(split="calibration " + cal["split"])], ignore_index=True)
     fit_logistic = table[table.split.isin(["train", "calibration train"])]
-    logistic = LogisticStopModel.fit(fit_logistic["tts"].to_numpy(), fit_logistic["v"].to_numpy(), fit_logistic["stop"].to_numpy())
+    logistic = LogisticStopModel.fit(
+        fit_logistic["tts"].to_numpy(), fit_logistic["v"].to_numpy(), fit_logistic["stop"].to_numpy()
+    )
     table["p_logistic"] = logistic.predict(table["tts"], table["v"])
     platt_split = "val" if calibration is None else "calibration train"
     fit_platt_on = table[table.split == platt_split]
     try:
-        platt = fit_platt(fit_platt_on["p_model"].to_numpy(), fit_platt_on["stop"].to_numpy(), source=f"{platt_split} split")
+        platt = fit_platt(
+            fit_platt_on["p_model"].to_numpy(), fit_platt_on["stop"].to_numpy(), source=f"{platt_split} split"
+        )
         refused = None
     except DataError as exc:
         platt, refused = None, str(exc)
         log.warning("pass/stop recalibration not fitted: %s", refused)
     recalibrated = np.nan if platt is None else apply_platt(table["p_model"].fillna(0.5).to_numpy(), platt)
     table["p_model_recalibrated"] = np.where(table["p_model"].isna(), np.nan, recalibrated)
-    table.attrs |= {"logistic_weights": logistic.w.tolist(), "platt": platt, "platt_split": platt_split,
-                    "platt_refused": refused, "dropped": dropped}
+    table.attrs |= {
+        "logistic_weights": logistic.w.tolist(),
+        "platt": platt,
+        "platt_split": platt_split,
+        "platt_refused": refused,
+        "dropped": dropped,
+    }
     return table
 
 
@@ -362,24 +478,42 @@ def passstop_counts(table: pd.DataFrame, split: str = "test") -> dict:
     t = table[table.split == split]
     stops = int(t["stop"].sum())
     fit = table[table.split == table.attrs.get("platt_split")]
-    return {"scored": len(t), "stops": stops, "passes": len(t) - stops, "dropped": table.attrs.get("dropped", {}).get(split, {}),
-            "platt_fitted_on": {"split": table.attrs.get("platt_split"), "events": len(fit), "stops": int(fit["stop"].sum())},
-            "platt_refused": table.attrs.get("platt_refused")}
+    return {
+        "scored": len(t),
+        "stops": stops,
+        "passes": len(t) - stops,
+        "dropped": table.attrs.get("dropped", {}).get(split, {}),
+        "platt_fitted_on": {
+            "split": table.attrs.get("platt_split"),
+            "events": len(fit),
+            "stops": int(fit["stop"].sum()),
+        },
+        "platt_refused": table.attrs.get("platt_refused"),
+    }
 
 
 def format_passstop_counts(counts: dict) -> str:
     """:func:`passstop_counts` as two lines of text."""
     dropped = ", ".join(f"{n} {reason.replace('_', ' ')}" for reason, n in counts["dropped"].items()) or "none"
     fit = counts["platt_fitted_on"]
-    platt = (f"Platt scaling refused: {counts['platt_refused']}" if counts["platt_refused"] else
-             f"Platt scaling fitted on {fit['events']} events ({fit['stops']} stops) of the {fit['split']} split")
-    return (f"{counts['scored']} events scored ({counts['stops']} stops, {counts['passes']} passes); dropped: {dropped}\n"
-            f"{platt}")
+    platt = (
+        f"Platt scaling refused: {counts['platt_refused']}"
+        if counts["platt_refused"]
+        else f"Platt scaling fitted on {fit['events']} events ({fit['stops']} stops) of the {fit['split']} split"
+    )
+    return (
+        f"{counts['scored']} events scored ({counts['stops']} stops, {counts['passes']} passes); dropped: {dropped}\n"
+        f"{platt}"
+    )
 
 
 #: The P(stop) columns of the pass/stop table and their labels in the scores.
-PASSSTOP_COLUMNS = {"p_rollout": "MDN rollout alone", "p_model": "MDN forecast",
-                    "p_model_recalibrated": "MDN forecast, recalibrated", "p_logistic": "logistic (tts, v)"}
+PASSSTOP_COLUMNS = {
+    "p_rollout": "MDN rollout alone",
+    "p_model": "MDN forecast",
+    "p_model_recalibrated": "MDN forecast, recalibrated",
+    "p_logistic": "logistic (tts, v)",
+}
 
 
 def passstop_scores(table: pd.DataFrame, split: str = "test") -> pd.DataFrame:
@@ -397,13 +531,21 @@ def passstop_scores(table: pd.DataFrame, split: str = "test") -> pd.DataFrame:
         ok = np.isfinite(p)
         diff = ((p - y) ** 2 - base)[ok]
         if not ok.any():
-            rows[label] = {"events": 0, "stops": 0} | dict.fromkeys(("brier", "ece", "auc", "brier_minus_logistic", "ci95_lo",
-                                                                   "ci95_hi"), np.nan)
+            rows[label] = {"events": 0, "stops": 0} | dict.fromkeys(
+                ("brier", "ece", "auc", "brier_minus_logistic", "ci95_lo", "ci95_hi"), np.nan
+            )
             continue
         lo, hi = cluster_bootstrap_ci(diff, t["run_id"].to_numpy()[ok])
-        rows[label] = {"events": int(ok.sum()), "stops": int(y[ok].sum()), "brier": brier(p[ok], y[ok]),
-                       "ece": expected_calibration_error(p[ok], y[ok]), "auc": auc(p[ok], y[ok]),
-                       "brier_minus_logistic": float(diff.mean()), "ci95_lo": lo, "ci95_hi": hi}
+        rows[label] = {
+            "events": int(ok.sum()),
+            "stops": int(y[ok].sum()),
+            "brier": brier(p[ok], y[ok]),
+            "ece": expected_calibration_error(p[ok], y[ok]),
+            "auc": auc(p[ok], y[ok]),
+            "brier_minus_logistic": float(diff.mean()),
+            "ci95_lo": lo,
+            "ci95_hi": hi,
+        }
     return pd.DataFrame(rows).T
 
 

@@ -15,13 +15,18 @@ import numpy as np
 import pandas as pd
 
 from tlprob.data.windows import Windows
-from tlprob.inference.request import ForecastRequest
 from tlprob.inference.history import requests_from_tracks
+from tlprob.inference.request import ForecastRequest
 from tlprob.tracking import TrackerParams
 
 
-def causal_requests(tracks: pd.DataFrame, windows: Windows, index: np.ndarray, params: TrackerParams = TrackerParams(),
-                    lookback: float = 10.0) -> ForecastRequest:
+def causal_requests(
+    tracks: pd.DataFrame,
+    windows: Windows,
+    index: np.ndarray,
+    params: TrackerParams = TrackerParams(),
+    lookback: float = 10.0,
+) -> ForecastRequest:
     """Requests for ``windows[index]`` from the measured columns of ``tracks``.
 
     Args:
@@ -29,7 +34,8 @@ def causal_requests(tracks: pd.DataFrame, windows: Windows, index: np.ndarray, p
     """
     H = windows.history_steps
     meta = windows.meta.iloc[index]
-    request = requests_from_tracks(tracks, meta["trip_id"].to_numpy(), meta["t0"].to_numpy(), windows.spec.grid, params,
-                                   lookback)
+    request = requests_from_tracks(
+        tracks, meta["trip_id"].to_numpy(), meta["t0"].to_numpy(), windows.spec.grid, params, lookback
+    )
     sig = windows.take(["tl_phase", "tl_elapsed"], index)
-    return replace(request, tl_phase=sig["tl_phase"][:, H - 1:], tl_elapsed=sig["tl_elapsed"][:, H - 1:])
+    return replace(request, tl_phase=sig["tl_phase"][:, H - 1 :], tl_elapsed=sig["tl_elapsed"][:, H - 1 :])

@@ -46,7 +46,9 @@ def energy_score(samples: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return np.asarray(sr.es_ensemble(truth, samples, backend="numba"))
 
 
-def central_interval_coverage(samples: np.ndarray, truth: np.ndarray, levels=(0.5, 0.8, 0.9, 0.95)) -> dict[float, np.ndarray]:
+def central_interval_coverage(
+    samples: np.ndarray, truth: np.ndarray, levels=(0.5, 0.8, 0.9, 0.95)
+) -> dict[float, np.ndarray]:
     """Whether the truth lies in each central interval of the particles, per window and step: {level: (B, F) bool}."""
     out = {}
     for level in levels:
@@ -84,7 +86,11 @@ def reliability(prob: np.ndarray, outcome: np.ndarray, bins: int = 10):
     """Per bin: mean predicted probability, observed frequency and count (for a reliability diagram)."""
     prob, outcome = np.asarray(prob, float), np.asarray(outcome, float)
     idx = np.clip((prob * bins).astype(int), 0, bins - 1)
-    rows = [(prob[idx == b].mean(), outcome[idx == b].mean(), int((idx == b).sum())) for b in range(bins) if (idx == b).any()]
+    rows = [
+        (prob[idx == b].mean(), outcome[idx == b].mean(), int((idx == b).sum()))
+        for b in range(bins)
+        if (idx == b).any()
+    ]
     return np.array(rows).reshape(-1, 3)
 
 
@@ -100,8 +106,9 @@ def auc(prob: np.ndarray, outcome: np.ndarray) -> float:
     return float((ranks[outcome].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
 
 
-def cluster_bootstrap_ci(values: np.ndarray, clusters: np.ndarray, level: float = 0.95, resamples: int = 2000,
-                         seed: int = 0) -> tuple[float, float]:
+def cluster_bootstrap_ci(
+    values: np.ndarray, clusters: np.ndarray, level: float = 0.95, resamples: int = 2000, seed: int = 0
+) -> tuple[float, float]:
     """Percentile interval of the mean of ``values`` (N,) under resampling whole ``clusters`` (N,) with
     replacement (e.g. simulation runs, whose events share signal cycles and traffic)."""
     values = np.asarray(values, float)

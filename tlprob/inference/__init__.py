@@ -15,13 +15,30 @@
 
 from tlprob.inference.forecast import Forecast
 from tlprob.inference.forecaster import MAX_PARTICLES, Forecaster
-from tlprob.inference.request import ForecastRequest
 from tlprob.inference.history import requests_from_tracks
 from tlprob.inference.model import RolloutInputs, kinematics, trajectory_model
+from tlprob.inference.request import ForecastRequest
 from tlprob.inference.scoring import dilemma_mixtures, one_step_scores, one_step_table, scenario_windows
 from tlprob.inference.signal_future import FALLBACKS, SignalFuture, signal_future
 from tlprob.inference.train import TrainConfig, fit_decision, train_all
 
-__all__ = ["FALLBACKS", "Forecast", "ForecastRequest", "Forecaster", "MAX_PARTICLES", "RolloutInputs", "SignalFuture",
-           "TrainConfig", "dilemma_mixtures", "fit_decision", "kinematics", "one_step_scores", "one_step_table",
-           "requests_from_tracks", "scenario_windows", "signal_future", "train_all", "trajectory_model"]
+__all__ = [
+    "FALLBACKS",
+    "Forecast",
+    "ForecastRequest",
+    "Forecaster",
+    "MAX_PARTICLES",
+    "RolloutInputs",
+    "SignalFuture",
+    "TrainConfig",
+    "dilemma_mixtures",
+    "fit_decision",
+    "kinematics",
+    "one_step_scores",
+    "one_step_table",
+    "requests_from_tracks",
+    "scenario_windows",
+    "signal_future",
+    "train_all",
+    "trajectory_model",
+]

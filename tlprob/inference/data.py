@@ -10,8 +10,8 @@ import numpy as np
 import torch
 
 from tlprob.config import DEFAULT_GRID, TimeGrid
-from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
 from tlprob.data.io import Corpus
+from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
 from tlprob.data.summary import SPLIT_SEED
 from tlprob.data.windows import SOURCES, SPLITS, Windows, WindowSpec, assign_splits, build_grid, extract_windows
 from tlprob.inference.model import TeacherBatch
@@ -46,14 +46,21 @@ def teacher_batch(windows: Windows, index: np.ndarray | None = None) -> TeacherB
     H, F = windows.history_steps, windows.horizon_steps
     x = windows.inputs(index)
     dt = windows.spec.grid.dt
-    v = x["v"][:, H - 1:]
+    v = x["v"][:, H - 1 :]
     actions = (v[:, 1:] - v[:, :-1]) / dt  # a_k = (v_{k+1} - v_k) / dt
     sl = slice(H - 1, H - 1 + F)
     t = lambda a, dtype=torch.float32: torch.as_tensor(np.ascontiguousarray(a), dtype=dtype)
     return TeacherBatch(
-        d_hist=t(x["d"][:, :H]), v_hist=t(x["v"][:, :H]), actions=t(actions),
-        fv_present=t(x["fv_present"][:, sl], torch.bool), fv_d=t(x["fv_d"][:, sl]), fv_v=t(x["fv_v"][:, sl]),
-        tl_phase=t(x["tl_phase"][:, sl], torch.long), tl_elapsed=t(x["tl_elapsed"][:, sl]), tod=t(x["tod"][:, H - 1]))
+        d_hist=t(x["d"][:, :H]),
+        v_hist=t(x["v"][:, :H]),
+        actions=t(actions),
+        fv_present=t(x["fv_present"][:, sl], torch.bool),
+        fv_d=t(x["fv_d"][:, sl]),
+        fv_v=t(x["fv_v"][:, sl]),
+        tl_phase=t(x["tl_phase"][:, sl], torch.long),
+        tl_elapsed=t(x["tl_elapsed"][:, sl]),
+        tod=t(x["tod"][:, H - 1]),
+    )
 
 
 def training_sequences(tracked: Corpus, spec: SequenceSpec = SequenceSpec()) -> dict[str, list[TeacherBatch]]:
@@ -77,15 +84,25 @@ def fit_normaliser(batch: TeacherBatch, dt: float) -> Normaliser:
     d0, v0 = batch.d_hist[:, -1].numpy(), batch.v_hist[:, -1].numpy()
     future_v = v0[:, None] + np.cumsum(batch.actions.numpy().astype(np.float64), axis=1) * dt
     return Normaliser.fit(
-        d=batch.d_hist.numpy(), v=batch.v_hist.numpy(), v_max=float(max(batch.v_hist.max(), future_v.max())),
+        d=batch.d_hist.numpy(),
+        v=batch.v_hist.numpy(),
+        v_max=float(max(batch.v_hist.max(), future_v.max())),
         fv_range=np.where(present, d0 - batch.fv_d[:, 0].numpy() - NOMINAL_VEHICLE_LENGTH, np.nan),
         fv_range_rate=np.where(present, batch.fv_v[:, 0].numpy() - v0, np.nan),
-        tl_elapsed=batch.tl_elapsed.numpy(), accel=batch.actions.numpy())
+        tl_elapsed=batch.tl_elapsed.numpy(),
+        accel=batch.actions.numpy(),
+    )
 
 
 def fingerprint(corpus: Corpus, spec: SequenceSpec) -> str:
     """A short hash of what the training data was made from (corpus generator settings, size, sequences)."""
-    info = {"spec": corpus.meta.get("spec"), "tracker": corpus.meta.get("tracker"), "rows": len(corpus.tracks),
-            "trips": int(corpus.tracks["trip_id"].nunique()), "sequences": asdict(spec), "split_seed": SPLIT_SEED,
-            "sources": SOURCES[spec.source]}
+    info = {
+        "spec": corpus.meta.get("spec"),
+        "tracker": corpus.meta.get("tracker"),
+        "rows": len(corpus.tracks),
+        "trips": int(corpus.tracks["trip_id"].nunique()),
+        "sequences": asdict(spec),
+        "split_seed": SPLIT_SEED,
+        "sources": SOURCES[spec.source],
+    }
     return hashlib.sha256(json.dumps(info, sort_keys=True, default=str).encode()).hexdigest()[:16]

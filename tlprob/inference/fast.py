@@ -7,15 +7,13 @@ between (LSTM gates, SiLU, the mixture draw, eq. 6-7 kinematics, the front vehic
 alongside) runs fused in compiled loops, with a vectorisable tanh (the rational approximation of
 Eigen, a few float32 ulp from ``torch.tanh``).
 
-It evaluates the *same* model: the start (the draw of the tracker's state ``x0``, the LSTM's
-reading of the history, the projected TL/TOD context) is :func:`tlprob.inference.model.start_state`,
-:func:`~tlprob.inference.model.lstm_start` and :func:`~tlprob.inference.model.static_shares`, the
-very code of the Pyro model, and the random numbers of every action draw are
-:meth:`GaussianMixture.noise`, drawn in the model's order (HV, then FV, step by step), so for the
-same seed the kernel gives the Pyro model's particles to float32 precision (``tests/test_fast.py``). The model itself stays the reference and
-serves what the kernel does not: training, scoring, conditioning (Pyro traces) and a front vehicle
-known over the horizon.
-"""
+It evaluates the *same* model: the start (the draw of the tracker's state ``x0``, the LSTM's reading of the
+history, the projected TL/TOD context) is :func:`tlprob.inference.model.start_state`,
+:func:`~tlprob.inference.model.lstm_start` and :func:`~tlprob.inference.model.static_shares`, the very code of
+the Pyro model, and the random numbers of every action draw are :meth:`GaussianMixture.noise`, drawn in the
+model's order (HV, then FV, step by step), so for the same seed the kernel gives the Pyro model's particles to
+float32 precision (``tests/test_fast.py``). The model itself stays the reference and serves what the kernel
+does not: training, scoring, conditioning (Pyro traces) and a front vehicle known over the horizon."""
 
 from __future__ import annotations
 
@@ -35,10 +33,21 @@ from tlprob.policy.networks import PolicyNet
 _F32 = np.float32
 _TANH_LIMIT = _F32(7.90531110763549805)  # tanh is ±1 in float32 beyond this
 # Eigen's float32 rational approximation of tanh: x·P(x²)/Q(x²), coefficients highest power first
-_P6, _P5, _P4, _P3, _P2, _P1, _P0 = (_F32(c) for c in (-2.76076847742355e-16, 2.00018790482477e-13, -8.60467152213735e-11,
-                                                      5.12229709037114e-08, 1.48572235717979e-05, 6.37261928875436e-04,
-                                                      4.89352455891786e-03))
-_Q3, _Q2, _Q1, _Q0 = (_F32(c) for c in (1.19825839466702e-06, 1.18534705686654e-04, 2.26843463243900e-03, 4.89352518554385e-03))
+_P6, _P5, _P4, _P3, _P2, _P1, _P0 = (
+    _F32(c)
+    for c in (
+        -2.76076847742355e-16,
+        2.00018790482477e-13,
+        -8.60467152213735e-11,
+        5.12229709037114e-08,
+        1.48572235717979e-05,
+        6.37261928875436e-04,
+        4.89352455891786e-03,
+    )
+)
+_Q3, _Q2, _Q1, _Q0 = (
+    _F32(c) for c in (1.19825839466702e-06, 1.18534705686654e-04, 2.26843463243900e-03, 4.89352518554385e-03)
+)
 _HALF = _F32(0.5)
 _ZERO = _F32(0.0)
 _ONE = _F32(1.0)
@@ -76,13 +85,28 @@ class _CompileNotice(numba_event.Listener):
 numba_event.register("numba:compile", _CompileNotice())
 
 
+def compile_ahead() -> None:
+    """Compile the kernels into numba's cache now (``make install`` does), by forecasting one vehicle
+    with and without a front vehicle through each head, so that no later forecast waits for them."""
+    from tlprob.inference.forecaster import Forecaster
+    from tlprob.inference.request import ForecastRequest
+
+    d, v = 45.0 + 3.0 * np.arange(9, -1, -1), np.full(10, 15.0)
+    signal = {"tl_phase": np.zeros((1, 25), np.int64), "tl_elapsed": 20.0 + 0.2 * np.arange(25)[None]}
+    forecaster = Forecaster()
+    for fv in (None, (d + 30.0, v)):
+        request = ForecastRequest.from_arrays(d, v, 8.0, *(fv or (None, None)), x0_cov=np.diag([0.04, 0.01]), **signal)
+        forecaster.forecast(request, n_particles=8)
+        forecaster.most_probable(request)
+
+
 @_inline
 def _tanh(x):
     """tanh of a float32 by Eigen's rational approximation (odd degree-13 over even degree-6)."""
     x = min(max(x, -_TANH_LIMIT), _TANH_LIMIT)
     x2 = x * x
-    p = ((((((_P6 * x2 + _P5) * x2 + _P4) * x2 + _P3) * x2 + _P2) * x2 + _P1) * x2 + _P0)
-    q = (((_Q3 * x2 + _Q2) * x2 + _Q1) * x2 + _Q0)
+    p = (((((_P6 * x2 + _P5) * x2 + _P4) * x2 + _P3) * x2 + _P2) * x2 + _P1) * x2 + _P0
+    q = ((_Q3 * x2 + _Q2) * x2 + _Q1) * x2 + _Q0
     return x * p / q
 
 
@@ -98,8 +122,9 @@ def pack(net: PolicyNet, fused=None) -> tuple:
     blocks are doubled), the first layer's matrix split into its state and recurrent columns; head:
     the first layer's LSTM and dynamic-context (FV, SL) columns (the TL and TOD columns enter as
     projections made once per forecast), then the second and last layers with the action
-    de-standardisation folded in (:meth:`PolicyNet.head_weights`). Last, the MDN's ``(scale floor, a_std)``. ``fused``: the net's
-    ``fused_lstm(raw_state=True)`` when the caller has it already.
+    de-standardisation folded in (:meth:`PolicyNet.head_weights`). Last, the MDN's
+    ``(scale floor, a_std)``. ``fused``: the net's ``fused_lstm(raw_state=True)`` when the caller has it
+    already.
     """
     f32 = lambda t: np.ascontiguousarray(t.detach().numpy(), dtype=np.float32)
     (w0, b0), (w1, b1) = fused or net.fused_lstm(raw_state=True)
@@ -107,8 +132,20 @@ def pack(net: PolicyNet, fused=None) -> tuple:
     (l1, _), (l2, c2), (l3, c3) = net.head_weights()
     n_dyn = dynamic_size(net.config.variant)
     scale = np.array([net.config.scale_floor, net.normaliser.a_std], np.float32)
-    return (f32(w0[:2].T), f32(w0[2:].T), f32(b0), f32(w1.T), f32(b1), f32(l1[:, :H]), f32(l1[:, H:H + n_dyn]), f32(l2),
-            f32(c2), f32(l3), f32(c3), scale)
+    return (
+        f32(w0[:2].T),
+        f32(w0[2:].T),
+        f32(b0),
+        f32(w1.T),
+        f32(b1),
+        f32(l1[:, :H]),
+        f32(l1[:, H : H + n_dyn]),
+        f32(l2),
+        f32(c2),
+        f32(l3),
+        f32(c3),
+        scale,
+    )
 
 
 # The kernel keeps every array feature-major, (features, N): its loops run over the N particles, long
@@ -177,7 +214,12 @@ def _add_dynamic_share(share, cols, d, v, fv_seen, fd, fvv, fv_length, norm, lin
     M, N = share.shape
     with_fv = cols.shape[1] == 4
     sl = cols.shape[1] - 1
-    flag, r, rr, need = np.zeros(N, np.float32), np.zeros(N, np.float32), np.zeros(N, np.float32), np.empty(N, np.float32)
+    flag, r, rr, need = (
+        np.zeros(N, np.float32),
+        np.zeros(N, np.float32),
+        np.zeros(N, np.float32),
+        np.empty(N, np.float32),
+    )
     for n in range(N):
         x = min(v[n] * v[n] / (np.float32(2.0) * max(d[n], line[2])), line[1]) / line[1]
         need[n] = x if d[n] > line[0] else _ZERO
@@ -255,8 +297,29 @@ def _advance(d, v, a, dt, a_min, a_max, v_max, applied):
 
 
 @_jit
-def _rollout(hv, hv_uses_tl, state, ahead, behind, noise, present, fv_norm, fv, fv_uses_tl, fv_state, fv_ahead,
-             fv_behind, fv_noise, roll_fv, dt, fv_length, a_min, a_max, v_max, line):
+def _rollout(
+    hv,
+    hv_uses_tl,
+    state,
+    ahead,
+    behind,
+    noise,
+    present,
+    fv_norm,
+    fv,
+    fv_uses_tl,
+    fv_state,
+    fv_ahead,
+    fv_behind,
+    fv_noise,
+    roll_fv,
+    dt,
+    fv_length,
+    a_min,
+    a_max,
+    v_max,
+    line,
+):
     """The steps of :func:`trajectory_model` for N = particles x vehicles (particle-major), the HV and,
     with ``roll_fv``, its FV; the states ``(d, v, h1, c1, h2, c2)`` ((N,) and (H, N)) are updated in
     place; ``ahead``/``behind`` are (F, M, S); ``v_max`` (2,) the speed bounds of the HV and FV policies.
@@ -281,7 +344,9 @@ def _rollout(hv, hv_uses_tl, state, ahead, behind, noise, present, fv_norm, fv, 
         _action(_head(hv, h2, share), noise[0][k], noise[1][k], hv[11], a)
         if roll_fv:
             _static_share(fv_ahead[k], fv_behind[k], fv_uses_tl, fd, line[0], fv_share)
-            _add_dynamic_share(fv_share, fv[6], fd, fvv, fv_seen, fd, fvv, fv_length, fv_norm, line)  # SL only: no FV block
+            _add_dynamic_share(
+                fv_share, fv[6], fd, fvv, fv_seen, fd, fvv, fv_length, fv_norm, line
+            )  # SL only: no FV block
             _action(_head(fv, fh2, fv_share), fv_noise[0][k], fv_noise[1][k], fv[11], fa)
             _advance(fd, fvv, fa, dt, a_min, a_max, v_max[1], applied)
             _lstm_step(fv, fd, fvv, fh1, fc1, fh2, fc2, fh12)
@@ -301,9 +366,18 @@ def _prepare(net: PolicyNet, fused, d_hist, v_hist, d0, v0, inputs: RolloutInput
     _, (hs, cs) = lstm_start(net, d_hist[:, :-1], v_hist[:, :-1], d0, v0, fused)
     rows = lambda x: np.array(x.reshape(N).numpy(), dtype=np.float32)
     features_first = lambda x: np.array(x.reshape(N, H).numpy().T, dtype=np.float32, order="C")
-    state = (rows(d0), rows(v0), features_first(hs[0]), features_first(cs[0]), features_first(hs[1]), features_first(cs[1]))
-    shares = [np.ascontiguousarray(x[:steps].reshape(steps, -1, x.shape[-1]).transpose(1, 2).numpy(), dtype=np.float32)
-              for x in static_shares(net, inputs)]
+    state = (
+        rows(d0),
+        rows(v0),
+        features_first(hs[0]),
+        features_first(cs[0]),
+        features_first(hs[1]),
+        features_first(cs[1]),
+    )
+    shares = [
+        np.ascontiguousarray(x[:steps].reshape(steps, -1, x.shape[-1]).transpose(1, 2).numpy(), dtype=np.float32)
+        for x in static_shares(net, inputs)
+    ]
     return state, *shares
 
 
@@ -320,16 +394,26 @@ def _draw_noise(nets: list[PolicyNet], shape: tuple[int, ...], steps: int) -> li
     for own in draws:
         if own:
             u, eps = (torch.stack(x) for x in zip(*own))
-            noise.append((np.ascontiguousarray(torch.log(-torch.log(u)).reshape(steps, N, -1).numpy()),
-                          np.ascontiguousarray(eps.reshape(steps, N).numpy())))
+            noise.append(
+                (
+                    np.ascontiguousarray(torch.log(-torch.log(u)).reshape(steps, N, -1).numpy()),
+                    np.ascontiguousarray(eps.reshape(steps, N).numpy()),
+                )
+            )
         else:
             noise.append((np.zeros((steps, N, 0), np.float32), np.zeros((steps, N), np.float32)))
     return noise
 
 
-def compiled_rollout(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float, fv: PolicyNet | None = None,
-                     particles: int | None = None,
-                     cache: dict | None = None) -> dict[str, torch.Tensor]:
+def compiled_rollout(
+    hv: PolicyNet,
+    inputs: RolloutInputs,
+    steps: int,
+    dt: float,
+    fv: PolicyNet | None = None,
+    particles: int | None = None,
+    cache: dict | None = None,
+) -> dict[str, torch.Tensor]:
     """``trajectory_model(hv, inputs, steps, dt, fv=fv, particles=particles)`` evaluated by the kernel:
     the same outputs (``d``, ``v``, ``a`` and, with an FV rolled out, ``fv_d``, ``fv_v``, each
     ``(…, F)``), and for the same torch seed the same particles. ``cache``: a dict that keeps the
@@ -368,10 +452,25 @@ def compiled_rollout(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
     fv_state = prepared[1][0] if roll_fv else tuple(x.copy() for x in prepared[0][0])
     n = hv.normaliser
     fv_norm = np.array([n.r_mean, n.r_std, n.rr_mean, n.rr_std], np.float32)
-    res = _rollout(packed[0], Variant(hv.config.variant).reads_tl, *prepared[0], noise[0], inputs.fv_present.numpy().astype(np.bool_),
-                   fv_norm, packed[f], Variant(agents[f].config.variant).reads_tl, fv_state, *prepared[f][1:], noise[f], roll_fv,
-                   np.float32(dt), np.float32(NOMINAL_VEHICLE_LENGTH), np.float32(A_MIN), np.float32(A_MAX),
-                   np.array([hv.normaliser.v_max, agents[f].normaliser.v_max], np.float32),
-                   np.array([BEHIND_LINE, A_REQ_CAP, D_FLOOR], np.float32))  # constants as arguments: numba's cache would keep old globals
+    res = _rollout(
+        packed[0],
+        Variant(hv.config.variant).reads_tl,
+        *prepared[0],
+        noise[0],
+        inputs.fv_present.numpy().astype(np.bool_),
+        fv_norm,
+        packed[f],
+        Variant(agents[f].config.variant).reads_tl,
+        fv_state,
+        *prepared[f][1:],
+        noise[f],
+        roll_fv,
+        np.float32(dt),
+        np.float32(NOMINAL_VEHICLE_LENGTH),
+        np.float32(A_MIN),
+        np.float32(A_MAX),
+        np.array([hv.normaliser.v_max, agents[f].normaliser.v_max], np.float32),
+        np.array([BEHIND_LINE, A_REQ_CAP, D_FLOOR], np.float32),
+    )  # constants as arguments: numba's cache would keep old globals
     names = ("d", "v", "a", "fv_d", "fv_v") if roll_fv else ("d", "v", "a")
     return {name: torch.from_numpy(res[i].reshape(shape + (steps,))) for i, name in enumerate(names)}

@@ -34,18 +34,24 @@ FILE_SUFFIXES = (".nc", ".parquet")
 #: Smallest kernel bandwidth of the density estimates: metres for d, m/s for v.
 BANDWIDTH_FLOOR = {"d": 0.05, "v": 0.05}
 #: Units and long names of the particles' variables.
-_PARTICLE_VARS = {"d": ("m", "distance to the stop line"), "v": ("m/s", "speed"),
-                  "a": ("m/s^2", "applied acceleration"),
-                  "fv_d": ("m", "front vehicle's distance to the stop line (NaN: none)"),
-                  "fv_v": ("m/s", "front vehicle's speed (NaN: none)")}
+_PARTICLE_VARS = {
+    "d": ("m", "distance to the stop line"),
+    "v": ("m/s", "speed"),
+    "a": ("m/s^2", "applied acceleration"),
+    "fv_d": ("m", "front vehicle's distance to the stop line (NaN: none)"),
+    "fv_v": ("m/s", "front vehicle's speed (NaN: none)"),
+}
 #: The columns of :meth:`Forecast.modes` in :meth:`Forecast.dataset`, with their long names.
-_MODE_VARS = {"approaching": "short of the stop line at t0 (one past it trivially passes)",
-              "p_pass": "share of particles that pass", "p_stop": "share of particles that stop",
-              "p_undecided": "share of particles undecided at the end of the horizon",
-              "p_stop_bound": "share of particles not past the line at the end of the horizon (p_stop + p_undecided)",
-              "red_violation_rate": "share of particles that pass and cross the line in red",
-              "decision_applied": "the decision model's P(stop) weighted the modes",
-              "p_stop_rollout": "stop-bound share of the rollout before the decision model weighted it"}
+_MODE_VARS = {
+    "approaching": "short of the stop line at t0 (one past it trivially passes)",
+    "p_pass": "share of particles that pass",
+    "p_stop": "share of particles that stop",
+    "p_undecided": "share of particles undecided at the end of the horizon",
+    "p_stop_bound": "share of particles not past the line at the end of the horizon (p_stop + p_undecided)",
+    "red_violation_rate": "share of particles that pass and cross the line in red",
+    "decision_applied": "the decision model's P(stop) weighted the modes",
+    "p_stop_rollout": "stop-bound share of the rollout before the decision model weighted it",
+}
 #: Codes of :meth:`Forecast.outcomes`, in the order of the ``flag_meanings`` of ``outcome``.
 _OUTCOME_CODES = {"undecided": -1, "stop": 0, "pass": 1}
 
@@ -96,13 +102,24 @@ class Forecast:
         """P, the particles per vehicle (1 for a deterministic forecast)."""
         return self.d.shape[1]
 
-    def resampled(self, ancestors: np.ndarray) -> "Forecast":
+    def resampled(self, ancestors: np.ndarray) -> Forecast:
         """The forecast of particles ``ancestors`` (B, P') (indices into each vehicle's P particles)."""
         pick = lambda x: None if x is None else np.take_along_axis(x, ancestors[..., None], axis=1)
-        return Forecast(times=self.times, d=pick(self.d), v=pick(self.v), a=pick(self.a), d0=self.d0, v0=self.v0,
-                        tl_phase=pick(self.tl_phase) if self.tl_phase.ndim == 3 else self.tl_phase,
-                        signal_status=self.signal_status, fv_d=pick(self.fv_d), fv_v=pick(self.fv_v),
-                        vehicle=self.vehicle, t0=self.t0, meta=dict(self.meta))
+        return Forecast(
+            times=self.times,
+            d=pick(self.d),
+            v=pick(self.v),
+            a=pick(self.a),
+            d0=self.d0,
+            v0=self.v0,
+            tl_phase=pick(self.tl_phase) if self.tl_phase.ndim == 3 else self.tl_phase,
+            signal_status=self.signal_status,
+            fv_d=pick(self.fv_d),
+            fv_v=pick(self.fv_v),
+            vehicle=self.vehicle,
+            t0=self.t0,
+            meta=dict(self.meta),
+        )
 
     # ------------------------------------------------------------------ views
     def dataset(self):
@@ -123,35 +140,66 @@ class Forecast:
 
         described = lambda units, long_name: {"units": units, "long_name": long_name}
         particles, vehicles = ("vehicle", "particle", "time"), ("vehicle",)
-        data = {name: (particles, x, described(*_PARTICLE_VARS[name])) for name in _PARTICLE_VARS
-                if (x := getattr(self, name)) is not None}
-        data |= {"t0": (vehicles, self.t0, described("s", "forecast origin in the run's clock (NaN: not given)")),
-                 "d0": (vehicles, self.d0, described("m", "distance to the stop line at t0 (the origin's mean)")),
-                 "v0": (vehicles, self.v0, described("m/s", "speed at t0 (the origin's mean)")),
-                 "signal_status": (vehicles, self.signal_status, {
-                     "long_name": "where the signal over the horizon came from: v2i, given, sampled, held or none"})}
+        data = {
+            name: (particles, x, described(*_PARTICLE_VARS[name]))
+            for name in _PARTICLE_VARS
+            if (x := getattr(self, name)) is not None
+        }
+        data |= {
+            "t0": (vehicles, self.t0, described("s", "forecast origin in the run's clock (NaN: not given)")),
+            "d0": (vehicles, self.d0, described("m", "distance to the stop line at t0 (the origin's mean)")),
+            "v0": (vehicles, self.v0, described("m/s", "speed at t0 (the origin's mean)")),
+            "signal_status": (
+                vehicles,
+                self.signal_status,
+                {"long_name": "where the signal over the horizon came from: v2i, given, sampled, held or none"},
+            ),
+        }
         modes = self.modes()
-        data |= {name: (vehicles, modes[name].to_numpy(),
-                        {"long_name": long_name} | ({} if modes[name].dtype == bool else {"units": "1"}))
-                 for name, long_name in _MODE_VARS.items()}
+        data |= {
+            name: (
+                vehicles,
+                modes[name].to_numpy(),
+                {"long_name": long_name} | ({} if modes[name].dtype == bool else {"units": "1"}),
+            )
+            for name, long_name in _MODE_VARS.items()
+        }
         p_stop = self.meta.get("decision", {}).get("p_stop", [None] * self.n_vehicles)
-        data["p_stop_decision"] = (vehicles, np.array(p_stop, float),
-                                   described("1", "the decision model's P(stop) (NaN: not applied)"))
+        data["p_stop_decision"] = (
+            vehicles,
+            np.array(p_stop, float),
+            described("1", "the decision model's P(stop) (NaN: not applied)"),
+        )
         outcome, red = self.outcomes()
-        data["outcome"] = (("vehicle", "particle"), outcome.astype(np.int8),
-                           {"long_name": "how the particle ends the horizon",
-                            "flag_values": np.array(list(_OUTCOME_CODES.values()), np.int8),
-                            "flag_meanings": " ".join(_OUTCOME_CODES)})
-        data["red_violation"] = (("vehicle", "particle"), red,
-                                 {"long_name": "the particle passes, crossing the line in red"})
+        data["outcome"] = (
+            ("vehicle", "particle"),
+            outcome.astype(np.int8),
+            {
+                "long_name": "how the particle ends the horizon",
+                "flag_values": np.array(list(_OUTCOME_CODES.values()), np.int8),
+                "flag_meanings": " ".join(_OUTCOME_CODES),
+            },
+        )
+        data["red_violation"] = (
+            ("vehicle", "particle"),
+            red,
+            {"long_name": "the particle passes, crossing the line in red"},
+        )
         phase_dims = particles if self.tl_phase.ndim == 3 else ("vehicle", "time")
-        data["tl_phase"] = (phase_dims, self.tl_phase.astype(np.int8),
-                            {"long_name": "signal phase the step to time was driven under (the phase at time - dt)",
-                             "flag_values": np.array([int(p) for p in Phase], np.int8),
-                             "flag_meanings": " ".join(p.name for p in Phase)})
-        coords = {"vehicle": ("vehicle", self.vehicle, {"long_name": "trip id (0..B-1 where the request named none)"}),
-                  "particle": ("particle", np.arange(self.n_particles), {"long_name": "particle (exchangeable draws)"}),
-                  "time": ("time", np.round(self.times, 9), described("s", "time after t0"))}
+        data["tl_phase"] = (
+            phase_dims,
+            self.tl_phase.astype(np.int8),
+            {
+                "long_name": "signal phase the step to time was driven under (the phase at time - dt)",
+                "flag_values": np.array([int(p) for p in Phase], np.int8),
+                "flag_meanings": " ".join(p.name for p in Phase),
+            },
+        )
+        coords = {
+            "vehicle": ("vehicle", self.vehicle, {"long_name": "trip id (0..B-1 where the request named none)"}),
+            "particle": ("particle", np.arange(self.n_particles), {"long_name": "particle (exchangeable draws)"}),
+            "time": ("time", np.round(self.times, 9), described("s", "time after t0")),
+        }
         return xr.Dataset(data, coords=coords, attrs=_netcdf_attrs(self.meta))
 
     def save(self, path: str | os.PathLike) -> Path:
@@ -180,7 +228,9 @@ class Forecast:
             table.attrs = json.loads(json.dumps(attrs, default=_listed))
             atomic_write(path, lambda tmp: table.to_parquet(tmp, index=False))
         else:
-            raise ValueError(f"The 'path' of Forecast.save must end in {' or '.join(FILE_SUFFIXES)}. Got {str(path)!r} instead.")
+            raise ValueError(
+                f"The 'path' of Forecast.save must end in {' or '.join(FILE_SUFFIXES)}. Got {str(path)!r} instead."
+            )
         return path
 
     def to_inference_data(self, truth: dict[str, np.ndarray] | None = None):
@@ -205,14 +255,22 @@ class Forecast:
         ds = self.dataset()
         draws = ds[["d", "v", "a"]].rename(particle="draw").expand_dims(chain=[0])
         draws = draws.transpose("chain", "draw", "vehicle", "time")
-        groups = {"posterior": draws, "posterior_predictive": draws, "predictions": draws,
-                  "predictions_constant_data": ds[["t0", "d0", "v0"]]}
+        groups = {
+            "posterior": draws,
+            "posterior_predictive": draws,
+            "predictions": draws,
+            "predictions_constant_data": ds[["t0", "d0", "v0"]],
+        }
         if truth is not None:
             shape = (self.n_vehicles, len(self.times))
-            bad = {name: np.shape(x) for name, x in truth.items() if name not in draws.data_vars or np.shape(x) != shape}
+            bad = {
+                name: np.shape(x) for name, x in truth.items() if name not in draws.data_vars or np.shape(x) != shape
+            }
             if bad:
-                raise ValueError(f"The 'truth' of Forecast.to_inference_data must map d, v or a to {shape} arrays. "
-                                 f"Got {bad} instead.")
+                raise ValueError(
+                    f"The 'truth' of Forecast.to_inference_data must map d, v or a to {shape} arrays. "
+                    f"Got {bad} instead."
+                )
             observed = {name: (("vehicle", "time"), np.asarray(x, float), ds[name].attrs) for name, x in truth.items()}
             groups["observed_data"] = xr.Dataset(observed, coords={"vehicle": ds["vehicle"], "time": ds["time"]})
         return az.InferenceData(**groups)
@@ -288,11 +346,21 @@ class Forecast:
         """
         outcome, red = self.outcomes()
         p_stop_bound = self._stop_bound(outcome).mean(1)
-        decision = self.meta.get("decision", {"applied": np.zeros(self.n_vehicles, bool), "p_stop_rollout": p_stop_bound})
-        return pd.DataFrame({"approaching": self.d0 > 0, "p_pass": (outcome == 1).mean(1), "p_stop": (outcome == 0).mean(1),
-                             "p_undecided": (outcome == -1).mean(1), "p_stop_bound": p_stop_bound,
-                             "red_violation_rate": red.mean(1), "decision_applied": decision["applied"],
-                             "p_stop_rollout": decision["p_stop_rollout"]})
+        decision = self.meta.get(
+            "decision", {"applied": np.zeros(self.n_vehicles, bool), "p_stop_rollout": p_stop_bound}
+        )
+        return pd.DataFrame(
+            {
+                "approaching": self.d0 > 0,
+                "p_pass": (outcome == 1).mean(1),
+                "p_stop": (outcome == 0).mean(1),
+                "p_undecided": (outcome == -1).mean(1),
+                "p_stop_bound": p_stop_bound,
+                "red_violation_rate": red.mean(1),
+                "decision_applied": decision["applied"],
+                "p_stop_rollout": decision["p_stop_rollout"],
+            }
+        )
 
     def mode_mean(self, mode: str, var: str = "d") -> np.ndarray:
         """Mean trajectory (B, F) of the particles in ``mode`` (``pass``, ``stop``, ``undecided``); NaN if none."""
@@ -304,8 +372,15 @@ class Forecast:
             return (x * w).sum(1) / w.sum(1)
 
     # ------------------------------------------------------------------ plots
-    def plot(self, vehicle: int = 0, path=None, truth: tuple[np.ndarray, np.ndarray] | None = None, title: str | None = None,
-             by_mode: bool = False, ax=None):
+    def plot(
+        self,
+        vehicle: int = 0,
+        path=None,
+        truth: tuple[np.ndarray, np.ndarray] | None = None,
+        title: str | None = None,
+        by_mode: bool = False,
+        ax=None,
+    ):
         """Fan chart of d (m) and v (m/s) against time after t0 (s), with the mean trajectory of each mode
         and its probability.
 
@@ -338,16 +413,31 @@ class Forecast:
                     for lo, alpha in ((0.05, 0.15), (0.25, 0.3)):
                         q = np.quantile(own, [lo, 1 - lo], axis=0)
                         a.fill_between(self.times, q[0], q[1], color=colors[mode], alpha=alpha, lw=0)
-                    a.plot(self.times, own.mean(0), color=colors[mode], lw=2, label=f"{mode} (p={modes[f'p_{mode}']:.2f})")
+                    a.plot(
+                        self.times, own.mean(0), color=colors[mode], lw=2, label=f"{mode} (p={modes[f'p_{mode}']:.2f})"
+                    )
             else:
                 for lo, alpha in ((0.025, 0.15), (0.1, 0.25), (0.25, 0.35)):
                     q = np.quantile(x, [lo, 1 - lo], axis=0)
-                    a.fill_between(self.times, q[0], q[1], color="tab:blue", alpha=alpha, lw=0,
-                                   label=f"{round(100 * (1 - 2 * lo))}% band")
+                    a.fill_between(
+                        self.times,
+                        q[0],
+                        q[1],
+                        color="tab:blue",
+                        alpha=alpha,
+                        lw=0,
+                        label=f"{round(100 * (1 - 2 * lo))}% band",
+                    )
                 for mode in ("pass", "stop"):
                     p = modes[f"p_{mode}"]
                     if p > 0:
-                        a.plot(self.times, self.mode_mean(mode, var)[vehicle], color=colors[mode], lw=2, label=f"{mode} (p={p:.2f})")
+                        a.plot(
+                            self.times,
+                            self.mode_mean(mode, var)[vehicle],
+                            color=colors[mode],
+                            lw=2,
+                            label=f"{mode} (p={p:.2f})",
+                        )
             if truth is not None:
                 a.plot(self.times, truth[0 if var == "d" else 1], "k--", lw=1.5, label="observed")
             a.set_ylabel(f"{var}, {unit}")
@@ -356,8 +446,12 @@ class Forecast:
         axes[0].legend(fontsize=7, loc="best")
         axes[1].set_xlabel("time after t0, s")
         bands = "per mode: 50/90% bands" if by_mode else "50/80/95% bands"
-        axes[0].set_title(title or f"vehicle {self.vehicle[vehicle]}: {self.n_particles} particles, {bands}, signal {self.signal_status[vehicle]}",
-                          fontsize=9)
+        axes[0].set_title(
+            title
+            or f"vehicle {self.vehicle[vehicle]}: {self.n_particles} particles, {bands}, "
+            f"signal {self.signal_status[vehicle]}",
+            fontsize=9,
+        )
         if ax is None:
             fig.tight_layout()
         if path is not None:

@@ -79,17 +79,31 @@ class Forecaster:
     #: mode keeps distinct particles when it is weighted up.
     DECISION_OVERSAMPLE = 4
 
-    def __init__(self, models_dir: str | Path | None = None, variant: str = "All", fv_variant: str = "NoFV",
-                 fallback: str = "sample", grid: TimeGrid = DEFAULT_GRID, tracker: TrackerParams = TrackerParams(),
-                 decision: bool = True, threads: int | None = 1):
+    def __init__(
+        self,
+        models_dir: str | Path | None = None,
+        variant: str = "All",
+        fv_variant: str = "NoFV",
+        fallback: str = "sample",
+        grid: TimeGrid = DEFAULT_GRID,
+        tracker: TrackerParams = TrackerParams(),
+        decision: bool = True,
+        threads: int | None = 1,
+    ):
         if variant not in VARIANTS or fv_variant not in VARIANTS:
-            raise ValueError(f"The 'variant' and 'fv_variant' parameters of Forecaster must be in {VARIANTS}. "
-                             f"Got {variant!r}, {fv_variant!r} instead.")
+            raise ValueError(
+                f"The 'variant' and 'fv_variant' parameters of Forecaster must be in {VARIANTS}. "
+                f"Got {variant!r}, {fv_variant!r} instead."
+            )
         if fallback not in FALLBACKS:
-            raise ValueError(f"The 'fallback' parameter of Forecaster must be one of {FALLBACKS}. Got {fallback!r} instead.")
+            raise ValueError(
+                f"The 'fallback' parameter of Forecaster must be one of {FALLBACKS}. Got {fallback!r} instead."
+            )
         self.models_dir, self.variant, self.fv_variant = models_dir, variant, fv_variant
         if threads is not None and not (isinstance(threads, int) and threads >= 1):
-            raise ValueError(f"The 'threads' parameter of Forecaster must be an int >= 1 or None. Got {threads!r} instead.")
+            raise ValueError(
+                f"The 'threads' parameter of Forecaster must be an int >= 1 or None. Got {threads!r} instead."
+            )
         self.fallback, self.grid, self.tracker, self.threads = fallback, grid, tracker, threads
         self._nets: dict[str, torch.nn.Module] = {}
         self._packed: dict = {}
@@ -106,37 +120,72 @@ class Forecaster:
         if key not in self._nets:
             net, meta = load_policy(self._models_dir() / key)
             if abs(meta["dt"] - self.grid.dt) > 1e-9:
-                raise DataError("bad_model_file", f"model step {meta['dt']} s does not match the grid's {self.grid.dt} s",
-                                source=key)
+                raise DataError(
+                    "bad_model_file",
+                    f"model step {meta['dt']} s does not match the grid's {self.grid.dt} s",
+                    source=key,
+                )
             for p in net.parameters():
                 p.requires_grad_(False)
             self._nets[key] = net
         return self._nets[key]
 
     # ------------------------------------------------------------------ inputs
-    def _inputs(self, request: ForecastRequest, signals: SignalTimeline | None, steps: int, particles: int | None,
-                rng: np.random.Generator) -> tuple[RolloutInputs, np.ndarray, np.ndarray]:
+    def _inputs(
+        self,
+        request: ForecastRequest,
+        signals: SignalTimeline | None,
+        steps: int,
+        particles: int | None,
+        rng: np.random.Generator,
+    ) -> tuple[RolloutInputs, np.ndarray, np.ndarray]:
         if request.tl_phase is not None and request.tl_phase.shape[-1] >= steps:
             phase, elapsed = request.tl_phase[..., :steps], request.tl_elapsed[..., :steps]
             status = np.full(request.batch, "given", dtype=object)
         elif signals is not None and request.t0 is not None:
-            future = signal_future(signals, request.run_id if request.run_id is not None else np.zeros(request.batch),
-                                   request.signal_group if request.signal_group is not None else np.full(request.batch, "main"),
-                                   request.t0, steps, self.grid.dt, self.fallback, particles, rng)
+            future = signal_future(
+                signals,
+                request.run_id if request.run_id is not None else np.zeros(request.batch),
+                request.signal_group if request.signal_group is not None else np.full(request.batch, "main"),
+                request.t0,
+                steps,
+                self.grid.dt,
+                self.fallback,
+                particles,
+                rng,
+            )
             phase, elapsed, status = future.phase, future.elapsed, future.status
         else:
-            raise DataError("signal_coverage", "the request gives no signal over the horizon: pass tl_phase/tl_elapsed "
-                            "or a signal timeline with run_id, signal_group and t0", source="forecast request")
+            raise DataError(
+                "signal_coverage",
+                "the request gives no signal over the horizon: pass tl_phase/tl_elapsed "
+                "or a signal timeline with run_id, signal_group and t0",
+                source="forecast request",
+            )
         t = lambda x, dtype=torch.float32: torch.as_tensor(np.ascontiguousarray(x), dtype=dtype)
         inputs = RolloutInputs(
-            d_hist=t(request.d_hist), v_hist=t(request.v_hist), tl_phase=t(phase, torch.long), tl_elapsed=t(np.nan_to_num(elapsed)),
-            tod=t(request.tod), fv_present=t(request.fv_present, torch.bool), fv_d_hist=t(request.fv_d_hist),
-            fv_v_hist=t(request.fv_v_hist), x0_cov=None if request.x0_cov is None else t(request.x0_cov))
+            d_hist=t(request.d_hist),
+            v_hist=t(request.v_hist),
+            tl_phase=t(phase, torch.long),
+            tl_elapsed=t(np.nan_to_num(elapsed)),
+            tod=t(request.tod),
+            fv_present=t(request.fv_present, torch.bool),
+            fv_d_hist=t(request.fv_d_hist),
+            fv_v_hist=t(request.fv_v_hist),
+            x0_cov=None if request.x0_cov is None else t(request.x0_cov),
+        )
         return inputs, phase, status
 
     # ------------------------------------------------------------------ forecasts
-    def forecast(self, request: ForecastRequest, signals: SignalTimeline | None = None, horizon: float = 5.0,
-                 n_particles: int = 1000, seed: int = 0, compiled: bool | None = None) -> Forecast:
+    def forecast(
+        self,
+        request: ForecastRequest,
+        signals: SignalTimeline | None = None,
+        horizon: float = 5.0,
+        n_particles: int = 1000,
+        seed: int = 0,
+        compiled: bool | None = None,
+    ) -> Forecast:
         """Particles from the probabilistic (MDN) model: ``n_particles`` per vehicle over ``horizon`` s.
 
         Same ``seed``, same particles. Where a driver is deciding at a yellow light
@@ -150,10 +199,17 @@ class Forecaster:
         front vehicle of its own (which the kernel does not roll out).
         """
         _check_count(n_particles, seed)
-        return self._run(request, signals, horizon, "mdn", int(n_particles), int(seed), compiled=self._compiled(compiled))
+        return self._run(
+            request, signals, horizon, "mdn", int(n_particles), int(seed), compiled=self._compiled(compiled)
+        )
 
-    def most_probable(self, request: ForecastRequest, signals: SignalTimeline | None = None, horizon: float = 5.0,
-                      compiled: bool | None = None) -> Forecast:
+    def most_probable(
+        self,
+        request: ForecastRequest,
+        signals: SignalTimeline | None = None,
+        horizon: float = 5.0,
+        compiled: bool | None = None,
+    ) -> Forecast:
         """The most probable trajectory of the deterministic policy f_d (the paper's forecast);
         ``compiled`` as for :meth:`forecast`."""
         return self._run(request, signals, horizon, "det", None, 0, compiled=self._compiled(compiled))
@@ -161,8 +217,18 @@ class Forecaster:
     def _compiled(self, compiled: bool | None) -> bool:
         return not Variant(self.fv_variant).reads_fv if compiled is None else compiled
 
-    def _run(self, request, signals, horizon, head, particles, seed, condition: dict | None = None,
-             prepared: tuple | None = None, compiled: bool = False):
+    def _run(
+        self,
+        request,
+        signals,
+        horizon,
+        head,
+        particles,
+        seed,
+        condition: dict | None = None,
+        prepared: tuple | None = None,
+        compiled: bool = False,
+    ):
         steps = self.grid.steps_for(horizon)
         if prepared is None:
             inputs, phase, status = self._inputs(request, signals, steps, particles, np.random.default_rng(seed))
@@ -174,16 +240,28 @@ class Forecaster:
         if p_stop is not None and not np.isfinite(p_stop).all():  # oversample only the deciding drivers
             deciding = np.flatnonzero(np.isfinite(p_stop))
             others = np.flatnonzero(~np.isfinite(p_stop))
-            parts = [self._run(request.take(idx), signals, horizon, head, particles, seed,
-                               prepared=_take_prepared((inputs, phase, status), idx), compiled=compiled)
-                     for idx in (deciding, others)]
+            parts = [
+                self._run(
+                    request.take(idx),
+                    signals,
+                    horizon,
+                    head,
+                    particles,
+                    seed,
+                    prepared=_take_prepared((inputs, phase, status), idx),
+                    compiled=compiled,
+                )
+                for idx in (deciding, others)
+            ]
             return _concat_forecasts(parts, np.concatenate([deciding, others]))
         if p_stop is not None:
             particles *= self.DECISION_OVERSAMPLE
             if phase.ndim == 3:  # sampled signal futures, one per particle: each serves DECISION_OVERSAMPLE particles
                 k = self.DECISION_OVERSAMPLE
                 phase = np.concatenate([phase] * k, 0)
-                inputs = replace(inputs, tl_phase=inputs.tl_phase.repeat(k, 1, 1), tl_elapsed=inputs.tl_elapsed.repeat(k, 1, 1))
+                inputs = replace(
+                    inputs, tl_phase=inputs.tl_phase.repeat(k, 1, 1), tl_elapsed=inputs.tl_elapsed.repeat(k, 1, 1)
+                )
         hv, fv = self._net(head, self.variant), self._net(head, self.fv_variant)
         model = trajectory_model if condition is None else poutine.condition(trajectory_model, data=condition)
         with _seeded(seed), _threads(self.threads), torch.inference_mode(), pyro.validation_enabled(False):
@@ -196,15 +274,31 @@ class Forecaster:
         has_fv = "fv_d" in out
         fv_mask = request.fv_present[:, None, None]
         result = Forecast(
-            times=self.grid.dt * np.arange(1, steps + 1), d=to_np(out["d"]), v=to_np(out["v"]), a=to_np(out["a"]),
-            d0=request.d_hist[:, -1].copy(), v0=request.v_hist[:, -1].copy(), tl_phase=phase_out, signal_status=status,
+            times=self.grid.dt * np.arange(1, steps + 1),
+            d=to_np(out["d"]),
+            v=to_np(out["v"]),
+            a=to_np(out["a"]),
+            d0=request.d_hist[:, -1].copy(),
+            v0=request.v_hist[:, -1].copy(),
+            tl_phase=phase_out,
+            signal_status=status,
             fv_d=np.where(fv_mask, to_np(out["fv_d"]), np.nan) if has_fv else None,
             fv_v=np.where(fv_mask, to_np(out["fv_v"]), np.nan) if has_fv else None,
-            vehicle=request.trip_id, t0=request.t0,
-            meta={"model": f"{head}_{self.variant}", "fv_model": f"{head}_{self.fv_variant}", "seed": seed,
-                  "particles": particles or 1, "deterministic": head == "det", "horizon_s": horizon})
+            vehicle=request.trip_id,
+            t0=request.t0,
+            meta={
+                "model": f"{head}_{self.variant}",
+                "fv_model": f"{head}_{self.fv_variant}",
+                "seed": seed,
+                "particles": particles or 1,
+                "deterministic": head == "det",
+                "horizon_s": horizon,
+            },
+        )
         if p_stop is not None:
-            result = self._mix_modes(result, p_stop, particles // self.DECISION_OVERSAMPLE, np.random.default_rng([seed, 2]))
+            result = self._mix_modes(
+                result, p_stop, particles // self.DECISION_OVERSAMPLE, np.random.default_rng([seed, 2])
+            )
         return result
 
     def _decide(self, request: ForecastRequest, phase: np.ndarray, inputs: RolloutInputs) -> np.ndarray | None:
@@ -219,9 +313,13 @@ class Forecaster:
         elapsed = inputs.tl_elapsed.numpy()
         remaining = yellow_remaining(phase, elapsed, self.grid.dt)  # (B,), or (P, B) with sampled futures
         elapsed0 = elapsed[..., 0] if elapsed.ndim == 2 else elapsed[0, :, 0]
-        P = 1 if remaining.ndim == 1 else len(remaining)  # switch times sampled: P(stop) averaged over the signal futures
+        P = (
+            1 if remaining.ndim == 1 else len(remaining)
+        )  # switch times sampled: P(stop) averaged over the signal futures
         tile = lambda x: np.tile(x, (P,) + (1,) * (x.ndim - 1))
-        X = request_features(tile(request.d_hist), tile(request.v_hist), self.grid.dt, tile(elapsed0), remaining.reshape(-1))
+        X = request_features(
+            tile(request.d_hist), tile(request.v_hist), self.grid.dt, tile(elapsed0), remaining.reshape(-1)
+        )
         return np.where(mask, self._decision.predict(X).reshape(P, -1).mean(0), np.nan)
 
     def _mix_modes(self, result: Forecast, p_stop: np.ndarray, particles: int, rng: np.random.Generator) -> Forecast:
@@ -243,14 +341,27 @@ class Forecaster:
         picked = rng.permuted(picked, axis=1)  # exchangeable again: no block of one mode first
         ancestors = np.take_along_axis(order, picked, axis=1)
         mixed = result.resampled(ancestors)
-        mixed.meta |= {"particles": particles, "decision": {
-            "applied": applied.tolist(), "p_stop": [float(p) if a else None for p, a in zip(p_stop, applied)],
-            "p_stop_rollout": share.tolist(), "oversample": self.DECISION_OVERSAMPLE}}
+        mixed.meta |= {
+            "particles": particles,
+            "decision": {
+                "applied": applied.tolist(),
+                "p_stop": [float(p) if a else None for p, a in zip(p_stop, applied)],
+                "p_stop_rollout": share.tolist(),
+                "oversample": self.DECISION_OVERSAMPLE,
+            },
+        }
         return mixed
 
     # ------------------------------------------------------------------ conditioning
-    def condition(self, request: ForecastRequest, observations: np.ndarray, signals: SignalTimeline | None = None,
-                  horizon: float = 5.0, n_particles: int = 1000, seed: int = 0) -> tuple[Forecast, np.ndarray]:
+    def condition(
+        self,
+        request: ForecastRequest,
+        observations: np.ndarray,
+        signals: SignalTimeline | None = None,
+        horizon: float = 5.0,
+        n_particles: int = 1000,
+        seed: int = 0,
+    ) -> tuple[Forecast, np.ndarray]:
         """Forecast again given noisy measurements of ``[d, v]`` made after t0.
 
         Sequential importance resampling on the model (a particle filter): the particles advance
@@ -282,27 +393,50 @@ class Forecaster:
         for i, k in enumerate(seen):
             with _seeded(seed + 1 + i), _threads(self.threads), torch.inference_mode(), pyro.validation_enabled(False):
                 tr = poutine.trace(poutine.condition(trajectory_model, data=data)).get_trace(
-                    hv, inputs, int(k) + 1, self.grid.dt, fv=fv, particles=n_particles, observations=obs_t[:, :k + 1], obs_sigma=sigma)
+                    hv,
+                    inputs,
+                    int(k) + 1,
+                    self.grid.dt,
+                    fv=fv,
+                    particles=n_particles,
+                    observations=obs_t[:, : k + 1],
+                    obs_sigma=sigma,
+                )
                 tr.compute_log_prob(site_filter=lambda name, site: name == f"obs_{k}")
             logw = tr.nodes[f"obs_{k}"]["log_prob"]  # (P, B)
             w = torch.softmax(logw.double(), 0).numpy()
             ess = np.minimum(ess, 1.0 / (w**2).sum(0))
             idx = _systematic_resample(w, rng)  # (P, B) ancestors
-            pick = lambda x: torch.as_tensor(np.take_along_axis(x.numpy(), idx.reshape(idx.shape + (1,) * (x.dim() - 2)), axis=0))
-            data = {name: pick(site["value"]) for name, site in tr.nodes.items()
-                    if site["type"] == "sample" and not site_is_subsample(site) and not name.startswith("obs_")}
+            pick = lambda x: torch.as_tensor(
+                np.take_along_axis(x.numpy(), idx.reshape(idx.shape + (1,) * (x.dim() - 2)), axis=0)
+            )
+            data = {
+                name: pick(site["value"])
+                for name, site in tr.nodes.items()
+                if site["type"] == "sample" and not site_is_subsample(site) and not name.startswith("obs_")
+            }
             if inputs.tl_phase.dim() == 3:  # sampled signal futures travel with their particles
                 phase = np.take_along_axis(phase, idx[..., None], axis=0)
-                inputs = replace(inputs, tl_phase=torch.as_tensor(phase, dtype=torch.long),
-                                 tl_elapsed=pick(inputs.tl_elapsed))
-        posterior = self._run(request, signals, horizon, "mdn", n_particles, seed + len(seen) + 1, condition=data,
-                              prepared=(inputs, phase, status))
+                inputs = replace(
+                    inputs, tl_phase=torch.as_tensor(phase, dtype=torch.long), tl_elapsed=pick(inputs.tl_elapsed)
+                )
+        posterior = self._run(
+            request,
+            signals,
+            horizon,
+            "mdn",
+            n_particles,
+            seed + len(seen) + 1,
+            condition=data,
+            prepared=(inputs, phase, status),
+        )
         posterior.meta |= {"conditioned_on_steps": int(seen.max() + 1) if seen.size else 0, "ess": ess.tolist()}
         return posterior, ess
 
     # ------------------------------------------------------------------ tables
-    def request_from_tracks(self, tracks: pd.DataFrame, signals: SignalTimeline | None = None, t0: float | None = None,
-                            trip_id=None) -> ForecastRequest:
+    def request_from_tracks(
+        self, tracks: pd.DataFrame, signals: SignalTimeline | None = None, t0: float | None = None, trip_id=None
+    ) -> ForecastRequest:
         """A request for each trip of a canonical tracks table (or only ``trip_id``), at time ``t0``
         (default: each trip's last sample).
 
@@ -315,7 +449,9 @@ class Forecaster:
         if t0 is not None:
             tr = tr[tr["time"] <= t0 + 1e-9]
         if tr.empty:
-            raise DataError("too_short", "no measurements up to t0" if t0 is not None else f"no trip {trip_id}", source="tracks")
+            raise DataError(
+                "too_short", "no measurements up to t0" if t0 is not None else f"no trip {trip_id}", source="tracks"
+            )
         last = tr.groupby("trip_id", sort=True)["time"].max()
         origins = last.to_numpy() if t0 is None else np.full(len(last), float(t0))
         return requests_from_tracks(tr, last.index.to_numpy(), origins, self.grid, self.tracker)
@@ -361,7 +497,9 @@ def _check_count(n_particles, seed) -> None:
     """Raise ValueError unless ``n_particles`` is an int in [1, MAX_PARTICLES] and ``seed`` one in [0, 2**63)."""
     is_int = lambda x: isinstance(x, (int, np.integer)) and not isinstance(x, bool)
     if not (is_int(n_particles) and 1 <= n_particles <= MAX_PARTICLES):
-        raise ValueError(f"The 'n_particles' parameter must be an int in [1, {MAX_PARTICLES}]. Got {n_particles!r} instead.")
+        raise ValueError(
+            f"The 'n_particles' parameter must be an int in [1, {MAX_PARTICLES}]. Got {n_particles!r} instead."
+        )
     if not (is_int(seed) and 0 <= seed < 2**63):
         raise ValueError(f"The 'seed' parameter must be an int in [0, 2**63). Got {seed!r} instead.")
 
@@ -372,10 +510,18 @@ def _take_prepared(prepared: tuple, index: np.ndarray) -> tuple:
     at = torch.as_tensor(index, dtype=torch.long)
     pick = lambda x, dim=0: None if x is None else x.index_select(dim, at)
     per_particle = inputs.tl_phase.dim() == 3  # (P, B, F): the vehicles are dim 1
-    inputs = replace(inputs, d_hist=pick(inputs.d_hist), v_hist=pick(inputs.v_hist), tod=pick(inputs.tod),
-                     tl_phase=pick(inputs.tl_phase, int(per_particle)), tl_elapsed=pick(inputs.tl_elapsed, int(per_particle)),
-                     fv_present=pick(inputs.fv_present), fv_d_hist=pick(inputs.fv_d_hist), fv_v_hist=pick(inputs.fv_v_hist),
-                     x0_cov=pick(inputs.x0_cov))
+    inputs = replace(
+        inputs,
+        d_hist=pick(inputs.d_hist),
+        v_hist=pick(inputs.v_hist),
+        tod=pick(inputs.tod),
+        tl_phase=pick(inputs.tl_phase, int(per_particle)),
+        tl_elapsed=pick(inputs.tl_elapsed, int(per_particle)),
+        fv_present=pick(inputs.fv_present),
+        fv_d_hist=pick(inputs.fv_d_hist),
+        fv_v_hist=pick(inputs.fv_v_hist),
+        x0_cov=pick(inputs.x0_cov),
+    )
     return inputs, (phase[:, index] if per_particle else phase[index]), status[index]
 
 
@@ -383,17 +529,38 @@ def _concat_forecasts(parts: list[Forecast], index: np.ndarray) -> Forecast:
     """One forecast of the vehicles of ``parts`` (in order), put back in the request's order:
     ``index[i]`` is the request position of the i-th vehicle of the concatenation."""
     order = np.argsort(index)
-    cat = lambda name: None if getattr(parts[0], name) is None else np.concatenate([getattr(f, name) for f in parts])[order]
+    cat = lambda name: (
+        None if getattr(parts[0], name) is None else np.concatenate([getattr(f, name) for f in parts])[order]
+    )
     meta = dict(parts[0].meta)
     if any("decision" in f.meta for f in parts):
-        lists = [f.meta.get("decision") or {"applied": [False] * f.n_vehicles, "p_stop": [None] * f.n_vehicles,
-                                            "p_stop_rollout": f.stop_bound().mean(1).tolist()} for f in parts]
+        lists = [
+            f.meta.get("decision")
+            or {
+                "applied": [False] * f.n_vehicles,
+                "p_stop": [None] * f.n_vehicles,
+                "p_stop_rollout": f.stop_bound().mean(1).tolist(),
+            }
+            for f in parts
+        ]
         meta["decision"] = {key: [x for d in lists for x in d[key]] for key in ("applied", "p_stop", "p_stop_rollout")}
         meta["decision"] = {key: [values[i] for i in order] for key, values in meta["decision"].items()}
         meta["decision"]["oversample"] = Forecaster.DECISION_OVERSAMPLE
-    return Forecast(times=parts[0].times, d=cat("d"), v=cat("v"), a=cat("a"), d0=cat("d0"), v0=cat("v0"), tl_phase=cat("tl_phase"),
-                    signal_status=cat("signal_status"), fv_d=cat("fv_d"), fv_v=cat("fv_v"), vehicle=cat("vehicle"),
-                    t0=cat("t0"), meta=meta)
+    return Forecast(
+        times=parts[0].times,
+        d=cat("d"),
+        v=cat("v"),
+        a=cat("a"),
+        d0=cat("d0"),
+        v0=cat("v0"),
+        tl_phase=cat("tl_phase"),
+        signal_status=cat("signal_status"),
+        fv_d=cat("fv_d"),
+        fv_v=cat("fv_v"),
+        vehicle=cat("vehicle"),
+        t0=cat("t0"),
+        meta=meta,
+    )
 
 
 def _systematic_resample(w: np.ndarray, rng: np.random.Generator, n: int | None = None) -> np.ndarray:

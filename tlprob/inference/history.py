@@ -25,8 +25,14 @@ MEASURED = ["time", "d", "v", "a", "fv_present", "fv_range", "fv_range_rate", "f
 MAX_EXTRAPOLATION_S = 1.0
 
 
-def requests_from_tracks(tracks: pd.DataFrame, trip_ids, t0, grid: TimeGrid = DEFAULT_GRID,
-                         params: TrackerParams = TrackerParams(), lookback: float | None = None) -> ForecastRequest:
+def requests_from_tracks(
+    tracks: pd.DataFrame,
+    trip_ids,
+    t0,
+    grid: TimeGrid = DEFAULT_GRID,
+    params: TrackerParams = TrackerParams(),
+    lookback: float | None = None,
+) -> ForecastRequest:
     """One request per ``(trip_ids[i], t0[i])`` from a canonical tracks table.
 
     Args:
@@ -43,7 +49,9 @@ def requests_from_tracks(tracks: pd.DataFrame, trip_ids, t0, grid: TimeGrid = DE
     if not np.isfinite(t0).all():
         raise DataError("out_of_range", f"t0 = {t0[~np.isfinite(t0)][0]} is not finite", source="tracks", column="time")
     H, dt = grid.history_steps, grid.dt
-    if not (tracks["trip_id"].is_monotonic_increasing and tracks.groupby("trip_id")["time"].is_monotonic_increasing.all()):
+    if not (
+        tracks["trip_id"].is_monotonic_increasing and tracks.groupby("trip_id")["time"].is_monotonic_increasing.all()
+    ):
         tracks = tracks.sort_values(["trip_id", "time"], kind="stable").reset_index(drop=True)
     trip, time = tracks["trip_id"].to_numpy(), tracks["time"].to_numpy()
     bounds = pd.Series(np.arange(len(tracks))).groupby(trip).agg(["min", "max"])
@@ -56,14 +64,23 @@ def requests_from_tracks(tracks: pd.DataFrame, trip_ids, t0, grid: TimeGrid = DE
     for w, (a, b, t) in enumerate(zip(lo_row, hi_row, t0)):
         tt = time[a:b]
         if tt[0] > grid_t[w, 0] + 1e-6:
-            raise DataError("too_short", f"trip {trip_ids[w]} has {max(t - tt[0], 0.0):.2f} s of data before t0 = {t:.2f} s; "
-                            f"a forecast needs {grid.history_s:.1f} s", source="tracks", column="time")
+            raise DataError(
+                "too_short",
+                f"trip {trip_ids[w]} has {max(t - tt[0], 0.0):.2f} s of data before t0 = {t:.2f} s; "
+                f"a forecast needs {grid.history_s:.1f} s",
+                source="tracks",
+                column="time",
+            )
         keep = a + np.flatnonzero((tt <= t + 1e-6) & ((tt >= t - lookback - 1e-6) if lookback is not None else True))
         if not keep.size or t - time[keep[-1]] > MAX_EXTRAPOLATION_S + 1e-6:
             last = tt[tt <= t + 1e-6].max()
-            raise DataError("out_of_range", f"t0 = {t:.2f} s is {t - last:.2f} s after trip {trip_ids[w]}'s last measurement "
-                            f"({last:.2f} s); a forecast starts at most {MAX_EXTRAPOLATION_S:g} s after one",
-                            source="tracks", column="time")
+            raise DataError(
+                "out_of_range",
+                f"t0 = {t:.2f} s is {t - last:.2f} s after trip {trip_ids[w]}'s last measurement "
+                f"({last:.2f} s); a forecast starts at most {MAX_EXTRAPOLATION_S:g} s after one",
+                source="tracks",
+                column="time",
+            )
         rows.append(keep)
         owner.append(np.full(len(keep), w))
     rows, owner = np.concatenate(rows), np.concatenate(owner)
@@ -79,7 +96,11 @@ def requests_from_tracks(tracks: pd.DataFrame, trip_ids, t0, grid: TimeGrid = DE
     ends = np.r_[starts[1:], len(owner)]
     tt = tracked["time"].to_numpy()
     de, ve = tracked["d_est"].to_numpy(), tracked["v_est"].to_numpy()
-    re, rre, pres = tracked["fv_range_est"].to_numpy(), tracked["fv_range_rate_est"].to_numpy(), tracked["fv_present"].to_numpy()
+    re, rre, pres = (
+        tracked["fv_range_est"].to_numpy(),
+        tracked["fv_range_rate_est"].to_numpy(),
+        tracked["fv_present"].to_numpy(),
+    )
     cdd, cdv, cvv = (tracked[c].to_numpy() for c in ("cov_filt_dd", "cov_filt_dv", "cov_filt_vv"))
     for w, (a, b) in enumerate(zip(starts, ends)):
         t = tt[a:b]

@@ -35,16 +35,18 @@ from tlprob.policy.networks import PolicyNet
 A_MIN, A_MAX = -9.0, 4.0
 
 
-def _advance(d: torch.Tensor, v: torch.Tensor, a: torch.Tensor, dt: float, v_max: float = math.inf
-             ) -> tuple[torch.Tensor, torch.Tensor]:
+def _advance(
+    d: torch.Tensor, v: torch.Tensor, a: torch.Tensor, dt: float, v_max: float = math.inf
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``(d', v')`` of :func:`kinematics`, without the applied action (a rollout derives all of them at once)."""
     v_next = torch.clamp(v + torch.clamp(a, A_MIN, A_MAX) * dt, min=0.0)
     v_next = torch.minimum(v_next, torch.clamp(v, min=v_max))
     return d - 0.5 * (v + v_next) * dt, v_next
 
 
-def kinematics(d: torch.Tensor, v: torch.Tensor, a: torch.Tensor, dt: float, v_max: float = math.inf
-               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def kinematics(
+    d: torch.Tensor, v: torch.Tensor, a: torch.Tensor, dt: float, v_max: float = math.inf
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One step of the paper's eq. 6-7, with ``d`` the distance *to* the stop line (it decreases).
 
     ``a`` is bounded to [A_MIN, A_MAX], the speed kept >= 0 and never raised past ``v_max`` (m/s; the
@@ -117,7 +119,7 @@ def rollout_plates(batch: int, particles: int | None):
     return pyro.plate("vehicles", batch, dim=-1), particle_plate
 
 
-def start_state(inputs: "RolloutInputs", shape: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+def start_state(inputs: RolloutInputs, shape: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor]:
     """``(d, v)`` at t0 of shape ``shape`` (``(P, B)`` or ``(B,)``), inside :func:`rollout_plates`: the last
     history sample, or with ``inputs.x0_cov`` a draw of the tracker's state distribution (site ``x0``)."""
     B = inputs.batch
@@ -128,20 +130,30 @@ def start_state(inputs: "RolloutInputs", shape: tuple[int, ...]) -> tuple[torch.
     return d, v
 
 
-def static_shares(net: PolicyNet, inputs: "RolloutInputs") -> tuple[torch.Tensor, torch.Tensor]:
+def static_shares(net: PolicyNet, inputs: RolloutInputs) -> tuple[torch.Tensor, torch.Tensor]:
     """The context known in advance (TL, TOD) in the head's first layer, for the whole horizon, as
     seen before and behind the stop line: ``(ahead, behind)``, each ``(F, [P,] B, mlp_hidden)`` (step
     first), bias included. A step picks one per particle and adds the dynamic blocks' share (FV, SL)."""
     variant = net.config.variant
-    static = net.normaliser.context_static(variant, inputs.tl_phase, inputs.tl_elapsed, inputs.tod[:, None]).movedim(-2, 0)
+    static = net.normaliser.context_static(variant, inputs.tl_phase, inputs.tl_elapsed, inputs.tod[:, None]).movedim(
+        -2, 0
+    )
     ahead = net.project_context(static, first=dynamic_size(variant))
     behind = net.project_context(net.normaliser.behind_static(variant, static), first=dynamic_size(variant))
     return ahead, behind
 
 
-def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float, fv: PolicyNet | None = None,
-                     actions: torch.Tensor | None = None, observations: torch.Tensor | None = None,
-                     obs_sigma: tuple[float, float] = (1.0, 0.1), particles: int | None = None) -> dict[str, torch.Tensor]:
+def trajectory_model(
+    hv: PolicyNet,
+    inputs: RolloutInputs,
+    steps: int,
+    dt: float,
+    fv: PolicyNet | None = None,
+    actions: torch.Tensor | None = None,
+    observations: torch.Tensor | None = None,
+    obs_sigma: tuple[float, float] = (1.0, 0.1),
+    particles: int | None = None,
+) -> dict[str, torch.Tensor]:
     """The sequential generative model of HV (and FV) trajectories.
 
     Args:
@@ -191,13 +203,20 @@ def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
                 present, f_d_k, f_v_k = inputs.fv_present.expand(shape), f_d, f_v
             else:  # no front vehicle anywhere: its block is the flag and zeros (the states are not read)
                 present, f_d_k, f_v_k = no_fv, d, v
-            dynamic = hv.normaliser.context_dynamic(hv.config.variant, d, v, present, d - f_d_k - NOMINAL_VEHICLE_LENGTH, f_v_k - v)
+            dynamic = hv.normaliser.context_dynamic(
+                hv.config.variant, d, v, present, d - f_d_k - NOMINAL_VEHICLE_LENGTH, f_v_k - v
+            )
             share = share + hv.project_context(dynamic, bias=False, weights=weights)
-            a = pyro.sample(f"a_{k}", hv.distribution(h, projected=share, weights=weights),
-                            obs=None if actions is None else actions[..., k])
+            a = pyro.sample(
+                f"a_{k}",
+                hv.distribution(h, projected=share, weights=weights),
+                obs=None if actions is None else actions[..., k],
+            )
             if rolled_fv:
                 f_share = select_behind_line(f_d, f_behind[k], f_ahead[k]) if f_uses_tl else f_ahead[k]
-                f_dynamic = fv.normaliser.context_dynamic(fv.config.variant, f_d, f_v, no_fv, f_d, f_v)  # its FV: unknown
+                f_dynamic = fv.normaliser.context_dynamic(
+                    fv.config.variant, f_d, f_v, no_fv, f_d, f_v
+                )  # its FV: unknown
                 f_share = f_share + fv.project_context(f_dynamic, bias=False, weights=f_weights)
                 with poutine.mask(mask=inputs.fv_present):
                     fa = pyro.sample(f"fv_a_{k}", fv.distribution(fh, projected=f_share, weights=f_weights))
@@ -209,8 +228,11 @@ def trajectory_model(hv: PolicyNet, inputs: RolloutInputs, steps: int, dt: float
             if observations is not None:
                 z = observations[..., k, :]  # a component not measured is NaN and does not count
                 seen = torch.isfinite(z).expand(shape + (2,))
-                pyro.sample(f"obs_{k}", dist.Normal(torch.stack([d, v], -1), torch.tensor(obs_sigma)).mask(seen).to_event(1),
-                            obs=torch.nan_to_num(z))
+                pyro.sample(
+                    f"obs_{k}",
+                    dist.Normal(torch.stack([d, v], -1), torch.tensor(obs_sigma)).mask(seen).to_event(1),
+                    obs=torch.nan_to_num(z),
+                )
             h, hc = hv.step(torch.stack([d, v], -1), hc, fused)
             out["d"].append(d)
             out["v"].append(v)
@@ -242,10 +264,17 @@ class TeacherBatch:
 
     def inputs(self) -> RolloutInputs:
         """The same sequences as rollout inputs with the FV known (teacher forcing)."""
-        return RolloutInputs(self.d_hist, self.v_hist, self.tl_phase, self.tl_elapsed, self.tod, self.fv_present,
-                             fv_future=(self.fv_d, self.fv_v))
+        return RolloutInputs(
+            self.d_hist,
+            self.v_hist,
+            self.tl_phase,
+            self.tl_elapsed,
+            self.tod,
+            self.fv_present,
+            fv_future=(self.fv_d, self.fv_v),
+        )
 
-    def index(self, idx) -> "TeacherBatch":
+    def index(self, idx) -> TeacherBatch:
         """The sequences selected by ``idx`` (integer index, slice or boolean mask over B), every field alike."""
         return TeacherBatch(*(getattr(self, f)[idx] for f in self.__dataclass_fields__))
 
@@ -270,9 +299,18 @@ def teacher_forced_outputs(net: PolicyNet, batch: TeacherBatch, dt: float):
     seq_v = torch.cat([batch.v_hist[:, :-1], fut_v], 1)
     out, _ = net.encode(net.normaliser.state(seq_d, seq_v))
     H = batch.d_hist.shape[1]
-    h = out[:, H - 1:]
-    ctx = hv_context(net, fut_d, fut_v, batch.fv_present, batch.fv_d, batch.fv_v, batch.tl_phase, batch.tl_elapsed,
-                     batch.tod[:, None].expand_as(fut_d))
+    h = out[:, H - 1 :]
+    ctx = hv_context(
+        net,
+        fut_d,
+        fut_v,
+        batch.fv_present,
+        batch.fv_d,
+        batch.fv_v,
+        batch.tl_phase,
+        batch.tl_elapsed,
+        batch.tod[:, None].expand_as(fut_d),
+    )
     return h, ctx
 
 

@@ -50,7 +50,7 @@ class ForecastRequest:
         """B, the vehicles in the request."""
         return len(self.d_hist)
 
-    def take(self, index) -> "ForecastRequest":
+    def take(self, index) -> ForecastRequest:
         """The request of the vehicles ``index`` (slice, integer or boolean array)."""
         from dataclasses import fields
 
@@ -58,8 +58,9 @@ class ForecastRequest:
         return ForecastRequest(**{f.name: pick(getattr(self, f.name)) for f in fields(self)})
 
     @classmethod
-    def from_arrays(cls, d_hist, v_hist, tod, fv_d_hist=None, fv_v_hist=None, x0_cov=None, grid: TimeGrid = DEFAULT_GRID,
-                    **where) -> "ForecastRequest":
+    def from_arrays(
+        cls, d_hist, v_hist, tod, fv_d_hist=None, fv_v_hist=None, x0_cov=None, grid: TimeGrid = DEFAULT_GRID, **where
+    ) -> ForecastRequest:
         """Validate arrays (one vehicle's 1-d histories or a batch's 2-d) into a request.
 
         ``where`` takes ``run_id``, ``signal_group`` and ``t0`` (B,), or ``tl_phase`` and ``tl_elapsed``
@@ -73,7 +74,9 @@ class ForecastRequest:
                 that is not positive definite; unknown phase codes, or negative or missing elapsed
                 times at a known phase.
         """
-        error = lambda rule, detail, column, row=None: DataError(rule, detail, source="forecast request", row=row, column=column)
+        error = lambda rule, detail, column, row=None: DataError(
+            rule, detail, source="forecast request", row=row, column=column
+        )
         d = np.atleast_2d(np.asarray(d_hist, float))
         v = np.atleast_2d(np.asarray(v_hist, float))
         H = grid.history_steps
@@ -83,8 +86,11 @@ class ForecastRequest:
         if B == 0:
             raise error("empty", "the request holds no vehicle", "d_hist")
         if d.shape[1] < H:
-            raise error("too_short", f"a forecast needs {H} history samples ({grid.history_s:.1f} s at {grid.dt} s); "
-                        f"got {d.shape[1]}", "d_hist")
+            raise error(
+                "too_short",
+                f"a forecast needs {H} history samples ({grid.history_s:.1f} s at {grid.dt} s); got {d.shape[1]}",
+                "d_hist",
+            )
         d, v = d[:, -H:], v[:, -H:]
         for name, x in (("d_hist", d), ("v_hist", v)):
             bad = ~np.isfinite(x).all(1)
@@ -95,7 +101,9 @@ class ForecastRequest:
         try:
             tod = np.broadcast_to(np.asarray(tod, float), (B,)).copy()
         except ValueError:
-            raise error("out_of_range", f"tod must be one value or one per vehicle ({B}); got shape {np.shape(tod)}", "tod") from None
+            raise error(
+                "out_of_range", f"tod must be one value or one per vehicle ({B}); got shape {np.shape(tod)}", "tod"
+            ) from None
         bad = ~((tod >= 0) & (tod < 24))
         if bad.any():
             raise error("out_of_range", f"tod = {tod[_first(bad)]} h is outside [0, 24)", "tod", _first(bad))
@@ -105,25 +113,38 @@ class ForecastRequest:
             fv_d = np.atleast_2d(np.asarray(fv_d_hist if fv_d_hist is not None else np.nan, float))
             fv_v = np.atleast_2d(np.asarray(fv_v_hist if fv_v_hist is not None else np.nan, float))
             if fv_d.shape[0] != B or fv_d.shape != fv_v.shape or fv_d.ndim != 2 or fv_d.shape[1] < H:
-                raise error("out_of_range", f"fv_d_hist {fv_d.shape} and fv_v_hist {fv_v.shape} must both be (B, >= H) = "
-                            f"({B}, >= {H})", "fv_d_hist")
+                raise error(
+                    "out_of_range",
+                    f"fv_d_hist {fv_d.shape} and fv_v_hist {fv_v.shape} must both be (B, >= H) = ({B}, >= {H})",
+                    "fv_d_hist",
+                )
             fv_d, fv_v = fv_d[:, -H:], fv_v[:, -H:]
             bad = np.isinf(fv_d).any(1) | np.isinf(fv_v).any(1)
             if bad.any():
-                raise error("out_of_range", f"the FV history of vehicle {_first(bad)} is infinite (NaN marks 'not seen')",
-                            "fv_d_hist", _first(bad))
+                raise error(
+                    "out_of_range",
+                    f"the FV history of vehicle {_first(bad)} is infinite (NaN marks 'not seen')",
+                    "fv_d_hist",
+                    _first(bad),
+                )
             present = np.isfinite(fv_d[:, -1]) & np.isfinite(fv_v[:, -1])
             fv_d, fv_v = _backfill(fv_d, fv_v, grid.dt)
         if x0_cov is not None:
             try:
                 x0_cov = np.broadcast_to(np.asarray(x0_cov, float), (B, 2, 2)).copy()
             except ValueError:
-                raise error("out_of_range", f"x0_cov must be (2, 2) or (B, 2, 2); got {np.shape(x0_cov)}", "x0_cov") from None
+                raise error(
+                    "out_of_range", f"x0_cov must be (2, 2) or (B, 2, 2); got {np.shape(x0_cov)}", "x0_cov"
+                ) from None
             finite = np.isfinite(x0_cov).all((1, 2))
             bad = ~finite | ~(np.linalg.eigvalsh(np.where(finite[:, None, None], x0_cov, 1.0)) > 0).all(1)
             if bad.any():
-                raise error("out_of_range", f"x0_cov of vehicle {_first(bad)} must be finite and positive definite", "x0_cov",
-                            _first(bad))
+                raise error(
+                    "out_of_range",
+                    f"x0_cov of vehicle {_first(bad)} must be finite and positive definite",
+                    "x0_cov",
+                    _first(bad),
+                )
         return cls(d, v, tod, present, fv_d, fv_v, x0_cov, **_where_arrays(where, B, error))
 
 
@@ -136,31 +157,50 @@ def _where_arrays(where: dict, B: int, error) -> dict:
     out = {}
     for name in ("run_id", "signal_group", "t0", "trip_id"):
         if where.get(name) is not None:
-            out[name] = np.broadcast_to(np.asarray(where[name]), (B,)).copy() if np.ndim(where[name]) == 0 else np.asarray(where[name])
+            out[name] = (
+                np.broadcast_to(np.asarray(where[name]), (B,)).copy()
+                if np.ndim(where[name]) == 0
+                else np.asarray(where[name])
+            )
             if out[name].shape != (B,):
-                raise error("out_of_range", f"{name} must hold one value per vehicle ({B}); got shape {out[name].shape}", name)
+                raise error(
+                    "out_of_range", f"{name} must hold one value per vehicle ({B}); got shape {out[name].shape}", name
+                )
     if "t0" in out and not np.isfinite(out["t0"].astype(float)).all():
         raise error("nan", "t0 must be finite", "t0", _first(~np.isfinite(out["t0"].astype(float))))
     phase, elapsed = where.get("tl_phase"), where.get("tl_elapsed")
     if (phase is None) != (elapsed is None):
-        raise error("nan", "tl_phase and tl_elapsed must be given together", "tl_elapsed" if elapsed is None else "tl_phase")
+        raise error(
+            "nan", "tl_phase and tl_elapsed must be given together", "tl_elapsed" if elapsed is None else "tl_phase"
+        )
     if phase is not None:
         phase, elapsed = np.asarray(phase), np.asarray(elapsed, float)
         if B == 1 and phase.ndim == 1:
             phase, elapsed = phase[None], elapsed[None] if elapsed.ndim == 1 else elapsed
         if phase.ndim != 2 or phase.shape[0] != B or elapsed.shape != phase.shape:
-            raise error("out_of_range", f"tl_phase {phase.shape} and tl_elapsed {elapsed.shape} must both be (B, F) with "
-                        f"B = {B}", "tl_phase")
+            raise error(
+                "out_of_range",
+                f"tl_phase {phase.shape} and tl_elapsed {elapsed.shape} must both be (B, F) with B = {B}",
+                "tl_phase",
+            )
         codes = [int(p) for p in Phase]
         bad = ~np.isin(phase, codes).all(1)
         if bad.any():
-            raise error("unknown_phase", f"tl_phase of vehicle {_first(bad)} holds codes outside {codes}",
-                        "tl_phase", _first(bad))
+            raise error(
+                "unknown_phase",
+                f"tl_phase of vehicle {_first(bad)} holds codes outside {codes}",
+                "tl_phase",
+                _first(bad),
+            )
         timed = np.isin(phase, [int(p) for p in Phase.known()])
         bad = (timed & ~(np.isfinite(elapsed) & (elapsed >= 0))).any(1)
         if bad.any():
-            raise error("out_of_range", f"tl_elapsed of vehicle {_first(bad)} is negative or missing at a "
-                        "G, Y or R phase", "tl_elapsed", _first(bad))
+            raise error(
+                "out_of_range",
+                f"tl_elapsed of vehicle {_first(bad)} is negative or missing at a G, Y or R phase",
+                "tl_elapsed",
+                _first(bad),
+            )
         out["tl_phase"], out["tl_elapsed"] = phase.astype(np.int64), elapsed
     return out
 
@@ -178,5 +218,8 @@ def _backfill(fv_d: np.ndarray, fv_v: np.ndarray, dt: float) -> tuple[np.ndarray
         fv_v[b, :first] = fv_v[b, first]
         fv_d[b, :first] = fv_d[b, first] + fv_v[b, first] * (first - k) * dt
         bad = ~(np.isfinite(fv_d[b]) & np.isfinite(fv_v[b]))
-        fv_d[b, bad], fv_v[b, bad] = np.interp(np.flatnonzero(bad), seen, fv_d[b, seen]), np.interp(np.flatnonzero(bad), seen, fv_v[b, seen])
+        fv_d[b, bad], fv_v[b, bad] = (
+            np.interp(np.flatnonzero(bad), seen, fv_d[b, seen]),
+            np.interp(np.flatnonzero(bad), seen, fv_v[b, seen]),
+        )
     return fv_d, fv_v

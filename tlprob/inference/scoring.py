@@ -24,7 +24,7 @@ def one_step_scores(net: PolicyNet, windows: Windows, index: np.ndarray, chunk: 
     """
     nll, se = [], []
     for lo in range(0, len(index), chunk):
-        batch = teacher_batch(windows, index[lo:lo + chunk])
+        batch = teacher_batch(windows, index[lo : lo + chunk])
         h, ctx = teacher_forced_outputs(net, batch, windows.spec.grid.dt)  # once for both scores
         a = batch.actions
         se.append(((net.mean_action(h, ctx) - a) ** 2).mean(1).numpy())
@@ -37,8 +37,17 @@ def _first_step(batch):
     from tlprob.inference.model import TeacherBatch
 
     cut = lambda x: x[:, :1]
-    return TeacherBatch(batch.d_hist, batch.v_hist, cut(batch.actions), cut(batch.fv_present), cut(batch.fv_d),
-                        cut(batch.fv_v), cut(batch.tl_phase), cut(batch.tl_elapsed), batch.tod)
+    return TeacherBatch(
+        batch.d_hist,
+        batch.v_hist,
+        cut(batch.actions),
+        cut(batch.fv_present),
+        cut(batch.fv_d),
+        cut(batch.fv_v),
+        cut(batch.tl_phase),
+        cut(batch.tl_elapsed),
+        batch.tod,
+    )
 
 
 def scenario_windows(short: Windows, long: Windows, split: str | None = "test", stride: int = 5):
@@ -58,8 +67,9 @@ def scenario_windows(short: Windows, long: Windows, split: str | None = "test", 
             yield scenario, windows, windows.every_nth_origin(np.flatnonzero(pick.to_numpy()), stride)
 
 
-def one_step_table(models: dict[str, PolicyNet], short: Windows, long: Windows, split: str | None = "test",
-                   stride: int = 5) -> pd.DataFrame:
+def one_step_table(
+    models: dict[str, PolicyNet], short: Windows, long: Windows, split: str | None = "test", stride: int = 5
+) -> pd.DataFrame:
     """Mean one-step NLL (MDN models) and MSE (all) per scenario (:func:`one_step_scores` on the
     windows of :func:`scenario_windows`).
 
@@ -90,8 +100,15 @@ def dilemma_mixtures(net: PolicyNet, windows: Windows, split: str = "test") -> d
     phase, elapsed, d, v = col("tl_phase"), col("tl_elapsed"), col(f"d{suffix}"), col(f"v{suffix}")
     onset_d = d + elapsed * v  # where the vehicle was at onset, cruising
     tts = onset_d / np.maximum(v, 1e-3)
-    pick = np.flatnonzero((windows.meta["split"] == split).to_numpy() & (phase == int(Phase.Y)) & (elapsed <= 1.0)
-                          & (v > 5.0) & (tts >= 2.0) & (tts <= 5.0) & (d > 0))
+    pick = np.flatnonzero(
+        (windows.meta["split"] == split).to_numpy()
+        & (phase == int(Phase.Y))
+        & (elapsed <= 1.0)
+        & (v > 5.0)
+        & (tts >= 2.0)
+        & (tts <= 5.0)
+        & (d > 0)
+    )
     batch = _first_step(teacher_batch(windows, pick))
     h, ctx = teacher_forced_outputs(net, batch, windows.spec.grid.dt)
     out = net.head(h[:, 0], ctx[:, 0])
@@ -99,6 +116,10 @@ def dilemma_mixtures(net: PolicyNet, windows: Windows, split: str = "test") -> d
     loc = out["loc"].numpy()
     brake = (w * (loc <= -1.0)).sum(-1)
     keep = (w * (loc >= -0.3)).sum(-1)
-    return {"windows": int(len(pick)), "mean_weight_braking": float(brake.mean()), "mean_weight_non_braking": float(keep.mean()),
-            "share_with_both_above_0.1": float(np.mean((brake >= 0.1) & (keep >= 0.1))),
-            "observed_next_action_braking_share": float((batch.actions[:, 0].numpy() <= -1.0).mean())}
+    return {
+        "windows": int(len(pick)),
+        "mean_weight_braking": float(brake.mean()),
+        "mean_weight_non_braking": float(keep.mean()),
+        "share_with_both_above_0.1": float(np.mean((brake >= 0.1) & (keep >= 0.1))),
+        "observed_next_action_braking_share": float((batch.actions[:, 0].numpy() <= -1.0).mean()),
+    }

@@ -54,8 +54,14 @@ def _durations(timeline: SignalTimeline, run: int, group: str, before: float) ->
     return {int(p): dur[codes == int(p)] for p in Phase.known()}
 
 
-def _sample_future(phase0: int, elapsed0: float, durations: dict[int, np.ndarray], times: np.ndarray,
-                   particles: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def _sample_future(
+    phase0: int,
+    elapsed0: float,
+    durations: dict[int, np.ndarray],
+    times: np.ndarray,
+    particles: int,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
     """(P, F) phases and elapsed times at ``times`` (s after t0) from sampled switch times.
 
     The phases follow each other in the fixed order G -> Y -> R -> G, so only the durations differ
@@ -77,8 +83,17 @@ def _sample_future(phase0: int, elapsed0: float, durations: dict[int, np.ndarray
     return phase, elapsed
 
 
-def signal_future(timeline: SignalTimeline, run_ids, groups, t0, steps: int, dt: float, fallback: str = "sample",
-                  particles: int | None = None, rng: np.random.Generator | None = None) -> SignalFuture:
+def signal_future(
+    timeline: SignalTimeline,
+    run_ids,
+    groups,
+    t0,
+    steps: int,
+    dt: float,
+    fallback: str = "sample",
+    particles: int | None = None,
+    rng: np.random.Generator | None = None,
+) -> SignalFuture:
     """The signal at ``t0 + k·dt``, k = 0..steps-1, of each vehicle's (run, signal group)."""
     if fallback not in FALLBACKS:
         raise ValueError(f"The 'fallback' parameter must be one of {FALLBACKS}. Got {fallback!r} instead.")

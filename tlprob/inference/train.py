@@ -41,7 +41,6 @@ from tlprob.policy.modelfile import save_policy
 from tlprob.policy.networks import PolicyConfig, PolicyNet
 from tlprob.workers import die_with_parent
 
-
 #: Default ``TrainConfig.signal_weight`` per head. The MSE-trained f_d gains from it: its yellow-light
 #: mistakes were bias, not noise (docs/results/policy-seeds.md); the MDN beat the non-TL variants without it.
 SIGNAL_WEIGHT = {"det": 6.0, "mdn": 1.0}
@@ -81,9 +80,11 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         if self.signal_weight is not None and not self.signal_weight > 0:
-            raise ValueError(f"The 'signal_weight' parameter of TrainConfig must be > 0. Got {self.signal_weight!r} instead.")
+            raise ValueError(
+                f"The 'signal_weight' parameter of TrainConfig must be > 0. Got {self.signal_weight!r} instead."
+            )
 
-    def for_head(self, head: str) -> "TrainConfig":
+    def for_head(self, head: str) -> TrainConfig:
         """These settings with ``signal_weight`` resolved for a ``head`` (``SIGNAL_WEIGHT`` where None)."""
         return self if self.signal_weight is not None else replace(self, signal_weight=SIGNAL_WEIGHT[head])
 
@@ -106,7 +107,9 @@ def loss_sum(net: PolicyNet, batch: TeacherBatch, dt: float, signal_weight: floa
 
 
 @torch.no_grad()
-def evaluate(net: PolicyNet, batches: list[TeacherBatch], dt: float, chunk: int = 2048, signal_weight: float = 1.0) -> float:
+def evaluate(
+    net: PolicyNet, batches: list[TeacherBatch], dt: float, chunk: int = 2048, signal_weight: float = 1.0
+) -> float:
     """Loss per action over every step of every sequence of ``batches`` (weighted as :func:`loss_sum`)."""
     net.eval()
     total, steps = 0.0, 0
@@ -151,9 +154,11 @@ def _resume_conflict(work: Path, config: PolicyConfig, train: TrainConfig) -> st
     differ = [key for key in now if was[key] != now[key]]
     if not differ:
         return None
-    return (f"cannot resume {config.name} from {latest}: it was trained with "
-            f"{', '.join(f'{k}={was[k]}' for k in differ)}, not {', '.join(f'{k}={now[k]}' for k in differ)}; "
-            "resume with those settings, or train without --resume to start afresh")
+    return (
+        f"cannot resume {config.name} from {latest}: it was trained with "
+        f"{', '.join(f'{k}={was[k]}' for k in differ)}, not {', '.join(f'{k}={now[k]}' for k in differ)}; "
+        "resume with those settings, or train without --resume to start afresh"
+    )
 
 
 def resume_conflicts(work_dir: str | os.PathLike, configs: list[PolicyConfig], train: TrainConfig) -> list[str]:
@@ -167,7 +172,7 @@ def resume_conflicts(work_dir: str | os.PathLike, configs: list[PolicyConfig], t
 def _load_checkpoint(path: Path, net: PolicyNet, opt: torch.optim.Optimizer) -> dict:
     tensors = load_file(path / "state.safetensors")
     state = json.loads((path / "state.json").read_text())
-    net.load_state_dict({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")})
+    net.load_state_dict({k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")})
     opt_state = {"state": {}, "param_groups": state["param_groups"]}
     for key, v in tensors.items():
         if key.startswith("opt."):
@@ -177,9 +182,17 @@ def _load_checkpoint(path: Path, net: PolicyNet, opt: torch.optim.Optimizer) -> 
     return state
 
 
-def train_policy(config: PolicyConfig, data: dict[str, list[TeacherBatch]], normaliser: Normaliser, dt: float,
-                 work_dir: str | os.PathLike, train: TrainConfig = TrainConfig(), resume: bool = False,
-                 progress: bool = True, log_epochs: bool = True) -> tuple[PolicyNet, dict]:
+def train_policy(
+    config: PolicyConfig,
+    data: dict[str, list[TeacherBatch]],
+    normaliser: Normaliser,
+    dt: float,
+    work_dir: str | os.PathLike,
+    train: TrainConfig = TrainConfig(),
+    resume: bool = False,
+    progress: bool = True,
+    log_epochs: bool = True,
+) -> tuple[PolicyNet, dict]:
     """Train one policy; returns the best network (by validation loss) and the training history.
 
     Args:
@@ -207,13 +220,26 @@ def train_policy(config: PolicyConfig, data: dict[str, list[TeacherBatch]], norm
     trainsets = list(data["train"])
     if train.max_train is not None:
         rng = np.random.default_rng(train.seed)
-        trainsets = [t.index(torch.as_tensor(np.sort(rng.choice(len(t.actions), min(train.max_train, len(t.actions)),
-                                                                 replace=False)))) for t in trainsets]
+        trainsets = [
+            t.index(
+                torch.as_tensor(
+                    np.sort(rng.choice(len(t.actions), min(train.max_train, len(t.actions)), replace=False))
+                )
+            )
+            for t in trainsets
+        ]
     # every batch's loss is its sum over actions divided by one constant, so the gradient is that of
     # the likelihood of all training sequences (long and short sets weighted by their actions)
     scale = float(train.batch_size * max(t.actions.shape[1] for t in trainsets))  # actions in a full batch
-    state = {"history": [], "best_val": math.inf, "best_epoch": -1, "stale": 0, "best_state": None,
-             "config": config.to_dict(), "train": train.to_dict()}
+    state = {
+        "history": [],
+        "best_val": math.inf,
+        "best_epoch": -1,
+        "stale": 0,
+        "best_state": None,
+        "config": config.to_dict(),
+        "train": train.to_dict(),
+    }
     start = 0
     if resume and _checkpoints(work):
         if conflict := _resume_conflict(work, config, train):
@@ -229,18 +255,26 @@ def train_policy(config: PolicyConfig, data: dict[str, list[TeacherBatch]], norm
             break
         net.train()
         for group in opt.param_groups:  # a cosine schedule, a function of the epoch alone (resume-safe)
-            group["lr"] = train.lr_min + 0.5 * (train.lr - train.lr_min) * (1 + math.cos(math.pi * epoch / max(train.epochs - 1, 1)))
+            group["lr"] = train.lr_min + 0.5 * (train.lr - train.lr_min) * (
+                1 + math.cos(math.pi * epoch / max(train.epochs - 1, 1))
+            )
         rng = np.random.default_rng([train.seed, epoch])
         plan = []
         longest = max(t.actions.shape[1] for t in trainsets)
         for s, t in enumerate(trainsets):
             order = rng.permutation(len(t.actions))
             size = train.batch_size * longest // t.actions.shape[1]
-            plan += [(s, order[lo:lo + size]) for lo in range(0, len(order), size)]
+            plan += [(s, order[lo : lo + size]) for lo in range(0, len(order), size)]
         plan = [plan[i] for i in rng.permutation(len(plan))]
         started = time.perf_counter()
         losses = []
-        bar = tqdm(plan, desc=f"{config.name} epoch {epoch + 1}/{train.epochs}", unit="batch", disable=not progress, leave=False)
+        bar = tqdm(
+            plan,
+            desc=f"{config.name} epoch {epoch + 1}/{train.epochs}",
+            unit="batch",
+            disable=not progress,
+            leave=False,
+        )
         for s, idx in bar:
             batch = trainsets[s].index(torch.as_tensor(idx))
             loss = loss_sum(net, batch, dt, train.signal_weight) / scale
@@ -252,8 +286,14 @@ def train_policy(config: PolicyConfig, data: dict[str, list[TeacherBatch]], norm
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
         bar.close()
         val = evaluate(net, data["val"], dt, signal_weight=train.signal_weight)
-        state["history"].append({"epoch": epoch, "train_loss": float(np.mean(losses)), "val_loss": val,
-                                 "seconds": time.perf_counter() - started})
+        state["history"].append(
+            {
+                "epoch": epoch,
+                "train_loss": float(np.mean(losses)),
+                "val_loss": val,
+                "seconds": time.perf_counter() - started,
+            }
+        )
         if val < state["best_val"] - 1e-5:
             state.update(best_val=val, best_epoch=epoch, stale=0)
             best_tensors = {k: v.detach().clone().contiguous() for k, v in net.state_dict().items()}
@@ -262,8 +302,10 @@ def train_policy(config: PolicyConfig, data: dict[str, list[TeacherBatch]], norm
             state["stale"] += 1
         _save_checkpoint(work, epoch, net, opt, state)
         if log_epochs:
-            tqdm.write(f"{config.name}: epoch {epoch + 1} train {np.mean(losses):.4f} val {val:.4f}"
-                       f"{' *' if state['best_epoch'] == epoch else ''}")
+            tqdm.write(
+                f"{config.name}: epoch {epoch + 1} train {np.mean(losses):.4f} val {val:.4f}"
+                f"{' *' if state['best_epoch'] == epoch else ''}"
+            )
     if best_tensors is not None:
         net.load_state_dict(best_tensors)
     net.eval()
@@ -272,8 +314,12 @@ def train_policy(config: PolicyConfig, data: dict[str, list[TeacherBatch]], norm
 
 # ----------------------------------------------------------------------------- all eight models
 def _save_sequences(path: Path, data: dict[str, list[TeacherBatch]]) -> None:
-    tensors = {f"{split}.{i}.{f}": getattr(b, f).contiguous() for split, sets in data.items() for i, b in enumerate(sets)
-               for f in TeacherBatch.__dataclass_fields__}
+    tensors = {
+        f"{split}.{i}.{f}": getattr(b, f).contiguous()
+        for split, sets in data.items()
+        for i, b in enumerate(sets)
+        for f in TeacherBatch.__dataclass_fields__
+    }
     atomic_write(path, lambda tmp: save_file(tensors, tmp))
 
 
@@ -282,7 +328,9 @@ def _load_sequences(path: Path) -> dict[str, list[TeacherBatch]]:
     keys = sorted({tuple(k.split(".")[:2]) for k in tensors})
     out: dict[str, list[TeacherBatch]] = {}
     for split, i in sorted(keys, key=lambda k: (k[0], int(k[1]))):
-        out.setdefault(split, []).append(TeacherBatch(**{f: tensors[f"{split}.{i}.{f}"] for f in TeacherBatch.__dataclass_fields__}))
+        out.setdefault(split, []).append(
+            TeacherBatch(**{f: tensors[f"{split}.{i}.{f}"] for f in TeacherBatch.__dataclass_fields__})
+        )
     return out
 
 
@@ -293,17 +341,38 @@ def _train_job(args) -> dict:
     data = _load_sequences(Path(work) / "sequences.safetensors")
     normaliser = Normaliser(**json.loads((Path(work) / "normaliser.json").read_text()))
     started = time.perf_counter()
-    net, state = train_policy(config, data, normaliser, dt, Path(work) / config.name, train, resume=resume, progress=False)
+    net, state = train_policy(
+        config, data, normaliser, dt, Path(work) / config.name, train, resume=resume, progress=False
+    )
     seconds = time.perf_counter() - started
-    metrics = {"best_val_loss": state["best_val"], "best_epoch": state["best_epoch"], "epochs_run": len(state["history"]),
-               "history": state["history"], "train_seconds_this_run": seconds, "train": train.to_dict()}
+    metrics = {
+        "best_val_loss": state["best_val"],
+        "best_epoch": state["best_epoch"],
+        "epochs_run": len(state["history"]),
+        "history": state["history"],
+        "train_seconds_this_run": seconds,
+        "train": train.to_dict(),
+    }
     save_policy(net, Path(out) / config.name, dt, fp, metrics)
-    return {"model": config.name, "seconds": seconds, "best_val_loss": state["best_val"], "epochs": len(state["history"])}
+    return {
+        "model": config.name,
+        "seconds": seconds,
+        "best_val_loss": state["best_val"],
+        "epochs": len(state["history"]),
+    }
 
 
-def train_all(tracked, out_dir: str | os.PathLike, configs: list[PolicyConfig], work_dir: str | os.PathLike,
-              train: TrainConfig = TrainConfig(), sequences=None, resume: bool = False, workers: int = 2,
-              progress: bool = True) -> list[dict]:
+def train_all(
+    tracked,
+    out_dir: str | os.PathLike,
+    configs: list[PolicyConfig],
+    work_dir: str | os.PathLike,
+    train: TrainConfig = TrainConfig(),
+    sequences=None,
+    resume: bool = False,
+    workers: int = 2,
+    progress: bool = True,
+) -> list[dict]:
     """Train ``configs`` (e.g. all variants x heads) on a tracked corpus, ``workers`` at a time.
 
     Sequences and the normaliser are prepared once and shared through ``work_dir`` (safetensors and
@@ -357,14 +426,13 @@ def fit_decision(tracked, out_dir: str | os.PathLike, every: float = 0.4, tracke
     Returns:
         What it was fitted on, and its Brier score at the validation split's yellow onsets.
     """
+    from tlprob.config import DEFAULT_GRID as grid
     from tlprob.data.events import yellow_onset_events
     from tlprob.data.windows import assign_splits
     from tlprob.inference.data import SPLIT_SEED
     from tlprob.inference.history import requests_from_tracks
     from tlprob.policy.decision import StopDecisionModel, deciding, request_features
     from tlprob.tracking import TrackerParams
-
-    from tlprob.config import DEFAULT_GRID as grid
 
     tracker = tracker or TrackerParams()
     tracks = tracked.tracks
@@ -373,14 +441,25 @@ def fit_decision(tracked, out_dir: str | os.PathLike, every: float = 0.4, tracke
     start = events["trip_id"].map(tracks.groupby("trip_id")["time"].min()).to_numpy()
     keep = (events["t"].to_numpy() - start >= grid.history_s + 1e-6) & np.isin(split, ["train", "val"])
     events, split = events[keep], split[keep]
-    request = requests_from_tracks(tracks, events["trip_id"].to_numpy(), events["t"].to_numpy(), grid, tracker, lookback=10.0)
-    X = request_features(request.d_hist, request.v_hist, grid.dt, events["elapsed"].to_numpy(),
-                         (events["yellow"] - events["elapsed"]).to_numpy())
+    request = requests_from_tracks(
+        tracks, events["trip_id"].to_numpy(), events["t"].to_numpy(), grid, tracker, lookback=10.0
+    )
+    X = request_features(
+        request.d_hist,
+        request.v_hist,
+        grid.dt,
+        events["elapsed"].to_numpy(),
+        (events["yellow"] - events["elapsed"]).to_numpy(),
+    )
     use = deciding(np.ones(len(events), bool), request.d_hist[:, -1], request.v_hist[:, -1])
     stop = events["stop"].to_numpy()
     train = use & (split == "train")
-    fitted_on = {"samples": int(train.sum()), "events": int((train & (events["elapsed"].to_numpy() == 0)).sum()),
-                 "stop_share": float(stop[train].mean()), "every_s": every}
+    fitted_on = {
+        "samples": int(train.sum()),
+        "events": int((train & (events["elapsed"].to_numpy() == 0)).sum()),
+        "stop_share": float(stop[train].mean()),
+        "every_s": every,
+    }
     model = StopDecisionModel.fit(X[train], stop[train], fitted_on)
     val = use & (split == "val") & (events["elapsed"].to_numpy() == 0)
     if val.any():

@@ -23,5 +23,14 @@ def default_models_dir() -> Path:
     return Path(str(resources.files("tlprob") / "assets" / "models"))
 
 
-__all__ = ["GaussianMixture", "Normaliser", "PolicyConfig", "PolicyNet", "StopDecisionModel", "VARIANTS",
-           "default_models_dir", "load_policy", "save_policy"]
+__all__ = [
+    "GaussianMixture",
+    "Normaliser",
+    "PolicyConfig",
+    "PolicyNet",
+    "StopDecisionModel",
+    "VARIANTS",
+    "default_models_dir",
+    "load_policy",
+    "save_policy",
+]

@@ -66,11 +66,21 @@ def decision_features(d, v, accel, elapsed, remaining) -> np.ndarray:
     """
     d, v = np.asarray(d, float), np.asarray(v, float)
     demand = A_REQ_CAP * stop_line_feature(torch.as_tensor(d), torch.as_tensor(v))[..., 0].numpy()
-    return np.column_stack([np.clip(d / np.maximum(v, 0.1), -TTS_CAP, TTS_CAP), v, demand, np.asarray(accel, float),
-                            np.asarray(elapsed, float), np.clip(np.asarray(remaining, float), 0.0, REMAINING_CAP)])
+    return np.column_stack(
+        [
+            np.clip(d / np.maximum(v, 0.1), -TTS_CAP, TTS_CAP),
+            v,
+            demand,
+            np.asarray(accel, float),
+            np.asarray(elapsed, float),
+            np.clip(np.asarray(remaining, float), 0.0, REMAINING_CAP),
+        ]
+    )
 
 
-def request_features(d_hist: np.ndarray, v_hist: np.ndarray, dt: float, elapsed: np.ndarray, remaining: np.ndarray) -> np.ndarray:
+def request_features(
+    d_hist: np.ndarray, v_hist: np.ndarray, dt: float, elapsed: np.ndarray, remaining: np.ndarray
+) -> np.ndarray:
     """:func:`decision_features` from histories (B, H) on a grid of step ``dt`` s (the last sample is t0)."""
     accel = (v_hist[:, -1] - v_hist[:, -3]) / (2 * dt)
     return decision_features(d_hist[:, -1], v_hist[:, -1], accel, elapsed, remaining)
@@ -134,12 +144,15 @@ class StopDecisionModel:
     fitted_on: dict
 
     @classmethod
-    def fit(cls, X: np.ndarray, stop: np.ndarray, fitted_on: dict | None = None, l2: float = 1e-3) -> "StopDecisionModel":
+    def fit(cls, X: np.ndarray, stop: np.ndarray, fitted_on: dict | None = None, l2: float = 1e-3) -> StopDecisionModel:
         """Fit on features (N, F) of :func:`decision_features` and outcomes ``stop`` (N,)."""
         X = np.asarray(X, float)
         if len(X) < 20 or len(np.unique(stop)) < 2:
-            raise DataError("too_short", f"the decision model needs at least 20 yellow-light samples with both outcomes; "
-                            f"got {len(X)}", source="decision model")
+            raise DataError(
+                "too_short",
+                f"the decision model needs at least 20 yellow-light samples with both outcomes; got {len(X)}",
+                source="decision model",
+            )
         mean, scale = X.mean(0), np.where(X.std(0) > 0, X.std(0), 1.0)
         w = fit_logistic((X - mean) / scale, stop, l2)
         return cls(w, mean, scale, fitted_on or {})
@@ -152,14 +165,20 @@ class StopDecisionModel:
     def save(self, directory: str | os.PathLike) -> Path:
         """Write ``directory/decision.json`` atomically."""
         path = Path(directory) / FILE_NAME
-        body = {"format_version": FORMAT_VERSION, "features": list(FEATURES), "max_tts": MAX_TTS,
-                "weights": self.weights.tolist(), "mean": self.mean.tolist(), "scale": self.scale.tolist(),
-                "fitted_on": self.fitted_on}
+        body = {
+            "format_version": FORMAT_VERSION,
+            "features": list(FEATURES),
+            "max_tts": MAX_TTS,
+            "weights": self.weights.tolist(),
+            "mean": self.mean.tolist(),
+            "scale": self.scale.tolist(),
+            "fitted_on": self.fitted_on,
+        }
         atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(body, indent=2)))
         return path
 
     @classmethod
-    def load(cls, directory: str | os.PathLike) -> "StopDecisionModel":
+    def load(cls, directory: str | os.PathLike) -> StopDecisionModel:
         """Read ``directory/decision.json``; a missing, corrupt, mismatched or out-of-bounds file
         (coefficients beyond ``MAX_ABS_COEF``, means beyond ``MAX_ABS_MEAN``, scales outside
         ``SCALE_RANGE``, anything not a finite number) raises :class:`tlprob.DataError` (rule
@@ -167,18 +186,28 @@ class StopDecisionModel:
         path = Path(directory) / FILE_NAME
         source = str(path)
         if not path.is_file():
-            raise DataError("bad_model_file", "decision model not found (tlprob train writes it; or pass decision=False)",
-                            source=source)
+            raise DataError(
+                "bad_model_file",
+                "decision model not found (tlprob train writes it; or pass decision=False)",
+                source=source,
+            )
         body = read_model_json(path)
-        if not (isinstance(body, dict) and type(body.get("format_version")) is int
-                and body["format_version"] == FORMAT_VERSION and body.get("features") == list(FEATURES)):
+        if not (
+            isinstance(body, dict)
+            and type(body.get("format_version")) is int
+            and body["format_version"] == FORMAT_VERSION
+            and body.get("features") == list(FEATURES)
+        ):
             raise DataError("bad_model_file", f"format version or features do not match {FEATURES}", source=source)
         fitted_on = body.get("fitted_on", {})
         if not isinstance(fitted_on, dict):
             raise DataError("bad_model_file", f"'fitted_on' is not an object: {short_repr(fitted_on)}", source=source)
         n = len(FEATURES)
-        vectors = [_vector(body, "weights", n + 1, -MAX_ABS_COEF, MAX_ABS_COEF, source),
-                   _vector(body, "mean", n, -MAX_ABS_MEAN, MAX_ABS_MEAN, source), _vector(body, "scale", n, *SCALE_RANGE, source)]
+        vectors = [
+            _vector(body, "weights", n + 1, -MAX_ABS_COEF, MAX_ABS_COEF, source),
+            _vector(body, "mean", n, -MAX_ABS_MEAN, MAX_ABS_MEAN, source),
+            _vector(body, "scale", n, *SCALE_RANGE, source),
+        ]
         return cls(*vectors, fitted_on)
 
 
@@ -186,10 +215,15 @@ def _vector(body: dict, key: str, n: int, lo: float, hi: float, source: str) -> 
     """``body[key]`` as an (n,) float array, each entry a JSON number in [lo, hi]; else :class:`DataError`."""
     raw = body.get(key)
     if not isinstance(raw, list) or len(raw) != n:
-        raise DataError("bad_model_file", f"{key!r} must be a list of {n} numbers; got {short_repr(raw)}", source=source)
+        raise DataError(
+            "bad_model_file", f"{key!r} must be a list of {n} numbers; got {short_repr(raw)}", source=source
+        )
     values = [as_float(x) for x in raw]
     for i, x in enumerate(values):
         if x is None or not lo <= x <= hi:
-            raise DataError("bad_model_file", f"{key!r}[{i}] must be a number in [{lo:g}, {hi:g}]; got {short_repr(raw[i])}",
-                            source=source)
+            raise DataError(
+                "bad_model_file",
+                f"{key!r}[{i}] must be a number in [{lo:g}, {hi:g}]; got {short_repr(raw[i])}",
+                source=source,
+            )
     return np.asarray(values)

@@ -17,7 +17,11 @@ from torch.distributions import constraints
 class GaussianMixture(TorchDistribution):
     """``p(x) = Σ_k w_k N(x; loc_k, scale_k²)`` with ``w = softmax(logits)``; parameters ``(..., K)``."""
 
-    arg_constraints = {"logits": constraints.real_vector, "loc": constraints.real_vector, "scale": constraints.independent(constraints.positive, 1)}
+    arg_constraints = {
+        "logits": constraints.real_vector,
+        "loc": constraints.real_vector,
+        "scale": constraints.independent(constraints.positive, 1),
+    }
     support = constraints.real
     has_rsample = False
 
@@ -42,7 +46,9 @@ class GaussianMixture(TorchDistribution):
         return torch.logsumexp(torch.log_softmax(self.logits, -1) + comp, -1)
 
     @staticmethod
-    def noise(shape: torch.Size, components: int, dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
+    def noise(
+        shape: torch.Size, components: int, dtype: torch.dtype = torch.float32
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The random numbers of one draw of ``shape``: uniforms ``shape + (K,)`` for the Gumbel-max
         choice of the component (kept off 0) and standard normals ``shape``, drawn in this order."""
         u = torch.rand(tuple(shape) + (components,), dtype=dtype).clamp_(min=1e-12)
@@ -62,5 +68,6 @@ class GaussianMixture(TorchDistribution):
         """The same mixture with its parameters expanded to ``batch_shape + (K,)``; ``_instance`` is ignored."""
         batch_shape = torch.Size(batch_shape)
         K = self.logits.shape[-1:]
-        return GaussianMixture(self.logits.expand(batch_shape + K), self.loc.expand(batch_shape + K),
-                               self.scale.expand(batch_shape + K))
+        return GaussianMixture(
+            self.logits.expand(batch_shape + K), self.loc.expand(batch_shape + K), self.scale.expand(batch_shape + K)
+        )

@@ -32,14 +32,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-
 from enum import StrEnum
 
 import numpy as np
 import torch
 
 from tlprob.data.schema import Phase
-
 
 
 class Variant(StrEnum):
@@ -54,7 +52,7 @@ class Variant(StrEnum):
     NO_FV_TL = "NoFVTL"
 
     @classmethod
-    def of(cls, name: str) -> "Variant":
+    def of(cls, name: str) -> Variant:
         """The variant called ``name``; ValueError for any other name."""
         try:
             return cls(name)
@@ -136,9 +134,10 @@ class Normaliser:
     v_max: float = math.inf
 
     @classmethod
-    def fit(cls, d, v, fv_range, fv_range_rate, tl_elapsed, accel, v_max: float | None = None) -> "Normaliser":
+    def fit(cls, d, v, fv_range, fv_range_rate, tl_elapsed, accel, v_max: float | None = None) -> Normaliser:
         """Fit on arrays of any shape (NaN ignored: absent FVs, phases without data); ``v_max`` (m/s)
         defaults to the largest finite ``v``."""
+
         def ms(x):
             x = np.asarray(x, float)
             x = x[np.isfinite(x)]
@@ -163,23 +162,45 @@ class Normaliser:
         """LSTM input ``(..., 2)`` from distance to the stop line (m) and speed (m/s)."""
         return torch.stack([(d - self.d_mean) / self.d_std, (v - self.v_mean) / self.v_std], dim=-1)
 
-    def context(self, variant: str, d: torch.Tensor, v: torch.Tensor, fv_present: torch.Tensor, fv_range: torch.Tensor,
-                fv_range_rate: torch.Tensor, tl_phase: torch.Tensor, tl_elapsed: torch.Tensor, tod: torch.Tensor) -> torch.Tensor:
+    def context(
+        self,
+        variant: str,
+        d: torch.Tensor,
+        v: torch.Tensor,
+        fv_present: torch.Tensor,
+        fv_range: torch.Tensor,
+        fv_range_rate: torch.Tensor,
+        tl_phase: torch.Tensor,
+        tl_elapsed: torch.Tensor,
+        tod: torch.Tensor,
+    ) -> torch.Tensor:
         """Context features ``(..., context_size(variant))`` of a vehicle at distance ``d`` (m) to its
         stop line at speed ``v`` (m/s); inputs broadcast to one shape (phase as int codes, NaN
         range/elapsed where absent or without data). The dynamic blocks (FV, SL) come first."""
         d, v, fv_present, fv_range, fv_range_rate, tl_phase, tl_elapsed, tod = torch.broadcast_tensors(
-            d, v, fv_present, fv_range, fv_range_rate, tl_phase, tl_elapsed, tod)
+            d, v, fv_present, fv_range, fv_range_rate, tl_phase, tl_elapsed, tod
+        )
         static = self.behind_line(variant, self.context_static(variant, tl_phase, tl_elapsed, tod), d)
         return torch.cat([self.context_dynamic(variant, d, v, fv_present, fv_range, fv_range_rate), static], dim=-1)
 
-    def context_dynamic(self, variant: str, d: torch.Tensor, v: torch.Tensor, fv_present: torch.Tensor, fv_range: torch.Tensor,
-                        fv_range_rate: torch.Tensor) -> torch.Tensor:
+    def context_dynamic(
+        self,
+        variant: str,
+        d: torch.Tensor,
+        v: torch.Tensor,
+        fv_present: torch.Tensor,
+        fv_range: torch.Tensor,
+        fv_range_rate: torch.Tensor,
+    ) -> torch.Tensor:
         """The blocks that change with the vehicles' states, ``(..., dynamic_size(variant))``: FV (where
         the variant has it) and SL."""
-        return torch.cat([self.context_fv(variant, fv_present, fv_range, fv_range_rate), stop_line_feature(d, v)], dim=-1)
+        return torch.cat(
+            [self.context_fv(variant, fv_present, fv_range, fv_range_rate), stop_line_feature(d, v)], dim=-1
+        )
 
-    def context_fv(self, variant: str, fv_present: torch.Tensor, fv_range: torch.Tensor, fv_range_rate: torch.Tensor) -> torch.Tensor:
+    def context_fv(
+        self, variant: str, fv_present: torch.Tensor, fv_range: torch.Tensor, fv_range_rate: torch.Tensor
+    ) -> torch.Tensor:
         """The FV block of the context ``(..., 3)`` (``(..., 0)`` for variants without it)."""
         uses_fv = Variant.of(variant).reads_fv
         if not uses_fv:
@@ -189,7 +210,9 @@ class Normaliser:
         rr = torch.where(fv_present, (fv_range_rate - self.rr_mean) / self.rr_std, torch.zeros_like(fv_range_rate))
         return torch.stack([p, r, rr], dim=-1)
 
-    def context_static(self, variant: str, tl_phase: torch.Tensor, tl_elapsed: torch.Tensor, tod: torch.Tensor) -> torch.Tensor:
+    def context_static(
+        self, variant: str, tl_phase: torch.Tensor, tl_elapsed: torch.Tensor, tod: torch.Tensor
+    ) -> torch.Tensor:
         """The TL and TOD blocks ``(..., 6 + 2)`` or ``(..., 2)`` of a vehicle still before its stop
         line: known in advance over a whole forecast (through V2I), so a rollout computes them once and
         applies :meth:`behind_line` at every step."""
@@ -199,8 +222,11 @@ class Normaliser:
         if uses_tl:
             known = tl_phase <= int(Phase.R)
             onehot = [(tl_phase == int(ph)).to(tl_elapsed.dtype) for ph in Phase.known()]
-            el = torch.where(known, (torch.clamp(tl_elapsed, max=ELAPSED_CAP) - self.elapsed_mean) / self.elapsed_std,
-                             torch.zeros_like(tl_elapsed))
+            el = torch.where(
+                known,
+                (torch.clamp(tl_elapsed, max=ELAPSED_CAP) - self.elapsed_mean) / self.elapsed_std,
+                torch.zeros_like(tl_elapsed),
+            )
             parts += onehot + [el, (~known).to(tl_elapsed.dtype), torch.zeros_like(tl_elapsed)]
         angle = 2 * np.pi * tod / 24.0
         parts += [torch.sin(angle), torch.cos(angle)]
@@ -215,7 +241,7 @@ class Normaliser:
         of the action given the policy's inputs as its minimiser (see ``TrainConfig.signal_weight``)."""
         if not Variant.of(variant).reads_tl:
             return context.new_zeros(context.shape[:-1])
-        tl = context[..., dynamic_size(variant):dynamic_size(variant) + TL_FEATURES]  # G, Y, R, elapsed, ...
+        tl = context[..., dynamic_size(variant) : dynamic_size(variant) + TL_FEATURES]  # G, Y, R, elapsed, ...
         elapsed = tl[..., 3] * self.elapsed_std + self.elapsed_mean
         return tl[..., 1] + tl[..., 2] * (elapsed < RED_ONSET_S)
 
@@ -226,7 +252,7 @@ class Normaliser:
         if not Variant.of(variant).reads_tl:
             return static
         out = static.clone()
-        out[..., :TL_FEATURES - 1] = 0.0
+        out[..., : TL_FEATURES - 1] = 0.0
         out[..., TL_FEATURES - 1] = 1.0
         return out
 

@@ -112,14 +112,23 @@ def _sha256(path: Path) -> str:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
-def save_policy(net: PolicyNet, stem: str | os.PathLike, dt: float, fingerprint: str, metrics: dict | None = None) -> Path:
+def save_policy(
+    net: PolicyNet, stem: str | os.PathLike, dt: float, fingerprint: str, metrics: dict | None = None
+) -> Path:
     """Write ``<stem>.safetensors`` then ``<stem>.json`` (each atomically; the JSON names the weights' hash)."""
     stem = Path(stem)
     weights = stem.with_suffix(".safetensors")
     tensors = {k: v.detach().contiguous().clone() for k, v in net.state_dict().items()}
     atomic_write(weights, lambda tmp: save_file(tensors, tmp, metadata={"format_version": str(FORMAT_VERSION)}))
-    meta = {"format_version": FORMAT_VERSION, "config": net.config.to_dict(), "normaliser": net.normaliser.to_dict(),
-            "dt": dt, "training_fingerprint": fingerprint, "metrics": metrics or {}, "weights_sha256": _sha256(weights)}
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "config": net.config.to_dict(),
+        "normaliser": net.normaliser.to_dict(),
+        "dt": dt,
+        "training_fingerprint": fingerprint,
+        "metrics": metrics or {},
+        "weights_sha256": _sha256(weights),
+    }
     atomic_write(stem.with_suffix(".json"), lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=2)))
     return stem.with_suffix(".json")
 
@@ -143,12 +152,18 @@ def _config(raw, source: str) -> PolicyConfig:
     _check_keys(raw, PolicyConfig, "config", source, optional=False)
 
     def bad(name, rule):
-        return DataError("bad_model_file", f"config field {name!r} must be {rule}; got {short_repr(raw[name])}", source=source)
+        return DataError(
+            "bad_model_file", f"config field {name!r} must be {rule}; got {short_repr(raw[name])}", source=source
+        )
 
     for name, allowed in (("variant", VARIANTS), ("head", HEADS)):
         if not isinstance(raw[name], str) or raw[name] not in allowed:
             raise bad(name, f"one of {allowed}")
-    for name, (lo, hi) in (("components", COMPONENTS_RANGE), ("lstm_hidden", HIDDEN_RANGE), ("mlp_hidden", HIDDEN_RANGE)):
+    for name, (lo, hi) in (
+        ("components", COMPONENTS_RANGE),
+        ("lstm_hidden", HIDDEN_RANGE),
+        ("mlp_hidden", HIDDEN_RANGE),
+    ):
         if type(raw[name]) is not int or not lo <= raw[name] <= hi:
             raise bad(name, f"an integer in {lo}..{hi}")
     floor = as_float(raw["scale_floor"])
@@ -175,7 +190,9 @@ def _normaliser(raw, source: str) -> Normaliser:
         else:
             ok, rule = x is not None and abs(x) <= MAX_NORMALISER, f"a finite number of magnitude <= {MAX_NORMALISER}"
         if not ok:
-            raise DataError("bad_model_file", f"normaliser field {name!r} must be {rule}; got {short_repr(value)}", source=source)
+            raise DataError(
+                "bad_model_file", f"normaliser field {name!r} must be {rule}; got {short_repr(value)}", source=source
+            )
         values[name] = x
     return Normaliser(**values)
 
@@ -187,15 +204,21 @@ def _read(stem: Path) -> tuple[dict, PolicyConfig, Normaliser]:
     meta = read_model_json(path)
     version = meta.get("format_version") if isinstance(meta, dict) else None
     if type(version) is not int or version != FORMAT_VERSION:
-        raise DataError("bad_model_file", f"format version {short_repr(version)} is not {FORMAT_VERSION}", source=source)
+        raise DataError(
+            "bad_model_file", f"format version {short_repr(version)} is not {FORMAT_VERSION}", source=source
+        )
     for key in ("config", "normaliser", "dt", "weights_sha256"):
         if key not in meta:
             raise DataError("bad_model_file", f"config lacks {key!r}", source=source)
     dt = as_float(meta["dt"])
     if dt is None or not 0 < dt < math.inf:
-        raise DataError("bad_model_file", f"'dt' must be a finite number > 0 s; got {short_repr(meta['dt'])}", source=source)
+        raise DataError(
+            "bad_model_file", f"'dt' must be a finite number > 0 s; got {short_repr(meta['dt'])}", source=source
+        )
     if not isinstance(meta["weights_sha256"], str):
-        raise DataError("bad_model_file", f"'weights_sha256' is not a string: {short_repr(meta['weights_sha256'])}", source=source)
+        raise DataError(
+            "bad_model_file", f"'weights_sha256' is not a string: {short_repr(meta['weights_sha256'])}", source=source
+        )
     return meta, _config(meta["config"], source), _normaliser(meta["normaliser"], source)
 
 
@@ -215,11 +238,17 @@ def _check_header(weights: Path, expected: dict[str, tuple[int, ...]]) -> None:
         raise DataError("bad_model_file", f"cannot read safetensors: {one_line(exc)}", source=source) from exc
     if set(got) != set(expected):
         names = sorted(set(expected) ^ set(got))
-        raise DataError("bad_model_file", f"tensors do not fit the architecture in the config ({short_repr(names)})", source=source)
+        raise DataError(
+            "bad_model_file", f"tensors do not fit the architecture in the config ({short_repr(names)})", source=source
+        )
     for name, shape in expected.items():
         if got[name] != (shape, WEIGHT_DTYPE):
-            raise DataError("bad_model_file", f"tensors do not fit the architecture in the config ({name!r} is "
-                            f"{got[name][1]} {short_repr(got[name][0])}, expected {WEIGHT_DTYPE} {shape})", source=source)
+            raise DataError(
+                "bad_model_file",
+                f"tensors do not fit the architecture in the config ({name!r} is "
+                f"{got[name][1]} {short_repr(got[name][0])}, expected {WEIGHT_DTYPE} {shape})",
+                source=source,
+            )
 
 
 def load_policy(stem: str | os.PathLike) -> tuple[PolicyNet, dict]:
@@ -232,8 +261,11 @@ def load_policy(stem: str | os.PathLike) -> tuple[PolicyNet, dict]:
     if not weights.is_file():
         raise DataError("bad_model_file", "weights file not found", source=source)
     if _sha256(weights) != meta["weights_sha256"]:
-        raise DataError("bad_model_file", "weights do not match the hash in the config (corrupt, truncated or "
-                        "from another model)", source=source)
+        raise DataError(
+            "bad_model_file",
+            "weights do not match the hash in the config (corrupt, truncated or from another model)",
+            source=source,
+        )
     with torch.device("meta"):  # shapes only, no data
         expected = {k: tuple(v.shape) for k, v in PolicyNet(config, normaliser).state_dict().items()}
     _check_header(weights, expected)
@@ -243,8 +275,11 @@ def load_policy(stem: str | os.PathLike) -> tuple[PolicyNet, dict]:
         raise DataError("bad_model_file", f"cannot read safetensors: {one_line(exc)}", source=source) from exc
     for name, t in tensors.items():
         if not bool((t.abs() <= MAX_ABS_WEIGHT).all()):  # False for NaN and inf too
-            raise DataError("bad_model_file", f"tensor {name!r} holds a value that is not finite or exceeds "
-                            f"{MAX_ABS_WEIGHT:g} in magnitude", source=source)
+            raise DataError(
+                "bad_model_file",
+                f"tensor {name!r} holds a value that is not finite or exceeds {MAX_ABS_WEIGHT:g} in magnitude",
+                source=source,
+            )
     with torch.random.fork_rng(devices=[]):  # the random initialisation is overwritten: leave the caller's stream alone
         net = PolicyNet(config, normaliser)
     net.load_state_dict(tensors)

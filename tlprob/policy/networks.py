@@ -48,9 +48,13 @@ class PolicyConfig:
         if self.head not in HEADS:
             raise ValueError(f"The 'head' parameter of PolicyConfig must be one of {HEADS}. Got {self.head!r} instead.")
         if self.components < 1 or (self.head == "mdn" and self.components < 2):
-            raise ValueError(f"The 'components' parameter of PolicyConfig must be >= 2 for an MDN. Got {self.components!r} instead.")
+            raise ValueError(
+                f"The 'components' parameter of PolicyConfig must be >= 2 for an MDN. Got {self.components!r} instead."
+            )
         if not self.scale_floor > 0:
-            raise ValueError(f"The 'scale_floor' parameter of PolicyConfig must be > 0. Got {self.scale_floor!r} instead.")
+            raise ValueError(
+                f"The 'scale_floor' parameter of PolicyConfig must be > 0. Got {self.scale_floor!r} instead."
+            )
 
     @property
     def name(self) -> str:
@@ -76,8 +80,12 @@ class PolicyNet(nn.Module):
         self.lstm = nn.LSTM(2, config.lstm_hidden, num_layers=2, batch_first=True)
         n_out = 3 * config.components if config.head == "mdn" else 1
         self.mlp = nn.Sequential(
-            nn.Linear(config.lstm_hidden + context_size(config.variant), config.mlp_hidden), nn.SiLU(),
-            nn.Linear(config.mlp_hidden, config.mlp_hidden), nn.SiLU(), nn.Linear(config.mlp_hidden, n_out))
+            nn.Linear(config.lstm_hidden + context_size(config.variant), config.mlp_hidden),
+            nn.SiLU(),
+            nn.Linear(config.mlp_hidden, config.mlp_hidden),
+            nn.SiLU(),
+            nn.Linear(config.mlp_hidden, n_out),
+        )
 
     # ---------------------------------------------------------------- encoder
     def encode(self, states: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
@@ -96,9 +104,14 @@ class PolicyNet(nn.Module):
         ``[d (m), v (m/s)]`` as they are: the state normalisation is folded into its weights."""
         H = self.config.lstm_hidden
         scale = torch.ones(4 * H)
-        scale[2 * H:3 * H] = 2.0
-        layers = [(torch.cat([getattr(self.lstm, f"weight_ih_l{k}"), getattr(self.lstm, f"weight_hh_l{k}")], 1).T * scale,
-                   (getattr(self.lstm, f"bias_ih_l{k}") + getattr(self.lstm, f"bias_hh_l{k}")) * scale) for k in range(2)]
+        scale[2 * H : 3 * H] = 2.0
+        layers = [
+            (
+                torch.cat([getattr(self.lstm, f"weight_ih_l{k}"), getattr(self.lstm, f"weight_hh_l{k}")], 1).T * scale,
+                (getattr(self.lstm, f"bias_ih_l{k}") + getattr(self.lstm, f"bias_hh_l{k}")) * scale,
+            )
+            for k in range(2)
+        ]
         if raw_state:
             n = self.normaliser
             W, b = layers[0]
@@ -121,19 +134,22 @@ class PolicyNet(nn.Module):
         hs, cs = [], []
         H = self.config.lstm_hidden
         for layer, (W, b) in enumerate(fused or self.fused_lstm()):
-            gates = torch.addmm(b, torch.cat([x, h_prev[layer]], -1).reshape(-1, W.shape[0]), W).reshape(x.shape[:-1] + (4 * H,))
+            gates = torch.addmm(b, torch.cat([x, h_prev[layer]], -1).reshape(-1, W.shape[0]), W).reshape(
+                x.shape[:-1] + (4 * H,)
+            )
             act = torch.sigmoid(gates)  # σ(i), σ(f), σ(2g), σ(o)
             i = act[..., :H]  # c = f·c + i·tanh(g), tanh(g) = 2σ(2g) - 1
-            c = torch.addcmul(act[..., H:2 * H] * c_prev[layer], i, act[..., 2 * H:3 * H], value=2.0) - i
-            h = act[..., 3 * H:] * torch.tanh(c)
+            c = torch.addcmul(act[..., H : 2 * H] * c_prev[layer], i, act[..., 2 * H : 3 * H], value=2.0) - i
+            h = act[..., 3 * H :] * torch.tanh(c)
             hs.append(h)
             cs.append(c)
             x = h
         return x, (hs, cs)
 
     # ---------------------------------------------------------------- heads
-    def head(self, h: torch.Tensor, context: torch.Tensor | None = None, projected: torch.Tensor | None = None,
-             weights=None) -> dict[str, torch.Tensor]:
+    def head(
+        self, h: torch.Tensor, context: torch.Tensor | None = None, projected: torch.Tensor | None = None, weights=None
+    ) -> dict[str, torch.Tensor]:
         """Head outputs in SI units from top-layer LSTM outputs ``(..., H)`` and context ``(..., C)``.
 
         A rollout may pass ``projected`` instead of ``context``: the context's share of the first layer
@@ -148,13 +164,17 @@ class PolicyNet(nn.Module):
         if projected is None:
             z = F.linear(torch.cat([h, context], dim=-1), w1, b1)
         else:
-            z = F.linear(h, w1[:, :self.config.lstm_hidden]) + projected
+            z = F.linear(h, w1[:, : self.config.lstm_hidden]) + projected
         z = F.silu(F.linear(F.silu(z), w2, b2))
         out = F.linear(z, w3, b3)  # the output standardisation is folded into (w3, b3)
         if self.config.head == "det":
             return {"accel": out[..., 0]}
         logits, loc, raw_scale = out.chunk(3, dim=-1)
-        return {"logits": logits, "loc": loc, "scale": self.config.scale_floor + self.normaliser.a_std * F.softplus(raw_scale)}
+        return {
+            "logits": logits,
+            "loc": loc,
+            "scale": self.config.scale_floor + self.normaliser.a_std * F.softplus(raw_scale),
+        }
 
     def project_context(self, context: torch.Tensor, first: int = 0, bias: bool = True, weights=None) -> torch.Tensor:
         """The share ``(..., mlp_hidden)`` of context features ``first .. first + C`` (``context`` is
@@ -163,7 +183,7 @@ class PolicyNet(nn.Module):
         when a rollout has them at hand."""
         w1, b1 = (weights or self._head_weights())[0]
         start = self.config.lstm_hidden + first
-        return F.linear(context, w1[:, start:start + context.shape[-1]], b1 if bias else None)
+        return F.linear(context, w1[:, start : start + context.shape[-1]], b1 if bias else None)
 
     def head_weights(self):
         """The head's layers ``((w1, b1), (w2, b2), (w3, b3))`` with the action de-standardisation folded in."""
@@ -187,17 +207,18 @@ class PolicyNet(nn.Module):
         else:
             K = self.config.components
             gain = torch.ones(3 * K)
-            gain[K:2 * K] = n.a_std
+            gain[K : 2 * K] = n.a_std
             shift = torch.zeros(3 * K)
-            shift[K:2 * K] = n.a_mean
+            shift[K : 2 * K] = n.a_mean
             w3, b3 = w3 * gain[:, None], b3 * gain + shift
         weights = ((lin[0].weight, lin[0].bias), (lin[1].weight, lin[1].bias), (w3, b3))
         if cacheable:
             self._head_cache = (key, weights)
         return weights
 
-    def distribution(self, h: torch.Tensor, context: torch.Tensor | None = None, projected: torch.Tensor | None = None,
-                     weights=None) -> dist.Distribution:
+    def distribution(
+        self, h: torch.Tensor, context: torch.Tensor | None = None, projected: torch.Tensor | None = None, weights=None
+    ) -> dist.Distribution:
         """The action prior: a Gaussian mixture (MDN) or a point mass at the most probable action (MLP);
         arguments as for :meth:`head`."""
         out = self.head(h, context, projected, weights)
@@ -215,4 +236,3 @@ class PolicyNet(nn.Module):
         if self.config.head == "det":
             return out["accel"]
         return (F.softmax(out["logits"], dim=-1) * out["loc"]).sum(-1)
-

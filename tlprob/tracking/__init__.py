@@ -15,5 +15,18 @@ from tlprob.tracking.models import TrackerParams
 from tlprob.tracking.pipeline import TrackingReport, estimate_params, track, track_corpus
 from tlprob.tracking.savgol import SavgolChoice, savgol_column, select_savgol
 
-__all__ = ["OnlineTracker", "SavgolChoice", "TrackResult", "TrackerParams", "TrackingReport", "estimate_params",
-           "nees_test", "rmse_table", "run_track", "savgol_column", "select_savgol", "track", "track_corpus"]
+__all__ = [
+    "OnlineTracker",
+    "SavgolChoice",
+    "TrackResult",
+    "TrackerParams",
+    "TrackingReport",
+    "estimate_params",
+    "nees_test",
+    "rmse_table",
+    "run_track",
+    "savgol_column",
+    "select_savgol",
+    "track",
+    "track_corpus",
+]

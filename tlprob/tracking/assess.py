@@ -58,7 +58,9 @@ def nees(tracked: pd.DataFrame) -> dict[str, np.ndarray]:
         every row, and ``lead`` (r, ṙ; 2 dof) for rows with a front vehicle.
     """
     truth = tracked[["d_true", "v_true"]].to_numpy(float)
-    truth = np.column_stack([truth, tracked["a_true"].to_numpy(float) if "a_true" in tracked else np.full(len(truth), np.nan)])
+    truth = np.column_stack(
+        [truth, tracked["a_true"].to_numpy(float) if "a_true" in tracked else np.full(len(truth), np.nan)]
+    )
     e = truth - tracked[["d_filt", "v_filt", "a_filt"]].to_numpy(float)
     P = _cov(tracked, EGO_COV, 3)
     out = {"ego_dv": np.einsum("ni,nij,nj->n", e[:, :2], np.linalg.inv(P[:, :2, :2]), e[:, :2])}
@@ -66,8 +68,9 @@ def nees(tracked: pd.DataFrame) -> dict[str, np.ndarray]:
         out["ego_dva"] = np.einsum("ni,nij,nj->n", e, np.linalg.inv(P), e)
     m = tracked["fv_present"].to_numpy()
     lead = tracked.loc[m]
-    el = (lead[["fv_range_true", "fv_range_rate_true"]].to_numpy(float)
-          - lead[["fv_range_filt", "fv_range_rate_filt"]].to_numpy(float))
+    el = lead[["fv_range_true", "fv_range_rate_true"]].to_numpy(float) - lead[
+        ["fv_range_filt", "fv_range_rate_filt"]
+    ].to_numpy(float)
     Pl = _cov(lead, LEAD_COV, 2)
     out["lead"] = np.einsum("ni,nij,nj->n", el, np.linalg.inv(Pl), el)
     return out
@@ -98,6 +101,16 @@ def nees_test(tracked: pd.DataFrame, seed: int = 0, draws: int = 20) -> pd.DataF
         n = len(positions)
         lo, hi = chi2.ppf([0.025, 0.975], dof * n) / n
         means = np.array([values[name][[p[rng.integers(len(p))] for p in positions]].mean() for _ in range(draws)])
-        rows.append({"state": name, "dof": dof, "N": n, "band_low": lo, "band_high": hi, "anees": float(means.mean()),
-                     "share_in_band": float(np.mean((means >= lo) & (means <= hi))), "anees_all_rows": float(values[name].mean())})
+        rows.append(
+            {
+                "state": name,
+                "dof": dof,
+                "N": n,
+                "band_low": lo,
+                "band_high": hi,
+                "anees": float(means.mean()),
+                "share_in_band": float(np.mean((means >= lo) & (means <= hi))),
+                "anees_all_rows": float(values[name].mean()),
+            }
+        )
     return pd.DataFrame(rows).set_index("state")

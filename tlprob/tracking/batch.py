@@ -14,6 +14,7 @@ from scipy.special import log_ndtr
 from tlprob.tracking.kalman import TrackResult, check_measurements, project
 from tlprob.tracking.models import StateSpace, censored_pseudo_measurement
 
+
 def _transitions(model: StateSpace, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``F, Q`` (B, dim, dim) for a vector of step lengths (cached per distinct step)."""
     uniq, inverse = np.unique(np.round(dt, 6), return_inverse=True)
@@ -59,8 +60,12 @@ def _filter_batch(model: StateSpace, t: np.ndarray, z: np.ndarray, valid: np.nda
                 if j == 1 and model.censor is not None:
                     cens = has & (zj <= model.censor)
                     if cens.any():
-                        zc, rc, informative = censored_pseudo_measurement(x[:, 1], P[:, 1, 1], model.censor, model.sigmas[1])
-                        loglik += np.where(cens, log_ndtr((model.censor - x[:, 1]) / np.sqrt(P[:, 1, 1] + sig2[1])), 0.0)
+                        zc, rc, informative = censored_pseudo_measurement(
+                            x[:, 1], P[:, 1, 1], model.censor, model.sigmas[1]
+                        )
+                        loglik += np.where(
+                            cens, log_ndtr((model.censor - x[:, 1]) / np.sqrt(P[:, 1, 1] + sig2[1])), 0.0
+                        )
                         value = np.where(cens, zc, value)
                         r = np.where(cens, np.where(informative, rc, 1.0), r)
                         use = np.where(cens, informative, use)
@@ -73,14 +78,19 @@ def _filter_batch(model: StateSpace, t: np.ndarray, z: np.ndarray, valid: np.nda
                 S = PH @ h + r  # S = HPH' + R
                 outlier = plain & (y * y > model.gate**2 * S) & ((streak[:, j] == 0) if j > 0 else True)
                 rejected[:, k, j] = outlier
-                streak[:, j] = np.where(has & ~cens if j == 1 and model.censor is not None else has,
-                                        np.where(outlier, streak[:, j] + 1, 0), streak[:, j])
+                streak[:, j] = np.where(
+                    has & ~cens if j == 1 and model.censor is not None else has,
+                    np.where(outlier, streak[:, j] + 1, 0),
+                    streak[:, j],
+                )
                 use &= ~outlier
                 loglik += np.where(plain & use, -0.5 * (np.log(2 * np.pi * S) + y * y / S), 0.0)
                 K = PH / S[:, None]  # K = PH'/S
                 x = np.where(use[:, None], x + K * y[:, None], x)
                 IKH = eye - K[:, :, None] * h[None, None, :]  # I - KH
-                P_new = IKH @ P @ IKH.transpose(0, 2, 1) + r[:, None, None] * K[:, :, None] * K[:, None, :]  # Joseph form
+                P_new = (
+                    IKH @ P @ IKH.transpose(0, 2, 1) + r[:, None, None] * K[:, :, None] * K[:, None, :]
+                )  # Joseph form
                 P = np.where(use[:, None, None], P_new, P)
             restart = act & (streak[:, 0] >= model.reinit_after)
             if restart.any():
@@ -116,8 +126,14 @@ def _smooth_batch(model: StateSpace, xs, Ps, Fs, Qs, valid, start):
     return x_s, P_s
 
 
-def run_tracks(model: StateSpace, times: list[np.ndarray], z: list[np.ndarray], smooth: bool = True,
-               batch_size: int = 512, progress=None) -> list[TrackResult]:
+def run_tracks(
+    model: StateSpace,
+    times: list[np.ndarray],
+    z: list[np.ndarray],
+    smooth: bool = True,
+    batch_size: int = 512,
+    progress=None,
+) -> list[TrackResult]:
     """Filter (and smooth) many tracks; the same results as :func:`run_track` on each.
 
     Args:
@@ -132,7 +148,7 @@ def run_tracks(model: StateSpace, times: list[np.ndarray], z: list[np.ndarray], 
     order = np.argsort([len(tt) for tt in times], kind="stable")
     results: list[TrackResult | None] = [None] * len(times)
     for lo in range(0, len(order), batch_size):
-        idx = order[lo:lo + batch_size]
+        idx = order[lo : lo + batch_size]
         L = max(len(times[i]) for i in idx)
         B = len(idx)
         t = np.zeros((B, L))
@@ -148,8 +164,15 @@ def run_tracks(model: StateSpace, times: list[np.ndarray], z: list[np.ndarray], 
             x_s, P_s = xs, Ps
         for b, i in enumerate(idx):
             n = len(times[i])
-            results[i] = TrackResult(project(xs[b, :n], model), Ps[b, :n], project(x_s[b, :n], model), P_s[b, :n],
-                                     rej[b, :n], start[b, :n], float(ll[b]))
+            results[i] = TrackResult(
+                project(xs[b, :n], model),
+                Ps[b, :n],
+                project(x_s[b, :n], model),
+                P_s[b, :n],
+                rej[b, :n],
+                start[b, :n],
+                float(ll[b]),
+            )
         if progress is not None:
             progress.update(int(valid.sum()))
     return results

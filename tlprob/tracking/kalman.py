@@ -25,6 +25,7 @@ from scipy.special import log_ndtr
 from tlprob.errors import DataError
 from tlprob.tracking.models import StateSpace, TrackerParams, censored_pseudo_measurement
 
+
 @dataclass
 class TrackResult:
     """Estimates of one track of n steps.
@@ -54,8 +55,9 @@ def check_measurements(times: np.ndarray, z: np.ndarray, source: str = "track") 
     back = np.flatnonzero(np.diff(times) <= 0)
     if back.size:
         k = int(back[0]) + 1
-        raise DataError("time_not_increasing", f"time goes from {times[k - 1]} to {times[k]} s", source=source, row=k,
-                        column="time")
+        raise DataError(
+            "time_not_increasing", f"time goes from {times[k - 1]} to {times[k]} s", source=source, row=k, column="time"
+        )
     bad = np.argwhere(np.isinf(z))
     if bad.size:
         raise DataError("out_of_range", "a measurement is infinite", source=source, row=int(bad[0, 0]))
@@ -69,8 +71,9 @@ def _start(model: StateSpace, z: np.ndarray) -> KalmanFilter:
     return kf
 
 
-def _step(kf: KalmanFilter, model: StateSpace, F: np.ndarray, Q: np.ndarray, z: np.ndarray,
-          streak: np.ndarray) -> tuple[np.ndarray, float]:
+def _step(
+    kf: KalmanFilter, model: StateSpace, F: np.ndarray, Q: np.ndarray, z: np.ndarray, streak: np.ndarray
+) -> tuple[np.ndarray, float]:
     """Predict with ``F, Q``, then update with each measured component of ``z`` in turn.
 
     Args:
@@ -87,7 +90,7 @@ def _step(kf: KalmanFilter, model: StateSpace, F: np.ndarray, Q: np.ndarray, z: 
     for j in range(3):
         if not (np.isfinite(z[j]) and np.isfinite(model.sigmas[j])):
             continue
-        H, r = model.H[j:j + 1], model.sigmas[j] ** 2
+        H, r = model.H[j : j + 1], model.sigmas[j] ** 2
         if j == 1 and model.censor is not None and z[j] <= model.censor:
             zc, rc, informative = censored_pseudo_measurement(kf.x[1, 0], kf.P[1, 1], model.censor, model.sigmas[1])
             loglik += float(log_ndtr((model.censor - kf.x[1, 0]) / np.sqrt(kf.P[1, 1] + r)))
@@ -203,8 +206,16 @@ class OnlineTracker:
         """(3, 3) covariance of :attr:`lead_mean` (SI units), a copy; None while no front vehicle is detected."""
         return None if self._lead_kf is None else self._lead_kf.P.copy()
 
-    def update(self, t: float, d: float | None = None, v: float | None = None, a: float | None = None,
-               fv_range: float | None = None, fv_range_rate: float | None = None, fv_id: int | None = None) -> "OnlineTracker":
+    def update(
+        self,
+        t: float,
+        d: float | None = None,
+        v: float | None = None,
+        a: float | None = None,
+        fv_range: float | None = None,
+        fv_range_rate: float | None = None,
+        fv_id: int | None = None,
+    ) -> OnlineTracker:
         """Take the measurements of time ``t`` (s); ``None`` marks a component not measured.
 
         ``fv_range is None`` means no front vehicle is detected. Raises :class:`DataError` for NaN
@@ -213,15 +224,22 @@ class OnlineTracker:
         values = {"d": d, "v": v, "a": a, "fv_range": fv_range, "fv_range_rate": fv_range_rate}
         for name, x in values.items():
             if x is not None and not np.isfinite(x):
-                raise DataError("nan" if np.isnan(x) else "out_of_range", f"{name}={x} is not a number; pass None "
-                                "for a component that was not measured", source="OnlineTracker", column=name)
+                raise DataError(
+                    "nan" if np.isnan(x) else "out_of_range",
+                    f"{name}={x} is not a number; pass None for a component that was not measured",
+                    source="OnlineTracker",
+                    column=name,
+                )
         if v is not None and v < 0:
             raise DataError("negative_speed", f"speed {v} m/s is below 0", source="OnlineTracker", column="v")
         if fv_range is not None and fv_range <= 0:
-            raise DataError("out_of_range", f"range {fv_range} m must be > 0", source="OnlineTracker", column="fv_range")
+            raise DataError(
+                "out_of_range", f"range {fv_range} m must be > 0", source="OnlineTracker", column="fv_range"
+            )
         if self._t is not None and t <= self._t:
-            raise DataError("time_not_increasing", f"time {t} s is not after {self._t} s", source="OnlineTracker",
-                            column="time")
+            raise DataError(
+                "time_not_increasing", f"time {t} s is not after {self._t} s", source="OnlineTracker", column="time"
+            )
         dt = None if self._t is None else t - self._t
         self._t = t
         nan = np.nan
@@ -235,12 +253,19 @@ class OnlineTracker:
             if new_target and self._lead_kf is not None:
                 self.restarts["lead"] += 1
             self._lead_id = fv_id
-            self._lead_kf = self._advance("lead", self._lead, None if new_target else self._lead_kf, dt, lead_z,
-                                       ("fv_range", "fv_range_rate", None))
+            self._lead_kf = self._advance(
+                "lead",
+                self._lead,
+                None if new_target else self._lead_kf,
+                dt,
+                lead_z,
+                ("fv_range", "fv_range_rate", None),
+            )
         return self
 
-    def _advance(self, key: str, model: StateSpace, kf: KalmanFilter | None, dt: float | None, z: np.ndarray,
-                 names: tuple) -> KalmanFilter:
+    def _advance(
+        self, key: str, model: StateSpace, kf: KalmanFilter | None, dt: float | None, z: np.ndarray, names: tuple
+    ) -> KalmanFilter:
         if kf is None or dt is None:
             self._streak[key][:] = 0
             return _start(model, z)

@@ -98,26 +98,45 @@ class TrackerParams:
         """JSON-ready dict of the fields; ``TrackerParams(**d)`` is the inverse."""
         return asdict(self)
 
-    def ego(self) -> "StateSpace":
+    def ego(self) -> StateSpace:
         """The ego tracker's :class:`StateSpace`: ``[d, v, a]`` (and the GPS bias ``b``) with ``d' = -v``;
         GPS/IMU sigmas, censored speed kept >= 0."""
-        return StateSpace(sign=-1.0, tau=self.ego_tau, accel_sigma=self.ego_accel_sigma, rate_noise=self.ego_rate_noise,
-                     sigmas=(self.d_sigma, self.v_sigma, self.a_sigma), gate=self.gate, reinit_after=self.reinit_after,
-                     censor=self.censor_speed, init_accel_sigma=self.init_accel_sigma, nonnegative_rate=True,
-                     bias_sigma=self.gps_bias_sigma, bias_tau=self.gps_bias_tau)
+        return StateSpace(
+            sign=-1.0,
+            tau=self.ego_tau,
+            accel_sigma=self.ego_accel_sigma,
+            rate_noise=self.ego_rate_noise,
+            sigmas=(self.d_sigma, self.v_sigma, self.a_sigma),
+            gate=self.gate,
+            reinit_after=self.reinit_after,
+            censor=self.censor_speed,
+            init_accel_sigma=self.init_accel_sigma,
+            nonnegative_rate=True,
+            bias_sigma=self.gps_bias_sigma,
+            bias_tau=self.gps_bias_tau,
+        )
 
-    def lead(self) -> "StateSpace":
-        """The lead tracker's :class:`StateSpace`: ``[r, ṙ, a_r]`` with ``r' = ṙ``; radar range and range rate, a_r unmeasured."""
-        return StateSpace(sign=1.0, tau=self.lead_tau, accel_sigma=self.lead_accel_sigma, rate_noise=self.lead_rate_noise,
-                     sigmas=(self.range_sigma, self.range_rate_sigma, np.inf), gate=self.gate,
-                     reinit_after=self.lead_reinit_after, censor=None, init_accel_sigma=self.init_accel_sigma,
-                     nonnegative_rate=False)
+    def lead(self) -> StateSpace:
+        """The lead tracker's :class:`StateSpace`: ``[r, ṙ, a_r]`` with ``r' = ṙ``; radar range and range rate
+        measured, a_r not."""
+        return StateSpace(
+            sign=1.0,
+            tau=self.lead_tau,
+            accel_sigma=self.lead_accel_sigma,
+            rate_noise=self.lead_rate_noise,
+            sigmas=(self.range_sigma, self.range_rate_sigma, np.inf),
+            gate=self.gate,
+            reinit_after=self.lead_reinit_after,
+            censor=None,
+            init_accel_sigma=self.init_accel_sigma,
+            nonnegative_rate=False,
+        )
 
 
 @dataclass(frozen=True)
 class StateSpace:
-    """One tracker's linear-Gaussian state-space model: ``x = [p, p', a]`` with ``dp/dt = sign · v``, and with ``bias_sigma > 0`` a
-    fourth component, a Gauss-Markov bias of the measured position (``z_p = p + b + e``).
+    """One tracker's linear-Gaussian state-space model: ``x = [p, p', a]`` with ``dp/dt = sign · v``,
+    and with ``bias_sigma > 0`` a fourth component, a Gauss-Markov bias of the measured position (``z_p = p + b + e``).
 
     Attributes:
         sign: -1 for the ego (d shrinks as it drives), +1 for the lead range.
@@ -155,18 +174,20 @@ class StateSpace:
         dt = round(float(dt), 6)
         if self.dim == 3:
             return _singer(dt, self.sign, self.tau, self.accel_sigma, self.rate_noise)
-        return _singer_with_bias(dt, self.sign, self.tau, self.accel_sigma, self.rate_noise, self.bias_sigma, self.bias_tau)
+        return _singer_with_bias(
+            dt, self.sign, self.tau, self.accel_sigma, self.rate_noise, self.bias_sigma, self.bias_tau
+        )
 
     def initial(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """State mean (dim,) and covariance (dim, dim) of a new track from a measurement ``z`` (3,) (NaN:
         missing). With the bias, a measured position ``z_p`` gives ``p = z_p - b`` with ``b`` at its
         stationary prior: ``var p = sigma_p² + bias_sigma²``, ``cov(p, b) = -bias_sigma²``."""
         x = np.where(np.isfinite(z), z, 0.0)
-        var = np.array([self.sigmas[0] ** 2, self.sigmas[1] ** 2, self.init_accel_sigma ** 2])
+        var = np.array([self.sigmas[0] ** 2, self.sigmas[1] ** 2, self.init_accel_sigma**2])
         if np.isfinite(self.sigmas[2]) and np.isfinite(z[2]):
             var[2] = self.sigmas[2] ** 2
         if not np.isfinite(z[1]):
-            var[1] = 10.0 ** 2
+            var[1] = 10.0**2
         if self.dim == 3:
             return x, np.diag(var)
         b2 = self.bias_sigma**2
@@ -187,8 +208,9 @@ def _rows(dim: int) -> np.ndarray:
 
 
 @lru_cache(maxsize=4096)
-def _singer_with_bias(dt: float, sign: float, tau: float, sigma: float, rate_noise: float, bias_sigma: float,
-                      bias_tau: float) -> tuple[np.ndarray, np.ndarray]:
+def _singer_with_bias(
+    dt: float, sign: float, tau: float, sigma: float, rate_noise: float, bias_sigma: float, bias_tau: float
+) -> tuple[np.ndarray, np.ndarray]:
     """``F, Q`` (4, 4): the Singer blocks of :func:`_singer` and the bias's ``exp(-dt/bias_tau)``,
     ``bias_sigma²(1 - exp(-2dt/bias_tau))`` (exact for any step)."""
     f = np.exp(-dt / bias_tau)
@@ -246,8 +268,9 @@ def _singer_closed_form(h, s, tau, sigma, rate_noise):
     return F, Q
 
 
-def censored_pseudo_measurement(mean: np.ndarray, var: np.ndarray, threshold: float, sigma: float
-                                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def censored_pseudo_measurement(
+    mean: np.ndarray, var: np.ndarray, threshold: float, sigma: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Equivalent Gaussian measurement of a censored reading ``v + e <= threshold``.
 
     Moment matching of the posterior ``N(v; mean, var) · Φ((threshold - v) / sigma)`` (the probit

@@ -63,11 +63,15 @@ class TrackingReport:
 
     def __str__(self) -> str:
         out = ", ".join(f"{k}: {v}" for k, v in self.outliers.items())
-        return (f"{self.ego_tracks} ego and {self.lead_tracks} lead tracks; outliers rejected ({out}); "
-                f"{self.ego_restarts} ego and {self.lead_restarts} lead re-initialisations")
+        return (
+            f"{self.ego_tracks} ego and {self.lead_tracks} lead tracks; outliers rejected ({out}); "
+            f"{self.ego_restarts} ego and {self.lead_restarts} lead re-initialisations"
+        )
 
 
-def track(corpus: Corpus, params: TrackerParams = TrackerParams(), progress: bool = True) -> tuple[Corpus, TrackingReport]:
+def track(
+    corpus: Corpus, params: TrackerParams = TrackerParams(), progress: bool = True
+) -> tuple[Corpus, TrackingReport]:
     """The corpus with its tracks filtered and smoothed (:func:`track_corpus`), meta noting the tracker."""
     tracks, report = track_corpus(corpus.tracks, params, progress=progress)
     meta = dict(corpus.meta) | {"tracker": params.to_dict(), "tracking_report": str(report)}
@@ -83,8 +87,9 @@ def lead_segments(tracks: pd.DataFrame) -> list[np.ndarray]:
     return [seg for seg in np.split(np.arange(len(tracks)), breaks) if present[seg[0]]]
 
 
-def track_corpus(tracks: pd.DataFrame, params: TrackerParams = TrackerParams(), progress: bool = True,
-                 smooth: bool = True) -> tuple[pd.DataFrame, TrackingReport]:
+def track_corpus(
+    tracks: pd.DataFrame, params: TrackerParams = TrackerParams(), progress: bool = True, smooth: bool = True
+) -> tuple[pd.DataFrame, TrackingReport]:
     """Filter and smooth every trip (ego) and every lead track of a canonical tracks table.
 
     Args:
@@ -99,8 +104,13 @@ def track_corpus(tracks: pd.DataFrame, params: TrackerParams = TrackerParams(), 
     report = TrackingReport(outliers={"d": 0, "v": 0, "a": 0, "fv_range": 0, "fv_range_rate": 0})
     time = tracks["time"].to_numpy(float)
     present = tracks["fv_present"].to_numpy()
-    bar = tqdm(total=len(tracks) + int(present.sum()), desc="tracking (ego + lead)", unit="sample", unit_scale=True,
-               disable=not progress)
+    bar = tqdm(
+        total=len(tracks) + int(present.sum()),
+        desc="tracking (ego + lead)",
+        unit="sample",
+        unit_scale=True,
+        disable=not progress,
+    )
 
     trips = list(tracks.groupby("trip_id", sort=False).indices.values())
     a = tracks["a"].to_numpy(float) if "a" in tracks else np.full(len(tracks), np.nan)
@@ -124,8 +134,9 @@ def track_corpus(tracks: pd.DataFrame, params: TrackerParams = TrackerParams(), 
         out[f"cov_filt_{name}"] = cov[:, k]
 
     segs = lead_segments(tracks)
-    zlead = np.column_stack([tracks["fv_range"].to_numpy(float), tracks["fv_range_rate"].to_numpy(float),
-                             np.full(len(tracks), np.nan)])
+    zlead = np.column_stack(
+        [tracks["fv_range"].to_numpy(float), tracks["fv_range_rate"].to_numpy(float), np.full(len(tracks), np.nan)]
+    )
     res = run_tracks(params.lead(), [time[s] for s in segs], [zlead[s] for s in segs], smooth=smooth, progress=bar)
     lf, ls = np.full((len(tracks), 3), np.nan), np.full((len(tracks), 3), np.nan)
     lcov = np.full((len(tracks), 3), np.nan)
@@ -152,8 +163,14 @@ LEAD_PROCESS, LEAD_SENSORS = ("lead_tau", "lead_accel_sigma", "lead_rate_noise")
 EGO_FIT, LEAD_FIT = EGO_PROCESS + EGO_SENSORS + tuple(BIAS_START), LEAD_PROCESS + LEAD_SENSORS
 
 
-def estimate_params(tracks: pd.DataFrame, params: TrackerParams = TrackerParams(), max_tracks: int = 400,
-                    seed: int = 0, fit_measurement: bool = True, only: tuple[str, ...] | None = None) -> TrackerParams:
+def estimate_params(
+    tracks: pd.DataFrame,
+    params: TrackerParams = TrackerParams(),
+    max_tracks: int = 400,
+    seed: int = 0,
+    fit_measurement: bool = True,
+    only: tuple[str, ...] | None = None,
+) -> TrackerParams:
     """Fit the trackers' noise parameters by maximising the innovation likelihood of the measurements.
 
     Ego: ``ego_tau``, ``ego_accel_sigma``, ``ego_rate_noise`` (and, with ``fit_measurement``,
@@ -169,8 +186,10 @@ def estimate_params(tracks: pd.DataFrame, params: TrackerParams = TrackerParams(
     """
     unknown = set(only or ()) - set(EGO_FIT) - set(LEAD_FIT)
     if unknown:
-        raise ValueError(f"The 'only' parameter of estimate_params must name parameters of {EGO_FIT + LEAD_FIT}. "
-                         f"Got {sorted(unknown)} instead.")
+        raise ValueError(
+            f"The 'only' parameter of estimate_params must name parameters of {EGO_FIT + LEAD_FIT}. "
+            f"Got {sorted(unknown)} instead."
+        )
     from scipy.optimize import minimize
 
     rng = np.random.default_rng(seed)
@@ -183,9 +202,11 @@ def estimate_params(tracks: pd.DataFrame, params: TrackerParams = TrackerParams(
     ego_Z = [zego[trips[i]] for i in pick]
     segs = [s for s in lead_segments(tracks) if len(s) >= 20]
     segs = [segs[i] for i in rng.choice(len(segs), size=min(max_tracks, len(segs)), replace=False)] if segs else []
-    zlead = np.column_stack([tracks["fv_range"].to_numpy(float), tracks["fv_range_rate"].to_numpy(float),
-                             np.full(len(tracks), np.nan)])
+    zlead = np.column_stack(
+        [tracks["fv_range"].to_numpy(float), tracks["fv_range_rate"].to_numpy(float), np.full(len(tracks), np.nan)]
+    )
     lead_T, lead_Z = [time[s] for s in segs], [zlead[s] for s in segs]
+
     def fit(base, names, T, Z, which):
         if not T or not names:
             return {}
@@ -200,12 +221,17 @@ def estimate_params(tracks: pd.DataFrame, params: TrackerParams = TrackerParams(
             model = p.ego() if which == "ego" else p.lead()
             return -sum(r.loglik for r in run_tracks(model, T, Z, smooth=False))
 
-        best = minimize(nll, np.clip(x0, lo, hi), method="Nelder-Mead", options={"xatol": 1e-3, "fatol": 1e-2, "maxiter": 400})
+        best = minimize(
+            nll, np.clip(x0, lo, hi), method="Nelder-Mead", options={"xatol": 1e-3, "fatol": 1e-2, "maxiter": 400}
+        )
         return dict(zip(names, (float(v) for v in values(best.x))))
 
     if only is not None:
-        return replace(params, **fit(params, [n for n in EGO_FIT if n in only], ego_T, ego_Z, "ego"),
-                       **fit(params, [n for n in LEAD_FIT if n in only], lead_T, lead_Z, "lead"))
+        return replace(
+            params,
+            **fit(params, [n for n in EGO_FIT if n in only], ego_T, ego_Z, "ego"),
+            **fit(params, [n for n in LEAD_FIT if n in only], lead_T, lead_Z, "lead"),
+        )
     ego = EGO_PROCESS + (EGO_SENSORS if fit_measurement else ())
     lead = LEAD_PROCESS + (LEAD_SENSORS if fit_measurement else ())
     fitted = replace(params, **fit(params, ego, ego_T, ego_Z, "ego"), **fit(params, lead, lead_T, lead_Z, "lead"))

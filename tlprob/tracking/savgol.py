@@ -55,7 +55,9 @@ def savgol_column(tracks: pd.DataFrame, quantity: str, choice: SavgolChoice, dt:
         if window <= choice.order:
             out[rows] = x[rows] if choice.deriv == 0 else np.nan
             continue
-        out[rows] = choice.sign * savgol_filter(x[rows], window, choice.order, deriv=choice.deriv, delta=dt, mode="interp")
+        out[rows] = choice.sign * savgol_filter(
+            x[rows], window, choice.order, deriv=choice.deriv, delta=dt, mode="interp"
+        )
     if quantity == "v":
         out = np.maximum(out, 0.0)
     return out

@@ -43,12 +43,30 @@ def import_sumo(name: str):
         raise SumoNotInstalled(INSTALL_HINT, name=name) from None
 
 
-__getattr__, __dir__ = _lazy_exports(__name__, {
-    "CorpusSpec": "tlprob.data.sumo.corpus", "generate_corpus": "tlprob.data.sumo.corpus",
-    "plan_runs": "tlprob.data.sumo.corpus", "regenerate_run": "tlprob.data.sumo.corpus",
-    "RunSpec": "tlprob.data.sumo.simulate", "SimulationConfig": "tlprob.data.sumo.simulate",
-    "simulate_run": "tlprob.data.sumo.simulate", "simulate_runs": "tlprob.data.sumo.simulate",
-})
+__getattr__, __dir__ = _lazy_exports(
+    __name__,
+    {
+        "CorpusSpec": "tlprob.data.sumo.corpus",
+        "generate_corpus": "tlprob.data.sumo.corpus",
+        "plan_runs": "tlprob.data.sumo.corpus",
+        "regenerate_run": "tlprob.data.sumo.corpus",
+        "RunSpec": "tlprob.data.sumo.simulate",
+        "SimulationConfig": "tlprob.data.sumo.simulate",
+        "simulate_run": "tlprob.data.sumo.simulate",
+        "simulate_runs": "tlprob.data.sumo.simulate",
+    },
+)
 
-__all__ = ["CorpusSpec", "INSTALL_HINT", "RunSpec", "SimulationConfig", "SumoNotInstalled", "generate_corpus",
-           "import_sumo", "plan_runs", "regenerate_run", "simulate_run", "simulate_runs"]
+__all__ = [
+    "CorpusSpec",
+    "INSTALL_HINT",
+    "RunSpec",
+    "SimulationConfig",
+    "SumoNotInstalled",
+    "generate_corpus",
+    "import_sumo",
+    "plan_runs",
+    "regenerate_run",
+    "simulate_run",
+    "simulate_runs",
+]

@@ -21,9 +21,28 @@ from tlprob.data.sumo.simulate import RunResult, RunSpec, SimulationConfig, simu
 
 GENERATOR_VERSION = 1
 #: Column order of generated tracks tables.
-TRACK_ORDER = ["trip_id", "run_id", "vehicle_id", "signal_group", "time", "tod", "d", "v", "a", "fv_present",
-               "fv_range", "fv_range_rate", "fv_id", "tl_phase", "tl_elapsed", "d_true", "v_true", "a_true",
-               "fv_range_true", "fv_range_rate_true"]
+TRACK_ORDER = [
+    "trip_id",
+    "run_id",
+    "vehicle_id",
+    "signal_group",
+    "time",
+    "tod",
+    "d",
+    "v",
+    "a",
+    "fv_present",
+    "fv_range",
+    "fv_range_rate",
+    "fv_id",
+    "tl_phase",
+    "tl_elapsed",
+    "d_true",
+    "v_true",
+    "a_true",
+    "fv_range_true",
+    "fv_range_rate_true",
+]
 
 
 @dataclass(frozen=True)
@@ -63,7 +82,7 @@ class CorpusSpec:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "CorpusSpec":
+    def from_dict(cls, d: dict) -> CorpusSpec:
         """Rebuild a spec from :meth:`to_dict` output (JSON lists become tuples again)."""
         d = dict(d)
         sim = SimulationConfig.from_dict(d.pop("simulation"))
@@ -87,12 +106,21 @@ def plan_runs(spec: CorpusSpec) -> list[RunSpec]:
         tod_start = (k * slot + rng.uniform(0.0, jitter)) % 24.0
         plan = SignalPlan(
             control="actuated" if rng.random() < spec.actuated_share else "fixed",
-            cycle=float(rng.choice(spec.cycles)), yellow=float(rng.choice(spec.yellows)),
+            cycle=float(rng.choice(spec.cycles)),
+            yellow=float(rng.choice(spec.yellows)),
             all_red=float(rng.choice(spec.all_reds)),
             arterial_share=round(float(rng.uniform(*spec.arterial_share)), 3),
         )
-        runs.append(RunSpec(run_id=k, seed=int(rng.integers(2**31 - 1)), tod_start=round(float(tod_start), 4),
-                            warmup=spec.warmup, duration=spec.duration, plan=plan))
+        runs.append(
+            RunSpec(
+                run_id=k,
+                seed=int(rng.integers(2**31 - 1)),
+                tod_start=round(float(tod_start), 4),
+                warmup=spec.warmup,
+                duration=spec.duration,
+                plan=plan,
+            )
+        )
     return runs
 
 
@@ -120,7 +148,9 @@ def generate_corpus(spec: CorpusSpec = CorpusSpec(), workers: int = 2, progress:
     tracks, report = validate_tracks(tracks, source="generated corpus")
     drivers = pd.concat([r.drivers for r in results])
     meta = {
-        "generator": "tlprob simulate", "generator_version": GENERATOR_VERSION, "spec": spec.to_dict(),
+        "generator": "tlprob simulate",
+        "generator_version": GENERATOR_VERSION,
+        "spec": spec.to_dict(),
         "runs": [r.to_dict() | {"info": res.info} for r, res in zip(runs, results)],
     }
     return Corpus(tracks=tracks, signals=SignalTimeline.from_frame(signals), meta=meta, report=report, drivers=drivers)
@@ -129,5 +159,7 @@ def generate_corpus(spec: CorpusSpec = CorpusSpec(), workers: int = 2, progress:
 def regenerate_run(meta: dict, run_id: int) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Re-simulate one run of a corpus from its metadata; returns ``(tracks, signals)`` as generated."""
     spec = CorpusSpec.from_dict(meta["spec"])
-    run = next(RunSpec.from_dict({k: v for k, v in r.items() if k != "info"}) for r in meta["runs"] if r["run_id"] == run_id)
+    run = next(
+        RunSpec.from_dict({k: v for k, v in r.items() if k != "info"}) for r in meta["runs"] if r["run_id"] == run_id
+    )
     return finish_run(simulate_run(run, spec.simulation), run, spec.noise)

@@ -16,8 +16,30 @@ from tlprob.data.sumo.network import APPROACHES, CROSS_STREET
 
 #: Arterial flow per approach (both lanes), vehicles per hour, for hours 0..23.
 ARTERIAL_VEH_PER_HOUR: tuple[float, ...] = (
-    120, 80, 60, 60, 80, 200, 450, 850, 800, 550, 450, 500,
-    550, 500, 500, 650, 850, 900, 650, 450, 350, 280, 220, 160,
+    120,
+    80,
+    60,
+    60,
+    80,
+    200,
+    450,
+    850,
+    800,
+    550,
+    450,
+    500,
+    550,
+    500,
+    500,
+    650,
+    850,
+    900,
+    650,
+    450,
+    350,
+    280,
+    220,
+    160,
 )
 
 
@@ -36,7 +58,9 @@ class DemandProfile:
         share = self.cross_share if approach in CROSS_STREET else 1.0
         return share * per_hour / 3600.0
 
-    def arrivals(self, tod_start: float, t_begin: float, t_end: float, rng: np.random.Generator) -> list[tuple[float, str]]:
+    def arrivals(
+        self, tod_start: float, t_begin: float, t_end: float, rng: np.random.Generator
+    ) -> list[tuple[float, str]]:
         """Departure times (s, run clock) and approaches of all vehicles in [t_begin, t_end).
 
         Non-homogeneous Poisson arrivals drawn by thinning, per approach, sorted by time.

@@ -45,7 +45,10 @@ class DriverPopulation:
     accel_bounds: tuple[float, float] = (1.2, 3.5)
     #: Driving styles at signals: (name, share, decel low, decel high), decel uniform within a style, m/s².
     decel_styles: tuple[tuple[str, float, float, float], ...] = (
-        ("cautious", 0.20, 2.0, 2.5), ("average", 0.40, 2.5, 4.0), ("assertive", 0.40, 5.5, 6.5))
+        ("cautious", 0.20, 2.0, 2.5),
+        ("average", 0.40, 2.5, 4.0),
+        ("assertive", 0.40, 5.5, 6.5),
+    )
     emergency_decel: float = 9.0
     speed_factor: tuple[float, float] = (1.05, 0.08)  # normal (mean, sd)
     speed_factor_bounds: tuple[float, float] = (0.8, 1.35)
@@ -78,7 +81,9 @@ def is_night(tod: np.ndarray) -> np.ndarray:
     return (tod >= 22.0) | (tod < 5.0)
 
 
-def sample_drivers(pop: DriverPopulation, tod: np.ndarray, speed_limit: float, rng: np.random.Generator) -> pd.DataFrame:
+def sample_drivers(
+    pop: DriverPopulation, tod: np.ndarray, speed_limit: float, rng: np.random.Generator
+) -> pd.DataFrame:
     """Draw one driver per entry of ``tod`` (h, the driver's departure time of day).
 
     Returns:
@@ -94,19 +99,23 @@ def sample_drivers(pop: DriverPopulation, tod: np.ndarray, speed_limit: float, r
 
     names, shares, lows, highs = zip(*pop.decel_styles)
     style = rng.choice(len(names), size=n, p=np.asarray(shares) / np.sum(shares))
-    out = pd.DataFrame({
-        "style": np.asarray(names, dtype=object)[style],
-        "accel": lognormal(pop.accel, pop.accel_bounds),
-        "decel": rng.uniform(np.asarray(lows)[style], np.asarray(highs)[style]),
-        "speed_factor": np.clip(pop.speed_factor[0] + pop.night_speed_bonus * night
-                                + pop.speed_factor[1] * rng.standard_normal(n), *pop.speed_factor_bounds),
-        "tau": lognormal(pop.tau, pop.tau_bounds),
-        "sigma": rng.uniform(*pop.sigma, n),
-        "min_gap": rng.uniform(*pop.min_gap, n),
-        "drive_after_yellow": rng.uniform(*pop.drive_after_yellow, n),
-        "awareness": rng.uniform(*pop.awareness, n),
-        "brake_onset": rng.uniform(*pop.brake_onset, n),
-    })
+    out = pd.DataFrame(
+        {
+            "style": np.asarray(names, dtype=object)[style],
+            "accel": lognormal(pop.accel, pop.accel_bounds),
+            "decel": rng.uniform(np.asarray(lows)[style], np.asarray(highs)[style]),
+            "speed_factor": np.clip(
+                pop.speed_factor[0] + pop.night_speed_bonus * night + pop.speed_factor[1] * rng.standard_normal(n),
+                *pop.speed_factor_bounds,
+            ),
+            "tau": lognormal(pop.tau, pop.tau_bounds),
+            "sigma": rng.uniform(*pop.sigma, n),
+            "min_gap": rng.uniform(*pop.min_gap, n),
+            "drive_after_yellow": rng.uniform(*pop.drive_after_yellow, n),
+            "awareness": rng.uniform(*pop.awareness, n),
+            "brake_onset": rng.uniform(*pop.brake_onset, n),
+        }
+    )
     share = pop.red_runner_share * np.where(night, pop.night_red_runner_factor, 1.0)
     out["red_runner"] = rng.random(n) < share
     out["drive_after_red"] = np.where(out["red_runner"], rng.uniform(*pop.drive_after_red, n), 0.0)
@@ -125,9 +134,10 @@ def vtype_xml(type_id: str, driver: pd.Series) -> str:
     return (
         f'  <vType id="{type_id}" vClass="passenger" length="{VEHICLE_LENGTH}" minGap="{driver.min_gap:.3f}" '
         f'accel="{driver.accel:.3f}" decel="{driver.decel:.3f}" emergencyDecel="{driver.emergency_decel:.3f}" '
-        f'speedFactor="{driver.speed_factor:.4f}" speedDev="0" tau="{driver.tau:.3f}" sigma="{driver.sigma:.3f}" {jm}>\n'
+        f'speedFactor="{driver.speed_factor:.4f}" speedDev="0" tau="{driver.tau:.3f}" '
+        f'sigma="{driver.sigma:.3f}" {jm}>\n'
         f'    <param key="has.driverstate.device" value="true"/>\n'
         f'    <param key="device.driverstate.initialAwareness" value="{driver.awareness:.3f}"/>\n'
         f'    <param key="device.driverstate.minAwareness" value="0.1"/>\n'
-        f'  </vType>'
+        f"  </vType>"
     )

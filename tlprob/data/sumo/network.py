@@ -87,16 +87,32 @@ def build_network(spec: IntersectionSpec, workdir: str | os.PathLike) -> Network
     edges, connections = [], []
     for a in APPROACHES:
         for edge, frm, to in ((f"{a}_in", a, TLS_ID), (f"{a}_out", TLS_ID, a)):
-            edges.append(f'  <edge id="{edge}" from="{frm}" to="{to}" numLanes="{spec.lanes}" speed="{spec.speed_limit}"/>')
+            edges.append(
+                f'  <edge id="{edge}" from="{frm}" to="{to}" numLanes="{spec.lanes}" speed="{spec.speed_limit}"/>'
+            )
         for lane in range(spec.lanes):
-            connections.append(f'  <connection from="{a}_in" to="{OPPOSITE[a]}_out" fromLane="{lane}" toLane="{lane}"/>')
+            connections.append(
+                f'  <connection from="{a}_in" to="{OPPOSITE[a]}_out" fromLane="{lane}" toLane="{lane}"/>'
+            )
     (workdir / "net.nod.xml").write_text("<nodes>\n" + "\n".join(nodes) + "\n</nodes>\n")
     (workdir / "net.edg.xml").write_text("<edges>\n" + "\n".join(edges) + "\n</edges>\n")
     (workdir / "net.con.xml").write_text("<connections>\n" + "\n".join(connections) + "\n</connections>\n")
     net_file = workdir / "intersection.net.xml"
-    cmd = [_binary("netconvert"), "--node-files", "net.nod.xml", "--edge-files", "net.edg.xml",
-           "--connection-files", "net.con.xml", "--no-turnarounds", "true", "--no-warnings", "true",
-           "--output-file", net_file.name]
+    cmd = [
+        _binary("netconvert"),
+        "--node-files",
+        "net.nod.xml",
+        "--edge-files",
+        "net.edg.xml",
+        "--connection-files",
+        "net.con.xml",
+        "--no-turnarounds",
+        "true",
+        "--no-warnings",
+        "true",
+        "--output-file",
+        net_file.name,
+    ]
     done = subprocess.run(cmd, cwd=workdir, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"netconvert failed ({done.returncode}): {done.stderr.strip()}")
@@ -110,5 +126,9 @@ def build_network(spec: IntersectionSpec, workdir: str | os.PathLike) -> Network
     for in_lane, _out_lane, index in tls.getConnections():
         links[in_lane.getEdge().getID()[0]].append(index)
     n_links = 1 + max(i for idx in links.values() for i in idx)
-    return Network(net_file=net_file, approach_length=lengths.pop(),
-                   links={a: tuple(sorted(v)) for a, v in links.items()}, n_links=n_links)
+    return Network(
+        net_file=net_file,
+        approach_length=lengths.pop(),
+        links={a: tuple(sorted(v)) for a, v in links.items()},
+        n_links=n_links,
+    )

@@ -39,7 +39,9 @@ class SignalPlan:
 
     def __post_init__(self) -> None:
         if self.control not in ("fixed", "actuated"):
-            raise ValueError(f"The 'control' parameter of SignalPlan must be 'fixed' or 'actuated'. Got {self.control!r} instead.")
+            raise ValueError(
+                f"The 'control' parameter of SignalPlan must be 'fixed' or 'actuated'. Got {self.control!r} instead."
+            )
         if self.cross_green < self.min_green or self.arterial_green < self.min_green:
             raise ValueError(f"SignalPlan {self} leaves a green shorter than min_green={self.min_green} s")
 
@@ -71,6 +73,7 @@ class SignalPlan:
 
 def write_program(plan: SignalPlan, network: Network, path: str | Path) -> Path:
     """Write ``plan`` as a SUMO additional file holding one tlLogic (loaded last, so it is the active one)."""
+
     def state(green: tuple[str, ...], char: str) -> str:
         s = ["r"] * network.n_links
         for approach in green:
@@ -79,7 +82,7 @@ def write_program(plan: SignalPlan, network: Network, path: str | Path) -> Path:
         return "".join(s)
 
     def green(duration: float, approaches: tuple[str, ...]) -> str:
-        extra = (f' minDur="{plan.min_green}" maxDur="{duration}"' if plan.control == "actuated" else "")
+        extra = f' minDur="{plan.min_green}" maxDur="{duration}"' if plan.control == "actuated" else ""
         return f'    <phase duration="{duration}"{extra} state="{state(approaches, "G")}"/>'
 
     phases = []
@@ -88,10 +91,15 @@ def write_program(plan: SignalPlan, network: Network, path: str | Path) -> Path:
         phases.append(f'    <phase duration="{plan.yellow}" state="{state(approaches, "y")}"/>')
         phases.append(f'    <phase duration="{plan.all_red}" state="{state((), "r")}"/>')
     kind = "static" if plan.control == "fixed" else "actuated"
-    params = ('\n    <param key="max-gap" value="3.0"/>\n    <param key="detector-gap" value="2.0"/>'
-              if plan.control == "actuated" else "")
-    xml = (f'<additional>\n  <tlLogic id="{TLS_ID}" type="{kind}" programID="{PROGRAM_ID}" offset="{plan.offset}">'
-           f'{params}\n' + "\n".join(phases) + "\n  </tlLogic>\n</additional>\n")
+    params = (
+        '\n    <param key="max-gap" value="3.0"/>\n    <param key="detector-gap" value="2.0"/>'
+        if plan.control == "actuated"
+        else ""
+    )
+    xml = (
+        f'<additional>\n  <tlLogic id="{TLS_ID}" type="{kind}" programID="{PROGRAM_ID}" offset="{plan.offset}">'
+        f"{params}\n" + "\n".join(phases) + "\n  </tlLogic>\n</additional>\n"
+    )
     path = Path(path)
     path.write_text(xml)
     return path

@@ -92,8 +92,12 @@ class SignalResponse:
                 continue
             waiting = {p[2] for p in self.pending}
             for vid in self._on_edge(approach):
-                if (vid in self.braking[approach] or vid in self.committed[approach] or vid in waiting
-                        or self.red_runner[int(vid)]):
+                if (
+                    vid in self.braking[approach]
+                    or vid in self.committed[approach]
+                    or vid in waiting
+                    or self.red_runner[int(vid)]
+                ):
                     continue
                 self._brake(approach, vid, forced=False)
 

@@ -84,7 +84,7 @@ class RunSpec:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "RunSpec":
+    def from_dict(cls, d: dict) -> RunSpec:
         """Rebuild a run from :meth:`to_dict` output."""
         return cls(**{**d, "plan": SignalPlan(**d["plan"])})
 
@@ -100,16 +100,24 @@ class SimulationConfig:
 
     def to_dict(self) -> dict:
         """JSON-ready dict of the four nested configs; inverse of :meth:`from_dict`."""
-        return {"intersection": asdict(self.intersection), "population": self.population.to_dict(),
-                "demand": self.demand.to_dict(), "recording": asdict(self.recording)}
+        return {
+            "intersection": asdict(self.intersection),
+            "population": self.population.to_dict(),
+            "demand": self.demand.to_dict(),
+            "recording": asdict(self.recording),
+        }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "SimulationConfig":
+    def from_dict(cls, d: dict) -> SimulationConfig:
         """Rebuild the config from :meth:`to_dict` output (JSON lists become tuples again)."""
         pop = {k: tuple(v) if isinstance(v, list) else v for k, v in d["population"].items()}
         demand = {k: tuple(v) if isinstance(v, list) else v for k, v in d["demand"].items()}
-        return cls(IntersectionSpec(**d["intersection"]), DriverPopulation(**pop), DemandProfile(**demand),
-                   RecordingSpec(**d["recording"]))
+        return cls(
+            IntersectionSpec(**d["intersection"]),
+            DriverPopulation(**pop),
+            DemandProfile(**demand),
+            RecordingSpec(**d["recording"]),
+        )
 
 
 @dataclass
@@ -136,13 +144,17 @@ def _routes_xml(network: Network, departures: list[tuple[float, str]], drivers: 
         lines.append(f'  <route id="r{a}" edges="{" ".join(network.route(a))}"/>')
     for k, ((t, approach), (_, drv)) in enumerate(zip(departures, drivers.iterrows())):
         lines.append(vtype_xml(f"t{k}", drv))
-        lines.append(f'  <vehicle id="{k}" type="t{k}" route="r{approach}" depart="{t:.1f}" '
-                     'departLane="free" departSpeed="max"/>')
+        lines.append(
+            f'  <vehicle id="{k}" type="t{k}" route="r{approach}" depart="{t:.1f}" '
+            'departLane="free" departSpeed="max"/>'
+        )
     lines.append("</routes>")
     return "\n".join(lines) + "\n"
 
 
-def simulate_run(spec: RunSpec, config: SimulationConfig = SimulationConfig(), workdir: str | Path | None = None) -> RunResult:
+def simulate_run(
+    spec: RunSpec, config: SimulationConfig = SimulationConfig(), workdir: str | Path | None = None
+) -> RunResult:
     """Simulate one run and return its noise-free tracks and signal timeline. Deterministic given ``spec``."""
     libsumo = import_sumo("libsumo")
 
@@ -159,18 +171,40 @@ def simulate_run(spec: RunSpec, config: SimulationConfig = SimulationConfig(), w
         (work / "routes.rou.xml").write_text(_routes_xml(network, departures, drivers))
         recorded = {str(k) for k, (t, _) in enumerate(departures) if t_rec0 <= t < t_rec1}
 
-        cmd = [_binary("sumo"), "-n", str(network.net_file), "-r", str(work / "routes.rou.xml"),
-               "-a", str(tls_file), "--step-length", str(SUMO_STEP), "--seed", str(spec.seed % 2**31),
-               "--tls.yellow.min-decel", str(config.population.hardest_signal_braking), "--time-to-teleport", "-1", "--no-step-log", "true",
-               "--no-warnings", "true", "--duration-log.disable", "true", "--end", str(t_stop + 1.0)]
+        cmd = [
+            _binary("sumo"),
+            "-n",
+            str(network.net_file),
+            "-r",
+            str(work / "routes.rou.xml"),
+            "-a",
+            str(tls_file),
+            "--step-length",
+            str(SUMO_STEP),
+            "--seed",
+            str(spec.seed % 2**31),
+            "--tls.yellow.min-decel",
+            str(config.population.hardest_signal_braking),
+            "--time-to-teleport",
+            "-1",
+            "--no-step-log",
+            "true",
+            "--no-warnings",
+            "true",
+            "--duration-log.disable",
+            "true",
+            "--end",
+            str(t_stop + 1.0),
+        ]
         libsumo.start(cmd)
         try:
             rows, intervals, info = _record(libsumo, spec, config, network, recorded, drivers, t_rec1, t_stop)
         finally:
             libsumo.close()
 
-    tracks = pd.DataFrame(rows, columns=["vid", "time", "d_true", "v_true", "a_true", "fv_id",
-                                         "fv_range_true", "fv_range_rate_true"])
+    tracks = pd.DataFrame(
+        rows, columns=["vid", "time", "d_true", "v_true", "a_true", "fv_id", "fv_range_true", "fv_range_rate_true"]
+    )
     # SUMO's Euler step moves a vehicle by its *new* speed, x[n] = x[n-1] + v[n]·dt, which lags the
     # trajectory its speeds describe by half a step. Record the position consistent with those
     # speeds under the trapezoidal rule (the paper's eq. 7), x[n] - v[n]·dt/2, so that d' = -v and
@@ -192,7 +226,11 @@ def simulate_run(spec: RunSpec, config: SimulationConfig = SimulationConfig(), w
     drv = drivers.iloc[sorted(int(k) for k in recorded)].copy()
     drv.index = base + drv.index.to_numpy()
     drv.index.name = "trip_id"
-    info |= {"run_id": spec.run_id, "vehicles_scheduled": len(departures), "trips_recorded": int(tracks.trip_id.nunique())}
+    info |= {
+        "run_id": spec.run_id,
+        "vehicles_scheduled": len(departures),
+        "trips_recorded": int(tracks.trip_id.nunique()),
+    }
     return RunResult(tracks=tracks, signals=signals, drivers=drv, info=info)
 
 
@@ -246,7 +284,11 @@ def _record(ls, spec, config, network, recorded, drivers, t_rec1, t_stop):
             if leader is not None and leader[0]:
                 lid, gap = leader
                 rng_m = gap + min_gap[int(vid)]
-                row_fv = (int(lid), rng_m, v_get.getSpeed(lid) - speed) if 0 < rng_m <= rec.radar_range else (-1, math.nan, math.nan)
+                row_fv = (
+                    (int(lid), rng_m, v_get.getSpeed(lid) - speed)
+                    if 0 < rng_m <= rec.radar_range
+                    else (-1, math.nan, math.nan)
+                )
             else:
                 row_fv = (-1, math.nan, math.nan)
             rows.append((int(vid), t, d, speed, v_get.getAcceleration(vid)) + row_fv)
@@ -258,8 +300,13 @@ def _record(ls, spec, config, network, recorded, drivers, t_rec1, t_stop):
             break
     for a, (t0, ph) in phase_now.items():
         intervals.append((a, t0, t, ph))
-    info = {"simulated_s": t, "trips_unfinished": len(recorded) - len(finished), "trips_never_inserted": len(never_inserted),
-            "collisions": len(collisions), "teleports": len(teleports)}
+    info = {
+        "simulated_s": t,
+        "trips_unfinished": len(recorded) - len(finished),
+        "trips_never_inserted": len(never_inserted),
+        "collisions": len(collisions),
+        "teleports": len(teleports),
+    }
     return rows, intervals, info
 
 
@@ -268,8 +315,9 @@ def _worker(args):
     return simulate_run(spec, config)
 
 
-def simulate_runs(specs: list[RunSpec], config: SimulationConfig = SimulationConfig(), workers: int = 1,
-                  progress: bool = True) -> list[RunResult]:
+def simulate_runs(
+    specs: list[RunSpec], config: SimulationConfig = SimulationConfig(), workers: int = 1, progress: bool = True
+) -> list[RunResult]:
     """Simulate several runs (in ``workers`` processes) and return their results in ``specs`` order."""
     jobs = [(s, config) for s in specs]
     bar = tqdm(total=len(specs), desc="simulating runs", unit="run", disable=not progress)
