@@ -148,8 +148,10 @@ def test_threads_forecasting_at_once_get_the_serial_particles(forecaster):
         np.testing.assert_array_equal(got[seed], serial[seed])
 
 
-def test_only_the_deciding_driver_draws_extra_particles(forecaster):
-    """A batch with one driver at yellow onset and one at green: each gets the particles it gets alone."""
+@pytest.mark.parametrize("front_vehicle", [False, True])
+def test_only_the_deciding_driver_draws_extra_particles(forecaster, front_vehicle):
+    """A batch with one driver at yellow onset and one at green (the latter behind a front vehicle or not):
+    each gets the particles it gets alone."""
     at_yellow = _cruising(d0=45.0, v0=15.0)
     at_green = _cruising(d0=80.0, v0=12.0)
     yellow = (
@@ -157,17 +159,26 @@ def test_only_the_deciding_driver_draws_extra_particles(forecaster):
         np.where(np.arange(40) < 18, 0.2 * np.arange(40), 0.2 * (np.arange(40) - 18))[None],
     )
     green = _green(F=40)
+    fv = {}
+    if front_vehicle:  # 25 m ahead of the driver at green; none ahead of the one at yellow
+        fv = {
+            "fv_d_hist": np.stack([at_green[0] - 25.0, np.full(10, np.nan)]),
+            "fv_v_hist": np.stack([at_green[1], np.full(10, np.nan)]),
+        }
     batch = ForecastRequest.from_arrays(
         np.stack([at_green[0], at_yellow[0]]),
         np.stack([at_green[1], at_yellow[1]]),
         17.0,
         tl_phase=np.concatenate([green[0], yellow[0]]),
         tl_elapsed=np.concatenate([green[1], yellow[1]]),
+        **fv,
     )
     both = forecaster.forecast(batch, horizon=8.0, n_particles=200, seed=4)
     for b in (0, 1):
         alone = forecaster.forecast(batch.take([b]), horizon=8.0, n_particles=200, seed=4)
         np.testing.assert_array_equal(both.d[b], alone.d[0])
+    if front_vehicle:
+        assert np.isfinite(both.fv_d[0]).all() and np.isnan(both.fv_d[1]).all()
     decision = both.meta["decision"]
     assert decision["applied"] == [False, True] and decision["p_stop"][0] is None and 0 < decision["p_stop"][1] < 1
     modes = both.modes()

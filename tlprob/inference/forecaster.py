@@ -529,9 +529,14 @@ def _concat_forecasts(parts: list[Forecast], index: np.ndarray) -> Forecast:
     """One forecast of the vehicles of ``parts`` (in order), put back in the request's order:
     ``index[i]`` is the request position of the i-th vehicle of the concatenation."""
     order = np.argsort(index)
-    cat = lambda name: (
-        None if getattr(parts[0], name) is None else np.concatenate([getattr(f, name) for f in parts])[order]
-    )
+
+    def cat(name: str) -> np.ndarray | None:
+        values = [getattr(f, name) for f in parts]
+        if all(v is None for v in values):
+            return None
+        # a part without a front vehicle rolled none out: NaN, as for a vehicle without one in a batch with some
+        return np.concatenate([np.full(f.d.shape, np.nan) if v is None else v for v, f in zip(values, parts)])[order]
+
     meta = dict(parts[0].meta)
     if any("decision" in f.meta for f in parts):
         lists = [
