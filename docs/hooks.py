@@ -90,7 +90,14 @@ def code_facts() -> Data:
     from tlprob.cli import build_parser
     from tlprob.config import DEFAULT_GRID
     from tlprob.data import default_corpus_path
-    from tlprob.data.schema import BOUNDS, PHASE_CODES, TRACK_COLUMNS, TRUTH_QUANTITIES, UNIT_RATIO_TOLERANCE
+    from tlprob.data.schema import (
+        BOUNDS,
+        PHASE_CODES,
+        TRACK_COLUMNS,
+        TRUTH_QUANTITIES,
+        UNIT_BLOCK_MIN_TRAVEL,
+        UNIT_RATIO_TOLERANCE,
+    )
     from tlprob.data.signals import SIGNAL_COLUMNS
     from tlprob.errors import RULES
 
@@ -131,6 +138,7 @@ def code_facts() -> Data:
             "phases": list(PHASE_CODES),
             "bounds": {k: list(v) for k, v in BOUNDS.items()},
             "unit_ratio_tolerance": UNIT_RATIO_TOLERANCE,
+            "unit_block_min_travel": UNIT_BLOCK_MIN_TRAVEL,
             "grid": {
                 "dt": DEFAULT_GRID.dt,
                 "history_s": DEFAULT_GRID.history_s,

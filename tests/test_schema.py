@@ -214,3 +214,58 @@ def test_arbitrary_text_tables_raise_only_data_error(rows):
         validate_tracks(table, source="junk", csv=True)
     except DataError as err:
         assert err.rule in RULES
+
+
+def _noisy_following(seed: int, lead_changes: int, factor_range: float = 1.0, factor_rate: float = 1.0) -> pd.DataFrame:
+    """One 60 s trip at 10 Hz behind front vehicles whose closing speed wanders, measured as a real car
+    would: GPS with noise (1 m) and a bias (2 m), radar range noise 0.5 m and range-rate noise 0.2 m/s,
+    dropouts of both, and lead changes (range jumps) that no fv_id marks. ``factor_*`` scale the
+    radar's range and range rate (a unit mistake)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(600) * 0.1
+    v = np.clip(12.0 + np.cumsum(rng.normal(0, 0.05, t.size)), 2.0, 25.0)
+    d = 900.0 - np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * 0.1)])
+    period, phase = rng.uniform(8, 20), rng.uniform(0, 6)
+    omega = 2 * np.pi / period
+    gap = 35.0 + 15.0 * np.sin(omega * t + phase)  # m, between 20 and 50
+    closing = 15.0 * omega * np.cos(omega * t + phase)  # d(gap)/dt = FV speed - HV speed, m/s
+    for at in rng.choice(np.arange(50, 550), lead_changes, replace=False):
+        gap[at:] += rng.uniform(-12, 20)  # another car cuts in (closer) or the lead leaves (farther)
+    gap = gap - min(0.0, gap.min() - 5.0)  # keep every gap above 5 m, jumps and all
+    seen = rng.random(t.size) > 0.05
+    for start in rng.choice(t.size, 4):
+        seen[start : start + rng.integers(3, 15)] = False  # radar dropouts
+    kept = rng.random(t.size) > 0.03  # GPS/logging dropouts: whole rows missing
+    return pd.DataFrame(
+        {
+            "trip_id": 1,
+            "time": t,
+            "d": d + 2.0 + rng.normal(0, 1.0, t.size),
+            "v": np.maximum(v + rng.normal(0, 0.1, t.size), 0),
+            "fv_present": seen,
+            "fv_range": np.where(seen, factor_range * (gap + rng.normal(0, 0.5, t.size)), np.nan),
+            "fv_range_rate": np.where(seen, factor_rate * (closing + rng.normal(0, 0.2, t.size)), np.nan),
+            "tl_phase": "G",
+            "tl_elapsed": 10.0 + t,
+            "tod": 9.0,
+        }
+    )[kept].reset_index(drop=True)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(0, 4))
+def test_real_radar_noise_dropouts_and_lead_changes_pass_the_unit_check(seed, lead_changes):
+    tracks, _ = validate_tracks(_noisy_following(seed, lead_changes), source="radar")
+    assert tracks["fv_present"].any()
+
+
+@settings(max_examples=20, deadline=None)
+@given(
+    st.integers(0, 2**32 - 1),
+    st.sampled_from([(3.281, 1.0, "feet"), (1.0, 3.6, "km/h"), (1.0, 2.237, "mph"), (1.0, 1 / 3.281, "feet")]),
+)
+def test_radar_in_other_units_is_mixed_units_despite_noise(seed, scaling):
+    factor_range, factor_rate, unit = scaling
+    with pytest.raises(DataError) as info:
+        validate_tracks(_noisy_following(seed, 2, factor_range, factor_rate), source="radar")
+    assert (info.value.rule, info.value.column) == ("mixed_units", "fv_range_rate") and unit in info.value.detail

@@ -127,8 +127,14 @@ BOUNDS: dict[str, tuple[float, float]] = {
 #: Kinematic consistency: over a trip, distance travelled per second must match the speed within
 #: this factor; km/h (3.6), mph (2.237) and feet (3.281) all fall outside it.
 UNIT_RATIO_TOLERANCE = 1.3
-#: A trip (or FV segment) must move at least this far, m, before the unit check is trusted.
+#: A trip must move at least this far, m, before the unit check of d and v is trusted.
 UNIT_CHECK_MIN_TRAVEL = 20.0
+#: The front-vehicle unit check compares range change and integrated range rate over blocks of up to this
+#: many seconds, each integrating to at least UNIT_BLOCK_MIN_TRAVEL (m), so that a radar's range noise
+#: (about 0.5 m) moves one block's ratio by about 0.3 at most; it needs UNIT_MIN_BLOCKS such blocks.
+UNIT_BLOCK_S = 1.0
+UNIT_BLOCK_MIN_TRAVEL = 2.5
+UNIT_MIN_BLOCKS = 8
 
 
 @dataclass
@@ -356,8 +362,8 @@ def _unit_verdict(ratio: float) -> str:
     if ratio <= 0:
         return " (the signs disagree)"
     guesses = {3.6: "km/h", 1 / 3.6: "km/h", 2.237: "mph", 1 / 2.237: "mph", 3.281: "feet", 1 / 3.281: "feet"}
-    best = min(guesses, key=lambda g: abs(np.log(ratio / g)))
-    return f" (looks like {guesses[best]})" if abs(np.log(ratio / best)) < 0.15 else ""
+    near = sorted((abs(np.log(ratio / g)), unit) for g, unit in guesses.items() if abs(np.log(ratio / g)) < 0.15)
+    return f" (looks like {' or '.join(dict.fromkeys(unit for _, unit in near))})" if near else ""  # nearest first
 
 
 def validate_tracks(table: pd.DataFrame, source: str = "<table>", csv: bool = False) -> tuple[pd.DataFrame, LoadReport]:
@@ -512,11 +518,10 @@ def _check_time_order(frame: pd.DataFrame, where: _Where) -> None:
 
 
 def _check_units(frame: pd.DataFrame, where: _Where) -> None:
-    """Refuse trips whose distance and speed (or range and range rate) disagree by a unit factor."""
+    """Refuse trips whose distance and speed disagree by a unit factor, and a file whose front-vehicle
+    range and range rate do (:func:`_fv_unit_ratio`)."""
     trips = frame.groupby("trip_id", sort=False).indices
     d, v, t = frame["d"].to_numpy(), frame["v"].to_numpy(), frame["time"].to_numpy()
-    r, rr, present = frame["fv_range"].to_numpy(), frame["fv_range_rate"].to_numpy(), frame["fv_present"].to_numpy()
-    fv_id = frame["fv_id"].to_numpy() if "fv_id" in frame else None
     for trip_id, idx in trips.items():
         ratio = _kinematic_ratio(-d[idx], v[idx], t[idx])
         if ratio is not None and not (1 / UNIT_RATIO_TOLERANCE <= ratio <= UNIT_RATIO_TOLERANCE):
@@ -527,18 +532,57 @@ def _check_units(frame: pd.DataFrame, where: _Where) -> None:
                 int(idx[0]),
                 "v",
             )
-        # FV segments: contiguous rows with an FV present (and the same fv_id where given).
-        seg_key = present[idx].astype(np.int64) if fv_id is None else np.where(present[idx], fv_id[idx], -1)
-        breaks = np.flatnonzero(np.diff(seg_key) != 0) + 1
-        for seg in np.split(idx, breaks):
-            if not present[seg[0]] or len(seg) < 3:
-                continue
-            ratio = _kinematic_ratio(r[seg], rr[seg], t[seg])
-            if ratio is not None and not (1 / UNIT_RATIO_TOLERANCE <= ratio <= UNIT_RATIO_TOLERANCE):
-                raise where.error(
-                    "mixed_units",
-                    f"trip {trip_id}: fv_range changes {ratio:.2f} times as fast as fv_range_rate says"
-                    f"{_unit_verdict(ratio)}; fv_range must be in m and fv_range_rate in m/s",
-                    int(seg[0]),
-                    "fv_range_rate",
-                )
+    found = _fv_unit_ratio(frame)
+    if found is not None:
+        ratio, row = found
+        if not (1 / UNIT_RATIO_TOLERANCE <= ratio <= UNIT_RATIO_TOLERANCE):
+            raise where.error(
+                "mixed_units",
+                f"fv_range changes {ratio:.2f} times as fast as fv_range_rate says (median over the file's "
+                f"front-vehicle seconds){_unit_verdict(ratio)}; fv_range must be in m and fv_range_rate in m/s",
+                row,
+                "fv_range_rate",
+            )
+
+
+def _fv_unit_ratio(frame: pd.DataFrame) -> tuple[float, int] | None:
+    """The median, over the file's front-vehicle blocks, of range change over integrated range rate,
+    and the first row of the first block; None with fewer than :data:`UNIT_MIN_BLOCKS` blocks.
+
+    A block is up to :data:`UNIT_BLOCK_S` of one front-vehicle segment (rows of one trip with an FV
+    present, the same ``fv_id`` where given and no gap over 0.5 s) over which the range changes, or the
+    range rate integrates to, at least :data:`UNIT_BLOCK_MIN_TRAVEL`. The median over blocks is robust
+    to what a unit factor is not: radar noise, dropouts, and the jumps of a lead change that no
+    ``fv_id`` marks.
+    """
+    present = frame["fv_present"].to_numpy()
+    rows = np.flatnonzero(present)
+    if rows.size < 2:
+        return None
+    rows = rows[np.lexsort((frame["time"].to_numpy()[rows], frame["trip_id"].to_numpy()[rows]))]
+    t, r, rr = (frame[c].to_numpy()[rows] for c in ("time", "fv_range", "fv_range_rate"))
+    trip = frame["trip_id"].to_numpy()[rows]
+    fv_id = frame["fv_id"].to_numpy()[rows] if "fv_id" in frame else np.zeros(rows.size, np.int64)
+    new_segment = np.r_[True, (np.diff(trip) != 0) | (np.diff(fv_id) != 0) | (np.diff(t) > 0.5)]
+    segment = np.cumsum(new_segment) - 1
+    segment_start = t[np.flatnonzero(new_segment)][segment]
+    block = np.r_[
+        True,
+        (segment[1:] != segment[:-1])
+        | (
+            np.floor((t[1:] - segment_start[1:]) / UNIT_BLOCK_S)
+            != np.floor((t[:-1] - segment_start[:-1]) / UNIT_BLOCK_S)
+        ),
+    ]
+    block_id = np.cumsum(block) - 1
+    same = block_id[1:] == block_id[:-1]  # consecutive rows within one block
+    integrated = np.bincount(
+        block_id[1:][same], weights=(0.5 * (rr[1:] + rr[:-1]) * np.diff(t))[same], minlength=block_id[-1] + 1
+    )
+    first = np.flatnonzero(block)
+    last = np.r_[first[1:] - 1, rows.size - 1]
+    change = r[last] - r[first]
+    keep = np.maximum(np.abs(change), np.abs(integrated)) >= UNIT_BLOCK_MIN_TRAVEL  # either unit may be the larger
+    if keep.sum() < UNIT_MIN_BLOCKS:
+        return None
+    return float(np.median(change[keep] / integrated[keep])), int(rows[first[keep][0]])
