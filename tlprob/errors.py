@@ -35,6 +35,13 @@ RULES: dict[str, str] = {
 }
 
 
+def one_line(text, limit: int | None = None) -> str:
+    """``str(text)`` (an exception's message, say) with every run of whitespace, newlines included, made
+    one space; cut to ``limit`` characters (ending in ``...``) where one is given."""
+    text = " ".join(str(text).split())
+    return text if limit is None or len(text) <= limit else text[: limit - 3] + "..."
+
+
 @dataclass(eq=False)
 class DataError(ValueError):
     """Input data that breaks a documented rule.

@@ -28,7 +28,7 @@ import pyarrow.parquet as pq
 
 from tlprob.data.schema import COLUMNS_BY_NAME, EMPTY_TOKENS, LoadReport, Phase, validate_tracks
 from tlprob.data.signals import SignalTimeline
-from tlprob.errors import DataError
+from tlprob.errors import DataError, one_line
 
 _FORMATS = {".csv": "csv", ".parquet": "parquet", ".pq": "parquet"}
 
@@ -70,7 +70,9 @@ def read_table(path: str | os.PathLike, numeric: Collection[str] = ()) -> tuple[
     except DataError:
         raise
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError, OSError, ValueError) as exc:
-        raise DataError("unreadable", f"cannot parse as {fmt}: {_one_line(exc)}", source=str(path)) from exc
+        raise DataError(
+            "unreadable", f"cannot parse as {fmt}: {one_line(exc, _QUOTE_LIMIT)}", source=str(path)
+        ) from exc
     names = [str(n).strip() for n in table.column_names]
     seen: set[str] = set()
     for name in names:
@@ -84,10 +86,8 @@ def read_table(path: str | os.PathLike, numeric: Collection[str] = ()) -> tuple[
     return pd.DataFrame({name: _csv_column(table.column(i), name in numeric) for i, name in enumerate(names)}), True
 
 
-def _one_line(exc: BaseException, limit: int = 300) -> str:
-    """An exception's message on one line, at most ``limit`` characters."""
-    text = " ".join(str(exc).split())
-    return text if len(text) <= limit else text[: limit - 3] + "..."
+#: Longest quotation of a parser's own message in a DataError, characters.
+_QUOTE_LIMIT = 300
 
 
 def _read_csv(path: Path) -> pa.Table:
@@ -100,7 +100,7 @@ def _read_csv(path: Path) -> pa.Table:
         header = next(csv.reader([first.decode("utf-8-sig").rstrip("\r\n")]))
     except (UnicodeDecodeError, csv.Error) as exc:
         raise DataError(
-            "unreadable", f"the header line is not UTF-8 CSV: {_one_line(exc)}", source=str(path), line=1
+            "unreadable", f"the header line is not UTF-8 CSV: {one_line(exc, _QUOTE_LIMIT)}", source=str(path), line=1
         ) from exc
     if header_only:
         return pa.table({name: pa.array([], pa.string()) for name in header})
@@ -312,7 +312,7 @@ class Corpus:
             written.append(directory / "drivers.parquet")
             atomic_write(written[-1], lambda tmp: pq.write_table(table, tmp, compression="zstd"))
         atomic_write(written[2], lambda tmp: Path(tmp).write_text(json.dumps(self.meta, indent=2)))
-        manifest = {path.name: _sha256(path) for path in written}
+        manifest = {path.name: sha256_file(path) for path in written}
         atomic_write(directory / MANIFEST, lambda tmp: Path(tmp).write_text(json.dumps(manifest, indent=2)))
         return directory
 
@@ -321,12 +321,10 @@ class Corpus:
 MANIFEST = "manifest.json"
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
+def sha256_file(path: Path) -> str:
+    """The SHA-256 of a file's bytes (hex), read in blocks."""
     with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def _check_manifest(directory: Path) -> None:
@@ -340,7 +338,7 @@ def _check_manifest(directory: Path) -> None:
         )
     for name, digest in manifest.items():
         member = directory / Path(name).name
-        if not member.is_file() or _sha256(member) != digest:
+        if not member.is_file() or sha256_file(member) != digest:
             raise DataError(
                 "unreadable",
                 f"{name} does not match the manifest (a save that did not finish, or a file "
@@ -353,7 +351,7 @@ def _read_json(path: Path):
     try:
         return json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
-        raise DataError("unreadable", f"not valid JSON: {_one_line(exc)}", source=str(path)) from exc
+        raise DataError("unreadable", f"not valid JSON: {one_line(exc, _QUOTE_LIMIT)}", source=str(path)) from exc
 
 
 def _find(directory: Path, stem: str) -> Path:
@@ -383,6 +381,6 @@ def load_corpus(directory: str | os.PathLike) -> Corpus:
             drivers = pq.read_table(drivers_path).to_pandas().set_index("trip_id")
         except (pa.ArrowException, OSError, KeyError) as exc:
             raise DataError(
-                "unreadable", f"cannot read the drivers table: {_one_line(exc)}", source=str(drivers_path)
+                "unreadable", f"cannot read the drivers table: {one_line(exc, _QUOTE_LIMIT)}", source=str(drivers_path)
             ) from exc
     return Corpus(tracks=tracks, signals=signals, meta=meta, report=report, drivers=drivers)

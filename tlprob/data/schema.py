@@ -328,16 +328,18 @@ def _to_phase(raw: pd.Series, name: str, where: _Where) -> np.ndarray:
     return codes.to_numpy(dtype=np.int8)
 
 
-def check_frame(table: pd.DataFrame, where: _Where) -> pd.DataFrame:
-    """``table`` with text column names, refused if it has no rows (``empty``) or a name twice
-    (``duplicate_column``)."""
+def check_frame(table: pd.DataFrame, where: _Where, optional: tuple[str, ...] = ()) -> pd.DataFrame:
+    """``table`` with text column names and without the ``optional`` columns that are entirely empty
+    (an all-empty optional column means "absent"); refused if it has no rows (``empty``) or a name
+    twice (``duplicate_column``)."""
     if len(table) == 0:
         raise where.error("empty", "the table has no data rows")
     names = [str(c) for c in table.columns]
     twice = next((c for c in names if names.count(c) > 1), None)
     if twice is not None:
         raise where.error("duplicate_column", f"column {twice!r} appears twice", None, twice)
-    return table.set_axis(names, axis=1)
+    table = table.set_axis(names, axis=1)
+    return table.drop(columns=[c for c in optional if c in table and table[c].isna().all()])
 
 
 def convert_column(raw: pd.Series, name: str, kind: str, where: _Where):
@@ -384,11 +386,7 @@ def validate_tracks(table: pd.DataFrame, source: str = "<table>", csv: bool = Fa
     """
     report = LoadReport(source=source, rows_read=len(table))
     where = _Where(source, np.arange(len(table)), csv)
-    table = check_frame(table, where)
-    optional_nulls = [
-        c.name for c in TRACK_COLUMNS if not c.required and c.name in table and table[c.name].isna().all()
-    ]
-    table = table.drop(columns=optional_nulls)  # an all-empty optional column means "absent"
+    table = check_frame(table, where, optional=tuple(c.name for c in TRACK_COLUMNS if not c.required))
     missing = [c.name for c in TRACK_COLUMNS if c.required and c.name not in table.columns]
     if missing:
         raise where.error(

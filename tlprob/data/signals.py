@@ -59,7 +59,7 @@ class SignalTimeline:
                 code, or overlapping intervals within one (run, group).
         """
         where = _Where(source, np.arange(len(table)), csv)
-        table = check_frame(table, where)
+        table = check_frame(table, where, optional=("run_id", "signal_group"))
         for name in ("start", "end", "phase"):
             if name not in table.columns:
                 raise where.error("missing_column", f"required column {name} not found", None, name)
@@ -71,13 +71,14 @@ class SignalTimeline:
             if bad is not None:
                 raise where.error("nan", f"{name} must not be empty", bad, name)
         phase = convert_column(table["phase"], "phase", "phase", where)
-        given = lambda name: name in table and not table[name].isna().all()  # an all-empty column means "absent"
         run = (
-            convert_column(table["run_id"], "run_id", "int", where) if given("run_id") else np.zeros(n, dtype=np.int64)
+            convert_column(table["run_id"], "run_id", "int", where)
+            if "run_id" in table
+            else np.zeros(n, dtype=np.int64)
         )
         group = (
             np.asarray(convert_column(table["signal_group"], "signal_group", "str", where), dtype=object)
-            if given("signal_group")
+            if "signal_group" in table
             else np.full(n, "main", dtype=object)
         )
         bad = _first(end <= start)

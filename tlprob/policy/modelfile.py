@@ -16,7 +16,6 @@ bounded), so that an accepted model gives finite forecasts.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -28,8 +27,8 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
-from tlprob.data.io import atomic_write
-from tlprob.errors import DataError
+from tlprob.data.io import atomic_write, sha256_file
+from tlprob.errors import DataError, one_line
 from tlprob.policy.features import VARIANTS, Normaliser
 from tlprob.policy.networks import HEADS, PolicyConfig, PolicyNet
 
@@ -64,11 +63,6 @@ _repr.maxstring = _repr.maxother = _repr.maxlong = 40
 def short_repr(value) -> str:
     """``repr(value)`` cut to a few dozen characters (one line), for messages about values read from files."""
     return _repr.repr(value)
-
-
-def one_line(text: str) -> str:
-    """``text`` with every run of whitespace (newlines included) made one space."""
-    return " ".join(str(text).split())
 
 
 def as_float(value) -> float | None:
@@ -107,11 +101,6 @@ def read_model_json(path: Path):
         raise DataError("bad_model_file", f"not valid JSON ({one_line(exc)})", source=source) from exc
 
 
-def _sha256(path: Path) -> str:
-    with open(path, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()
-
-
 def save_policy(
     net: PolicyNet, stem: str | os.PathLike, dt: float, fingerprint: str, metrics: dict | None = None
 ) -> Path:
@@ -127,7 +116,7 @@ def save_policy(
         "dt": dt,
         "training_fingerprint": fingerprint,
         "metrics": metrics or {},
-        "weights_sha256": _sha256(weights),
+        "weights_sha256": sha256_file(weights),
     }
     atomic_write(stem.with_suffix(".json"), lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=2)))
     return stem.with_suffix(".json")
@@ -260,7 +249,7 @@ def load_policy(stem: str | os.PathLike) -> tuple[PolicyNet, dict]:
     source = str(weights)
     if not weights.is_file():
         raise DataError("bad_model_file", "weights file not found", source=source)
-    if _sha256(weights) != meta["weights_sha256"]:
+    if sha256_file(weights) != meta["weights_sha256"]:
         raise DataError(
             "bad_model_file",
             "weights do not match the hash in the config (corrupt, truncated or from another model)",
