@@ -51,6 +51,8 @@ _MODE_VARS = {
     "red_violation_rate": "share of particles that pass and cross the line in red",
     "decision_applied": "the decision model's P(stop) weighted the modes",
     "p_stop_rollout": "stop-bound share of the rollout before the decision model weighted it",
+    "ood_score": "how far the inputs at t0 lie from the training data, 0-1 (tlprob.policy.ood; NaN: not scored)",
+    "out_of_distribution": "ood_score at or above tlprob.policy.ood.OOD_THRESHOLD",
 }
 #: Codes of :meth:`Forecast.outcomes`, in the order of the ``flag_meanings`` of ``outcome``.
 _OUTCOME_CODES = {"undecided": -1, "stop": 0, "pass": 1}
@@ -71,6 +73,8 @@ class Forecast:
         vehicle: (B,) ids: the request's trip ids where it named them, else 0..B-1.
         t0: (B,) forecast origins, s in the run's clock; NaN where the request gave none.
         meta: models, seed, particles, whether deterministic.
+        ood_score: (B,) how far each vehicle's inputs at t0 lie from the policies' training data
+            (:mod:`tlprob.policy.ood`), or None where the models have no OOD quantiles.
     """
 
     times: np.ndarray
@@ -86,6 +90,7 @@ class Forecast:
     vehicle: np.ndarray | None = None
     t0: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
+    ood_score: np.ndarray | None = None
 
     def __post_init__(self):
         B = self.n_vehicles
@@ -119,6 +124,7 @@ class Forecast:
             vehicle=self.vehicle,
             t0=self.t0,
             meta=dict(self.meta),
+            ood_score=self.ood_score,
         )
 
     # ------------------------------------------------------------------ views
@@ -342,13 +348,18 @@ class Forecast:
         the share of :meth:`stop_bound` particles, ``p_stop + p_undecided``. ``decision_applied`` says
         where the forecaster mixed the modes with its decision model (``meta["decision"]``): there
         ``p_stop_bound`` is the decision model's P(stop) and ``p_stop_rollout`` the rollout's own share
-        before the mixing; elsewhere the two are equal.
+        before the mixing; elsewhere the two are equal. ``ood_score`` is :attr:`ood_score` (NaN where not
+        scored) and ``out_of_distribution`` flags the vehicles at or above
+        :data:`tlprob.policy.ood.OOD_THRESHOLD`.
         """
+        from tlprob.policy.ood import OOD_THRESHOLD
+
         outcome, red = self.outcomes()
         p_stop_bound = self._stop_bound(outcome).mean(1)
         decision = self.meta.get(
             "decision", {"applied": np.zeros(self.n_vehicles, bool), "p_stop_rollout": p_stop_bound}
         )
+        ood = np.full(self.n_vehicles, np.nan) if self.ood_score is None else np.asarray(self.ood_score, float)
         return pd.DataFrame(
             {
                 "approaching": self.d0 > 0,
@@ -359,6 +370,8 @@ class Forecast:
                 "red_violation_rate": red.mean(1),
                 "decision_applied": decision["applied"],
                 "p_stop_rollout": decision["p_stop_rollout"],
+                "ood_score": ood,
+                "out_of_distribution": ood >= OOD_THRESHOLD,
             }
         )
 

@@ -47,6 +47,8 @@ from tlprob.inference.signal_future import FALLBACKS, signal_future
 from tlprob.policy.decision import StopDecisionModel, deciding, request_features, yellow_remaining
 from tlprob.policy.features import VARIANTS, Variant
 from tlprob.policy.modelfile import load_policy
+from tlprob.policy.ood import OODModel
+from tlprob.policy.ood import features as ood_features
 from tlprob.tracking.models import TrackerParams
 
 
@@ -108,6 +110,7 @@ class Forecaster:
         self._nets: dict[str, torch.nn.Module] = {}
         self._packed: dict = {}
         self._decision = StopDecisionModel.load(self._models_dir()) if decision and Variant(variant).reads_tl else None
+        self._ood = OODModel.load(self._models_dir())
 
     def _models_dir(self) -> Path:
         from tlprob.policy import default_models_dir
@@ -230,10 +233,11 @@ class Forecaster:
         compiled: bool = False,
     ):
         steps = self.grid.steps_for(horizon)
-        if prepared is None:
-            inputs, phase, status = self._inputs(request, signals, steps, particles, np.random.default_rng(seed))
-        else:
-            inputs, phase, status = prepared
+        if prepared is None:  # the request's inputs, and its OOD score on the whole forecast
+            prepared = self._inputs(request, signals, steps, particles, np.random.default_rng(seed))
+            result = self._run(request, signals, horizon, head, particles, seed, condition, prepared, compiled)
+            return replace(result, ood_score=self._ood_score(request, prepared[0]))
+        inputs, phase, status = prepared
         if head == "det":
             inputs = replace(inputs, x0_cov=None)
         p_stop = self._decide(request, phase, inputs) if head == "mdn" and condition is None else None
@@ -300,6 +304,23 @@ class Forecaster:
                 result, p_stop, particles // self.DECISION_OVERSAMPLE, np.random.default_rng([seed, 2])
             )
         return result
+
+    def _ood_score(self, request: ForecastRequest, inputs: RolloutInputs) -> np.ndarray | None:
+        """:mod:`tlprob.policy.ood`'s score (B,) of the request's inputs at t0; None without OOD quantiles."""
+        if self._ood is None:
+            return None
+        at_t0 = lambda x: (x[..., 0] if x.dim() == 2 else x[0, :, 0]).numpy()
+        x = ood_features(
+            request.d_hist,
+            request.v_hist,
+            request.fv_present,
+            request.fv_d_hist,
+            request.fv_v_hist,
+            at_t0(inputs.tl_phase),
+            at_t0(inputs.tl_elapsed),
+            request.tod,
+        )
+        return self._ood.score(x)
 
     def _decide(self, request: ForecastRequest, phase: np.ndarray, inputs: RolloutInputs) -> np.ndarray | None:
         """P(stop) (B,) of the decision model where it applies (NaN elsewhere), or None if it applies nowhere."""
