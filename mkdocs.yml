@@ -84,6 +84,7 @@ nav:
       - Evaluation and the report: guide/evaluation.md
       - Training the policies: guide/training.md
       - The dilemma-zone notebook: guide/notebook.md
+      - Batch work on Dask: guide/distributed.md
       - Command line: guide/cli.md
   - Design:
       - Data flow: design/data-flow.md
@@ -110,4 +111,5 @@ nav:
       - Forecast: reference/forecast.md
       - Policies: reference/policy.md
       - Evaluation: reference/evaluation.md
+      - Batch work: reference/distributed.md
       - Configuration and errors: reference/errors.md

@@ -22,7 +22,9 @@ def _tlprob(*args, check=True):
 @pytest.fixture(scope="module")
 def small_corpus(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim") / "corpus"
-    done = _tlprob("simulate", "--out", str(out), "--runs", "2", "--duration", "120", "--seed", "5", "--workers", "1")
+    done = _tlprob(
+        "simulate", "--out", str(out), "--runs", "2", "--duration", "120", "--seed", "5", "--scheduler", "none"
+    )
     return out, done.stdout
 
 

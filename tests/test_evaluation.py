@@ -294,7 +294,7 @@ def test_evaluation_with_an_independent_calibration_corpus_scores_its_test_split
     )
     from tlprob.evaluation.report import write_report
 
-    calibration = generate_corpus(CorpusSpec(seed=11, n_runs=8, duration=240.0), workers=1, progress=False)
+    calibration = generate_corpus(CorpusSpec(seed=11, n_runs=8, duration=240.0))
     config = EvaluationConfig(max_point_windows=20, prob_windows=10, particles=50, median_particles=20, idm_windows=50)
     ev = run_evaluation(corpus, config=config, progress=False, calibration=calibration)
     assert evaluated_splits(ev) == ["test", "calibration test"]

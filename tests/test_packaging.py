@@ -22,6 +22,7 @@ FACES = (
     "tlprob",
     "tlprob.data",
     "tlprob.data.sumo",
+    "tlprob.distributed",
     "tlprob.evaluation",
     "tlprob.inference",
     "tlprob.policy",
@@ -111,34 +112,36 @@ def test_notebook_and_benchmarks_import_only_from_the_faces():
         assert not extra, f"{where} imports {extra} from {module}, not in its __all__"
 
 
-def test_point_errors_advance_the_bar_per_batch():
+def test_point_errors_forecast_in_chunks_with_the_chunks_seeds(monkeypatch):
+    """point_errors cuts each scenario into POINT_CHUNK windows; a ParticleMedian forecasts chunk k with its
+    seed plus the chunk's first window, so its errors equal those of one call per chunk."""
     from tlprob.data import Phase
-    from tlprob.evaluation import ConstantVelocity, EvaluationSet, ParticleMedian, point_errors
+    from tlprob.evaluation import ConstantVelocity, EvaluationSet, ParticleMedian, ablation, point_errors
+    from tlprob.evaluation.metrics import METRICS
     from tlprob.inference import Forecaster, ForecastRequest
 
-    class Bar:
-        def __init__(self):
-            self.steps = []
-
-        def update(self, n=1):
-            self.steps.append(n)
-
+    monkeypatch.setattr(ablation, "POINT_CHUNK", 2)
     dt, B = 0.2, 3
     d_hist = np.array([[60.0], [30.0], [-5.0]]) + 14 * dt * np.arange(9, -1, -1)
     request = ForecastRequest.from_arrays(
         d_hist,
         np.full((B, 10), 14.0),
         12.0,
-        tl_phase=np.full((B, 25), int(Phase.G)),
+        tl_phase=np.full((B, 25), int(Phase.Y)),
         tl_elapsed=np.tile(dt * np.arange(25), (B, 1)),
     )
     truth = np.zeros((B, 25))
-    es = EvaluationSet("G", None, np.arange(B), request, truth, truth, 5.0)
-    bar = Bar()
-    models = {"CV": ConstantVelocity(), "mdn_All": ParticleMedian(Forecaster(), particles=5, chunk=2)}
-    errors = point_errors(models, {"G": es}, bar)
-    assert bar.steps == [B, 2, 1]  # CV at once, the median two vehicles at a time
-    assert set(errors["model"]) == set(models)
+    es = EvaluationSet("GY", None, np.arange(B), request, truth, truth, 5.0)
+    median = ParticleMedian(Forecaster(), particles=5, seed=7)
+    errors = point_errors({"CV": ConstantVelocity(), "mdn_All": median}, {"GY": es})
+    assert set(errors["model"]) == {"CV", "mdn_All"}
+    got = errors[(errors.model == "mdn_All") & (errors.variable == "position") & (errors.metric == "MAE")]
+    for lo in (0, 2):
+        fc = ParticleMedian(median.forecaster, particles=5, seed=7 + lo).most_probable(
+            request.take(slice(lo, lo + 2)), horizon=5.0
+        )
+        want = METRICS["MAE"](fc.d[:, 0], truth[lo : lo + 2], fc.times)
+        np.testing.assert_array_equal(got["value"].to_numpy()[lo : lo + 2], want)
 
 
 @pytest.mark.slow
@@ -170,7 +173,8 @@ print(sorted(m for m in sys.modules if m.partition(".")[0] in {SUMO!r}))
     )
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.strip() == "[]"
-    for bar in ("evaluating", "point forecasts", "particle forecasts", "scores, recalibration", "pass/stop"):
+    bars = ("evaluating", "tracking histories", "point forecasts", "particle forecasts to recalibrate on")
+    for bar in bars + ("particle forecasts, scores", "pass/stop forecasts"):
         assert bar in done.stderr, bar
     done = python(
         WITHOUT_SUMO

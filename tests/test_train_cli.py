@@ -83,7 +83,7 @@ def test_training_killed_mid_epoch_resumes_from_its_last_checkpoint(small_corpus
     assert [h["epoch"] for h in meta["metrics"]["history"]] == [0, 1, 2]
     for (name, a), b in zip(ref.state_dict().items(), net.state_dict().values()):
         torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
-    assert sorted(p.name for p in out.iterdir()) == ["decision.json", "det_All.json", "det_All.safetensors"]
+    assert sorted(p.name for p in out.iterdir()) == ["decision.json", "det_All.json", "det_All.safetensors", "ood.json"]
     assert "decision model:" in log
     decision, ref_decision = StopDecisionModel.load(out), StopDecisionModel.load(tmp_path / "ref_models")
     assert decision.fitted_on["events"] > 20 and (decision.weights == ref_decision.weights).all()

@@ -12,12 +12,19 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from tlprob.errors import DataError
+from tlprob.errors import ClusterError, DataError
 
 
 class UsageError(Exception):
     """A request the command refuses (e.g. a trip that is not in the file): :func:`main` prints it on one
     line and exits with status 2."""
+
+
+def _runner(args: argparse.Namespace):
+    """The :func:`tlprob.distributed.runner` of ``--scheduler``, ``--workers`` and ``--quiet``."""
+    from tlprob.distributed import runner
+
+    return runner(args.scheduler, args.workers, progress=not args.quiet)
 
 
 def _simulate(args: argparse.Namespace) -> int:
@@ -26,7 +33,8 @@ def _simulate(args: argparse.Namespace) -> int:
 
     spec = CorpusSpec(seed=args.seed, n_runs=args.runs, duration=args.duration)
     started = time.perf_counter()
-    corpus = generate_corpus(spec, workers=args.workers, progress=not args.quiet)
+    with _runner(args) as runner:
+        corpus = generate_corpus(spec, runner)
     out = corpus.save(args.out, fmt=args.format)
     print(f"wrote {out} in {time.perf_counter() - started:.0f} s")
     print(summarize(corpus).to_text())
@@ -72,7 +80,7 @@ def _track(args: argparse.Namespace) -> int:
 
 def _train(args: argparse.Namespace) -> int:
     from tlprob.data import default_corpus, load_corpus
-    from tlprob.inference.train import TrainConfig, fit_decision, resume_conflicts, train_all
+    from tlprob.inference.train import TrainConfig, fit_decision, fit_ood, resume_conflicts, train_all
     from tlprob.policy.networks import PolicyConfig
     from tlprob.tracking import track
 
@@ -84,9 +92,9 @@ def _train(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     tracked, report = track(corpus, progress=not args.quiet)
     print(report)
-    results = train_all(
-        tracked, args.out, configs, args.work, train, resume=args.resume, workers=args.workers, progress=not args.quiet
-    )
+    with _runner(args) as runner:
+        results = train_all(tracked, args.out, configs, args.work, train, resume=args.resume, runner=runner)
+        ood = fit_ood(corpus, args.out, runner=runner)
     for r in results:
         print(
             f"{r['model']}: best validation loss {r['best_val_loss']:.4f} after {r['epochs']} epochs, "
@@ -98,6 +106,7 @@ def _train(args: argparse.Namespace) -> int:
         f"Brier {fitted.get('val_onset_brier', float('nan')):.4f} at {fitted.get('val_onset_events', 0)} "
         "validation onsets"
     )
+    print(f"out-of-distribution quantiles: {ood['windows']} training windows")
     print(
         f"trained {len(results)} models into {args.out} in {time.perf_counter() - started:.0f} s "
         "(wall, tracking included)"
@@ -108,6 +117,7 @@ def _train(args: argparse.Namespace) -> int:
 def _forecast(args: argparse.Namespace) -> int:
     from tlprob.data import load_signals, load_tracks
     from tlprob.inference.forecaster import Forecaster
+    from tlprob.policy.ood import OOD_THRESHOLD
 
     tracks, report = load_tracks(args.tracks)
     signals = load_signals(args.signals) if args.signals else None
@@ -130,10 +140,49 @@ def _forecast(args: argparse.Namespace) -> int:
         f"P(pass)={modes.p_pass:.3f} P(stop)={modes.p_stop:.3f} P(undecided)={modes.p_undecided:.3f} "
         f"red-light violations {modes.red_violation_rate:.3f}"
     )
+    if modes.out_of_distribution:
+        print(
+            f"warning: its inputs lie at the edge of or beyond the models' training data (OOD score "
+            f"{modes.ood_score:.4f} >= {OOD_THRESHOLD}); treat the forecast with care"
+        )
     print(f"wrote {out}")
     if args.plot:
         result.plot(0, args.plot, title=f"trip {trip}, {result.meta['model']}")
         print(f"wrote {args.plot}")
+    return 0
+
+
+def _forecast_batch(args: argparse.Namespace) -> int:
+    from tlprob.data import load_signals, load_tracks
+    from tlprob.data.io import atomic_write
+    from tlprob.inference.forecast_batch import forecast_batch, read_origins, requests_frame
+    from tlprob.inference.forecaster import Forecaster
+    from tlprob.inference.history import requests_in_chunks
+
+    signals = load_signals(args.signals) if args.signals else None
+    forecaster = Forecaster(models_dir=args.models, variant=args.variant, fallback=args.fallback)
+    requests = args.requests
+    with _runner(args) as runner:
+        if args.origins:
+            tracks, _ = load_tracks(args.requests)
+            trip_ids, t0 = read_origins(args.origins)
+            request = requests_in_chunks(tracks, trip_ids, t0, runner=runner)
+            requests = Path(args.out) / "requests.parquet"
+            table = requests_frame(request)
+            atomic_write(requests, lambda tmp: table.to_parquet(tmp, index=False))
+            print(f"tracked {request.batch} histories into {requests}")
+        result = forecast_batch(
+            requests, args.out, forecaster, signals, args.horizon, args.particles, args.seed, args.quantiles, runner
+        )
+    if result.out_of_distribution:
+        print(
+            f"warning: {result.out_of_distribution} of {result.vehicles} vehicles have inputs at the edge of or "
+            "beyond the models' training data (out_of_distribution in vehicles/)"
+        )
+    print(
+        f"forecast {result.vehicles} vehicles x {args.particles} particles in {result.partitions} partitions, "
+        f"{result.seconds:.0f} s ({result.vehicles / max(result.seconds, 1e-9):.0f} vehicles/s); wrote {result.out}"
+    )
     return 0
 
 
@@ -150,7 +199,8 @@ def _evaluation(args: argparse.Namespace):
         median_particles=args.median_particles,
         seed=args.seed,
     )
-    return run_evaluation(corpus, args.models, config, progress=not args.quiet, calibration=calibration)
+    with _runner(args) as runner:
+        return run_evaluation(corpus, args.models, config, not args.quiet, calibration, runner)
 
 
 def _print_evaluation(ev) -> None:
@@ -297,6 +347,10 @@ def _positive_float(text: str) -> float:
     return _checked(float, text, "a finite number > 0", lambda value: math.isfinite(value) and value > 0)
 
 
+def _probability(text: str) -> float:
+    return _checked(float, text, "a number strictly between 0 and 1", lambda x: 0 < x < 1)
+
+
 def _finite_float(text: str) -> float:
     return _checked(float, text, "a finite number", math.isfinite)
 
@@ -373,13 +427,41 @@ def _default(function, name: str):
     return inspect.signature(function).parameters[name].default
 
 
+def _scheduler(text: str) -> str:
+    from tlprob.distributed import check_scheduler
+
+    try:
+        return check_scheduler(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _parallel_options(p: argparse.ArgumentParser, what: str) -> None:
+    """``--scheduler`` and ``--workers``: where the command's chunks (``what``) run (:mod:`tlprob.distributed`)."""
+    from tlprob.distributed import DEFAULT_SCHEDULER, cores
+
+    p.add_argument(
+        "--scheduler",
+        type=_scheduler,
+        default=DEFAULT_SCHEDULER,
+        help=f"where the {what} run: 'local' (a cluster of this machine's worker processes), 'none' "
+        "(serially, in this process) or a Dask scheduler's address, tcp://host:8786 (default %(default)s)",
+    )
+    p.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=cores(),
+        help="worker processes of the local cluster, one thread each (default: this machine's cores, %(default)s)",
+    )
+
+
 def _simulate_options(p: argparse.ArgumentParser) -> None:
     """The options of ``tlprob simulate``, with :class:`CorpusSpec`'s defaults; without SUMO (the ``sim``
     extra), exit 2 with one line saying how to install it."""
     from tlprob.data.sumo import SumoNotInstalled
 
     try:
-        from tlprob.data.sumo import CorpusSpec, generate_corpus
+        from tlprob.data.sumo import CorpusSpec
     except SumoNotInstalled as exc:
         p.exit(2, f"tlprob: error: {exc}\n")
     spec = CorpusSpec()
@@ -399,12 +481,7 @@ def _simulate_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--seed", type=_seed, default=spec.seed, help="root seed (default %(default)s: the embedded corpus's)"
     )
-    p.add_argument(
-        "--workers",
-        type=_positive_int,
-        default=_default(generate_corpus, "workers"),
-        help="parallel SUMO processes (default %(default)s)",
-    )
+    _parallel_options(p, "SUMO runs")
     p.add_argument("--format", choices=("parquet", "csv"), default="parquet")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -431,7 +508,7 @@ def _track_options(p: argparse.ArgumentParser) -> None:
 def _train_options(p: argparse.ArgumentParser) -> None:
     """The options of ``tlprob train``: variants from :data:`VARIANTS`, defaults from :class:`TrainConfig`
     and :func:`train_all`."""
-    from tlprob.inference import TrainConfig, train_all
+    from tlprob.inference import TrainConfig
     from tlprob.policy import VARIANTS
     from tlprob.policy.networks import HEADS
 
@@ -461,12 +538,7 @@ def _train_options(p: argparse.ArgumentParser) -> None:
         help="loss weight of the steps at a yellow light or a red one under 5 s old, "
         "for the TL-aware variants (default: 6 for det, 1 for mdn)",
     )
-    p.add_argument(
-        "--workers",
-        type=_positive_int,
-        default=_default(train_all, "workers"),
-        help="models trained in parallel, one thread each (default %(default)s)",
-    )
+    _parallel_options(p, "models trained (one thread each)")
     p.add_argument(
         "--resume",
         action="store_true",
@@ -475,12 +547,32 @@ def _train_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+def _forecaster_options(p: argparse.ArgumentParser) -> None:
+    """``--variant``, ``--fallback`` and ``--models``: the :class:`Forecaster` of forecast and forecast-batch."""
+    from tlprob.inference import FALLBACKS, Forecaster
+    from tlprob.policy import VARIANTS
+
+    p.add_argument(
+        "--variant",
+        default=_default(Forecaster, "variant"),
+        choices=VARIANTS,
+        help="context variant (default %(default)s)",
+    )
+    p.add_argument(
+        "--fallback",
+        default=_default(Forecaster, "fallback"),
+        choices=FALLBACKS,
+        help="when the signal timeline does not cover the horizon: sample the switch times from the signal's "
+        "history, hold the phase, or refuse (default %(default)s)",
+    )
+    p.add_argument("--models", help="model directory (default: the shipped models)")
+
+
 def _forecast_options(p: argparse.ArgumentParser) -> None:
     """The options of ``tlprob forecast``: choices from :data:`VARIANTS` and :data:`FALLBACKS`, defaults from
     :class:`Forecaster` and :meth:`Forecaster.forecast`."""
     from tlprob.config import DEFAULT_GRID
-    from tlprob.inference import FALLBACKS, Forecaster
-    from tlprob.policy import VARIANTS
+    from tlprob.inference import Forecaster
 
     p.add_argument("tracks", help="tracks table (canonical schema)")
     p.add_argument("--signals", help="signal timeline (SPaT) of the trip's run")
@@ -501,22 +593,47 @@ def _forecast_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--deterministic", action="store_true", help="the most probable trajectory (f_d) instead of particles"
     )
-    p.add_argument(
-        "--variant",
-        default=_default(Forecaster, "variant"),
-        choices=VARIANTS,
-        help="context variant (default %(default)s)",
-    )
-    p.add_argument(
-        "--fallback",
-        default=_default(Forecaster, "fallback"),
-        choices=FALLBACKS,
-        help="when the signal timeline does not cover the horizon: sample the switch times from the signal's "
-        "history, hold the phase, or refuse (default %(default)s)",
-    )
-    p.add_argument("--models", help="model directory (default: the shipped models)")
+    _forecaster_options(p)
     p.add_argument("--out", required=True, type=_forecast_file, help="forecast file: .nc (netCDF) or .parquet")
     p.add_argument("--plot", type=_figure_file, help="fan chart PNG")
+
+
+def _forecast_batch_options(p: argparse.ArgumentParser) -> None:
+    """The options of ``tlprob forecast-batch``: defaults from :func:`forecast_batch` and :class:`Forecaster`."""
+    from tlprob.config import DEFAULT_GRID
+    from tlprob.inference.forecast_batch import forecast_batch
+
+    p.add_argument(
+        "requests",
+        help="requests table (parquet file or directory; one row per vehicle, see the docs), or with --origins "
+        "a canonical tracks table (CSV/parquet)",
+    )
+    p.add_argument("--out", required=True, type=_output_dir, help="output directory (vehicles/, quantiles/)")
+    p.add_argument(
+        "--origins",
+        help="CSV/parquet of trip_id, t0: forecast these vehicles of the tracks table REQUESTS from these times",
+    )
+    p.add_argument("--signals", help="signal timeline (SPaT) that requests with run_id, signal_group, t0 read")
+    p.add_argument(
+        "--horizon",
+        type=_horizon,
+        default=_default(forecast_batch, "horizon"),
+        help=f"s, a multiple of {DEFAULT_GRID.dt:g} s up to {DEFAULT_GRID.max_horizon_s:g} s (default %(default)g)",
+    )
+    p.add_argument(
+        "--particles", type=_particles, default=_default(forecast_batch, "particles"), help="default %(default)s"
+    )
+    p.add_argument("--seed", type=_seed, default=_default(forecast_batch, "seed"), help="default %(default)s")
+    p.add_argument(
+        "--quantiles",
+        type=_probability,
+        nargs="+",
+        default=list(_default(forecast_batch, "quantiles")),
+        help="quantile levels of d and v written per step (default %(default)s)",
+    )
+    _forecaster_options(p)
+    _parallel_options(p, "partitions")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def _evaluation_options(p: argparse.ArgumentParser, **overrides) -> None:
@@ -557,6 +674,7 @@ def _evaluation_options(p: argparse.ArgumentParser, **overrides) -> None:
         help="an independent corpus (tlprob simulate --runs 192 --seed 7) to fit the "
         "recalibration on (its training split) and to score on as well (its test split)",
     )
+    _parallel_options(p, "evaluation chunks")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -587,6 +705,12 @@ _COMMANDS = (
     ("track", "Kalman-filter and RTS-smooth every trip and lead track of a corpus", _track_options, _track),
     ("train", "train the policy models (variants x heads) by behaviour cloning", _train_options, _train),
     ("forecast", "forecast a trip from a canonical tracks file (CSV/parquet)", _forecast_options, _forecast),
+    (
+        "forecast-batch",
+        "forecast every vehicle of a requests table (or of a tracks table at given origins) into partitioned parquet",
+        _forecast_batch_options,
+        _forecast_batch,
+    ),
     (
         "evaluate",
         "the paper's ablation, baselines, calibration and pass/stop scores on the test split",
@@ -623,8 +747,9 @@ def main(argv: list[str] | None = None) -> int:
 
     Returns:
         The exit status: the subcommand's (0 on success), or 2 after printing one line to stderr for bad
-        input data (:class:`DataError`), a refused request (:class:`UsageError`) or file-system trouble
-        (``OSError``: permission, not a directory, disk full). Invalid arguments exit through argparse
+        input data (:class:`DataError`), a refused request (:class:`UsageError`), a cluster that cannot
+        be reached or lost a chunk (:class:`ClusterError`) or file-system trouble (``OSError``:
+        permission, not a directory, disk full). Invalid arguments exit through argparse
         (``SystemExit``, status 2); any other exception is a bug and shows its traceback.
     """
     args = build_parser().parse_args(argv)
@@ -633,7 +758,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         return args.func(args)
-    except (DataError, UsageError, OSError) as exc:
+    except (DataError, UsageError, ClusterError, OSError) as exc:
         print(f"tlprob: error: {exc}", file=sys.stderr)
         return 2
 

@@ -77,3 +77,9 @@ class DataError(ValueError):
             where.append(f"column {self.column!r}")
         text = f"{', '.join(where)}: {self.detail} [rule: {self.rule}]"
         return text.replace("\r", "\\r").replace("\n", "\\n")  # always one line, whatever a file name or value holds
+
+
+class ClusterError(RuntimeError):
+    """The place parallel work runs failed it (:mod:`tlprob.distributed`): a Dask scheduler that cannot
+    be reached, workers without the same tlprob, a chunk whose worker kept dying. Its message, one line,
+    names the scheduler or the chunk; the CLI prints it and exits with status 2."""

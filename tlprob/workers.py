@@ -13,12 +13,14 @@ import sys
 import threading
 import time
 
+from distributed.diagnostics.plugin import WorkerPlugin
+
 #: prctl(2) option: the signal the kernel sends this process when its parent ends.
 _PR_SET_PDEATHSIG = 1
 
 
 def die_with_parent(parent: int) -> None:
-    """Pool initializer: make this worker end when its parent, process ``parent``, ends however it ends
+    """Make this worker process end when its parent, process ``parent``, ends however it ends
     (a SIGKILL included), instead of running on as an orphan.
 
     On Linux the kernel sends the worker SIGKILL (``prctl(PR_SET_PDEATHSIG)``); elsewhere a daemon thread
@@ -45,3 +47,16 @@ def _exit_when_orphaned(parent: int) -> None:
     while os.getppid() == parent:
         time.sleep(1.0)
     os._exit(1)
+
+
+class EndWithClient(WorkerPlugin):
+    """Worker plugin of a local cluster: each worker, restarted ones too, ends when the process that
+    started the cluster (``client_pid``, the workers' parent) ends (:func:`die_with_parent`)."""
+
+    name = "tlprob-end-with-client"
+
+    def __init__(self, client_pid: int):
+        self.client_pid = client_pid
+
+    def setup(self, worker) -> None:
+        die_with_parent(self.client_pid)

@@ -13,13 +13,13 @@ more likely mode.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
-from tqdm.auto import tqdm
 
 from tlprob.data.windows import SCENARIOS, Windows
+from tlprob.distributed import Runner
 from tlprob.evaluation.metrics import METRICS
 from tlprob.inference.request import ForecastRequest
 from tlprob.tracking import TrackerParams
@@ -55,10 +55,11 @@ def evaluation_sets(
     max_per_scenario: int | None = None,
     seed: int = 0,
     tracker: TrackerParams = TrackerParams(),
+    runner: Runner | None = None,
 ) -> dict[str, EvaluationSet]:
     """One :class:`EvaluationSet` per scenario of ``split``: every ``stride``-th window (5 = one per second of
     each trip), at most ``max_per_scenario`` (a seeded subset); the requests tracked with ``tracker``
-    (default: the defaults)."""
+    (default: the defaults), in chunks run by ``runner`` (default: serially)."""
     from tlprob.evaluation.inputs import causal_requests
 
     rng = np.random.default_rng(seed)
@@ -78,7 +79,7 @@ def evaluation_sets(
             scenario,
             windows,
             idx,
-            causal_requests(tracks, windows, idx, tracker),
+            causal_requests(tracks, windows, idx, tracker, runner=runner),
             truth["d"][:, H:],
             truth["v"][:, H:],
             windows.horizon_steps * windows.spec.grid.dt,
@@ -91,13 +92,12 @@ class ParticleMedian:
     """Point forecasts from a probabilistic policy: the per-step median of ``particles`` particles of
     ``forecaster.forecast`` (d in m, v in m/s, a in m/s²), behind the ``most_probable`` interface of
     the other point forecasts. The vehicles are forecast ``chunk`` at a time (vehicle ``i`` with seed
-    ``seed`` plus the start of its chunk); ``bar``, a progress bar, advances by each chunk's vehicles."""
+    ``seed`` plus the start of its chunk)."""
 
     forecaster: object
     particles: int = 100
     seed: int = 0
     chunk: int = 500
-    bar: tqdm | None = field(default=None, repr=False, compare=False)
 
     def most_probable(self, request: ForecastRequest, signals=None, horizon: float = 5.0):
         """The median forecast of every vehicle of ``request``, a :class:`Forecast` with one particle."""
@@ -116,8 +116,6 @@ class ParticleMedian:
                     f, **med, tl_phase=f.tl_phase if f.tl_phase.ndim == 2 else f.tl_phase[:, 0], fv_d=None, fv_v=None
                 )
             )
-            if self.bar is not None:
-                self.bar.update(f.d.shape[0])
         cat = lambda name: np.concatenate([getattr(p, name) for p in parts])
         return replace(
             parts[0],
@@ -126,36 +124,74 @@ class ParticleMedian:
         )
 
 
-def point_errors(models: dict, sets: dict[str, EvaluationSet], bar: tqdm | None = None) -> pd.DataFrame:
+#: Windows per chunk of :func:`point_errors`.
+POINT_CHUNK = 500
+
+
+def _point_chunk(model, request: ForecastRequest, truth_d, truth_v, horizon: float, forecaster=None, seed=0) -> dict:
+    """MAE, TWAE, ADN per window of ``model``'s point forecasts of ``request``: {(variable, metric): (B,)}.
+    For a :class:`ParticleMedian`, ``forecaster`` and ``seed`` are its own for this chunk."""
+    if forecaster is not None:
+        model = replace(model, forecaster=forecaster, seed=seed)
+    fc = model.most_probable(request, horizon=horizon)
+    out = {}
+    for var, truth in (("position", truth_d), ("velocity", truth_v)):
+        pred = (fc.d if var == "position" else fc.v)[:, 0]
+        for metric, fn in METRICS.items():
+            out[(var, metric)] = fn(pred, truth, fc.times)
+    return out
+
+
+def point_errors(models: dict, sets: dict[str, EvaluationSet], runner: Runner | None = None) -> pd.DataFrame:
     """Per window, model and scenario: MAE, TWAE, ADN of position and velocity (long format).
 
-    ``bar``, a progress bar of windows x models, advances by the windows of each forecast: of each
-    model's call, or of each chunk for a :class:`ParticleMedian`, the slow ones.
+    Each model forecasts each scenario's windows :data:`POINT_CHUNK` at a time, a chunk each on
+    ``runner`` (default: serially, no progress bar); a :class:`ParticleMedian` forecasts a chunk with its
+    seed plus the chunk's first window.
     """
-    rows = []
+    runner = runner or Runner(progress=False)
+    handles, sizes = {}, []
     for scenario, es in sets.items():
         for name, model in models.items():
-            if isinstance(model, ParticleMedian):
-                fc = replace(model, bar=bar).most_probable(es.request, horizon=es.horizon)
-            else:
-                fc = model.most_probable(es.request, horizon=es.horizon)
-                if bar is not None:
-                    bar.update(len(es.index))
-            for var, truth in (("position", es.truth_d), ("velocity", es.truth_v)):
-                pred = (fc.d if var == "position" else fc.v)[:, 0]
-                for metric, fn in METRICS.items():
-                    rows.append(
-                        pd.DataFrame(
-                            {
-                                "scenario": scenario,
-                                "model": name,
-                                "variable": var,
-                                "metric": metric,
-                                "window": np.arange(len(truth)),
-                                "value": fn(pred, truth, fc.times),
-                            }
-                        )
+            median = isinstance(model, ParticleMedian)
+            shared = runner.share(model.forecaster if median else model)
+            handles[(scenario, name)] = []
+            for lo in range(0, len(es.index), POINT_CHUNK):
+                part = slice(lo, lo + POINT_CHUNK)
+                extra = {"forecaster": shared, "seed": model.seed + lo} if median else {}
+                handles[(scenario, name)].append(
+                    runner.submit(
+                        _point_chunk,
+                        replace(model, forecaster=None) if median else shared,
+                        es.request.take(part),
+                        es.truth_d[part],
+                        es.truth_v[part],
+                        es.horizon,
+                        label=f"point forecasts of {name}, {scenario} windows {lo}+",
+                        **extra,
                     )
+                )
+                sizes.append(len(es.truth_d[part]))
+    flat = [h for hs in handles.values() for h in hs]
+    results = iter(runner.gather(flat, "point forecasts", sizes, unit="window"))
+    runner.release(flat)
+    rows = []
+    for (scenario, name), hs in handles.items():
+        chunks = [next(results) for _ in hs]
+        for var, metric in chunks[0]:
+            values = np.concatenate([c[(var, metric)] for c in chunks])
+            rows.append(
+                pd.DataFrame(
+                    {
+                        "scenario": scenario,
+                        "model": name,
+                        "variable": var,
+                        "metric": metric,
+                        "window": np.arange(len(values)),
+                        "value": values,
+                    }
+                )
+            )
     return pd.concat(rows, ignore_index=True)
 
 

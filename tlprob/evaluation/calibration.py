@@ -29,8 +29,9 @@ LEVELS = (0.5, 0.8, 0.9, 0.95)
 SCALES = np.exp(np.linspace(np.log(0.3), np.log(5.0), 57))
 
 
-def _bounds(samples: np.ndarray, levels) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Median (B, F) and central-interval quantiles (L, B, F) of the particles (B, P, F)."""
+def quantile_bounds(samples: np.ndarray, levels=LEVELS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Median (B, F) and the central intervals' lower and upper quantiles (L, B, F) of the particles
+    (B, P, F), per window: what :meth:`Recalibrator.fit_bounds` is fitted on."""
     q = np.quantile(samples, [0.5] + [(1 - p) / 2 for p in levels] + [(1 + p) / 2 for p in levels], axis=1)
     n = len(levels)
     return q[0], q[1 : 1 + n], q[1 + n :]
@@ -46,7 +47,12 @@ class Recalibrator:
     @classmethod
     def fit(cls, samples: np.ndarray, truth: np.ndarray, levels=LEVELS) -> Recalibrator:
         """Fit on validation particles (B, P, F) and truth (B, F)."""
-        med, lo, hi = _bounds(samples, levels)
+        return cls.fit_bounds(quantile_bounds(samples, levels), truth, levels)
+
+    @classmethod
+    def fit_bounds(cls, bounds: tuple, truth: np.ndarray, levels=LEVELS) -> Recalibrator:
+        """Fit on the :func:`quantile_bounds` of validation particles (for ``levels``) and truth (B, F)."""
+        med, lo, hi = bounds
         lv = np.asarray(levels)[:, None]
         best = np.ones(truth.shape[1])
         err_best = np.full(truth.shape[1], np.inf)
@@ -70,7 +76,7 @@ class Recalibrator:
 
     def interval(self, samples: np.ndarray, level: float) -> tuple[np.ndarray, np.ndarray]:
         """The recalibrated central interval of ``level`` (B, F) each, from raw particles."""
-        med, lo, hi = _bounds(samples, (level,))
+        med, lo, hi = quantile_bounds(samples, (level,))
         s, delta = self.scale[None, :], self.margins[level][None, :]
         return med + s * (lo[0] - med) - delta, med + s * (hi[0] - med) + delta
 

@@ -18,10 +18,18 @@ from tlprob.data.events import yellow_onset_events
 from tlprob.data.io import Corpus
 from tlprob.data.summary import default_windows
 from tlprob.data.windows import SCENARIOS, WindowSpec, windows_at
+from tlprob.distributed import Runner
 from tlprob.errors import DataError
-from tlprob.evaluation.ablation import EvaluationSet, ParticleMedian, ablation_tables, evaluation_sets, point_errors
+from tlprob.evaluation.ablation import ParticleMedian, ablation_tables, evaluation_sets, point_errors
 from tlprob.evaluation.baselines import IDM, ConstantAcceleration, ConstantVelocity, fit_idm
-from tlprob.evaluation.calibration import LEVELS, LogisticStopModel, Recalibrator, apply_platt, fit_platt
+from tlprob.evaluation.calibration import (
+    LEVELS,
+    LogisticStopModel,
+    Recalibrator,
+    apply_platt,
+    fit_platt,
+    quantile_bounds,
+)
 from tlprob.evaluation.metrics import (
     auc,
     brier,
@@ -33,7 +41,8 @@ from tlprob.evaluation.metrics import (
     pit,
 )
 from tlprob.inference.forecaster import Forecaster
-from tlprob.inference.history import requests_from_tracks
+from tlprob.inference.history import requests_in_chunks
+from tlprob.inference.request import ForecastRequest
 from tlprob.policy.features import VARIANTS
 
 log = logging.getLogger(__name__)
@@ -87,29 +96,41 @@ class Evaluation:
     examples: dict = field(default_factory=dict)
 
 
-def _bar(progress: bool, desc: str, total: int = 0, unit: str = "window") -> tqdm:
-    """A progress bar inside a stage of :func:`run_evaluation`, below the stages' bar and cleared when closed."""
-    return tqdm(total=total, desc=desc, unit=unit, leave=False, disable=not progress)
+#: Windows per chunk of the particle forecasts, and events per chunk of the pass/stop forecasts.
+PARTICLE_CHUNK = 40
 
 
-def _particles(
-    forecaster: Forecaster, es: EvaluationSet, index: np.ndarray, particles: int, seed: int, bar: tqdm, chunk: int = 40
-):
-    """Particles ``d, v`` (B, P, F) of the windows ``index`` of ``es``, forecast ``chunk`` windows at a
-    time (seed ``seed`` plus the chunk's start), each chunk advancing ``bar``."""
-    parts_d, parts_v = [], []
-    for lo in range(0, len(index), chunk):
-        fc = forecaster.forecast(
-            es.request.take(index[lo : lo + chunk]), horizon=es.horizon, n_particles=particles, seed=seed + lo
-        )
-        parts_d.append(fc.d)
-        parts_v.append(fc.v)
-        bar.update(len(fc.d))
-    return np.concatenate(parts_d), np.concatenate(parts_v)
+def _particle_chunk(forecaster: Forecaster, request, horizon: float, particles: int, seed: int):
+    """Particles ``d, v`` (B, P, F) of ``forecaster`` for ``request``."""
+    fc = forecaster.forecast(request, horizon=horizon, n_particles=particles, seed=seed)
+    return fc.d, fc.v
 
 
-def _prob_scores(d, v, es: EvaluationSet, index) -> dict:
-    truth = {"d": es.truth_d[index], "v": es.truth_v[index]}
+def _bounds_chunk(draw) -> tuple:
+    """The per-window quantiles a :class:`Recalibrator` is fitted on, of ``d`` and of ``v`` of ``draw``."""
+    return tuple(quantile_bounds(x) for x in draw)
+
+
+def _score_chunk(draw, truth_d, truth_v, recal: dict) -> dict:
+    """Scores per window of the particles ``draw`` (raw, and rescaled by ``recal``, per variable a
+    :class:`Recalibrator`): {stage: :func:`_prob_scores`}, with ``cover_<var>_<level>`` of the
+    recalibrated stage the recalibrated intervals' hits."""
+    d, v = draw
+    truth = {"d": truth_d, "v": truth_v}
+    out = {
+        "raw": _prob_scores(d, v, truth),
+        "recalibrated": _prob_scores(recal["d"].apply(d), recal["v"].apply(v), truth),
+    }
+    for var, raw in (("d", d), ("v", v)):
+        for level in LEVELS:
+            lo, hi = recal[var].interval(raw, level)
+            out["recalibrated"][f"cover_{var}_{level}"] = (truth[var] >= lo) & (truth[var] <= hi)
+    return out
+
+
+def _prob_scores(d, v, truth: dict) -> dict:
+    """NLL, CRPS, energy score, PIT and central-interval hits per window and step (B, F) of the particles
+    ``d``, ``v`` (B, P, F) against ``truth`` {"d", "v"} (B, F)."""
     out = {}
     from tlprob.inference.forecast import Forecast
 
@@ -140,6 +161,7 @@ def run_evaluation(
     config: EvaluationConfig = EvaluationConfig(),
     progress: bool = True,
     calibration: Corpus | None = None,
+    runner: Runner | None = None,
 ) -> Evaluation:
     """Evaluate the models in ``models_dir`` (default: the shipped ones) on ``corpus``.
 
@@ -149,38 +171,33 @@ def run_evaluation(
     on that corpus's training split; its test split is then scored too (``split == "calibration test"``
     in the coverage, probabilistic and pass/stop tables).
 
-    ``progress`` shows a bar over the six stages and, inside the long ones (point forecasts, particle
-    forecasts, their scores and recalibration, pass/stop), a bar of the windows (events) done, advanced
-    by each forecast batch.
+    The work runs in chunks on ``runner`` (default: serially in this process; see :mod:`tlprob.distributed`):
+    the tracked histories :data:`~tlprob.inference.history.REQUEST_CHUNK` windows at a time, the point
+    forecasts :data:`~tlprob.evaluation.ablation.POINT_CHUNK` per model, the particle forecasts and their
+    scores and the pass/stop forecasts :data:`PARTICLE_CHUNK` at a time, each chunk with its own seed, so
+    the tables do not depend on where or in which order chunks run.
+
+    ``progress`` shows a bar over the six stages and, inside them, a bar of the windows (events) done,
+    advanced as chunks complete (the runner's own ``progress`` where one is given).
     """
+    runner = runner or Runner(progress=progress)
     rng = np.random.default_rng(config.seed)
     short, long = default_windows(corpus)
     bar = tqdm(total=6, desc="evaluating", unit="stage", disable=not progress)
+    sets = lambda tracks, short_w, long_w, split, n, seed: evaluation_sets(
+        tracks, short_w, long_w, split, config.stride, n, seed, runner=runner
+    )
 
     # 1. evaluation windows (causal histories) of the test and validation splits
-    test = evaluation_sets(corpus.tracks, short, long, "test", config.stride, config.max_point_windows, config.seed)
-    val = evaluation_sets(corpus.tracks, short, long, "val", config.stride, config.prob_windows, config.seed + 1)
+    test = sets(corpus.tracks, short, long, "test", config.max_point_windows, config.seed)
+    val = sets(corpus.tracks, short, long, "val", config.prob_windows, config.seed + 1)
     counts = pd.DataFrame({"test windows": {s: len(e.index) for s, e in test.items()}})
     bar.update()
 
     # 2. the IDM fitted on training windows (all scenarios, 5 s)
-    train = evaluation_sets(
-        corpus.tracks, short, long, "train", config.stride, config.idm_windows // 5, config.seed + 2
-    )
+    train = sets(corpus.tracks, short, long, "train", config.idm_windows // 5, config.seed + 2)
     fit_set = [e for s, e in train.items() if s != "GYR"]
-    from tlprob.inference.request import ForecastRequest
-
-    cat = lambda name: np.concatenate([getattr(e.request, name) for e in fit_set])
-    fit_request = ForecastRequest(
-        cat("d_hist"),
-        cat("v_hist"),
-        cat("tod"),
-        cat("fv_present"),
-        cat("fv_d_hist"),
-        cat("fv_v_hist"),
-        tl_phase=cat("tl_phase"),
-        tl_elapsed=cat("tl_elapsed"),
-    )
+    fit_request = ForecastRequest.concat([e.request for e in fit_set])
     idm_params = fit_idm(fit_request, np.concatenate([e.truth_d for e in fit_set]), horizon=5.0)
     bar.update()
 
@@ -188,8 +205,7 @@ def run_evaluation(
     models = {v: Forecaster(models_dir, variant=v) for v in VARIANTS}
     models |= {f"mdn_{v}": ParticleMedian(models[v], config.median_particles, config.seed) for v in VARIANTS}
     models |= {"CV": ConstantVelocity(), "CA": ConstantAcceleration(), "IDM": IDM(idm_params)}
-    with _bar(progress, "point forecasts", len(models) * sum(len(e.index) for e in test.values())) as inner:
-        errors = point_errors(models, test, inner)
+    errors = point_errors(models, test, runner)
     tables = ablation_tables(errors)
     bar.update()
 
@@ -199,13 +215,11 @@ def run_evaluation(
         fit_sets, scored = val, {"test": test}
     else:
         cal_short, cal_long = default_windows(calibration)
-        fit_sets = evaluation_sets(
-            calibration.tracks, cal_short, cal_long, "train", config.stride, config.prob_windows, config.seed + 3
-        )
+        fit_sets = sets(calibration.tracks, cal_short, cal_long, "train", config.prob_windows, config.seed + 3)
         scored = {
             "test": test,
-            "calibration test": evaluation_sets(
-                calibration.tracks, cal_short, cal_long, "test", config.stride, config.prob_windows, config.seed + 4
+            "calibration test": sets(
+                calibration.tracks, cal_short, cal_long, "test", config.prob_windows, config.seed + 4
             ),
         }
     n_windows = {"All": config.prob_windows, "NoFV": max(1, config.prob_windows // 3)}  # per scenario and split
@@ -213,101 +227,136 @@ def run_evaluation(
     picks = {
         (variant, split_name, scenario): np.sort(rng.choice(len(es.index), min(n, len(es.index)), replace=False))
         for variant, n in n_windows.items()
-        for split_name, sets in splits.items()
-        for scenario, es in sets.items()
+        for split_name, sets_ in splits.items()
+        for scenario, es in sets_.items()
     }
     groups = [g for g in (tuple(s for s in SCENARIOS if s != "GYR"), ("GYR",)) if any(s in fit_sets for s in g)]
-    n_scored = sum(
-        len(picks[(variant, split_name, s)])
-        for variant in n_windows
-        for g in groups
-        for split_name, sets in scored.items()
-        for s in g
-        if s in sets
-    )
-    forecast_bar = _bar(progress, "particle forecasts", sum(len(idx) for idx in picks.values()))
-    score_bar = _bar(progress, "scores, recalibration", 2 * n_scored)  # raw and recalibrated
-    prob_rows, cover_rows, pit_store = [], [], {}
+    draws = {}  # (variant, split, scenario) -> the handles of its chunks' particles
     for variant in n_windows:
-        forecaster = Forecaster(models_dir, variant=variant)
-        draws = {}
-        for split_name, sets in splits.items():
-            for scenario, es in sets.items():
-                idx = picks[(variant, split_name, scenario)]
-                draws[(split_name, scenario)] = (
-                    idx,
-                    *_particles(forecaster, es, idx, config.particles, config.seed, forecast_bar),
+        forecaster = runner.share(Forecaster(models_dir, variant=variant))
+        for (v, split_name, scenario), idx in picks.items():
+            if v != variant:
+                continue
+            es = splits[split_name][scenario]
+            draws[(v, split_name, scenario)] = [
+                runner.submit(
+                    _particle_chunk,
+                    forecaster,
+                    es.request.take(idx[lo : lo + PARTICLE_CHUNK]),
+                    es.horizon,
+                    config.particles,
+                    config.seed + lo,
+                    label=f"particle forecasts of mdn_{variant}, {split_name} {scenario} windows {lo}+",
                 )
-        for group in groups:
-            fit = [(fit_sets[s], *draws[("fit", s)]) for s in group if ("fit", s) in draws]
-            recal = {
-                "d": Recalibrator.fit(
-                    np.concatenate([d for _, _, d, _ in fit]), np.concatenate([e.truth_d[idx] for e, idx, _, _ in fit])
-                ),
-                "v": Recalibrator.fit(
-                    np.concatenate([v for _, _, _, v in fit]), np.concatenate([e.truth_v[idx] for e, idx, _, _ in fit])
-                ),
-            }
-            for split_name, sets in scored.items():
-                for scenario in group:
-                    if (split_name, scenario) not in draws:
-                        continue
-                    es = sets[scenario]
-                    idx, d, v = draws[(split_name, scenario)]
-                    stages = {"raw": (d, v), "recalibrated": (recal["d"].apply(d), recal["v"].apply(v))}
-                    for stage, (dd, vv) in stages.items():
-                        sc = _prob_scores(dd, vv, es, idx)
-                        prob_rows.append(
+                for lo in range(0, len(idx), PARTICLE_CHUNK)
+            ]
+    chunk_sizes = lambda key: [
+        len(picks[key][lo : lo + PARTICLE_CHUNK]) for lo in range(0, len(picks[key]), PARTICLE_CHUNK)
+    ]
+    fit_keys = [(variant, g, s) for variant in n_windows for g in groups for s in g if (variant, "fit", s) in draws]
+    bound_handles = {
+        (v, g, s): [
+            runner.submit(_bounds_chunk, h, label=f"quantiles of mdn_{v}, fit {s} chunk {i + 1}")
+            for i, h in enumerate(draws[(v, "fit", s)])
+        ]
+        for v, g, s in fit_keys
+    }
+    flat = [h for hs in bound_handles.values() for h in hs]
+    fit_bounds = iter(
+        runner.gather(
+            flat,
+            "particle forecasts to recalibrate on",
+            [n for (v, _, s) in fit_keys for n in chunk_sizes((v, "fit", s))],
+            "window",
+        )
+    )
+    runner.release(flat)
+    recal = {}  # (variant, group) -> {"d", "v"}: Recalibrator
+    per_group: dict = {}
+    for variant, group, scenario in fit_keys:
+        chunks = [next(fit_bounds) for _ in bound_handles[(variant, group, scenario)]]
+        truth = fit_sets[scenario]
+        idx = picks[(variant, "fit", scenario)]
+        per_group.setdefault((variant, group), []).append((chunks, truth.truth_d[idx], truth.truth_v[idx]))
+    for key, parts in per_group.items():
+        recal[key] = {
+            var: Recalibrator.fit_bounds(
+                tuple(np.concatenate([c[k][j] for chunks, _, _ in parts for c in chunks], axis=-2) for j in range(3)),
+                np.concatenate([p[1 + k] for p in parts]),
+            )
+            for k, var in enumerate(("d", "v"))
+        }
+    score_keys = [
+        (variant, group, split_name, s)
+        for variant in n_windows
+        for group in groups
+        for split_name, sets_ in scored.items()
+        for s in group
+        if (variant, split_name, s) in draws
+    ]
+    score_handles = {}
+    for variant, group, split_name, scenario in score_keys:
+        es, idx = scored[split_name][scenario], picks[(variant, split_name, scenario)]
+        score_handles[(variant, group, split_name, scenario)] = [
+            runner.submit(
+                _score_chunk,
+                h,
+                es.truth_d[idx[lo : lo + PARTICLE_CHUNK]],
+                es.truth_v[idx[lo : lo + PARTICLE_CHUNK]],
+                recal[(variant, group)],
+                label=f"scores of mdn_{variant}, {split_name} {scenario} windows {lo}+",
+            )
+            for lo, h in zip(range(0, len(idx), PARTICLE_CHUNK), draws[(variant, split_name, scenario)])
+        ]
+    flat = [h for hs in score_handles.values() for h in hs]
+    sizes = [n for (v, _, sp, s) in score_keys for n in chunk_sizes((v, sp, s))]
+    scores = iter(runner.gather(flat, "particle forecasts, scores", sizes, "window"))
+    runner.release(flat + [h for hs in draws.values() for h in hs])
+    prob_rows, cover_rows, pit_store = [], [], {}
+    for variant, group, split_name, scenario in score_keys:
+        chunks = [next(scores) for _ in score_handles[(variant, group, split_name, scenario)]]
+        idx = picks[(variant, split_name, scenario)]
+        for stage in ("raw", "recalibrated"):
+            sc = {k: np.concatenate([c[stage][k] for c in chunks]) for k in chunks[0][stage]}
+            prob_rows.append(
+                {
+                    "model": f"mdn_{variant}",
+                    "split": split_name,
+                    "scenario": scenario,
+                    "stage": stage,
+                    "windows": len(idx),
+                    **{k: float(np.mean(sc[k])) for k in ("nll_d", "nll_v", "crps_d", "crps_v", "es_d", "es_v")},
+                }
+            )
+            for var in ("d", "v"):
+                if split_name == "test":
+                    pit_store[(variant, scenario, stage, var)] = sc[f"pit_{var}"]
+                for level in LEVELS:
+                    hit = sc[f"cover_{var}_{level}"]
+                    cover_rows.append(
+                        pd.DataFrame(
                             {
                                 "model": f"mdn_{variant}",
                                 "split": split_name,
                                 "scenario": scenario,
                                 "stage": stage,
-                                "windows": len(idx),
-                                **{
-                                    k: float(np.mean(sc[k]))
-                                    for k in ("nll_d", "nll_v", "crps_d", "crps_v", "es_d", "es_v")
-                                },
+                                "variable": var,
+                                "level": level,
+                                "step": np.arange(1, hit.shape[1] + 1),
+                                "hits": hit.sum(0),
+                                "n": len(hit),
                             }
                         )
-                        for var, raw in (("d", d), ("v", v)):
-                            truth = (es.truth_d if var == "d" else es.truth_v)[idx]
-                            if split_name == "test":
-                                pit_store[(variant, scenario, stage, var)] = sc[f"pit_{var}"]
-                            for level in LEVELS:
-                                if stage == "raw":
-                                    hit = sc[f"cover_{var}_{level}"]
-                                else:
-                                    lo, hi = recal[var].interval(raw, level)
-                                    hit = (truth >= lo) & (truth <= hi)
-                                cover_rows.append(
-                                    pd.DataFrame(
-                                        {
-                                            "model": f"mdn_{variant}",
-                                            "split": split_name,
-                                            "scenario": scenario,
-                                            "stage": stage,
-                                            "variable": var,
-                                            "level": level,
-                                            "step": np.arange(1, hit.shape[1] + 1),
-                                            "hits": hit.sum(0),
-                                            "n": len(hit),
-                                        }
-                                    )
-                                )
-                        score_bar.update(len(idx))
-    forecast_bar.close()
-    score_bar.close()
+                    )
     probabilistic = pd.DataFrame(prob_rows)
     coverage = pd.concat(cover_rows, ignore_index=True)
     coverage["coverage"] = coverage["hits"] / coverage["n"]
     bar.update()
 
     # 5. pass/stop at yellow onset: the MDN forecast against the logistic dilemma-zone model
-    with _bar(progress, "pass/stop", unit="event") as inner:
-        passstop = pass_stop(
-            corpus, short, models_dir, config, calibration, None if calibration is None else cal_short, inner
-        )
+    passstop = pass_stop(
+        corpus, short, models_dir, config, calibration, None if calibration is None else cal_short, runner
+    )
     bar.update()
 
     # 6. examples for the report (the paper's Fig. 6: RG, YR, GYR) and figure data
@@ -352,8 +401,18 @@ DROP_REASONS = {
 }
 
 
+def _modes_chunk(forecaster: Forecaster, request, signals, horizon: float, particles: int, seed: int) -> pd.DataFrame:
+    """:meth:`Forecast.modes` of ``forecaster``'s forecast of ``request`` under the timeline ``signals``."""
+    return forecaster.forecast(request, signals, horizon=horizon, n_particles=particles, seed=seed).modes()
+
+
 def _event_probabilities(
-    corpus: Corpus, short, forecaster: Forecaster, config: EvaluationConfig, forecast_splits, bar: tqdm | None = None
+    corpus: Corpus,
+    short,
+    forecaster: Forecaster,
+    config: EvaluationConfig,
+    forecast_splits,
+    runner: Runner | None = None,
 ) -> pd.DataFrame:
     """The yellow-onset events of ``corpus`` within ``max_tts`` of the line, one row each with ``split,
     tts, v, stop`` (observed) and ``p_model``, P(stop) of the MDN forecast (NaN outside ``forecast_splits``).
@@ -365,9 +424,11 @@ def _event_probabilities(
     goes has passed it by then), after the forecaster's decision model mixed the modes; ``p_rollout`` is
     the rollout's own share before it. Only the history needs to be recorded: an event's outcome is known
     once the vehicle has stopped or passed, however soon its record ends after that. The events left out
-    are counted per split and reason (:data:`DROP_REASONS`) in ``attrs["dropped"]``. ``bar``, a progress
-    bar of events, has the events to forecast added to its total and advances by each forecast batch.
+    are counted per split and reason (:data:`DROP_REASONS`) in ``attrs["dropped"]``. The histories are
+    tracked and the events forecast :data:`PARTICLE_CHUNK` at a time (seed ``config.seed`` plus the
+    chunk's first event) on ``runner`` (default: serially, no progress bar).
     """
+    runner = runner or Runner(progress=False)
     events, _ = yellow_onset_events(corpus, with_undecided=True)
     split_of = short.meta.drop_duplicates("trip_id").set_index("trip_id")["split"]
     events = events.assign(split=events["trip_id"].map(split_of).to_numpy())
@@ -385,32 +446,33 @@ def _event_probabilities(
             "short_history": int((~found).sum()),
         }
         scored[name] = (ev[found].reset_index(drop=True).drop(columns="decided"), windows.meta)
-    if bar is not None:
-        bar.total += sum(len(ev) for name, (ev, _) in scored.items() if name in forecast_splits)
-        bar.refresh()
+    shared, signals = runner.share(forecaster), runner.share(corpus.signals)
     rows = []
     for name, (ev, meta) in scored.items():
-        if name not in forecast_splits:
+        if name not in forecast_splits or ev.empty:
             rows.append(ev.assign(p_model=np.nan, p_rollout=np.nan))
             continue
-        request = requests_from_tracks(
-            corpus.tracks, meta["trip_id"].to_numpy(), meta["t0"].to_numpy(), spec.grid, lookback=10.0
+        request = requests_in_chunks(
+            corpus.tracks, meta["trip_id"].to_numpy(), meta["t0"].to_numpy(), spec.grid, lookback=10.0, runner=runner
         )
-        modes = []
-        for lo in range(0, len(ev), 40):
-            modes.append(
-                forecaster.forecast(
-                    request.take(slice(lo, lo + 40)),
-                    corpus.signals,
-                    horizon=config.passstop_horizon,
-                    n_particles=config.particles,
-                    seed=config.seed + lo,
-                ).modes()
+        starts = range(0, len(ev), PARTICLE_CHUNK)
+        handles = [
+            runner.submit(
+                _modes_chunk,
+                shared,
+                request.take(slice(lo, lo + PARTICLE_CHUNK)),
+                signals,
+                config.passstop_horizon,
+                config.particles,
+                config.seed + lo,
+                label=f"pass/stop forecasts, {name} events {lo}+",
             )
-            if bar is not None:
-                bar.update(len(modes[-1]))
-        pick = lambda col: np.concatenate([m[col].to_numpy() for m in modes]) if modes else np.empty(0)
-        rows.append(ev.assign(p_model=pick("p_stop_bound"), p_rollout=pick("p_stop_rollout")))
+            for lo in starts
+        ]
+        sizes = [min(PARTICLE_CHUNK, len(ev) - lo) for lo in starts]
+        modes = pd.concat(runner.gather(handles, f"pass/stop forecasts ({name})", sizes, "event"), ignore_index=True)
+        runner.release(handles)
+        rows.append(ev.assign(p_model=modes["p_stop_bound"].to_numpy(), p_rollout=modes["p_stop_rollout"].to_numpy()))
     table = pd.concat(rows, ignore_index=True)
     table.attrs["dropped"] = dropped
     return table
@@ -423,7 +485,7 @@ def pass_stop(
     config: EvaluationConfig,
     calibration: Corpus | None = None,
     calibration_short=None,
-    bar: tqdm | None = None,
+    runner: Runner | None = None,
 ) -> pd.DataFrame:
     """P(stop) at the yellow-onset events (:func:`_event_probabilities`) of ``corpus`` (validation and
     test splits; ``split`` as in the corpus) and, given a ``calibration`` corpus, of its training and test
@@ -435,13 +497,13 @@ def pass_stop(
     ``p_model_recalibrated`` is NaN and ``attrs["platt_refused"]`` says why.
 
     ``short``, ``calibration_short``: the 5 s windows of the two corpora (:func:`tlprob.data.default_windows`),
-    which assign the splits; ``bar``: a progress bar of the events forecast (:func:`_event_probabilities`).
+    which assign the splits; ``runner``: where the forecasts run (:func:`_event_probabilities`).
     """
     forecaster = Forecaster(models_dir)
-    table = _event_probabilities(corpus, short, forecaster, config, ("val", "test"), bar)
+    table = _event_probabilities(corpus, short, forecaster, config, ("val", "test"), runner)
     dropped = dict(table.attrs["dropped"])
     if calibration is not None:
-        cal = _event_probabilities(calibration, calibration_short, forecaster, config, ("train", "test"), bar)
+        cal = _event_probabilities(calibration, calibration_short, forecaster, config, ("train", "test"), runner)
         dropped |= {f"calibration {name}": n for name, n in cal.attrs["dropped"].items()}
         cal = cal[cal.split != "val"]  # not forecast: neither fitted on nor scored
         table = pd.concat([table, cal.assign(split="calibration " + cal["split"])], ignore_index=True)

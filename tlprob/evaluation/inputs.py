@@ -15,7 +15,8 @@ import numpy as np
 import pandas as pd
 
 from tlprob.data.windows import Windows
-from tlprob.inference.history import requests_from_tracks
+from tlprob.distributed import Runner
+from tlprob.inference.history import requests_in_chunks
 from tlprob.inference.request import ForecastRequest
 from tlprob.tracking import TrackerParams
 
@@ -26,16 +27,18 @@ def causal_requests(
     index: np.ndarray,
     params: TrackerParams = TrackerParams(),
     lookback: float = 10.0,
+    runner: Runner | None = None,
 ) -> ForecastRequest:
     """Requests for ``windows[index]`` from the measured columns of ``tracks``.
 
     Args:
         lookback: seconds of measurements before t0 the tracker may use (at least the 2 s history).
+        runner: where the tracking runs, in chunks (:func:`~tlprob.inference.history.requests_in_chunks`).
     """
     H = windows.history_steps
     meta = windows.meta.iloc[index]
-    request = requests_from_tracks(
-        tracks, meta["trip_id"].to_numpy(), meta["t0"].to_numpy(), windows.spec.grid, params, lookback
+    request = requests_in_chunks(
+        tracks, meta["trip_id"].to_numpy(), meta["t0"].to_numpy(), windows.spec.grid, params, lookback, runner
     )
     sig = windows.take(["tl_phase", "tl_elapsed"], index)
     return replace(request, tl_phase=sig["tl_phase"][:, H - 1 :], tl_elapsed=sig["tl_elapsed"][:, H - 1 :])

@@ -2,27 +2,38 @@
 
 * :class:`Forecaster`: forecasts from the shipped (or your) policies, particles or the most probable
   trajectory; :class:`ForecastRequest` is what it forecasts from, :class:`Forecast` what it returns.
-* :func:`requests_from_tracks`: causal requests (tracked histories) for many vehicles of a tracks table.
+* :func:`requests_from_tracks`: causal requests (tracked histories) for many vehicles of a tracks table;
+  :func:`requests_in_chunks` the same in chunks on a :class:`tlprob.distributed.Runner`.
+* :func:`forecast_batch`: a requests table (:func:`requests_frame`, :func:`request_from_frame`) in,
+  partitioned parquet of quantiles and mode probabilities out.
 * :func:`trajectory_model`: the Pyro model itself; :class:`RolloutInputs` its inputs and
   :func:`kinematics` its eq. 6-7 step (m, m/s, m/s²).
 * :class:`SignalFuture` / :func:`signal_future`: the signal over the horizon, from the SPaT timeline or
   by a fallback of :data:`FALLBACKS`.
-* :func:`train_all` / :class:`TrainConfig`, :func:`fit_decision`: behaviour cloning of the policies and
-  the yellow-light decision model.
+* :func:`train_all` / :class:`TrainConfig`, :func:`fit_decision`, :func:`fit_ood`: behaviour cloning of
+  the policies, the yellow-light decision model and the out-of-distribution quantiles.
 * :func:`one_step_scores`, :func:`one_step_table`, :func:`scenario_windows`, :func:`dilemma_mixtures`:
   one-step scores of the policies on corpus windows.
 """
 
 from tlprob.inference.forecast import Forecast
+from tlprob.inference.forecast_batch import (
+    BatchResult,
+    forecast_batch,
+    read_origins,
+    request_from_frame,
+    requests_frame,
+)
 from tlprob.inference.forecaster import MAX_PARTICLES, Forecaster
-from tlprob.inference.history import requests_from_tracks
+from tlprob.inference.history import requests_from_tracks, requests_in_chunks
 from tlprob.inference.model import RolloutInputs, kinematics, trajectory_model
 from tlprob.inference.request import ForecastRequest
 from tlprob.inference.scoring import dilemma_mixtures, one_step_scores, one_step_table, scenario_windows
 from tlprob.inference.signal_future import FALLBACKS, SignalFuture, signal_future
-from tlprob.inference.train import TrainConfig, fit_decision, train_all
+from tlprob.inference.train import TrainConfig, fit_decision, fit_ood, train_all
 
 __all__ = [
+    "BatchResult",
     "FALLBACKS",
     "Forecast",
     "ForecastRequest",
@@ -33,10 +44,16 @@ __all__ = [
     "TrainConfig",
     "dilemma_mixtures",
     "fit_decision",
+    "fit_ood",
+    "forecast_batch",
     "kinematics",
     "one_step_scores",
     "one_step_table",
+    "read_origins",
+    "request_from_frame",
+    "requests_frame",
     "requests_from_tracks",
+    "requests_in_chunks",
     "scenario_windows",
     "signal_future",
     "train_all",

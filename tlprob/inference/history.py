@@ -13,6 +13,7 @@ import pandas as pd
 
 from tlprob.config import DEFAULT_GRID, TimeGrid
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
+from tlprob.distributed import Runner
 from tlprob.errors import DataError
 from tlprob.inference.request import ForecastRequest
 from tlprob.tracking import TrackerParams, track_corpus
@@ -49,10 +50,7 @@ def requests_from_tracks(
     if not np.isfinite(t0).all():
         raise DataError("out_of_range", f"t0 = {t0[~np.isfinite(t0)][0]} is not finite", source="tracks", column="time")
     H, dt = grid.history_steps, grid.dt
-    if not (
-        tracks["trip_id"].is_monotonic_increasing and tracks.groupby("trip_id")["time"].is_monotonic_increasing.all()
-    ):
-        tracks = tracks.sort_values(["trip_id", "time"], kind="stable").reset_index(drop=True)
+    tracks = _sorted(tracks)
     trip, time = tracks["trip_id"].to_numpy(), tracks["time"].to_numpy()
     bounds = pd.Series(np.arange(len(tracks))).groupby(trip).agg(["min", "max"])
     unknown = ~np.isin(trip_ids, bounds.index.to_numpy())
@@ -121,3 +119,62 @@ def requests_from_tracks(
     if "signal_group" in tracks:
         where["signal_group"] = tracks["signal_group"].astype(str).to_numpy()[lo_row]
     return ForecastRequest.from_arrays(d, v, tod, fv_d, fv_v, cov, grid=grid, t0=t0, trip_id=trip_ids, **where)
+
+
+def _sorted(tracks: pd.DataFrame) -> pd.DataFrame:
+    """``tracks`` ordered by trip and time (itself where it already is)."""
+    trip, time = tracks["trip_id"].to_numpy(), tracks["time"].to_numpy()
+    same = trip[1:] == trip[:-1]
+    if (trip[1:] >= trip[:-1]).all() and (time[1:][same] >= time[:-1][same]).all():
+        return tracks
+    return tracks.sort_values(["trip_id", "time"], kind="stable").reset_index(drop=True)
+
+
+#: Requests tracked per chunk by :func:`requests_in_chunks`.
+REQUEST_CHUNK = 500
+
+
+def requests_in_chunks(
+    tracks: pd.DataFrame,
+    trip_ids,
+    t0,
+    grid: TimeGrid = DEFAULT_GRID,
+    params: TrackerParams = TrackerParams(),
+    lookback: float = 10.0,
+    runner: Runner | None = None,
+    desc: str = "tracking histories",
+) -> ForecastRequest:
+    """:func:`requests_from_tracks` of :data:`REQUEST_CHUNK` requests at a time, each chunk a job of
+    ``runner`` (default: serial, no progress bar) that receives only the rows it reads: of each request's
+    trip, those from ``lookback`` seconds before t0 to t0, and one more on either side (which decide
+    whether the trip began too late and the time of day at t0). The result equals one call's."""
+    runner = runner or Runner(progress=False)
+    tracks = _sorted(tracks)
+    trip_ids, t0 = np.asarray(trip_ids), np.asarray(t0, float)
+    trip, time = tracks["trip_id"].to_numpy(), tracks["time"].to_numpy()
+    first, last = np.searchsorted(trip, trip_ids, "left"), np.searchsorted(trip, trip_ids, "right")
+    handles, sizes = [], []
+    n_chunks = -(-len(trip_ids) // REQUEST_CHUNK)
+    for k, lo in enumerate(range(0, len(trip_ids), REQUEST_CHUNK)):
+        part = slice(lo, lo + REQUEST_CHUNK)
+        rows = []
+        for a, b, t in zip(first[part], last[part], t0[part]):
+            tt = time[a:b]
+            start = a + np.searchsorted(tt, t - lookback - 1e-6, "left")
+            end = a + np.searchsorted(tt, t + 1e-6, "right")
+            rows.append(np.arange(max(start - 1, a), min(end + 1, b)))
+        table = tracks.iloc[np.unique(np.concatenate(rows))].reset_index(drop=True)
+        handles.append(
+            runner.submit(
+                requests_from_tracks,
+                table,
+                trip_ids[part],
+                t0[part],
+                grid,
+                params,
+                lookback,
+                label=f"{desc} {k + 1}/{n_chunks}",
+            )
+        )
+        sizes.append(len(trip_ids[part]))
+    return ForecastRequest.concat(runner.gather(handles, desc, sizes, unit="request"))

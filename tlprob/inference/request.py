@@ -58,6 +58,14 @@ class ForecastRequest:
         return ForecastRequest(**{f.name: pick(getattr(self, f.name)) for f in fields(self)})
 
     @classmethod
+    def concat(cls, parts: list[ForecastRequest]) -> ForecastRequest:
+        """The vehicles of ``parts``, in order, as one request (a field None in every part stays None)."""
+        from dataclasses import fields
+
+        join = lambda xs: None if all(x is None for x in xs) else np.concatenate(xs)
+        return cls(**{f.name: join([getattr(p, f.name) for p in parts]) for f in fields(cls)})
+
+    @classmethod
     def from_arrays(
         cls, d_hist, v_hist, tod, fv_d_hist=None, fv_v_hist=None, x0_cov=None, grid: TimeGrid = DEFAULT_GRID, **where
     ) -> ForecastRequest:

@@ -35,11 +35,11 @@ from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
 from tlprob.data.io import atomic_write
+from tlprob.distributed import Runner
 from tlprob.inference.model import TeacherBatch, step_log_likelihood, step_squared_error
 from tlprob.policy.features import Normaliser
 from tlprob.policy.modelfile import save_policy
 from tlprob.policy.networks import PolicyConfig, PolicyNet
-from tlprob.workers import die_with_parent
 
 #: Default ``TrainConfig.signal_weight`` per head. The MSE-trained f_d gains from it: its yellow-light
 #: mistakes were bias, not noise (docs/results/policy-seeds.md); the MDN beat the non-TL variants without it.
@@ -370,17 +370,15 @@ def train_all(
     train: TrainConfig = TrainConfig(),
     sequences=None,
     resume: bool = False,
-    workers: int = 2,
-    progress: bool = True,
+    runner: Runner | None = None,
 ) -> list[dict]:
-    """Train ``configs`` (e.g. all variants x heads) on a tracked corpus, ``workers`` at a time.
+    """Train ``configs`` (e.g. all variants x heads) on a tracked corpus, one model per chunk of ``runner``
+    (default: serially in this process, no progress bar).
 
     Sequences and the normaliser are prepared once and shared through ``work_dir`` (safetensors and
-    JSON); each model trains in its own process on one thread and is written to
-    ``out_dir/<name>.{safetensors,json}``.
+    JSON), which the runner's workers must see (a local cluster does); each model trains on one thread
+    and is written to ``out_dir/<name>.{safetensors,json}``.
     """
-    import multiprocessing as mp
-
     from tlprob.inference.data import SequenceSpec, fingerprint, fit_normaliser, training_sequences
 
     spec = sequences or SequenceSpec()
@@ -398,20 +396,8 @@ def train_all(
         text = json.dumps({"fingerprint": fp, "spec": asdict(spec), "sizes": sizes}, default=str)
         atomic_write(stamp, lambda tmp: Path(tmp).write_text(text))
     jobs = [(c, str(work), str(out), spec.grid.dt, fp, train, resume) for c in configs]
-    bar = tqdm(total=len(jobs), desc="training policies", unit="model", disable=not progress)
-    results = []
-    if workers <= 1:
-        for job in jobs:
-            results.append(_train_job(job))
-            bar.update()
-    else:
-        with mp.get_context("spawn").Pool(workers, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
-            for res in pool.imap_unordered(_train_job, jobs):
-                results.append(res)
-                bar.update()
-                bar.set_postfix(last=res["model"])
-    bar.close()
-    return sorted(results, key=lambda r: r["model"])
+    runner = runner or Runner(progress=False)
+    return sorted(runner.map(_train_job, jobs, "training policies", unit="model"), key=lambda r: r["model"])
 
 
 def fit_decision(tracked, out_dir: str | os.PathLike, every: float = 0.4, tracker=None) -> dict:
@@ -467,3 +453,35 @@ def fit_decision(tracked, out_dir: str | os.PathLike, every: float = 0.4, tracke
         fitted_on["val_onset_brier"] = float(np.mean((model.predict(X[val]) - stop[val]) ** 2))
     model.save(out_dir)
     return fitted_on
+
+
+def fit_ood(corpus, out_dir: str | os.PathLike, windows: int = 20_000, seed: int = 0, runner=None) -> dict:
+    """Fit the out-of-distribution quantiles (:mod:`tlprob.policy.ood`) on the inputs at t0 of ``windows``
+    training-split windows of ``corpus`` (a seeded sample; the histories tracked causally, as a forecast
+    sees them, in chunks on ``runner``) and write ``out_dir/ood.json``. Returns what it was fitted on."""
+    from tlprob.data.summary import default_windows
+    from tlprob.inference.history import requests_in_chunks
+    from tlprob.policy.ood import OODModel, features
+
+    short, _ = default_windows(corpus)
+    train = np.flatnonzero((short.meta["split"] == "train").to_numpy())
+    idx = np.sort(np.random.default_rng(seed).choice(train, min(windows, len(train)), replace=False))
+    meta = short.meta.iloc[idx]
+    request = requests_in_chunks(
+        corpus.tracks, meta["trip_id"].to_numpy(), meta["t0"].to_numpy(), short.spec.grid, runner=runner
+    )
+    H = short.history_steps
+    signal = short.take(["tl_phase", "tl_elapsed"], idx)
+    x = features(
+        request.d_hist,
+        request.v_hist,
+        request.fv_present,
+        request.fv_d_hist,
+        request.fv_v_hist,
+        signal["tl_phase"][:, H - 1],
+        signal["tl_elapsed"][:, H - 1],
+        request.tod,
+    )
+    model = OODModel.fit(x, {"windows": len(idx), "split": "train", "seed": seed})
+    model.save(out_dir)
+    return model.fitted_on

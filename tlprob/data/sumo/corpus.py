@@ -18,6 +18,7 @@ from tlprob.data.schema import validate_tracks
 from tlprob.data.signals import SignalTimeline
 from tlprob.data.sumo.signal_plan import SignalPlan
 from tlprob.data.sumo.simulate import RunResult, RunSpec, SimulationConfig, simulate_run, simulate_runs
+from tlprob.distributed import Runner
 
 GENERATOR_VERSION = 1
 #: Column order of generated tracks tables.
@@ -138,10 +139,12 @@ def finish_run(result: RunResult, run: RunSpec, noise: SensorNoise) -> tuple[pd.
     return tracks[TRACK_ORDER], result.signals
 
 
-def generate_corpus(spec: CorpusSpec = CorpusSpec(), workers: int = 2, progress: bool = True) -> Corpus:
-    """Simulate every run of ``spec`` and assemble the validated corpus (with its drivers and metadata)."""
+def generate_corpus(spec: CorpusSpec = CorpusSpec(), runner: Runner | None = None) -> Corpus:
+    """Simulate every run of ``spec`` (a chunk each on ``runner``; default: serially, no progress bar) and
+    assemble the validated corpus (with its drivers and metadata). The corpus does not depend on where
+    the runs ran: each run has its own seed."""
     runs = plan_runs(spec)
-    results = simulate_runs(runs, spec.simulation, workers=workers, progress=progress)
+    results = simulate_runs(runs, spec.simulation, runner)
     parts = [finish_run(res, run, spec.noise) for res, run in zip(results, runs)]
     tracks = pd.concat([p[0] for p in parts], ignore_index=True)
     signals = pd.concat([p[1] for p in parts], ignore_index=True)

@@ -7,22 +7,19 @@ trips still see traffic). Per step and recorded vehicle inside ``record_from >= 
 distance to its stop line, speed, acceleration, its leader within radar range (range, range rate,
 id) and its signal group. The signal timeline is read from the traffic light every step.
 
-libsumo holds one simulation per process, so :func:`simulate_runs` runs several in worker processes,
-which end with the process that started them (:func:`tlprob.workers.die_with_parent`).
+libsumo holds one simulation per process, so :func:`simulate_runs` runs one per chunk of a
+:class:`tlprob.distributed.Runner`, whose workers are single-threaded processes.
 """
 
 from __future__ import annotations
 
 import math
-import multiprocessing as mp
-import os
 import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from tqdm.auto import tqdm
 
 from tlprob.data.schema import Phase
 from tlprob.data.sumo import import_sumo
@@ -31,7 +28,7 @@ from tlprob.data.sumo.drivers import DriverPopulation, sample_drivers, vtype_xml
 from tlprob.data.sumo.network import APPROACHES, TLS_ID, IntersectionSpec, Network, _binary, build_network
 from tlprob.data.sumo.signal_plan import SignalPlan, write_program
 from tlprob.data.sumo.signal_response import SignalResponse
-from tlprob.workers import die_with_parent
+from tlprob.distributed import Runner
 
 #: SUMO step, s: recording at 10 Hz.
 SUMO_STEP = 0.1
@@ -310,30 +307,10 @@ def _record(ls, spec, config, network, recorded, drivers, t_rec1, t_stop):
     return rows, intervals, info
 
 
-def _worker(args):
-    spec, config = args
-    return simulate_run(spec, config)
-
-
 def simulate_runs(
-    specs: list[RunSpec], config: SimulationConfig = SimulationConfig(), workers: int = 1, progress: bool = True
+    specs: list[RunSpec], config: SimulationConfig = SimulationConfig(), runner: Runner | None = None
 ) -> list[RunResult]:
-    """Simulate several runs (in ``workers`` processes) and return their results in ``specs`` order."""
-    jobs = [(s, config) for s in specs]
-    bar = tqdm(total=len(specs), desc="simulating runs", unit="run", disable=not progress)
-    results: list[RunResult] = []
-    try:
-        if workers <= 1:
-            for job in jobs:
-                results.append(_worker(job))
-                bar.update()
-                bar.set_postfix(trips=sum(r.info["trips_recorded"] for r in results))
-        else:
-            with mp.get_context("spawn").Pool(workers, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
-                for res in pool.imap(_worker, jobs):
-                    results.append(res)
-                    bar.update()
-                    bar.set_postfix(trips=sum(r.info["trips_recorded"] for r in results))
-    finally:
-        bar.close()
-    return results
+    """Simulate several runs, one chunk each on ``runner`` (default: serially in this process, no
+    progress bar), and return their results in ``specs`` order."""
+    runner = runner or Runner(progress=False)
+    return runner.map(simulate_run, specs, "simulating runs", unit="run", config=config)

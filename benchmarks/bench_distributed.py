@@ -1,0 +1,161 @@
+"""The evaluation and forecast-batch on Dask: serial against a 2-worker local cluster, the whole calibrated
+evaluation, and how it would scale with more workers.
+
+Run: ``make runs/calibration/meta.json`` once, then ``.venv/bin/python benchmarks/bench_distributed.py``
+(or ``make bench``); writes ``benchmarks/results/distributed.json``.
+
+1. *Ratio*: ``run_evaluation`` of the embedded corpus with the calibration corpus at a tenth of the
+   calibrated report's windows (``--max-windows 300 --prob-windows 150``), serially and on a local
+   cluster of 2 single-threaded workers, one after the other on this machine; the tables are checked
+   identical.
+2. *Whole*: the calibrated report's evaluation (``make calibrated-report``: ``--prob-windows 1500``) on
+   the 2-worker cluster, with Dask's task stream: every chunk's function, worker, start and end.
+3. *Scaling*: from that task stream, the wall time on N workers is estimated as the client's own time
+   (the wall time when no chunk ran) plus, per stage (a function whose chunks are gathered together),
+   the larger of its chunks' total time over N and its longest chunk.
+4. *forecast-batch*: 100 000 vehicles (the embedded corpus's test windows, resampled) x 100 particles
+   x 5 s on the 2-worker cluster: throughput and each worker's peak resident memory.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from distributed.utils import key_split
+
+from tlprob.data import default_corpus, default_windows, load_corpus
+from tlprob.distributed import cores, runner
+from tlprob.evaluation import EvaluationConfig, causal_requests, run_evaluation
+from tlprob.inference import forecast_batch, requests_frame
+
+RESULTS = Path(__file__).parent / "results" / "distributed.json"
+RATIO_CONFIG = EvaluationConfig(max_point_windows=300, prob_windows=150)
+WHOLE_CONFIG = EvaluationConfig(prob_windows=1500)
+BATCH_VEHICLES, BATCH_PARTICLES = 100_000, 100
+
+
+def _tables(ev) -> list[pd.DataFrame]:
+    return [ev.point_errors, ev.probabilistic, ev.coverage, ev.passstop]
+
+
+def _evaluate(scheduler: str, workers, config, corpus, calibration, stream: bool = False):
+    started = time.perf_counter()
+    with runner(scheduler, workers, progress=False) as r:
+        if stream:
+            from distributed import get_task_stream
+
+            with get_task_stream(r.client) as ts:
+                ev = run_evaluation(corpus, config=config, progress=False, calibration=calibration, runner=r)
+            tasks = ts.data
+        else:
+            ev, tasks = run_evaluation(corpus, config=config, progress=False, calibration=calibration, runner=r), []
+    return ev, time.perf_counter() - started, tasks
+
+
+def _stages(tasks: list[dict], wall: float) -> tuple[dict, float]:
+    """Per function: chunks, their total and longest compute time and their span (s); and the client's
+    own time, the wall time outside every stage's span."""
+    rows = []
+    for t in tasks:
+        spans = [s for s in t["startstops"] if s["action"] == "compute"]
+        if spans:
+            rows.append({"stage": key_split(t["key"]), "start": spans[0]["start"], "stop": spans[-1]["stop"]})
+    frame = pd.DataFrame(rows).assign(seconds=lambda f: f["stop"] - f["start"])
+    stages = {}
+    for name, g in frame.groupby("stage"):
+        stages[name] = {
+            "chunks": len(g),
+            "total_s": float(g["seconds"].sum()),
+            "longest_s": float(g["seconds"].max()),
+        }
+    busy = np.zeros(0)
+    order = frame.sort_values("start")
+    merged, (lo, hi) = [], (order["start"].iloc[0], order["stop"].iloc[0])
+    for a, b in zip(order["start"], order["stop"]):
+        if a > hi:
+            merged.append((lo, hi))
+            lo, hi = a, b
+        hi = max(hi, b)
+    merged.append((lo, hi))
+    busy = sum(b - a for a, b in merged)
+    return stages, max(0.0, wall - busy)
+
+
+def _scaling(stages: dict, client_s: float, workers=(1, 2, 4, 8, 16, 32, 64)) -> dict:
+    return {
+        str(n): round(client_s + sum(max(s["total_s"] / n, s["longest_s"]) for s in stages.values()), 1)
+        for n in workers
+    }
+
+
+def _peak_rss_mb() -> float:
+    """This process's peak resident memory, MB (``VmHWM``: a spawned worker's own, not its parent's)."""
+    status = Path("/proc/self/status").read_text()
+    return int(next(line.split()[1] for line in status.splitlines() if line.startswith("VmHWM"))) / 1024
+
+
+def main() -> None:
+    corpus, calibration = default_corpus(), load_corpus("runs/calibration")
+    result = {"cores": cores(), "workers": 2, "threads_per_worker": 1}
+
+    serial, serial_s, _ = _evaluate("none", None, RATIO_CONFIG, corpus, calibration)
+    local, local_s, _ = _evaluate("local", 2, RATIO_CONFIG, corpus, calibration)
+    for a, b in zip(_tables(serial), _tables(local)):
+        pd.testing.assert_frame_equal(a, b, check_exact=True)
+    result["ratio"] = {
+        "config": RATIO_CONFIG.to_dict(),
+        "serial_s": round(serial_s, 1),
+        "two_workers_s": round(local_s, 1),
+        "speedup": round(serial_s / local_s, 2),
+        "tables_identical": True,
+    }
+    print(result["ratio"], flush=True)
+
+    _, whole_s, tasks = _evaluate("local", 2, WHOLE_CONFIG, corpus, calibration, stream=True)
+    stages, client_s = _stages(tasks, whole_s)
+    result["whole"] = {
+        "config": WHOLE_CONFIG.to_dict(),
+        "two_workers_s": round(whole_s, 1),
+        "client_s": round(client_s, 1),
+        "stages": stages,
+        "estimated_s_on_n_workers": _scaling(stages, client_s),
+    }
+    print(result["whole"], flush=True)
+
+    short, _ = default_windows(corpus)
+    test = np.flatnonzero((short.meta["split"] == "test").to_numpy())
+    request = causal_requests(corpus.tracks, short, np.sort(np.random.default_rng(0).choice(test, 5000, False)))
+    frame = requests_frame(request)
+    frame = frame.iloc[np.random.default_rng(1).integers(0, len(frame), BATCH_VEHICLES)].reset_index(drop=True)
+    frame["trip_id"] = np.arange(BATCH_VEHICLES)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "requests.parquet"
+        frame.to_parquet(path, index=False, row_group_size=10_000)
+        with runner("local", 2, progress=False) as r:
+            batch = forecast_batch(path, Path(tmp) / "out", particles=BATCH_PARTICLES, runner=r)
+            peaks = r.client.run(_peak_rss_mb)
+        size_mb = sum(f.stat().st_size for f in (Path(tmp) / "out").rglob("*.parquet")) / 1e6
+    result["forecast_batch"] = {
+        "vehicles": batch.vehicles,
+        "particles": BATCH_PARTICLES,
+        "horizon_s": 5.0,
+        "partitions": batch.partitions,
+        "seconds": round(batch.seconds, 1),
+        "vehicles_per_s": round(batch.vehicles / batch.seconds, 1),
+        "peak_rss_mb_per_worker": sorted(round(v) for v in peaks.values()),
+        "output_mb": round(size_mb, 1),
+    }
+    print(result["forecast_batch"], flush=True)
+    RESULTS.write_text(json.dumps(result, indent=2))
+    print(f"wrote {RESULTS}")
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("PYTHONWARNINGS", "ignore")
+    main()

@@ -1,0 +1,120 @@
+"""tlprob.distributed on real Dask clusters: the same results serially, on one worker and on two; chunk
+errors that name the chunk; an unreachable scheduler refused on one line."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from tlprob.distributed import Runner, check_scheduler, runner
+from tlprob.errors import ClusterError
+
+
+def _square(x, factor=1):
+    return x * x * factor
+
+
+def _fails_at_three(x):
+    if x == 3:
+        raise ValueError("three is refused")
+    return x
+
+
+def _dies_at_two(x):
+    if x == 2:
+        os._exit(1)  # the worker process dies, as one killed for memory would
+    return x
+
+
+def test_serial_runner_runs_chunks_in_order_with_chained_handles():
+    r = Runner(progress=False)
+    assert r.map(_square, [1, 2, 3], "squares", factor=r.share(2)) == [2, 8, 18]
+    first = [r.submit(_square, x, label=f"a{x}") for x in range(4)]
+    second = [r.submit(_square, h, label=f"b{i}", factor=10) for i, h in enumerate(first)]
+    assert r.gather(second, "chained") == [0, 10, 160, 810]
+
+
+def test_serial_runner_notes_the_failing_chunk():
+    with pytest.raises(ValueError, match="three is refused") as info:
+        Runner(progress=False).map(_fails_at_three, [1, 2, 3, 4], "numbers")
+    assert info.value.__notes__ == ["in chunk 'numbers 3/4'"]
+
+
+@pytest.mark.slow
+def test_local_cluster_gives_the_serial_results_and_names_failed_chunks():
+    with runner("local", workers=2, progress=False) as r:
+        assert not r.serial and r.workers == 2
+        shared = r.share(np.arange(5.0))
+        assert r.map(_square, [1, 2, 3], "squares", factor=shared)[2].tolist() == (9 * np.arange(5.0)).tolist()
+        first = [r.submit(_square, x, label=f"a{x}") for x in range(4)]
+        second = [r.submit(_square, h, label=f"b{i}", factor=10) for i, h in enumerate(first)]
+        assert r.gather(second, "chained") == [0, 10, 160, 810]
+        with pytest.raises(ValueError, match="three is refused") as info:
+            r.map(_fails_at_three, [1, 2, 3, 4], "numbers")
+        assert info.value.__notes__ == ["in chunk 'numbers 3/4'"]
+        # a chunk whose worker dies every time it runs: Dask reruns it on fresh workers, then gives up
+        with pytest.raises(ClusterError, match=r"^numbers 3/4: its worker died each of the 4 times it ran"):
+            r.map(_dies_at_two, [0, 1, 2, 3], "numbers")
+        assert r.map(_square, [4], "after the deaths") == [16]  # the cluster carries on
+
+
+def test_scheduler_names_are_checked():
+    assert check_scheduler("none") == "none" and check_scheduler("tcp://10.0.0.1:8786") == "tcp://10.0.0.1:8786"
+    for bad in ("", "loca", "10.0.0.1:8786", "tcp://"):
+        with pytest.raises(ValueError, match="scheduler must be"):
+            check_scheduler(bad)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_unreachable_scheduler_is_one_line_and_exit_2(tmp_path):
+    address = f"tcp://127.0.0.1:{_free_port()}"  # nothing listens there
+    done = subprocess.run(
+        [sys.executable, "-m", "tlprob.cli", "evaluate", "--scheduler", address, "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"tlprob: error: cannot reach the Dask scheduler at {address}")
+
+
+def test_bad_scheduler_option_is_an_argparse_error():
+    done = subprocess.run(
+        [sys.executable, "-m", "tlprob.cli", "evaluate", "--scheduler", "somewhere"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 2 and "scheduler must be 'none', 'local' or an address" in done.stderr
+
+
+@pytest.mark.slow
+def test_evaluation_is_identical_serially_on_one_worker_and_on_two(corpus):
+    """The whole evaluation (tracking, point and particle forecasts, recalibration, pass/stop) on a small
+    corpus: bit-identical tables whatever runs the chunks."""
+    from tlprob.evaluation import EvaluationConfig, run_evaluation
+
+    config = EvaluationConfig(max_point_windows=30, prob_windows=45, particles=20, median_particles=10, idm_windows=50)
+    tables = {}
+    for scheduler, workers in (("none", None), ("local", 1), ("local", 2)):
+        with runner(scheduler, workers, progress=False) as r:
+            ev = run_evaluation(corpus, config=config, progress=False, runner=r)
+        tables[(scheduler, workers)] = (ev.point_errors, ev.probabilistic, ev.coverage, ev.passstop)
+    reference = tables.pop(("none", None))
+    assert len(reference[1]) > 0 and len(reference[3]) > 0
+    for got in tables.values():
+        for a, b in zip(reference, got):
+            pd.testing.assert_frame_equal(a, b, check_exact=True)
