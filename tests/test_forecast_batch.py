@@ -14,7 +14,7 @@ import pytest
 
 from tlprob.distributed import runner
 from tlprob.errors import DataError
-from tlprob.inference import forecast_batch as fb
+from tlprob.inference import batch as fb
 from tlprob.inference.forecaster import Forecaster
 from tlprob.inference.history import requests_from_tracks
 from tlprob.inference.request import ForecastRequest
@@ -140,3 +140,26 @@ def test_cli_forecast_batch_refuses_bad_input_on_one_line(tmp_path):
         done = _cli(*args, "--scheduler", "none", "--quiet")
         lines = done.stderr.strip().splitlines()
         assert done.returncode == 2 and len(lines) == 1 and message in lines[0], done.stderr
+
+
+@pytest.mark.slow
+def test_cli_forecast_batch_on_an_existing_cluster_matches_the_serial_run(tmp_path):
+    """``--scheduler tcp://...``: a cluster started apart (as `dask scheduler` / `dask worker` would), its
+    workers checked for tlprob on connecting, writes what a serial run writes."""
+    from distributed import LocalCluster
+
+    origins = tmp_path / "origins.csv"
+    origins.write_text("trip_id,t0\n8000433,633.0\n8000433,640.0\n")
+    args = [str(ROOT / "examples" / "trip.csv"), "--origins", str(origins)]
+    args += ["--signals", str(ROOT / "examples" / "signals.csv"), "--horizon", "8", "--quiet"]
+    with LocalCluster(
+        n_workers=1, threads_per_worker=1, dashboard_address=None, scheduler_kwargs={"dashboard_address": ":0"}
+    ) as cluster:
+        remote = _cli(*args, "--out", str(tmp_path / "remote"), "--scheduler", cluster.scheduler_address)
+    assert remote.returncode == 0, remote.stderr
+    serial = _cli(*args, "--out", str(tmp_path / "serial"), "--scheduler", "none")
+    assert serial.returncode == 0, serial.stderr
+    for sub in ("vehicles", "quantiles"):
+        pd.testing.assert_frame_equal(
+            pd.read_parquet(tmp_path / "remote" / sub), pd.read_parquet(tmp_path / "serial" / sub), check_exact=True
+        )

@@ -155,7 +155,7 @@ def _forecast(args: argparse.Namespace) -> int:
 def _forecast_batch(args: argparse.Namespace) -> int:
     from tlprob.data import load_signals, load_tracks
     from tlprob.data.io import atomic_write
-    from tlprob.inference.forecast_batch import forecast_batch, read_origins, requests_frame
+    from tlprob.inference.batch import forecast_batch, read_origins, requests_frame
     from tlprob.inference.forecaster import Forecaster
     from tlprob.inference.history import requests_in_chunks
 
@@ -601,7 +601,7 @@ def _forecast_options(p: argparse.ArgumentParser) -> None:
 def _forecast_batch_options(p: argparse.ArgumentParser) -> None:
     """The options of ``tlprob forecast-batch``: defaults from :func:`forecast_batch` and :class:`Forecaster`."""
     from tlprob.config import DEFAULT_GRID
-    from tlprob.inference.forecast_batch import forecast_batch
+    from tlprob.inference.batch import forecast_batch
 
     p.add_argument(
         "requests",

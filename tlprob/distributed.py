@@ -132,16 +132,17 @@ class Runner:
             return _Deferred(_compute_synchronously, (delayed,), {})
         return self.client.compute(delayed)
 
-    def submit(self, fn: Callable, *args, label: str, **kwargs):
+    def submit(self, fn: Callable, *args, label: str, priority: int = 0, **kwargs):
         """Run ``fn(*args, **kwargs)`` as one chunk, named ``label`` in errors; returns its handle.
 
         Arguments may be handles from :meth:`share` and :meth:`submit` (also inside tuples, lists and
         dicts): on a cluster the chunk runs where their results are. Serially it runs when its result is
-        first gathered.
+        first gathered. On a cluster, chunks of higher ``priority`` run first, and chunks of a lower one
+        fill the time the workers would otherwise wait.
         """
         if self.serial:
             return _Deferred(fn, args, kwargs, label)
-        future = self.client.submit(fn, *args, **kwargs, pure=False)
+        future = self.client.submit(fn, *args, **kwargs, pure=False, priority=priority)
         self._labels[future.key] = label
         return future
 

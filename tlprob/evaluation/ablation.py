@@ -20,7 +20,9 @@ import pandas as pd
 
 from tlprob.data.windows import SCENARIOS, Windows
 from tlprob.distributed import Runner
+from tlprob.evaluation.inputs import with_window_signal
 from tlprob.evaluation.metrics import METRICS
+from tlprob.inference.history import submit_requests
 from tlprob.inference.request import ForecastRequest
 from tlprob.tracking import TrackerParams
 
@@ -46,6 +48,63 @@ class EvaluationSet:
     horizon: float
 
 
+def submit_evaluation_sets(
+    tracks: pd.DataFrame,
+    short: Windows,
+    long: Windows,
+    split: str = "test",
+    stride: int = 5,
+    max_per_scenario: int | None = None,
+    seed: int = 0,
+    tracker: TrackerParams = TrackerParams(),
+    runner: Runner | None = None,
+) -> dict:
+    """Submit the tracking of :func:`evaluation_sets` on ``runner`` (default: serially); returns what
+    :func:`gather_evaluation_sets` turns into the sets."""
+    runner = runner or Runner(progress=False)
+    rng = np.random.default_rng(seed)
+    pending = {}
+    for scenario in SCENARIOS:
+        windows = long if scenario == "GYR" else short
+        meta = windows.meta
+        idx = np.flatnonzero(((meta["split"] == split) & (meta["scenario"] == scenario)).to_numpy())
+        idx = windows.every_nth_origin(idx, stride)
+        if max_per_scenario is not None and len(idx) > max_per_scenario:
+            idx = np.sort(rng.choice(idx, max_per_scenario, replace=False))
+        if len(idx) == 0:
+            continue
+        at = meta.iloc[idx]
+        handles, sizes = submit_requests(
+            tracks, at["trip_id"].to_numpy(), at["t0"].to_numpy(), windows.spec.grid, tracker, 10.0, runner,
+            f"tracking {split} {scenario} histories",
+        )  # fmt: skip
+        pending[scenario] = (windows, idx, handles, sizes)
+    return pending
+
+
+def gather_evaluation_sets(pending: dict, runner: Runner | None = None, desc: str = "tracking histories") -> dict:
+    """The :class:`EvaluationSet` per scenario of chunks submitted by :func:`submit_evaluation_sets`."""
+    runner = runner or Runner(progress=False)
+    flat = [h for _, _, handles, _ in pending.values() for h in handles]
+    parts = iter(runner.gather(flat, desc, [n for *_, sizes in pending.values() for n in sizes], "request"))
+    runner.release(flat)
+    out = {}
+    for scenario, (windows, idx, handles, _) in pending.items():
+        request = ForecastRequest.concat([next(parts) for _ in handles])
+        truth = windows.truth(idx)
+        H = windows.history_steps
+        out[scenario] = EvaluationSet(
+            scenario,
+            windows,
+            idx,
+            with_window_signal(request, windows, idx),
+            truth["d"][:, H:],
+            truth["v"][:, H:],
+            windows.horizon_steps * windows.spec.grid.dt,
+        )
+    return out
+
+
 def evaluation_sets(
     tracks: pd.DataFrame,
     short: Windows,
@@ -58,33 +117,11 @@ def evaluation_sets(
     runner: Runner | None = None,
 ) -> dict[str, EvaluationSet]:
     """One :class:`EvaluationSet` per scenario of ``split``: every ``stride``-th window (5 = one per second of
-    each trip), at most ``max_per_scenario`` (a seeded subset); the requests tracked with ``tracker``
-    (default: the defaults), in chunks run by ``runner`` (default: serially)."""
-    from tlprob.evaluation.inputs import causal_requests
-
-    rng = np.random.default_rng(seed)
-    out = {}
-    for scenario in SCENARIOS:
-        windows = long if scenario == "GYR" else short
-        meta = windows.meta
-        idx = np.flatnonzero(((meta["split"] == split) & (meta["scenario"] == scenario)).to_numpy())
-        idx = windows.every_nth_origin(idx, stride)
-        if max_per_scenario is not None and len(idx) > max_per_scenario:
-            idx = np.sort(rng.choice(idx, max_per_scenario, replace=False))
-        if len(idx) == 0:
-            continue
-        truth = windows.truth(idx)
-        H = windows.history_steps
-        out[scenario] = EvaluationSet(
-            scenario,
-            windows,
-            idx,
-            causal_requests(tracks, windows, idx, tracker, runner=runner),
-            truth["d"][:, H:],
-            truth["v"][:, H:],
-            windows.horizon_steps * windows.spec.grid.dt,
-        )
-    return out
+    each trip), at most ``max_per_scenario`` (a seeded subset); the requests tracked causally
+    (:mod:`~tlprob.evaluation.inputs`) with ``tracker`` (default: the defaults), in chunks run by ``runner``
+    (default: serially)."""
+    pending = submit_evaluation_sets(tracks, short, long, split, stride, max_per_scenario, seed, tracker, runner)
+    return gather_evaluation_sets(pending, runner)
 
 
 @dataclass

@@ -20,7 +20,13 @@ from tlprob.data.summary import default_windows
 from tlprob.data.windows import SCENARIOS, WindowSpec, windows_at
 from tlprob.distributed import Runner
 from tlprob.errors import DataError
-from tlprob.evaluation.ablation import ParticleMedian, ablation_tables, evaluation_sets, point_errors
+from tlprob.evaluation.ablation import (
+    ParticleMedian,
+    ablation_tables,
+    gather_evaluation_sets,
+    point_errors,
+    submit_evaluation_sets,
+)
 from tlprob.evaluation.baselines import IDM, ConstantAcceleration, ConstantVelocity, fit_idm
 from tlprob.evaluation.calibration import (
     LEVELS,
@@ -41,7 +47,7 @@ from tlprob.evaluation.metrics import (
     pit,
 )
 from tlprob.inference.forecaster import Forecaster
-from tlprob.inference.history import requests_in_chunks
+from tlprob.inference.history import REQUEST_CHUNK, submit_requests
 from tlprob.inference.request import ForecastRequest
 from tlprob.policy.features import VARIANTS
 
@@ -182,20 +188,37 @@ def run_evaluation(
     """
     runner = runner or Runner(progress=progress)
     rng = np.random.default_rng(config.seed)
-    short, long = default_windows(corpus)
     bar = tqdm(total=6, desc="evaluating", unit="stage", disable=not progress)
-    sets = lambda tracks, short_w, long_w, split, n, seed: evaluation_sets(
+    short, long = default_windows(corpus)
+    cal_short, cal_long = (None, None) if calibration is None else default_windows(calibration)
+    # the pass/stop forecasts (stage 5) need nothing of stages 1-4: submitted first at a low priority, they
+    # fill the time the workers would wait while this process builds windows, fits and assembles tables
+    passstop = submit_pass_stop(corpus, short, models_dir, config, calibration, cal_short, runner, priority=-1)
+    sets = lambda tracks, short_w, long_w, split, n, seed: submit_evaluation_sets(
         tracks, short_w, long_w, split, config.stride, n, seed, runner=runner
     )
+    pending = {
+        "test": sets(corpus.tracks, short, long, "test", config.max_point_windows, config.seed),
+        "val": sets(corpus.tracks, short, long, "val", config.prob_windows, config.seed + 1),
+        "train": sets(corpus.tracks, short, long, "train", config.idm_windows // 5, config.seed + 2),
+    }
+    if calibration is not None:
+        pending |= {
+            "calibration train": sets(
+                calibration.tracks, cal_short, cal_long, "train", config.prob_windows, config.seed + 3
+            ),
+            "calibration test": sets(
+                calibration.tracks, cal_short, cal_long, "test", config.prob_windows, config.seed + 4
+            ),
+        }
 
     # 1. evaluation windows (causal histories) of the test and validation splits
-    test = sets(corpus.tracks, short, long, "test", config.max_point_windows, config.seed)
-    val = sets(corpus.tracks, short, long, "val", config.prob_windows, config.seed + 1)
+    test, val = (gather_evaluation_sets(pending[k], runner, f"tracking {k} histories") for k in ("test", "val"))
     counts = pd.DataFrame({"test windows": {s: len(e.index) for s, e in test.items()}})
     bar.update()
 
     # 2. the IDM fitted on training windows (all scenarios, 5 s)
-    train = sets(corpus.tracks, short, long, "train", config.idm_windows // 5, config.seed + 2)
+    train = gather_evaluation_sets(pending["train"], runner, "tracking train histories")
     fit_set = [e for s, e in train.items() if s != "GYR"]
     fit_request = ForecastRequest.concat([e.request for e in fit_set])
     idm_params = fit_idm(fit_request, np.concatenate([e.truth_d for e in fit_set]), horizon=5.0)
@@ -214,14 +237,14 @@ def run_evaluation(
     if calibration is None:
         fit_sets, scored = val, {"test": test}
     else:
-        cal_short, cal_long = default_windows(calibration)
-        fit_sets = sets(calibration.tracks, cal_short, cal_long, "train", config.prob_windows, config.seed + 3)
-        scored = {
-            "test": test,
-            "calibration test": sets(
-                calibration.tracks, cal_short, cal_long, "test", config.prob_windows, config.seed + 4
-            ),
+        cal_sets = {
+            k: gather_evaluation_sets(pending[k], runner, f"tracking {k} histories")
+            for k in ("calibration train", "calibration test")
         }
+        fit_sets, scored = (
+            cal_sets["calibration train"],
+            {"test": test, "calibration test": cal_sets["calibration test"]},
+        )
     n_windows = {"All": config.prob_windows, "NoFV": max(1, config.prob_windows // 3)}  # per scenario and split
     splits = {"fit": fit_sets, **scored}
     picks = {
@@ -354,9 +377,7 @@ def run_evaluation(
     bar.update()
 
     # 5. pass/stop at yellow onset: the MDN forecast against the logistic dilemma-zone model
-    passstop = pass_stop(
-        corpus, short, models_dir, config, calibration, None if calibration is None else cal_short, runner
-    )
+    passstop = finish_pass_stop(passstop, runner)
     bar.update()
 
     # 6. examples for the report (the paper's Fig. 6: RG, YR, GYR) and figure data
@@ -401,9 +422,98 @@ DROP_REASONS = {
 }
 
 
-def _modes_chunk(forecaster: Forecaster, request, signals, horizon: float, particles: int, seed: int) -> pd.DataFrame:
-    """:meth:`Forecast.modes` of ``forecaster``'s forecast of ``request`` under the timeline ``signals``."""
+def _modes_chunk(
+    forecaster: Forecaster, tracked, span: slice, signals, horizon: float, particles: int, seed: int
+) -> pd.DataFrame:
+    """:meth:`Forecast.modes` of ``forecaster``'s forecast of the requests ``span`` of the tracked chunk
+    ``tracked`` under the timeline ``signals``."""
+    request = tracked.take(span)
     return forecaster.forecast(request, signals, horizon=horizon, n_particles=particles, seed=seed).modes()
+
+
+def _submit_events(
+    corpus: Corpus,
+    short,
+    forecaster: Forecaster,
+    config: EvaluationConfig,
+    forecast_splits,
+    runner: Runner,
+    priority: int = 0,
+) -> tuple:
+    """Submit the tracking and forecasts of :func:`_event_probabilities` at ``priority``
+    (:meth:`~tlprob.distributed.Runner.submit`); returns the events kept and dropped per split and the
+    chunks' handles, for :func:`_event_table`."""
+    events, _ = yellow_onset_events(corpus, with_undecided=True)
+    split_of = short.meta.drop_duplicates("trip_id").set_index("trip_id")["split"]
+    events = events.assign(split=events["trip_id"].map(split_of).to_numpy())
+    spec = WindowSpec()
+    scored, dropped = {}, {}  # per split: the events kept and their windows' meta
+    for name in ("train", "val", "test"):
+        ev = events[events.split == name].reset_index(drop=True)
+        far = ev["tts"].to_numpy() > config.max_tts
+        undecided = ~far & ~ev["decided"].to_numpy(bool)
+        ev = ev[~far & ~undecided].reset_index(drop=True)
+        windows, found = windows_at(short.grid, spec, ev["trip_id"].to_numpy(), ev["t_onset"].to_numpy(), 0)
+        dropped[name] = {
+            "beyond_max_tts": int(far.sum()),
+            "undecided": int(undecided.sum()),
+            "short_history": int((~found).sum()),
+        }
+        scored[name] = (ev[found].reset_index(drop=True).drop(columns="decided"), windows.meta)
+    shared, signals = runner.share(forecaster), runner.share(corpus.signals)
+    pending = {}  # per split forecast: its events' chunks' handles and sizes
+    for name, (ev, meta) in scored.items():
+        if name not in forecast_splits or ev.empty:
+            continue
+        tracked, _ = submit_requests(
+            corpus.tracks,
+            meta["trip_id"].to_numpy(),
+            meta["t0"].to_numpy(),
+            spec.grid,
+            lookback=10.0,
+            runner=runner,
+            priority=priority,
+        )
+        handles, sizes = [], []
+        for lo in range(0, len(ev), PARTICLE_CHUNK):
+            chunk, at = divmod(lo, REQUEST_CHUNK)
+            handles.append(
+                runner.submit(
+                    _modes_chunk,
+                    shared,
+                    tracked[chunk],
+                    slice(at, at + PARTICLE_CHUNK),
+                    signals,
+                    config.passstop_horizon,
+                    config.particles,
+                    config.seed + lo,
+                    label=f"pass/stop forecasts, {name} events {lo}+",
+                    priority=priority,
+                )
+            )
+            sizes.append(min(PARTICLE_CHUNK, len(ev) - lo))
+        pending[name] = (handles, sizes, tracked)
+    return scored, dropped, pending
+
+
+def _event_table(submitted: tuple, runner: Runner) -> pd.DataFrame:
+    """The table of :func:`_event_probabilities` from what :func:`_submit_events` submitted."""
+    scored, dropped, pending = submitted
+    flat = [h for handles, _, _ in pending.values() for h in handles]
+    modes = iter(
+        runner.gather(flat, "pass/stop forecasts", [n for _, sizes, _ in pending.values() for n in sizes], "event")
+    )
+    runner.release(flat + [h for _, _, tracked in pending.values() for h in tracked])
+    rows = []
+    for name, (ev, _) in scored.items():
+        if name not in pending:
+            rows.append(ev.assign(p_model=np.nan, p_rollout=np.nan))
+            continue
+        m = pd.concat([next(modes) for _ in pending[name][0]], ignore_index=True)
+        rows.append(ev.assign(p_model=m["p_stop_bound"].to_numpy(), p_rollout=m["p_stop_rollout"].to_numpy()))
+    table = pd.concat(rows, ignore_index=True)
+    table.attrs["dropped"] = dropped
+    return table
 
 
 def _event_probabilities(
@@ -425,57 +535,12 @@ def _event_probabilities(
     the rollout's own share before it. Only the history needs to be recorded: an event's outcome is known
     once the vehicle has stopped or passed, however soon its record ends after that. The events left out
     are counted per split and reason (:data:`DROP_REASONS`) in ``attrs["dropped"]``. The histories are
-    tracked and the events forecast :data:`PARTICLE_CHUNK` at a time (seed ``config.seed`` plus the
-    chunk's first event) on ``runner`` (default: serially, no progress bar).
+    tracked in chunks (:func:`~tlprob.inference.history.submit_requests`) and the events forecast
+    :data:`PARTICLE_CHUNK` at a time (seed ``config.seed`` plus the chunk's first event), each from its
+    tracked chunk, on ``runner`` (default: serially, no progress bar).
     """
     runner = runner or Runner(progress=False)
-    events, _ = yellow_onset_events(corpus, with_undecided=True)
-    split_of = short.meta.drop_duplicates("trip_id").set_index("trip_id")["split"]
-    events = events.assign(split=events["trip_id"].map(split_of).to_numpy())
-    spec = WindowSpec()
-    scored, dropped = {}, {}  # per split: the events kept and their windows' meta
-    for name in ("train", "val", "test"):
-        ev = events[events.split == name].reset_index(drop=True)
-        far = ev["tts"].to_numpy() > config.max_tts
-        undecided = ~far & ~ev["decided"].to_numpy(bool)
-        ev = ev[~far & ~undecided].reset_index(drop=True)
-        windows, found = windows_at(short.grid, spec, ev["trip_id"].to_numpy(), ev["t_onset"].to_numpy(), 0)
-        dropped[name] = {
-            "beyond_max_tts": int(far.sum()),
-            "undecided": int(undecided.sum()),
-            "short_history": int((~found).sum()),
-        }
-        scored[name] = (ev[found].reset_index(drop=True).drop(columns="decided"), windows.meta)
-    shared, signals = runner.share(forecaster), runner.share(corpus.signals)
-    rows = []
-    for name, (ev, meta) in scored.items():
-        if name not in forecast_splits or ev.empty:
-            rows.append(ev.assign(p_model=np.nan, p_rollout=np.nan))
-            continue
-        request = requests_in_chunks(
-            corpus.tracks, meta["trip_id"].to_numpy(), meta["t0"].to_numpy(), spec.grid, lookback=10.0, runner=runner
-        )
-        starts = range(0, len(ev), PARTICLE_CHUNK)
-        handles = [
-            runner.submit(
-                _modes_chunk,
-                shared,
-                request.take(slice(lo, lo + PARTICLE_CHUNK)),
-                signals,
-                config.passstop_horizon,
-                config.particles,
-                config.seed + lo,
-                label=f"pass/stop forecasts, {name} events {lo}+",
-            )
-            for lo in starts
-        ]
-        sizes = [min(PARTICLE_CHUNK, len(ev) - lo) for lo in starts]
-        modes = pd.concat(runner.gather(handles, f"pass/stop forecasts ({name})", sizes, "event"), ignore_index=True)
-        runner.release(handles)
-        rows.append(ev.assign(p_model=modes["p_stop_bound"].to_numpy(), p_rollout=modes["p_stop_rollout"].to_numpy()))
-    table = pd.concat(rows, ignore_index=True)
-    table.attrs["dropped"] = dropped
-    return table
+    return _event_table(_submit_events(corpus, short, forecaster, config, forecast_splits, runner), runner)
 
 
 def pass_stop(
@@ -499,11 +564,43 @@ def pass_stop(
     ``short``, ``calibration_short``: the 5 s windows of the two corpora (:func:`tlprob.data.default_windows`),
     which assign the splits; ``runner``: where the forecasts run (:func:`_event_probabilities`).
     """
+    runner = runner or Runner(progress=False)
+    submitted = submit_pass_stop(corpus, short, models_dir, config, calibration, calibration_short, runner)
+    return finish_pass_stop(submitted, runner)
+
+
+def submit_pass_stop(
+    corpus: Corpus,
+    short,
+    models_dir,
+    config: EvaluationConfig,
+    calibration: Corpus | None = None,
+    calibration_short=None,
+    runner: Runner | None = None,
+    priority: int = 0,
+) -> tuple:
+    """Submit the forecasts of :func:`pass_stop` on ``runner`` at ``priority``, for
+    :func:`finish_pass_stop`: work that can run while the caller does other things (at a low priority,
+    in the time its other chunks leave the workers)."""
+    runner = runner or Runner(progress=False)
     forecaster = Forecaster(models_dir)
-    table = _event_probabilities(corpus, short, forecaster, config, ("val", "test"), runner)
+    own = _submit_events(corpus, short, forecaster, config, ("val", "test"), runner, priority)
+    cal = (
+        None
+        if calibration is None
+        else _submit_events(calibration, calibration_short, forecaster, config, ("train", "test"), runner, priority)
+    )
+    return own, cal
+
+
+def finish_pass_stop(submitted: tuple, runner: Runner | None = None) -> pd.DataFrame:
+    """The table of :func:`pass_stop` from what :func:`submit_pass_stop` submitted."""
+    runner = runner or Runner(progress=False)
+    own, calibration = submitted
+    table = _event_table(own, runner)
     dropped = dict(table.attrs["dropped"])
     if calibration is not None:
-        cal = _event_probabilities(calibration, calibration_short, forecaster, config, ("train", "test"), runner)
+        cal = _event_table(calibration, runner)
         dropped |= {f"calibration {name}": n for name, n in cal.attrs["dropped"].items()}
         cal = cal[cal.split != "val"]  # not forecast: neither fitted on nor scored
         table = pd.concat([table, cal.assign(split="calibration " + cal["split"])], ignore_index=True)

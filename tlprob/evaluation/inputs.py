@@ -35,10 +35,15 @@ def causal_requests(
         lookback: seconds of measurements before t0 the tracker may use (at least the 2 s history).
         runner: where the tracking runs, in chunks (:func:`~tlprob.inference.history.requests_in_chunks`).
     """
-    H = windows.history_steps
     meta = windows.meta.iloc[index]
     request = requests_in_chunks(
         tracks, meta["trip_id"].to_numpy(), meta["t0"].to_numpy(), windows.spec.grid, params, lookback, runner
     )
+    return with_window_signal(request, windows, index)
+
+
+def with_window_signal(request: ForecastRequest, windows: Windows, index: np.ndarray) -> ForecastRequest:
+    """``request`` (of ``windows[index]``) with the windows' own signal over the horizon, from t0 on."""
+    H = windows.history_steps
     sig = windows.take(["tl_phase", "tl_elapsed"], index)
     return replace(request, tl_phase=sig["tl_phase"][:, H - 1 :], tl_elapsed=sig["tl_elapsed"][:, H - 1 :])

@@ -16,14 +16,14 @@
   one-step scores of the policies on corpus windows.
 """
 
-from tlprob.inference.forecast import Forecast
-from tlprob.inference.forecast_batch import (
+from tlprob.inference.batch import (
     BatchResult,
     forecast_batch,
     read_origins,
     request_from_frame,
     requests_frame,
 )
+from tlprob.inference.forecast import Forecast
 from tlprob.inference.forecaster import MAX_PARTICLES, Forecaster
 from tlprob.inference.history import requests_from_tracks, requests_in_chunks
 from tlprob.inference.model import RolloutInputs, kinematics, trajectory_model

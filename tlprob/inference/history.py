@@ -130,11 +130,12 @@ def _sorted(tracks: pd.DataFrame) -> pd.DataFrame:
     return tracks.sort_values(["trip_id", "time"], kind="stable").reset_index(drop=True)
 
 
-#: Requests tracked per chunk by :func:`requests_in_chunks`.
-REQUEST_CHUNK = 500
+#: Requests tracked per chunk by :func:`submit_requests` (a multiple of the evaluation's 40-window
+#: forecast chunks, which then each read one tracked chunk).
+REQUEST_CHUNK = 480
 
 
-def requests_in_chunks(
+def submit_requests(
     tracks: pd.DataFrame,
     trip_ids,
     t0,
@@ -143,11 +144,14 @@ def requests_in_chunks(
     lookback: float = 10.0,
     runner: Runner | None = None,
     desc: str = "tracking histories",
-) -> ForecastRequest:
-    """:func:`requests_from_tracks` of :data:`REQUEST_CHUNK` requests at a time, each chunk a job of
-    ``runner`` (default: serial, no progress bar) that receives only the rows it reads: of each request's
-    trip, those from ``lookback`` seconds before t0 to t0, and one more on either side (which decide
-    whether the trip began too late and the time of day at t0). The result equals one call's."""
+    priority: int = 0,
+) -> tuple[list, list[int]]:
+    """Submit :func:`requests_from_tracks` of :data:`REQUEST_CHUNK` requests at a time as chunks of
+    ``runner`` (default: serial, no progress bar), each receiving only the rows it reads: of each
+    request's trip, those from ``lookback`` seconds before t0 to t0, and one more on either side (which
+    decide whether the trip began too late and the time of day at t0), at ``priority``
+    (:meth:`Runner.submit`). Returns the chunks' handles and sizes; :meth:`ForecastRequest.concat` of
+    their results equals one call's result to rounding (the tracker's batched arithmetic, 1e-13)."""
     runner = runner or Runner(progress=False)
     tracks = _sorted(tracks)
     trip_ids, t0 = np.asarray(trip_ids), np.asarray(t0, float)
@@ -174,7 +178,26 @@ def requests_in_chunks(
                 params,
                 lookback,
                 label=f"{desc} {k + 1}/{n_chunks}",
+                priority=priority,
             )
         )
         sizes.append(len(trip_ids[part]))
-    return ForecastRequest.concat(runner.gather(handles, desc, sizes, unit="request"))
+    return handles, sizes
+
+
+def requests_in_chunks(
+    tracks: pd.DataFrame,
+    trip_ids,
+    t0,
+    grid: TimeGrid = DEFAULT_GRID,
+    params: TrackerParams = TrackerParams(),
+    lookback: float = 10.0,
+    runner: Runner | None = None,
+    desc: str = "tracking histories",
+) -> ForecastRequest:
+    """The requests of :func:`submit_requests`, gathered into one."""
+    runner = runner or Runner(progress=False)
+    handles, sizes = submit_requests(tracks, trip_ids, t0, grid, params, lookback, runner, desc)
+    parts = runner.gather(handles, desc, sizes, unit="request")
+    runner.release(handles)
+    return ForecastRequest.concat(parts)
