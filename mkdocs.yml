@@ -102,6 +102,7 @@ nav:
       - Speed bound: results/speed-bound.md
       - Data pipeline: results/data.md
       - Loaders: results/loaders.md
+      - Batch work on Dask: results/distributed.md
   - API reference:
       - reference/index.md
       - tlprob: reference/tlprob.md

@@ -53,6 +53,7 @@ RESULT_PAGES: tuple[tuple[str, tuple[str, ...], str], ...] = (
     ("results/speed-bound.md", ("speed_bound",), "python benchmarks/bench_speed_bound.py"),
     ("results/data.md", ("data",), "python benchmarks/bench_data.py"),
     ("results/loaders.md", ("loaders",), "python benchmarks/bench_loaders.py"),
+    ("results/distributed.md", ("distributed",), "python benchmarks/bench_distributed.py"),
 )
 
 
