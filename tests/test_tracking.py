@@ -373,3 +373,61 @@ def test_tracked_windows_use_the_estimates(tracked_corpus):
         np.testing.assert_array_equal(x["v"], raw[f"v{suffix}"])
         np.testing.assert_array_equal(x["fv_d"], raw[f"fv_d{suffix}"], strict=False)
         assert (x["v"] >= 0).all()
+
+
+@pytest.mark.parametrize("t0", [2.0, 12.0])
+def test_a_vehicle_standing_with_exact_zero_speed_stays_where_it_stands(t0):
+    """Sensors and smoothed tracks that read an exact 0 at rest: d(t0) of the request within 0.1 m of
+    the measured 5.000 m, from the batch filter and from the online tracker alike."""
+    from tlprob.config import DEFAULT_GRID
+    from tlprob.inference.history import requests_from_tracks
+
+    t = np.arange(0, 14.0, 0.1)
+    tracks = pd.DataFrame(
+        {"trip_id": 1, "run_id": 1, "vehicle_id": 1, "signal_group": "E", "time": t, "d": 5.0, "v": 0.0, "a": 0.0,
+         "fv_present": False, "fv_range": np.nan, "fv_range_rate": np.nan, "tl_phase": "R", "tl_elapsed": 5 + t,
+         "tod": 8.0}
+    )  # fmt: skip
+    request = requests_from_tracks(tracks, np.array([1]), np.array([t0]), DEFAULT_GRID, TrackerParams())
+    assert abs(request.d_hist[0, -1] - 5.0) < 0.1 and (request.v_hist[0] < 0.01).all()
+    online = OnlineTracker()
+    for row in tracks[tracks.time <= t0 + 1e-9].itertuples():
+        online.update(row.time, d=row.d, v=row.v, a=row.a)
+    assert abs(online.ego_mean[0] - 5.0) < 0.1
+
+
+def test_standing_under_clipped_speed_noise_stays_unbiased():
+    """A standing vehicle whose speed reads max(0, v + e) (the corpus's sensor model): the censored
+    updates and the zero-velocity updates of runs of zeros leave d(t0) unbiased."""
+    from tlprob.config import DEFAULT_GRID
+    from tlprob.inference.history import requests_from_tracks
+
+    rng = np.random.default_rng(0)
+    t = np.arange(0, 14.0, 0.1)
+    tracks = pd.concat(
+        [
+            pd.DataFrame(
+                {
+                    "trip_id": k,
+                    "run_id": 1,
+                    "vehicle_id": k,
+                    "signal_group": "E",
+                    "time": t,
+                    "d": 5.0 + rng.normal(0, 1.0, len(t)),
+                    "v": np.maximum(0, rng.normal(0, 0.1, len(t))),
+                    "a": rng.normal(0, 0.2, len(t)),
+                    "fv_present": False,
+                    "fv_range": np.nan,
+                    "fv_range_rate": np.nan,
+                    "tl_phase": "R",
+                    "tl_elapsed": 5 + t,
+                    "tod": 8.0,
+                }
+            )  # fmt: skip
+            for k in range(100)
+        ],
+        ignore_index=True,
+    )
+    request = requests_from_tracks(tracks, np.arange(100), np.full(100, 12.0), DEFAULT_GRID, TrackerParams())
+    error = request.d_hist[:, -1] - 5.0
+    assert abs(error.mean()) < 3 * error.std() / 10 + 0.02 and np.sqrt((error**2).mean()) < 0.2

@@ -38,6 +38,7 @@ def _filter_batch(model: StateSpace, t: np.ndarray, z: np.ndarray, valid: np.nda
     x, P = _initial(model, z[:, 0])
     start[:, 0] = True
     streak = np.zeros((B, 3), dtype=int)
+    still = np.zeros(B, dtype=int)  # censored speed readings in a row
     sig2 = np.asarray(model.sigmas, float) ** 2
     for k in range(L):
         if k > 0:
@@ -59,6 +60,7 @@ def _filter_batch(model: StateSpace, t: np.ndarray, z: np.ndarray, valid: np.nda
                 use = has.copy()
                 if j == 1 and model.censor is not None:
                     cens = has & (zj <= model.censor)
+                    still = np.where(has, np.where(cens, still + 1, 0), still)
                     if cens.any():
                         zc, rc, informative = censored_pseudo_measurement(
                             x[:, 1], P[:, 1, 1], model.censor, model.sigmas[1]
@@ -66,9 +68,10 @@ def _filter_batch(model: StateSpace, t: np.ndarray, z: np.ndarray, valid: np.nda
                         loglik += np.where(
                             cens, log_ndtr((model.censor - x[:, 1]) / np.sqrt(P[:, 1, 1] + sig2[1])), 0.0
                         )
-                        value = np.where(cens, zc, value)
-                        r = np.where(cens, np.where(informative, rc, 1.0), r)
-                        use = np.where(cens, informative, use)
+                        rest = cens & (still > model.standstill_after)  # at rest: a zero-velocity update
+                        value = np.where(rest, 0.0, np.where(cens, zc, value))
+                        r = np.where(rest, sig2[1], np.where(cens, np.where(informative, rc, 1.0), r))
+                        use = np.where(rest, True, np.where(cens, informative, use))
                     plain = has & ~cens
                 else:
                     plain = has
@@ -98,7 +101,7 @@ def _filter_batch(model: StateSpace, t: np.ndarray, z: np.ndarray, valid: np.nda
                 x = np.where(restart[:, None], x0, x)
                 P = np.where(restart[:, None, None], P0, P)
                 start[:, k] = restart
-                streak[restart] = 0
+                streak[restart], still[restart] = 0, 0
         xs[:, k], Ps[:, k] = x, P
     return xs, Ps, Fs, Qs, rejected, start, loglik
 

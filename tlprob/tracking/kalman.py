@@ -77,7 +77,8 @@ def _step(
     """Predict with ``F, Q``, then update with each measured component of ``z`` in turn.
 
     Args:
-        streak: (3,) consecutive rejections so far per component, updated in place. A rate or
+        streak: (4,) consecutive rejections so far per component, and the censored speed readings in
+            a row (``streak[3]``), updated in place. A rate or
             acceleration is rejected only if the previous one was not (a lone spike is an outlier,
             two in a row are a manoeuvre); positions are rejected until the track is re-initialised.
 
@@ -91,9 +92,14 @@ def _step(
         if not (np.isfinite(z[j]) and np.isfinite(model.sigmas[j])):
             continue
         H, r = model.H[j : j + 1], model.sigmas[j] ** 2
+        if j == 1 and model.censor is not None:
+            streak[3] = streak[3] + 1 if z[j] <= model.censor else 0
         if j == 1 and model.censor is not None and z[j] <= model.censor:
-            zc, rc, informative = censored_pseudo_measurement(kf.x[1, 0], kf.P[1, 1], model.censor, model.sigmas[1])
             loglik += float(log_ndtr((model.censor - kf.x[1, 0]) / np.sqrt(kf.P[1, 1] + r)))
+            if streak[3] > model.standstill_after:  # at rest: a zero-velocity update
+                kf.update(np.array([[0.0]]), R=np.array([[r]]), H=H)
+                continue
+            zc, rc, informative = censored_pseudo_measurement(kf.x[1, 0], kf.P[1, 1], model.censor, model.sigmas[1])
             if informative:
                 kf.update(np.array([[float(zc)]]), R=np.array([[float(rc)]]), H=H)
             continue
@@ -134,7 +140,7 @@ def run_track(model: StateSpace, times: np.ndarray, z: np.ndarray) -> TrackResul
     start = np.zeros(n, dtype=bool)
     start[0] = True
     kf = _start(model, z[0])
-    streak, loglik = np.zeros(3, dtype=int), 0.0
+    streak, loglik = np.zeros(4, dtype=int), 0.0
     for k in range(1, n + 1):
         xs[k - 1], Ps[k - 1] = kf.x[:, 0], kf.P
         if k == n:
@@ -176,7 +182,7 @@ class OnlineTracker:
         self._lead_kf: KalmanFilter | None = None
         self._lead_id: int | None = None
         self._t: float | None = None
-        self._streak = {"ego": np.zeros(3, dtype=int), "lead": np.zeros(3, dtype=int)}
+        self._streak = {"ego": np.zeros(4, dtype=int), "lead": np.zeros(4, dtype=int)}
         self.outliers = {"d": 0, "v": 0, "a": 0, "fv_range": 0, "fv_range_rate": 0}
         self.restarts = {"ego": 0, "lead": 0}
 

@@ -25,7 +25,12 @@ Measurements are ``z_j = h_j x + e_j`` (rows of ``H``) with diagonal ``R``: GPS 
 acceleration for the ego, radar range and range rate for the lead. A GPS speed is a magnitude, so
 standing vehicles read ``max(0, v + e)``: readings at or below ``censor_speed`` are *censored*
 (``v + e <= censor_speed``) and enter through an equivalent Gaussian pseudo-measurement that
-matches the moments of the probit posterior (:func:`censored_pseudo_measurement`).
+matches the moments of the probit posterior (:func:`censored_pseudo_measurement`). Many sensors and
+smoothed tracks report an exact 0 at rest instead, reading after reading, which the censored model
+can only explain by a speed below 0, and ``d`` would creep back from where the vehicle stands. So a
+run of ``standstill_after`` censored readings is taken for a vehicle at rest: from then on, each
+censored reading of the run is a measurement ``v = 0`` (with the speed's sigma), a zero-velocity
+update. Under ``max(0, v + e)`` noise a moving vehicle almost never reads that many in a row.
 """
 
 from __future__ import annotations
@@ -58,6 +63,8 @@ class TrackerParams:
         reinit_after: that many consecutive rejected ego positions re-initialise the ego track.
         lead_reinit_after: that many consecutive rejected ranges start a new lead track (a cut-in).
         censor_speed: speed readings at or below this are censored (a standing vehicle), m/s.
+        standstill_after: that many censored speed readings in a row are a vehicle at rest: the next
+            ones of the run are measurements ``v = 0``.
         init_accel_sigma: prior std of the acceleration of a new track, m/s².
         gps_bias_sigma, gps_bias_tau: stationary std (m) and correlation time (s) of a slowly varying
             GPS position bias, a state of the ego tracker; 0 m: no bias state.
@@ -78,6 +85,7 @@ class TrackerParams:
     reinit_after: int = 10
     lead_reinit_after: int = 1
     censor_speed: float = 0.005
+    standstill_after: int = 5
     init_accel_sigma: float = 1.5
     gps_bias_sigma: float = 0.0
     gps_bias_tau: float = 20.0
@@ -87,7 +95,7 @@ class TrackerParams:
             value = getattr(self, f.name)
             if f.name in ("censor_speed", "gps_bias_sigma") or f.name.endswith("rate_noise"):
                 ok, rule = np.isfinite(value) and value >= 0, ">= 0"
-            elif f.name.endswith("reinit_after"):
+            elif f.name.endswith("reinit_after") or f.name == "standstill_after":
                 ok, rule = isinstance(value, int) and value >= 1, "an int >= 1"
             else:
                 ok, rule = np.isfinite(value) and value > 0, "> 0"
@@ -110,6 +118,7 @@ class TrackerParams:
             gate=self.gate,
             reinit_after=self.reinit_after,
             censor=self.censor_speed,
+            standstill_after=self.standstill_after,
             init_accel_sigma=self.init_accel_sigma,
             nonnegative_rate=True,
             bias_sigma=self.gps_bias_sigma,
@@ -128,6 +137,7 @@ class TrackerParams:
             gate=self.gate,
             reinit_after=self.lead_reinit_after,
             censor=None,
+            standstill_after=self.standstill_after,
             init_accel_sigma=self.init_accel_sigma,
             nonnegative_rate=False,
         )
@@ -142,6 +152,7 @@ class StateSpace:
         sign: -1 for the ego (d shrinks as it drives), +1 for the lead range.
         sigmas: measurement std of ``p``, ``p'`` and ``a`` (``inf``: never measured).
         censor: censoring threshold of the second component (ego speed), or ``None``.
+        standstill_after: censored readings in a row after which the next ones are ``v = 0``.
         nonnegative_rate: the second component is a speed: estimates handed out are clipped at 0.
         bias_sigma, bias_tau: stationary std (m) and correlation time (s) of the position bias; 0: none.
     """
@@ -154,6 +165,7 @@ class StateSpace:
     gate: float
     reinit_after: int
     censor: float | None
+    standstill_after: int
     init_accel_sigma: float
     nonnegative_rate: bool
     bias_sigma: float = 0.0
