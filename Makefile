@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 LINTED := tlprob tests benchmarks docs
 
-.PHONY: install demo test docs corpus models calibrated-report bench clean
+.PHONY: install demo test docs corpus models calibration calibrated-report bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -41,6 +41,11 @@ models: $(STAMP)
 # An independent 192-run corpus (seed 7, about 8 min) to recalibrate on and to score on beside the test split
 runs/calibration/meta.json: | $(STAMP)
 	$(BIN)/tlprob simulate --out runs/calibration --runs 192 --seed 7
+
+# The shipped calibration (calibration_<variant>.json): fitted on that corpus's training split, which the
+# policies never saw; benchmarks/bench_calibration.py scores it on the corpus's test split
+calibration: $(STAMP) runs/calibration/meta.json
+	$(BIN)/tlprob calibrate --corpus runs/calibration --splits train --prob-windows 600 --out tlprob/assets/models
 
 calibrated-report: $(STAMP) runs/calibration/meta.json
 	$(BIN)/tlprob report --calibration-corpus runs/calibration --prob-windows 1500 --out out/report-calibrated

@@ -99,6 +99,7 @@ nav:
       - GPS bias: results/gps-bias.md
       - Pass/stop at yellow: results/passstop.md
       - Coverage, cross-fitted: results/coverage-crossfit.md
+      - Calibrated forecasts: results/calibration.md
       - Speed bound: results/speed-bound.md
       - Data pipeline: results/data.md
       - Loaders: results/loaders.md

@@ -54,6 +54,7 @@ RESULT_PAGES: tuple[tuple[str, tuple[str, ...], str], ...] = (
     ("results/data.md", ("data",), "python benchmarks/bench_data.py"),
     ("results/loaders.md", ("loaders",), "python benchmarks/bench_loaders.py"),
     ("results/distributed.md", ("distributed",), "python benchmarks/bench_distributed.py"),
+    ("results/calibration.md", ("calibration",), "python benchmarks/bench_calibration.py"),
 )
 
 

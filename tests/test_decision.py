@@ -99,7 +99,7 @@ def test_the_forecaster_reads_the_time_left_in_the_yellow_from_spat():
     got, paths = [], []
     for left in (1.0, 3.4):
         request = _request(50.0, 12.5, [(Y, 0, 1.0), (R, int(round(left / 0.2)), 0.0)])
-        result = forecaster.forecast(request, horizon=8.0, n_particles=200, seed=0)
+        result = forecaster.forecast(request, horizon=8.0, n_particles=200, seed=0, calibrated=False)  # no Platt
         expected = model.predict(decision_features([50.0], [12.5], [0.0], [1.0], [left]))[0]
         assert result.meta["decision"]["p_stop"][0] == pytest.approx(expected, rel=1e-6)
         got.append(expected)

@@ -11,7 +11,7 @@ import pytest
 from tlprob import DataError, Forecaster, ForecastRequest
 from tlprob.data.schema import Phase
 from tlprob.evaluation.baselines import IDM, ConstantAcceleration, ConstantVelocity, IDMParams, fit_idm
-from tlprob.evaluation.calibration import LogisticStopModel, Recalibrator, apply_platt, fit_platt
+from tlprob.evaluation.calibration import LogisticStopModel
 from tlprob.evaluation.metrics import (
     adn,
     auc,
@@ -25,6 +25,7 @@ from tlprob.evaluation.metrics import (
     pit,
     twae,
 )
+from tlprob.inference.calibration import Recalibrator, apply_platt, fit_platt
 
 
 def test_paper_metrics_by_hand():
@@ -163,8 +164,15 @@ def test_evaluation_tables_cover_every_scenario_and_model(small_evaluation):
         models = {"All", "NoFV", "NoTL", "NoFVTL", "mdn_All", "mdn_NoFV", "mdn_NoTL", "mdn_NoFVTL", "CV", "CA", "IDM"}
         assert models == set(t.columns.get_level_values("model"))
         assert (t.to_numpy() >= 0).all()
-    assert set(ev.coverage["stage"]) == {"raw", "recalibrated"}
+    # the shipped models' own calibration is scored beside the raw particles and the evaluation's refit
+    assert set(ev.coverage["stage"]) == {"raw", "calibrated", "recalibrated"}
+    assert set(ev.probabilistic["stage"]) == {"raw", "calibrated", "recalibrated"}
     assert ev.passstop["stop"].isin([True, False]).all() and ev.passstop["p_model"].dropna().between(0, 1).all()
+    scored = ev.passstop["p_model"].notna()
+    calibrated = ev.passstop.loc[scored, "p_model_calibrated"]
+    assert calibrated.between(0, 1).all()
+    applied = ev.passstop.loc[scored, "decision_applied"].to_numpy(bool)
+    assert (calibrated[~applied] == ev.passstop.loc[scored, "p_model"][~applied]).all()  # Platt only where deciding
 
 
 def test_pass_stop_scores_every_decided_event_and_fits_platt_on_validation(small_evaluation, corpus, corpus_windows):
@@ -194,15 +202,15 @@ def test_passers_whose_record_ends_soon_after_the_line_are_scored(corpus):
     """Tracks cut 80 m past the line (as many real recordings end): a passer is known to have passed
     once it is 4.5 m past, so it is scored, though its record ends before the 8 s horizon."""
     from tlprob.data.summary import default_windows
-    from tlprob.evaluation.evaluate import EvaluationConfig, _event_probabilities
+    from tlprob.evaluation.evaluate import EvaluationConfig, event_probabilities
 
     tracks = corpus.tracks
     cut = type(corpus)(tracks[tracks["d_true"] > -80.0].reset_index(drop=True), corpus.signals, corpus.meta)
     short, _ = default_windows(corpus)
     config = EvaluationConfig(particles=20)
-    table = _event_probabilities(cut, short, Forecaster(), config, ("test",))
+    table = event_probabilities(cut, short, Forecaster(), config, ("test",))
     test = table[table.split == "test"]
-    full = _event_probabilities(corpus, short, Forecaster(), config, ())
+    full = event_probabilities(corpus, short, Forecaster(), config, ())
     assert len(test) == (full.split == "test").sum() > 50  # the same events, none dropped by the shorter record
     passers = test[~test["stop"]]
     assert len(passers) >= 10 and passers["p_model"].between(0, 1).all()
@@ -317,9 +325,59 @@ def test_evaluation_with_an_independent_calibration_corpus_scores_its_test_split
     scores = passstop_scores(ps, "calibration test")
     scored = (ps.split == "calibration test").sum()
     assert counts["scored"] == scored == counts["stops"] + counts["passes"]
-    assert (scores.drop(index="MDN forecast, recalibrated")["events"] == scored).all()
+    assert (scores.drop(index="MDN forecast, recalibrated")["events"] == scored).all()  # the models' own too
     assert scores.loc["MDN forecast, recalibrated", "events"] == 0
     assert scores.drop(index="MDN forecast, recalibrated")["brier"].between(0, 1).all()
     page = write_report(ev, tmp_path).read_text()
     assert "calibration corpus, test split" in page and "fitted on the calibration corpus&#x27;s training split" in page
     assert "Platt scaling refused" in page and f"{scored} events scored" in page
+
+
+def _runs(corpus, runs):
+    from tlprob.data.io import Corpus
+
+    tracks = corpus.tracks[corpus.tracks["run_id"].isin(runs)].reset_index(drop=True)
+    return Corpus(tracks=tracks, signals=corpus.signals, meta=corpus.meta)
+
+
+def test_a_corpus_of_two_recordings_is_split_by_vehicle_and_evaluated(corpus):
+    """Two runs are two components of shared runs: too few for three splits, so the splits keep each
+    vehicle's trips together instead, and the test split has windows to score."""
+    from tlprob.data.windows import assign_splits
+    from tlprob.evaluation.evaluate import EvaluationConfig, run_evaluation
+
+    small = _runs(corpus, sorted(corpus.tracks["run_id"].unique())[:2])
+    splits = assign_splits(small.tracks, seed=0)
+    assert splits.attrs["grouped_by"] == "vehicle" and set(splits) == {"train", "val", "test"}
+    assert assign_splits(corpus.tracks, seed=0).attrs["grouped_by"] == "run and vehicle"
+    config = EvaluationConfig(max_point_windows=15, prob_windows=8, particles=20, median_particles=10, idm_windows=30)
+    ev = run_evaluation(small, config=config, progress=False)
+    assert ev.counts["test windows"].sum() > 0 and (ev.coverage["split"] == "test").all()
+    assert {"raw", "calibrated", "recalibrated"} == set(ev.coverage["stage"])
+
+
+def test_score_all_scores_every_window_and_fits_nothing_on_the_corpus(corpus, tmp_path, capsys):
+    from tlprob.cli import main
+    from tlprob.evaluation.baselines import IDMParams
+    from tlprob.evaluation.evaluate import EvaluationConfig, passstop_scores, run_evaluation
+
+    one = _runs(corpus, sorted(corpus.tracks["run_id"].unique())[3:4])
+    config = EvaluationConfig(
+        max_point_windows=15, prob_windows=8, particles=20, median_particles=10, idm_windows=30, score_all=True
+    )
+    ev = run_evaluation(one, config=config, progress=False)
+    assert ev.idm_params == IDMParams().to_dict()  # nothing fitted on the corpus
+    flagged = ev.counts["out of distribution"]
+    assert ((0 <= flagged) & (flagged <= ev.counts["test windows"])).all()
+    assert set(ev.coverage["stage"]) == {"raw", "calibrated"}  # no recalibration without a fit split
+    ps = ev.passstop
+    assert (ps["split"] == "test").all() and ps["p_logistic"].isna().all() and ps["p_model_recalibrated"].isna().all()
+    assert ps["p_model"].between(0, 1).all() and len(ps) > 0
+    scores = passstop_scores(ps)
+    assert scores.loc["MDN forecast", "brier"] >= 0 and np.isnan(scores.loc["MDN forecast", "brier_minus_logistic"])
+    # one vehicle's one trip: nothing lands in the test split, and the evaluation says so on one line
+    trip = one.tracks[one.tracks["trip_id"] == one.tracks["trip_id"].iloc[0]]
+    path = type(one)(tracks=trip.reset_index(drop=True), signals=one.signals, meta=one.meta).save(tmp_path / "trip")
+    code = main(["evaluate", "--corpus", str(path), "--scheduler", "none", "--quiet", "--prob-windows", "4"])
+    err = capsys.readouterr().err
+    assert code == 2 and "nothing to score" in err and "--score-all" in err and "Traceback" not in err

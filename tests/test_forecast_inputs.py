@@ -49,7 +49,7 @@ def test_non_finite_histories_name_the_vehicle():
     _refused("nan", v_hist=np.full(10, np.inf))
 
 
-@pytest.mark.parametrize("tod", [np.nan, np.inf, -0.5, 24.0])
+@pytest.mark.parametrize("tod", [np.inf, -0.5, 24.0])
 def test_time_of_day_outside_0_24_is_refused(tod):
     assert _refused("out_of_range", tod=tod).column == "tod"
 
@@ -232,3 +232,30 @@ def test_forecasts_run_on_their_own_threads_and_restore_the_process_settings(for
         torch.set_num_threads(before_torch)
     with pytest.raises(ValueError, match="'threads'"):
         Forecaster(threads=0)
+
+
+def test_an_unknown_time_of_day_is_the_training_median_and_said_so(forecaster, corpus):
+    d, v = _cruising()
+    phase, elapsed = _green(B=2)
+    known = ForecastRequest.from_arrays(
+        np.stack([d, d]), np.stack([v, v]), [8.0, forecaster.default_tod], tl_phase=phase, tl_elapsed=elapsed
+    )
+    unknown = ForecastRequest.from_arrays(
+        np.stack([d, d]), np.stack([v, v]), [8.0, np.nan], tl_phase=phase, tl_elapsed=elapsed
+    )
+    assert 7.0 < forecaster.default_tod < 17.0  # the shipped policies' training median, from ood.json
+    a = forecaster.forecast(unknown, n_particles=50, seed=4)
+    b = forecaster.forecast(known, n_particles=50, seed=4)
+    np.testing.assert_array_equal(a.d, b.d)
+    assert a.meta["tod_assumed"] == [False, True] and a.meta["tod_assumed_h"] == forecaster.default_tod
+    assert "tod_assumed" not in b.meta
+    assert np.isfinite(a.ood_score).all()  # scored on the inputs it has
+    # a tracks table without the column reads as unknown; training refuses it
+    from tlprob.data import validate_tracks
+    from tlprob.inference.data import training_sequences
+
+    tracks, _ = validate_tracks(corpus.tracks.drop(columns="tod").head(400))
+    assert tracks["tod"].isna().all()
+    with pytest.raises(DataError, match="time of day must be known to train") as err:
+        training_sequences(type(corpus)(tracks, corpus.signals))
+    assert err.value.column == "tod"

@@ -204,10 +204,20 @@ def test_cli_forecast_writes_netcdf_and_a_fan_chart(corpus, tmp_path):
     )
     assert done.returncode == 0, done.stderr
     assert "P(pass)=" in done.stdout and (tmp_path / "fan.png").stat().st_size > 20_000
+    assert "calibrated with the models' calibration (fitted on runs/calibration)" in done.stdout
     import xarray as xr
 
     ds = xr.open_dataset(tmp_path / "f.nc", engine="h5netcdf")
-    assert ds["d"].shape == (1, 300, 25)
+    assert ds["d"].shape == (1, 300, 25) and ds.attrs["calibrated"] == 1
+    ds.close()
+    raw = subprocess.run(
+        [sys.executable, "-m", "tlprob.cli", "forecast", str(tracks_path), "--signals",
+         str(tmp_path / "signals.parquet"), "--t0", str(t0), "--particles", "300", "--raw", "--out",
+         str(tmp_path / "raw.nc")],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert raw.returncode == 0 and "raw particles: not calibrated" in raw.stdout, raw.stderr
+    assert xr.open_dataset(tmp_path / "raw.nc", engine="h5netcdf").attrs["calibrated"] == 0
 
 
 def test_conditioning_on_a_long_window_of_precise_measurements_keeps_its_particles(forecaster, corpus):

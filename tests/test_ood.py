@@ -95,3 +95,37 @@ def test_forecasts_carry_the_shipped_models_score():
     assert forecaster.most_probable(_request(45.0)).ood_score[0] == 1.0
     ds = reckless.dataset()
     assert float(ds["ood_score"][0]) == 1.0 and bool(ds["out_of_distribution"][0])
+
+
+def test_the_evaluation_warns_about_out_of_distribution_test_windows(corpus):
+    """`Forecaster.ood_score` scores a request without forecasting it, as its forecast does; the
+    evaluation counts the flagged test windows per scenario and warns in one line."""
+    from types import SimpleNamespace
+
+    import pandas as pd
+
+    from tlprob.evaluation.evaluate import ood_warning
+
+    forecaster = Forecaster()
+    trip = int(corpus.tracks["trip_id"].iloc[0])
+    request = forecaster.request_from_tracks(corpus.tracks, trip_id=trip)
+    fc = forecaster.forecast(request, corpus.signals, n_particles=20, seed=0)
+    np.testing.assert_array_equal(forecaster.ood_score(request, corpus.signals), fc.ood_score)
+    counts = pd.DataFrame({"test windows": {"G": 6, "R": 4}, "out of distribution": {"G": 3, "R": 0}})
+    line = ood_warning(SimpleNamespace(counts=counts))
+    assert line.startswith("warning: 3 of 10 test windows (30.0 %)") and "\n" not in line
+    assert ood_warning(SimpleNamespace(counts=counts.assign(**{"out of distribution": 0}))) is None
+
+
+def test_a_value_the_training_data_holds_many_times_ranks_in_the_middle_of_them():
+    """Speed 0 is a fifth of the training speeds (standing vehicles): a standing vehicle is typical, not
+    at the training minimum; below the minimum or above the maximum stays out of distribution."""
+    rng = np.random.default_rng(0)
+    n = 5000
+    x = np.full((n, len(FEATURES)), np.nan)
+    x[:, 0] = np.where(rng.random(n) < 0.2, 0.0, rng.uniform(0.5, 20.0, n))
+    model = OODModel.fit(x)
+    at = lambda v: np.r_[v, np.full(len(FEATURES) - 1, np.nan)][None]
+    assert model.score(at(0.0))[0] == pytest.approx(0.8, abs=0.01)  # mid-rank 0.1 of the zeros
+    assert model.score(at(20.5))[0] == 1.0 and model.score(at(-0.1))[0] == 1.0
+    assert model.score(at(7.81))[0] == pytest.approx(0.0, abs=0.02)  # the median: 0.2 + 0.8 (7.81 - 0.5) / 19.5

@@ -173,7 +173,7 @@ print(sorted(m for m in sys.modules if m.partition(".")[0] in {SUMO!r}))
     )
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.strip() == "[]"
-    bars = ("evaluating", "tracking test histories", "point forecasts", "particle forecasts to recalibrate on")
+    bars = ("evaluating", "tracking test histories", "point forecasts", "to recalibrate on")
     for bar in bars + ("particle forecasts, scores", "pass/stop forecasts"):
         assert bar in done.stderr, bar
     done = python(

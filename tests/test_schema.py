@@ -201,7 +201,8 @@ def test_malformed_tables_raise_only_data_error(tmp_path_factory, table):
         assert err.row is None or 0 <= err.row < len(table)
         assert re.search(r"\[rule: \w+\]$", str(err))
     else:  # accepted: then it really is canonical
-        assert (tracks["v"] >= 0).all() and tracks["tod"].between(0, 24, inclusive="left").all()
+        tod = tracks["tod"]  # empty or absent: unknown
+        assert (tracks["v"] >= 0).all() and (tod.isna() | tod.between(0, 24, inclusive="left")).all()
         assert tracks.groupby("trip_id")["time"].apply(lambda t: t.is_monotonic_increasing and t.is_unique).all()
         assert report.rows_kept == len(tracks)
 

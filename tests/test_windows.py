@@ -87,13 +87,20 @@ def test_splits_keep_runs_and_vehicles_apart():
     tracks = pd.concat(parts, ignore_index=True)
     tracks["vehicle_id"] = tracks["trip_id"] % 1000  # the same three cars drive in every run ...
     tracks.loc[tracks.run_id >= 6, "vehicle_id"] += 50  # ... and three other cars from run 6 on
+    # shared cars join runs 0-5 and runs 6-11 into two components: too few for three splits, so only
+    # each car's trips stay together
     split = assign_splits(tracks, seed=1)
     by_trip = tracks.groupby("trip_id")[["run_id", "vehicle_id"]].first().join(split)
-    assert by_trip.groupby("run_id")["split"].nunique().max() == 1
+    assert split.attrs["grouped_by"] == "vehicle" and set(split) == {"train", "val", "test"}
     assert by_trip.groupby("vehicle_id")["split"].nunique().max() == 1
+    # twelve runs of cars of their own: twelve components, and no run or car spans two splits
     single = tracks.copy()
     single["vehicle_id"] = single["trip_id"]
-    shares = single["trip_id"].map(assign_splits(single, seed=1)).value_counts(normalize=True)
+    split = assign_splits(single, seed=1)
+    by_trip = single.groupby("trip_id")[["run_id", "vehicle_id"]].first().join(split)
+    assert split.attrs["grouped_by"] == "run and vehicle"
+    assert by_trip.groupby("run_id")["split"].nunique().max() == 1
+    shares = single["trip_id"].map(split).value_counts(normalize=True)
     assert shares["train"] == pytest.approx(0.7, abs=0.1) and set(shares.index) == {"train", "val", "test"}
 
 

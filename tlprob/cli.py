@@ -129,7 +129,14 @@ def _forecast(args: argparse.Namespace) -> int:
     if args.deterministic:
         result = forecaster.most_probable(request, signals, horizon=args.horizon)
     else:
-        result = forecaster.forecast(request, signals, horizon=args.horizon, n_particles=args.particles, seed=args.seed)
+        result = forecaster.forecast(
+            request,
+            signals,
+            horizon=args.horizon,
+            n_particles=args.particles,
+            seed=args.seed,
+            calibrated=False if args.raw else None,
+        )
     out = result.save(args.out)
     modes = result.modes().iloc[0]
     print(
@@ -140,6 +147,13 @@ def _forecast(args: argparse.Namespace) -> int:
         f"P(pass)={modes.p_pass:.3f} P(stop)={modes.p_stop:.3f} P(undecided)={modes.p_undecided:.3f} "
         f"red-light violations {modes.red_violation_rate:.3f}"
     )
+    if not args.deterministic:
+        fitted = result.meta.get("calibration", {})
+        print(
+            f"calibrated with the models' calibration (fitted on {fitted.get('corpus') or 'a corpus'})"
+            if result.meta["calibrated"]
+            else "raw particles: not calibrated"
+        )
     if modes.out_of_distribution:
         print(
             f"warning: its inputs lie at the edge of or beyond the models' training data (OOD score "
@@ -198,20 +212,59 @@ def _evaluation(args: argparse.Namespace):
         particles=args.particles,
         median_particles=args.median_particles,
         seed=args.seed,
+        score_all=args.score_all,
     )
     with _runner(args) as runner:
         return run_evaluation(corpus, args.models, config, not args.quiet, calibration, runner)
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from tlprob.data import load_corpus
+    from tlprob.evaluation.calibrate import fit_calibration, write_calibrated_models
+    from tlprob.evaluation.evaluate import EvaluationConfig
+
+    corpus = load_corpus(args.corpus)
+    config = EvaluationConfig(prob_windows=args.prob_windows, particles=args.particles, seed=args.seed)
+    started = time.perf_counter()
+    with _runner(args) as runner:
+        calibrations = fit_calibration(
+            corpus, args.models, tuple(args.splits), config, tuple(args.variants), source=args.corpus, runner=runner
+        )
+    out = write_calibrated_models(calibrations, args.models, args.out)
+    steps = {"1 s": 4, "5 s": 24, "15 s": 74}
+    print("spread factors per horizon (d / v; >1 widens the raw particles' spread):")
+    for variant, c in calibrations.items():
+        factors = "  ".join(
+            f"{name} {c.d.upto(k + 1).scale[k]:.2f}/{c.v.upto(k + 1).scale[k]:.2f}" for name, k in steps.items()
+        )
+        print(f"  mdn_{variant}: {factors}")
+    fitted = next(iter(calibrations.values())).fitted_on
+    windows = sum(fitted["windows"].values())
+    platt = next((c.platt for c in calibrations.values() if c.platt is not None), None)
+    print(
+        f"fitted on {windows} windows of the {'/'.join(args.splits)} split(s) of {args.corpus}; "
+        + (
+            f"Platt scaling of P(stop) a={platt[0]:.3f}, b={platt[1]:.3f} on {fitted['platt_events']} events"
+            if platt
+            else f"no Platt scaling: {fitted['platt_refused']}"
+        )
+    )
+    print(f"wrote calibrated models into {out} in {time.perf_counter() - started:.0f} s")
+    return 0
 
 
 def _print_evaluation(ev) -> None:
     from tlprob.evaluation.evaluate import (
         evaluated_splits,
         format_passstop_counts,
+        ood_warning,
         passstop_counts,
         passstop_scores,
         worst_coverage_deviation,
     )
 
+    if warning := ood_warning(ev):
+        print(warning)
     for var, table in ev.tables.items():
         print(f"\n{var} errors (MAE, TWAE, ADN) per scenario and model:")
         print(table.round(3).to_string())
@@ -593,6 +646,7 @@ def _forecast_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--deterministic", action="store_true", help="the most probable trajectory (f_d) instead of particles"
     )
+    p.add_argument("--raw", action="store_true", help="the rollout's raw particles, without the models' calibration")
     _forecaster_options(p)
     p.add_argument("--out", required=True, type=_forecast_file, help="forecast file: .nc (netCDF) or .parquet")
     p.add_argument("--plot", type=_figure_file, help="fan chart PNG")
@@ -674,7 +728,50 @@ def _evaluation_options(p: argparse.ArgumentParser, **overrides) -> None:
         help="an independent corpus (tlprob simulate --runs 192 --seed 7) to fit the "
         "recalibration on (its training split) and to score on as well (its test split)",
     )
+    p.add_argument(
+        "--score-all",
+        action="store_true",
+        help="score every window and event of the corpus with the models as they are, fitting nothing on it "
+        "(for a corpus they did not train on: no IDM fit, no recalibration, no logistic or Platt fit)",
+    )
     _parallel_options(p, "evaluation chunks")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _calibrate_options(p: argparse.ArgumentParser) -> None:
+    """The options of ``tlprob calibrate``: defaults from :class:`~tlprob.evaluation.EvaluationConfig` and
+    :func:`~tlprob.evaluation.calibrate.fit_calibration`."""
+    from tlprob.evaluation import EvaluationConfig
+    from tlprob.evaluation.calibrate import ALL_SPLITS
+    from tlprob.policy import VARIANTS
+
+    config = EvaluationConfig()
+    p.add_argument("--corpus", required=True, help="corpus directory the models were not trained on")
+    p.add_argument("--models", help="model directory to calibrate (default: the shipped models)")
+    p.add_argument(
+        "--out", type=_output_dir, required=True, help="where the models go, with their calibration (may be --models)"
+    )
+    p.add_argument(
+        "--splits",
+        nargs="+",
+        default=list(ALL_SPLITS),
+        choices=ALL_SPLITS,
+        help="the corpus's splits to fit on (default: all of them)",
+    )
+    p.add_argument(
+        "--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS, help="context variants (default: all)"
+    )
+    p.add_argument(
+        "--prob-windows",
+        type=_positive_int,
+        default=config.prob_windows,
+        help="windows per scenario to fit on (default %(default)s)",
+    )
+    p.add_argument(
+        "--particles", type=_particles, default=config.particles, help="particles per window (default %(default)s)"
+    )
+    p.add_argument("--seed", type=_seed, default=config.seed, help="default %(default)s")
+    _parallel_options(p, "calibration chunks")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -710,6 +807,12 @@ _COMMANDS = (
         "forecast every vehicle of a requests table (or of a tracks table at given origins) into partitioned parquet",
         _forecast_batch_options,
         _forecast_batch,
+    ),
+    (
+        "calibrate",
+        "fit the recalibration of the particle forecasts and of P(stop) on a corpus, written beside the models",
+        _calibrate_options,
+        _calibrate,
     ),
     (
         "evaluate",

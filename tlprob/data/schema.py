@@ -11,15 +11,16 @@ column            unit       meaning
 ================  =========  ==========================================================================
 trip_id           --         integer id of the trip, unique in the table (required)
 time              s          time in the run's clock (required)
-d                 m          distance along the path to the stop line of the trip's signal; > 0 while
-                             approaching, < 0 after crossing (required)
+d                 m          distance along the path from the vehicle's front bumper to the stop line
+                             of the trip's signal; > 0 while approaching, < 0 after crossing (required)
 v                 m/s        speed, >= 0 (required)
 fv_present        --         a front vehicle (FV) is detected (required, true/false or 1/0)
-fv_range          m          gap to the FV, > 0; empty when fv_present is false (required)
+fv_range          m          gap to the FV, the HV's front bumper to the FV's rear bumper, > 0; empty
+                             when fv_present is false (required)
 fv_range_rate     m/s        d(fv_range)/dt = FV speed - HV speed; empty when absent (required)
 tl_phase          --         phase of the trip's signal: G, Y, R, NO_DATA or UNKNOWN (required)
 tl_elapsed        s          time since the current phase began, >= 0; empty for NO_DATA/UNKNOWN
-tod               h          time of day in hours since midnight, [0, 24) (required)
+tod               h          time of day in hours since midnight, [0, 24); empty or absent: unknown
 a                 m/s²       longitudinal acceleration (optional; IMU)
 run_id            --         recording session (optional, default 0)
 vehicle_id        --         the car/driver making the trip (optional, default trip_id)
@@ -27,6 +28,11 @@ signal_group      --         the signal group (approach) that controls the trip 
 fv_id             --         id of the detected FV, -1 when absent (optional)
 <q>_true          as <q>     noise-free truth beside the measurement <q> (simulated data only)
 ================  =========  ==========================================================================
+
+Data tracked at the vehicle's centre (drone footage, most detection datasets) must move ``d`` forward
+by half the vehicle's length and shrink the gap by half of each vehicle's length. Where the time of
+day is unknown, forecasts use the median time of day of the windows the policies were trained on
+(:meth:`tlprob.Forecaster.forecast` says so in ``meta["tod_assumed"]``); training needs it.
 
 Validation (:func:`validate_tracks`) refuses a table that breaks a rule with one
 :class:`tlprob.DataError` naming file, row, column and rule. Exact duplicate rows are the only rows
@@ -83,14 +89,14 @@ class Column:
 TRACK_COLUMNS: tuple[Column, ...] = (
     Column("trip_id", "int", "", True, "trip id, unique in the table"),
     Column("time", "float", "s", True, "time in the run's clock"),
-    Column("d", "float", "m", True, "distance to the stop line, > 0 approaching, < 0 after crossing"),
+    Column("d", "float", "m", True, "front bumper to the stop line, > 0 approaching, < 0 after crossing"),
     Column("v", "float", "m/s", True, "speed, >= 0"),
     Column("fv_present", "bool", "", True, "a front vehicle is detected"),
-    Column("fv_range", "float", "m", True, "gap to the front vehicle, > 0; empty when absent"),
+    Column("fv_range", "float", "m", True, "bumper-to-bumper gap to the front vehicle, > 0; empty when absent"),
     Column("fv_range_rate", "float", "m/s", True, "FV speed minus HV speed; empty when absent"),
     Column("tl_phase", "phase", "", True, "phase of the trip's signal: G, Y, R, NO_DATA, UNKNOWN"),
     Column("tl_elapsed", "float", "s", True, "time since the phase began, >= 0; empty without data"),
-    Column("tod", "float", "h", True, "time of day, hours since midnight in [0, 24)"),
+    Column("tod", "float", "h", False, "time of day, hours since midnight in [0, 24); empty: unknown"),
     Column("a", "float", "m/s²", False, "longitudinal acceleration"),
     Column("run_id", "int", "", False, "recording session; default 0"),
     Column("vehicle_id", "int", "", False, "car/driver making the trip; default trip_id"),
@@ -408,9 +414,10 @@ def validate_tracks(table: pd.DataFrame, source: str = "<table>", csv: bool = Fa
     out.setdefault("run_id", np.zeros(n, dtype=np.int64))
     out.setdefault("vehicle_id", out["trip_id"].copy())
     out.setdefault("signal_group", pd.Categorical(np.full(n, "main")))
+    out.setdefault("tod", np.full(n, np.nan))
 
     present = out["fv_present"]
-    for name in ("time", "d", "v", "tod") + (("a",) if "a" in out else ()):
+    for name in ("time", "d", "v") + (("a",) if "a" in out else ()):
         bad = _first(np.isnan(out[name]))
         if bad is not None:
             raise where.error("nan", f"{name} must not be empty", bad, name)

@@ -355,6 +355,12 @@ def extract_windows(
     return Windows(grid=grid, start=start.astype(np.int64), horizon_steps=F, spec=spec, meta=meta)
 
 
+#: Fewer connected components of shared runs or vehicles than this, and :func:`assign_splits` keeps
+#: only each vehicle's trips together: a corpus of a few long recordings still gets every split (with
+#: six, the validation and test splits get one component each, the training split four).
+MIN_SPLIT_COMPONENTS = 6
+
+
 def assign_splits(
     tracks: pd.DataFrame, fractions: tuple[float, float, float] = (0.7, 0.15, 0.15), seed: int = 0
 ) -> pd.Series:
@@ -362,10 +368,13 @@ def assign_splits(
 
     Trips sharing a run or a vehicle form connected components; components are taken in order of
     their median time of day (so every split sees the whole day) and each goes to the split furthest
-    below its target share of the rows assigned so far (ties broken by a seeded draw).
+    below its target share of the rows assigned so far (ties broken by a seeded draw). Where there
+    are fewer than :data:`MIN_SPLIT_COMPONENTS` components (a few recordings), the components are
+    each vehicle's trips alone, and a run spans splits.
 
     Returns:
-        The split name of every trip, indexed by ``trip_id``.
+        The split name of every trip, indexed by ``trip_id``; ``attrs["grouped_by"]`` says how trips
+        were kept together: ``"run and vehicle"`` or ``"vehicle"``.
     """
     if len(fractions) != 3 or min(fractions) < 0 or not np.isclose(sum(fractions), 1.0):
         raise ValueError(
@@ -388,6 +397,9 @@ def assign_splits(
         if a != b:
             parent[a] = b
     trips["component"] = [find(("run", r)) for r in trips["run_id"]]
+    grouped_by = "run and vehicle"
+    if trips["component"].nunique() < MIN_SPLIT_COMPONENTS:
+        trips["component"], grouped_by = trips["vehicle_id"], "vehicle"
     comps = trips.groupby("component").agg(rows=("rows", "sum"), tod=("tod", "median"))
     rng = np.random.default_rng(seed)
     comps["tie"] = rng.random(len(comps))
@@ -400,7 +412,9 @@ def assign_splits(
         k = int(np.argmax(deficit + 1e-9 * rng.random(3)))
         chosen[comp] = SPLITS[k]
         filled[k] += rows
-    return trips["component"].map(chosen).rename("split")
+    split = trips["component"].map(chosen).rename("split")
+    split.attrs["grouped_by"] = grouped_by
+    return split
 
 
 def windows_at(

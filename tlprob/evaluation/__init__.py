@@ -6,8 +6,10 @@
   :func:`point_errors`, :func:`ablation_tables`, :class:`ParticleMedian` point forecasts.
 * Baselines: :class:`ConstantVelocity`, :class:`ConstantAcceleration`, :class:`IDM` (fitted by
   :func:`fit_idm`).
-* Calibration: :class:`Recalibrator` of forecast intervals at :data:`LEVELS`, Platt scaling
-  (:func:`fit_platt`, :func:`apply_platt`), the logistic dilemma-zone :class:`LogisticStopModel`.
+* Calibration (from :mod:`tlprob.inference.calibration`): :class:`Recalibrator` of forecast intervals
+  at :data:`LEVELS`, Platt scaling (:func:`fit_platt`, :func:`apply_platt`); :func:`fit_calibration`
+  fits the :class:`~tlprob.inference.calibration.Calibration` a forecaster applies (``tlprob
+  calibrate``); the logistic dilemma-zone :class:`LogisticStopModel`.
 * Pass/stop at yellow onset: :func:`pass_stop`, :func:`passstop_scores`, :func:`passstop_counts`.
 * Metrics, pure functions of forecasts and truth (m, m/s): the paper's :data:`METRICS` (MAE, TWAE,
   ADN), :func:`crps`, :func:`energy_score`, :func:`pit`, :func:`central_interval_coverage`,
@@ -17,11 +19,14 @@
 
 from tlprob.evaluation.ablation import EvaluationSet, ParticleMedian, ablation_tables, evaluation_sets, point_errors
 from tlprob.evaluation.baselines import IDM, ConstantAcceleration, ConstantVelocity, IDMParams, fit_idm
-from tlprob.evaluation.calibration import LEVELS, LogisticStopModel, Recalibrator, apply_platt, fit_platt
+from tlprob.evaluation.calibrate import fit_calibration, write_calibrated_models
+from tlprob.evaluation.calibration import LogisticStopModel
 from tlprob.evaluation.evaluate import (
+    RECALIBRATION_GROUPS,
     Evaluation,
     EvaluationConfig,
     evaluated_splits,
+    event_probabilities,
     format_passstop_counts,
     pass_stop,
     passstop_counts,
@@ -47,6 +52,7 @@ from tlprob.evaluation.metrics import (
     twae,
 )
 from tlprob.evaluation.report import write_report
+from tlprob.inference.calibration import LEVELS, Recalibrator, apply_platt, fit_platt
 
 __all__ = [
     "ConstantAcceleration",
@@ -60,6 +66,7 @@ __all__ = [
     "LogisticStopModel",
     "METRICS",
     "ParticleMedian",
+    "RECALIBRATION_GROUPS",
     "Recalibrator",
     "ablation_tables",
     "adn",
@@ -73,7 +80,9 @@ __all__ = [
     "energy_score",
     "evaluated_splits",
     "evaluation_sets",
+    "event_probabilities",
     "expected_calibration_error",
+    "fit_calibration",
     "fit_idm",
     "fit_platt",
     "format_passstop_counts",
@@ -88,5 +97,6 @@ __all__ = [
     "run_evaluation",
     "twae",
     "worst_coverage_deviation",
+    "write_calibrated_models",
     "write_report",
 ]

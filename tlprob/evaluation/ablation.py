@@ -52,7 +52,7 @@ def submit_evaluation_sets(
     tracks: pd.DataFrame,
     short: Windows,
     long: Windows,
-    split: str = "test",
+    split: str | tuple[str, ...] = "test",
     stride: int = 5,
     max_per_scenario: int | None = None,
     seed: int = 0,
@@ -60,14 +60,14 @@ def submit_evaluation_sets(
     runner: Runner | None = None,
 ) -> dict:
     """Submit the tracking of :func:`evaluation_sets` on ``runner`` (default: serially); returns what
-    :func:`gather_evaluation_sets` turns into the sets."""
+    :func:`gather_evaluation_sets` turns into the sets. ``split``: one split's name, or several."""
     runner = runner or Runner(progress=False)
     rng = np.random.default_rng(seed)
     pending = {}
     for scenario in SCENARIOS:
         windows = long if scenario == "GYR" else short
         meta = windows.meta
-        idx = np.flatnonzero(((meta["split"] == split) & (meta["scenario"] == scenario)).to_numpy())
+        idx = np.flatnonzero((meta["split"].isin(np.atleast_1d(split)) & (meta["scenario"] == scenario)).to_numpy())
         idx = windows.every_nth_origin(idx, stride)
         if max_per_scenario is not None and len(idx) > max_per_scenario:
             idx = np.sort(rng.choice(idx, max_per_scenario, replace=False))
@@ -76,7 +76,7 @@ def submit_evaluation_sets(
         at = meta.iloc[idx]
         handles, sizes = submit_requests(
             tracks, at["trip_id"].to_numpy(), at["t0"].to_numpy(), windows.spec.grid, tracker, 10.0, runner,
-            f"tracking {split} {scenario} histories",
+            f"tracking {'+'.join(np.atleast_1d(split))} {scenario} histories",
         )  # fmt: skip
         pending[scenario] = (windows, idx, handles, sizes)
     return pending

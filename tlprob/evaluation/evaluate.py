@@ -27,15 +27,8 @@ from tlprob.evaluation.ablation import (
     point_errors,
     submit_evaluation_sets,
 )
-from tlprob.evaluation.baselines import IDM, ConstantAcceleration, ConstantVelocity, fit_idm
-from tlprob.evaluation.calibration import (
-    LEVELS,
-    LogisticStopModel,
-    Recalibrator,
-    apply_platt,
-    fit_platt,
-    quantile_bounds,
-)
+from tlprob.evaluation.baselines import IDM, ConstantAcceleration, ConstantVelocity, IDMParams, fit_idm
+from tlprob.evaluation.calibration import LogisticStopModel
 from tlprob.evaluation.metrics import (
     auc,
     brier,
@@ -46,10 +39,21 @@ from tlprob.evaluation.metrics import (
     expected_calibration_error,
     pit,
 )
+from tlprob.inference.calibration import (
+    FLOORS,
+    LEVELS,
+    Calibration,
+    Recalibrator,
+    apply_platt,
+    fit_platt,
+    quantile_bounds,
+)
 from tlprob.inference.forecaster import Forecaster
 from tlprob.inference.history import REQUEST_CHUNK, submit_requests
 from tlprob.inference.request import ForecastRequest
+from tlprob.policy import default_models_dir
 from tlprob.policy.features import VARIANTS
+from tlprob.policy.ood import OOD_THRESHOLD
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +73,10 @@ class EvaluationConfig:
         passstop_horizon: forecast horizon of the pass/stop decision at yellow onset, s.
         max_tts: pass/stop is scored on yellow-onset events at most this many seconds from the line.
         seed: every subsample and draw.
+        score_all: score every window and event of the corpus (all of it the test split), for a corpus
+            the models did not train on. Nothing is fitted on it then: the IDM takes its default
+            parameters (:class:`~tlprob.evaluation.baselines.IDMParams`), there is no recalibrated stage,
+            and neither the logistic pass/stop model nor Platt scaling is fitted (their columns are NaN).
     """
 
     stride: int = 5
@@ -80,6 +88,7 @@ class EvaluationConfig:
     passstop_horizon: float = 8.0
     max_tts: float = 6.0
     seed: int = 0
+    score_all: bool = False
 
     def to_dict(self) -> dict:
         """JSON-ready dict of the fields."""
@@ -107,8 +116,8 @@ PARTICLE_CHUNK = 40
 
 
 def _particle_chunk(forecaster: Forecaster, request, horizon: float, particles: int, seed: int):
-    """Particles ``d, v`` (B, P, F) of ``forecaster`` for ``request``."""
-    fc = forecaster.forecast(request, horizon=horizon, n_particles=particles, seed=seed)
+    """Raw particles ``d, v`` (B, P, F) of ``forecaster`` for ``request``."""
+    fc = forecaster.forecast(request, horizon=horizon, n_particles=particles, seed=seed, calibrated=False)
     return fc.d, fc.v
 
 
@@ -117,30 +126,99 @@ def _bounds_chunk(draw) -> tuple:
     return tuple(quantile_bounds(x) for x in draw)
 
 
-def _score_chunk(draw, truth_d, truth_v, recal: dict) -> dict:
-    """Scores per window of the particles ``draw`` (raw, and rescaled by ``recal``, per variable a
-    :class:`Recalibrator`): {stage: :func:`_prob_scores`}, with ``cover_<var>_<level>`` of the
-    recalibrated stage the recalibrated intervals' hits."""
+#: The horizon steps a :class:`Recalibrator` pools: the 5 s scenarios together, and GYR (15 s) alone.
+RECALIBRATION_GROUPS = (tuple(s for s in SCENARIOS if s != "GYR"), ("GYR",))
+
+
+def submit_particle_draws(forecaster, sets: dict, picks: dict, config: EvaluationConfig, runner: Runner, what: str):
+    """Submit the raw particle forecasts (``config.particles`` per window) of windows ``picks[scenario]`` of
+    ``sets[scenario]`` (:class:`EvaluationSet`), :data:`PARTICLE_CHUNK` at a time with seed ``config.seed``
+    plus the chunk's first pick; ``forecaster`` may be a shared handle. Returns {scenario: handles}."""
+    return {
+        scenario: [
+            runner.submit(
+                _particle_chunk,
+                forecaster,
+                sets[scenario].request.take(idx[lo : lo + PARTICLE_CHUNK]),
+                sets[scenario].horizon,
+                config.particles,
+                config.seed + lo,
+                label=f"particle forecasts of {what} {scenario} windows {lo}+",
+            )
+            for lo in range(0, len(idx), PARTICLE_CHUNK)
+        ]
+        for scenario, idx in picks.items()
+    }
+
+
+def fit_recalibrators(draws: dict, sets: dict, picks: dict, runner: Runner, desc: str) -> dict:
+    """The :class:`Recalibrator` of ``d`` and of ``v`` {group: {"d", "v"}} of each of
+    :data:`RECALIBRATION_GROUPS` with windows, fitted on the particles ``draws`` (from
+    :func:`submit_particle_draws`) of windows ``picks[scenario]`` of ``sets[scenario]``."""
+    keys = [(g, s) for g in RECALIBRATION_GROUPS for s in g if s in draws]
+    handles = {
+        s: [
+            runner.submit(_bounds_chunk, h, label=f"quantiles of {desc}, {s} chunk {i + 1}")
+            for i, h in enumerate(draws[s])
+        ]
+        for _, s in keys
+    }
+    flat = [h for _, s in keys for h in handles[s]]
+    sizes = [len(picks[s][lo : lo + PARTICLE_CHUNK]) for _, s in keys for lo in range(0, len(picks[s]), PARTICLE_CHUNK)]
+    bounds = iter(runner.gather(flat, desc, sizes, "window"))
+    runner.release(flat)
+    per_group: dict = {}
+    for group, s in keys:
+        chunks = [next(bounds) for _ in handles[s]]
+        idx = picks[s]
+        per_group.setdefault(group, []).append((chunks, sets[s].truth_d[idx], sets[s].truth_v[idx]))
+    return {
+        group: {
+            var: Recalibrator.fit_bounds(
+                tuple(np.concatenate([c[k][j] for chunks, _, _ in parts for c in chunks], axis=-2) for j in range(3)),
+                np.concatenate([p[1 + k] for p in parts]),
+                floor=FLOORS[var],
+            )
+            for k, var in enumerate(("d", "v"))
+        }
+        for group, parts in per_group.items()
+    }
+
+
+def _score_chunk(draw, truth_d, truth_v, recal: dict | None, calibration: Calibration | None = None) -> dict:
+    """Scores per window of the raw particles ``draw``: {stage: :func:`_prob_scores`}. Stages: ``raw``;
+    given ``recal`` (per variable a :class:`Recalibrator` fitted by the evaluation), ``recalibrated``,
+    rescaled by it; and, given the models' own ``calibration``, ``calibrated``, what the forecaster
+    returns by default (:meth:`Calibration.apply`). The ``cover_<var>_<level>`` of the two recalibrated
+    stages are the hits of their intervals with the conformal margins."""
     d, v = draw
     truth = {"d": truth_d, "v": truth_v}
-    out = {
-        "raw": _prob_scores(d, v, truth),
-        "recalibrated": _prob_scores(recal["d"].apply(d), recal["v"].apply(v), truth),
-    }
-    for var, raw in (("d", d), ("v", v)):
-        for level in LEVELS:
-            lo, hi = recal[var].interval(raw, level)
-            out["recalibrated"][f"cover_{var}_{level}"] = (truth[var] >= lo) & (truth[var] <= hi)
+    out = {"raw": _prob_scores(d, v, truth)}
+    if recal is not None:
+        out["recalibrated"] = _prob_scores(recal["d"].apply(d), recal["v"].apply(v), truth)
+        for var, raw in (("d", d), ("v", v)):
+            for level in LEVELS:
+                lo, hi = recal[var].interval(raw, level)
+                out["recalibrated"][f"cover_{var}_{level}"] = (truth[var] >= lo) & (truth[var] <= hi)
+    if calibration is not None:
+        fc = _particles(*calibration.apply(d, v))
+        fc.margins = calibration.margins(d.shape[-1])
+        out["calibrated"] = _prob_scores(fc.d, fc.v, truth)
+        for var in ("d", "v"):
+            for level in LEVELS:
+                bounds = fc.interval(level, var)
+                out["calibrated"][f"cover_{var}_{level}"] = (truth[var] >= bounds[..., 0]) & (
+                    truth[var] <= bounds[..., 1]
+                )
     return out
 
 
-def _prob_scores(d, v, truth: dict) -> dict:
-    """NLL, CRPS, energy score, PIT and central-interval hits per window and step (B, F) of the particles
-    ``d``, ``v`` (B, P, F) against ``truth`` {"d", "v"} (B, F)."""
-    out = {}
+def _particles(d: np.ndarray, v: np.ndarray):
+    """A :class:`~tlprob.inference.forecast.Forecast` of the particles ``d``, ``v`` (B, P, F) alone, for
+    its densities and intervals."""
     from tlprob.inference.forecast import Forecast
 
-    fc = Forecast(
+    return Forecast(
         times=np.arange(1, d.shape[-1] + 1) * 0.2,
         d=d,
         v=v,
@@ -150,6 +228,13 @@ def _prob_scores(d, v, truth: dict) -> dict:
         tl_phase=np.zeros(d.shape[::2], np.int8),
         signal_status=np.array([]),
     )
+
+
+def _prob_scores(d, v, truth: dict) -> dict:
+    """NLL, CRPS, energy score, PIT and central-interval hits per window and step (B, F) of the particles
+    ``d``, ``v`` (B, P, F) against ``truth`` {"d", "v"} (B, F)."""
+    out = {}
+    fc = _particles(d, v)
     for var in ("d", "v"):
         x = d if var == "d" else v
         out[f"nll_{var}"] = -fc.log_density(var, truth[var])  # (B, F)
@@ -190,6 +275,9 @@ def run_evaluation(
     rng = np.random.default_rng(config.seed)
     bar = tqdm(total=6, desc="evaluating", unit="stage", disable=not progress)
     short, long = default_windows(corpus)
+    if config.score_all:
+        for windows in (short, long):
+            windows.meta["split"] = "test"
     cal_short, cal_long = (None, None) if calibration is None else default_windows(calibration)
     # the pass/stop forecasts (stage 5) need nothing of stages 1-4: submitted first at a low priority, they
     # fill the time the workers would wait while this process builds windows, fits and assembles tables
@@ -214,14 +302,32 @@ def run_evaluation(
 
     # 1. evaluation windows (causal histories) of the test and validation splits
     test, val = (gather_evaluation_sets(pending[k], runner, f"tracking {k} histories") for k in ("test", "val"))
-    counts = pd.DataFrame({"test windows": {s: len(e.index) for s, e in test.items()}})
+    if not test:
+        raise DataError(
+            "too_short",
+            f"nothing to score: the test split holds no forecast window (of {corpus.tracks['trip_id'].nunique()} "
+            "trips; splits keep each run's and each vehicle's trips together, or each vehicle's where runs are "
+            "few); score every window with the models as they are (tlprob evaluate --score-all)",
+            source="corpus",
+        )
+    scorer = Forecaster(models_dir)
+    ood = {s: scorer.ood_score(e.request) for s, e in test.items()}
+    counts = pd.DataFrame(
+        {
+            "test windows": {s: len(e.index) for s, e in test.items()},
+            "out of distribution": {s: 0 if x is None else int((x >= OOD_THRESHOLD).sum()) for s, x in ood.items()},
+        }
+    )
     bar.update()
 
     # 2. the IDM fitted on training windows (all scenarios, 5 s)
     train = gather_evaluation_sets(pending["train"], runner, "tracking train histories")
     fit_set = [e for s, e in train.items() if s != "GYR"]
-    fit_request = ForecastRequest.concat([e.request for e in fit_set])
-    idm_params = fit_idm(fit_request, np.concatenate([e.truth_d for e in fit_set]), horizon=5.0)
+    if fit_set:
+        fit_request = ForecastRequest.concat([e.request for e in fit_set])
+        idm_params = fit_idm(fit_request, np.concatenate([e.truth_d for e in fit_set]), horizon=5.0)
+    else:  # nothing to fit on (score_all)
+        idm_params = IDMParams()
     bar.update()
 
     # 3. point forecasts: the paper's four deterministic variants, the MDN medians and the baselines
@@ -253,62 +359,27 @@ def run_evaluation(
         for split_name, sets_ in splits.items()
         for scenario, es in sets_.items()
     }
-    groups = [g for g in (tuple(s for s in SCENARIOS if s != "GYR"), ("GYR",)) if any(s in fit_sets for s in g)]
+    own = {variant: Calibration.load(models_dir or default_models_dir(), variant) for variant in n_windows}
     draws = {}  # (variant, split, scenario) -> the handles of its chunks' particles
     for variant in n_windows:
         forecaster = runner.share(Forecaster(models_dir, variant=variant))
-        for (v, split_name, scenario), idx in picks.items():
-            if v != variant:
-                continue
-            es = splits[split_name][scenario]
-            draws[(v, split_name, scenario)] = [
-                runner.submit(
-                    _particle_chunk,
-                    forecaster,
-                    es.request.take(idx[lo : lo + PARTICLE_CHUNK]),
-                    es.horizon,
-                    config.particles,
-                    config.seed + lo,
-                    label=f"particle forecasts of mdn_{variant}, {split_name} {scenario} windows {lo}+",
-                )
-                for lo in range(0, len(idx), PARTICLE_CHUNK)
-            ]
-    chunk_sizes = lambda key: [
-        len(picks[key][lo : lo + PARTICLE_CHUNK]) for lo in range(0, len(picks[key]), PARTICLE_CHUNK)
-    ]
-    fit_keys = [(variant, g, s) for variant in n_windows for g in groups for s in g if (variant, "fit", s) in draws]
-    bound_handles = {
-        (v, g, s): [
-            runner.submit(_bounds_chunk, h, label=f"quantiles of mdn_{v}, fit {s} chunk {i + 1}")
-            for i, h in enumerate(draws[(v, "fit", s)])
-        ]
-        for v, g, s in fit_keys
-    }
-    flat = [h for hs in bound_handles.values() for h in hs]
-    fit_bounds = iter(
-        runner.gather(
-            flat,
-            "particle forecasts to recalibrate on",
-            [n for (v, _, s) in fit_keys for n in chunk_sizes((v, "fit", s))],
-            "window",
-        )
-    )
-    runner.release(flat)
+        for split_name, sets_ in splits.items():
+            at = {s: picks[(variant, split_name, s)] for s in sets_}
+            for s, handles in submit_particle_draws(
+                forecaster, sets_, at, config, runner, f"mdn_{variant}, {split_name}"
+            ).items():
+                draws[(variant, split_name, s)] = handles
     recal = {}  # (variant, group) -> {"d", "v"}: Recalibrator
-    per_group: dict = {}
-    for variant, group, scenario in fit_keys:
-        chunks = [next(fit_bounds) for _ in bound_handles[(variant, group, scenario)]]
-        truth = fit_sets[scenario]
-        idx = picks[(variant, "fit", scenario)]
-        per_group.setdefault((variant, group), []).append((chunks, truth.truth_d[idx], truth.truth_v[idx]))
-    for key, parts in per_group.items():
-        recal[key] = {
-            var: Recalibrator.fit_bounds(
-                tuple(np.concatenate([c[k][j] for chunks, _, _ in parts for c in chunks], axis=-2) for j in range(3)),
-                np.concatenate([p[1 + k] for p in parts]),
-            )
-            for k, var in enumerate(("d", "v"))
-        }
+    for variant in n_windows:
+        fitted = fit_recalibrators(
+            {s: draws[(variant, "fit", s)] for s in fit_sets},
+            fit_sets,
+            {s: picks[(variant, "fit", s)] for s in fit_sets},
+            runner,
+            f"particle forecasts of mdn_{variant} to recalibrate on",
+        )
+        recal |= {(variant, group): r for group, r in fitted.items()}
+    groups = [g for g in RECALIBRATION_GROUPS if any(s in sets_ for sets_ in scored.values() for s in g)]
     score_keys = [
         (variant, group, split_name, s)
         for variant in n_windows
@@ -326,20 +397,22 @@ def run_evaluation(
                 h,
                 es.truth_d[idx[lo : lo + PARTICLE_CHUNK]],
                 es.truth_v[idx[lo : lo + PARTICLE_CHUNK]],
-                recal[(variant, group)],
+                recal.get((variant, group)),
+                own[variant],
                 label=f"scores of mdn_{variant}, {split_name} {scenario} windows {lo}+",
             )
             for lo, h in zip(range(0, len(idx), PARTICLE_CHUNK), draws[(variant, split_name, scenario)])
         ]
+    chunk_sizes = lambda idx: [len(idx[lo : lo + PARTICLE_CHUNK]) for lo in range(0, len(idx), PARTICLE_CHUNK)]
     flat = [h for hs in score_handles.values() for h in hs]
-    sizes = [n for (v, _, sp, s) in score_keys for n in chunk_sizes((v, sp, s))]
+    sizes = [n for (v, _, sp, s) in score_keys for n in chunk_sizes(picks[(v, sp, s)])]
     scores = iter(runner.gather(flat, "particle forecasts, scores", sizes, "window"))
     runner.release(flat + [h for hs in draws.values() for h in hs])
     prob_rows, cover_rows, pit_store = [], [], {}
     for variant, group, split_name, scenario in score_keys:
         chunks = [next(scores) for _ in score_handles[(variant, group, split_name, scenario)]]
         idx = picks[(variant, split_name, scenario)]
-        for stage in ("raw", "recalibrated"):
+        for stage in chunks[0]:
             sc = {k: np.concatenate([c[stage][k] for c in chunks]) for k in chunks[0][stage]}
             prob_rows.append(
                 {
@@ -425,10 +498,11 @@ DROP_REASONS = {
 def _modes_chunk(
     forecaster: Forecaster, tracked, span: slice, signals, horizon: float, particles: int, seed: int
 ) -> pd.DataFrame:
-    """:meth:`Forecast.modes` of ``forecaster``'s forecast of the requests ``span`` of the tracked chunk
+    """:meth:`Forecast.modes` of ``forecaster``'s raw forecast of the requests ``span`` of the tracked chunk
     ``tracked`` under the timeline ``signals``."""
     request = tracked.take(span)
-    return forecaster.forecast(request, signals, horizon=horizon, n_particles=particles, seed=seed).modes()
+    fc = forecaster.forecast(request, signals, horizon=horizon, n_particles=particles, seed=seed, calibrated=False)
+    return fc.modes()
 
 
 def _submit_events(
@@ -439,10 +513,12 @@ def _submit_events(
     forecast_splits,
     runner: Runner,
     priority: int = 0,
+    max_events: int | None = None,
 ) -> tuple:
-    """Submit the tracking and forecasts of :func:`_event_probabilities` at ``priority``
+    """Submit the tracking and forecasts of :func:`event_probabilities` at ``priority``
     (:meth:`~tlprob.distributed.Runner.submit`); returns the events kept and dropped per split and the
-    chunks' handles, for :func:`_event_table`."""
+    chunks' handles, for :func:`_event_table`. ``max_events``: forecast at most this many events per
+    split (a random subset, seeded by ``config.seed``, in the events' order)."""
     events, _ = yellow_onset_events(corpus, with_undecided=True)
     split_of = short.meta.drop_duplicates("trip_id").set_index("trip_id")["split"]
     events = events.assign(split=events["trip_id"].map(split_of).to_numpy())
@@ -459,7 +535,11 @@ def _submit_events(
             "undecided": int(undecided.sum()),
             "short_history": int((~found).sum()),
         }
-        scored[name] = (ev[found].reset_index(drop=True).drop(columns="decided"), windows.meta)
+        ev, meta = ev[found].reset_index(drop=True).drop(columns="decided"), windows.meta
+        if max_events is not None and len(ev) > max_events:
+            keep = np.sort(np.random.default_rng(config.seed).choice(len(ev), max_events, replace=False))
+            ev, meta = ev.iloc[keep].reset_index(drop=True), meta.iloc[keep].reset_index(drop=True)
+        scored[name] = (ev, meta)
     shared, signals = runner.share(forecaster), runner.share(corpus.signals)
     pending = {}  # per split forecast: its events' chunks' handles and sizes
     for name, (ev, meta) in scored.items():
@@ -497,7 +577,7 @@ def _submit_events(
 
 
 def _event_table(submitted: tuple, runner: Runner) -> pd.DataFrame:
-    """The table of :func:`_event_probabilities` from what :func:`_submit_events` submitted."""
+    """The table of :func:`event_probabilities` from what :func:`_submit_events` submitted."""
     scored, dropped, pending = submitted
     flat = [h for handles, _, _ in pending.values() for h in handles]
     modes = iter(
@@ -507,16 +587,22 @@ def _event_table(submitted: tuple, runner: Runner) -> pd.DataFrame:
     rows = []
     for name, (ev, _) in scored.items():
         if name not in pending:
-            rows.append(ev.assign(p_model=np.nan, p_rollout=np.nan))
+            rows.append(ev.assign(p_model=np.nan, p_rollout=np.nan, decision_applied=False))
             continue
         m = pd.concat([next(modes) for _ in pending[name][0]], ignore_index=True)
-        rows.append(ev.assign(p_model=m["p_stop_bound"].to_numpy(), p_rollout=m["p_stop_rollout"].to_numpy()))
+        rows.append(
+            ev.assign(
+                p_model=m["p_stop_bound"].to_numpy(),
+                p_rollout=m["p_stop_rollout"].to_numpy(),
+                decision_applied=m["decision_applied"].to_numpy(bool),
+            )
+        )
     table = pd.concat(rows, ignore_index=True)
     table.attrs["dropped"] = dropped
     return table
 
 
-def _event_probabilities(
+def event_probabilities(
     corpus: Corpus,
     short,
     forecaster: Forecaster,
@@ -552,7 +638,7 @@ def pass_stop(
     calibration_short=None,
     runner: Runner | None = None,
 ) -> pd.DataFrame:
-    """P(stop) at the yellow-onset events (:func:`_event_probabilities`) of ``corpus`` (validation and
+    """P(stop) at the yellow-onset events (:func:`event_probabilities`) of ``corpus`` (validation and
     test splits; ``split`` as in the corpus) and, given a ``calibration`` corpus, of its training and test
     splits (``split`` ``calibration train`` / ``calibration test``), with ``p_logistic`` from the logistic
     model and ``p_model_recalibrated`` (Platt scaling). Both maps are fitted on every event the fits may
@@ -562,7 +648,7 @@ def pass_stop(
     ``p_model_recalibrated`` is NaN and ``attrs["platt_refused"]`` says why.
 
     ``short``, ``calibration_short``: the 5 s windows of the two corpora (:func:`tlprob.data.default_windows`),
-    which assign the splits; ``runner``: where the forecasts run (:func:`_event_probabilities`).
+    which assign the splits; ``runner``: where the forecasts run (:func:`event_probabilities`).
     """
     runner = runner or Runner(progress=False)
     submitted = submit_pass_stop(corpus, short, models_dir, config, calibration, calibration_short, runner)
@@ -590,13 +676,13 @@ def submit_pass_stop(
         if calibration is None
         else _submit_events(calibration, calibration_short, forecaster, config, ("train", "test"), runner, priority)
     )
-    return own, cal
+    return own, cal, forecaster.calibration
 
 
 def finish_pass_stop(submitted: tuple, runner: Runner | None = None) -> pd.DataFrame:
     """The table of :func:`pass_stop` from what :func:`submit_pass_stop` submitted."""
     runner = runner or Runner(progress=False)
-    own, calibration = submitted
+    own, calibration, models_calibration = submitted
     table = _event_table(own, runner)
     dropped = dict(table.attrs["dropped"])
     if calibration is not None:
@@ -605,10 +691,13 @@ def finish_pass_stop(submitted: tuple, runner: Runner | None = None) -> pd.DataF
         cal = cal[cal.split != "val"]  # not forecast: neither fitted on nor scored
         table = pd.concat([table, cal.assign(split="calibration " + cal["split"])], ignore_index=True)
     fit_logistic = table[table.split.isin(["train", "calibration train"])]
-    logistic = LogisticStopModel.fit(
-        fit_logistic["tts"].to_numpy(), fit_logistic["v"].to_numpy(), fit_logistic["stop"].to_numpy()
-    )
-    table["p_logistic"] = logistic.predict(table["tts"], table["v"])
+    if fit_logistic.empty:  # nothing to fit on (score_all)
+        logistic, table["p_logistic"] = None, np.nan
+    else:
+        logistic = LogisticStopModel.fit(
+            fit_logistic["tts"].to_numpy(), fit_logistic["v"].to_numpy(), fit_logistic["stop"].to_numpy()
+        )
+        table["p_logistic"] = logistic.predict(table["tts"], table["v"])
     platt_split = "val" if calibration is None else "calibration train"
     fit_platt_on = table[table.split == platt_split]
     try:
@@ -621,8 +710,14 @@ def finish_pass_stop(submitted: tuple, runner: Runner | None = None) -> pd.DataF
         log.warning("pass/stop recalibration not fitted: %s", refused)
     recalibrated = np.nan if platt is None else apply_platt(table["p_model"].fillna(0.5).to_numpy(), platt)
     table["p_model_recalibrated"] = np.where(table["p_model"].isna(), np.nan, recalibrated)
+    if models_calibration is None:
+        table["p_model_calibrated"] = np.nan
+    else:  # as the forecaster applies it: to the decision model's P(stop), where that weighted the modes
+        p = table["p_model"].to_numpy(float)
+        calibrated = np.where(table["decision_applied"].to_numpy(bool), models_calibration.p_stop(p), p)
+        table["p_model_calibrated"] = np.where(np.isfinite(p), calibrated, np.nan)
     table.attrs |= {
-        "logistic_weights": logistic.w.tolist(),
+        "logistic_weights": None if logistic is None else logistic.w.tolist(),
         "platt": platt,
         "platt_split": platt_split,
         "platt_refused": refused,
@@ -670,6 +765,7 @@ def format_passstop_counts(counts: dict) -> str:
 PASSSTOP_COLUMNS = {
     "p_rollout": "MDN rollout alone",
     "p_model": "MDN forecast",
+    "p_model_calibrated": "MDN forecast, calibrated (the models' own)",
     "p_model_recalibrated": "MDN forecast, recalibrated",
     "p_logistic": "logistic (tts, v)",
 }
@@ -688,20 +784,21 @@ def passstop_scores(table: pd.DataFrame, split: str = "test") -> pd.DataFrame:
     for col, label in PASSSTOP_COLUMNS.items():
         p = t[col].to_numpy(float)
         ok = np.isfinite(p)
-        diff = ((p - y) ** 2 - base)[ok]
+        paired = ok & np.isfinite(base)  # the logistic's too (none without training events)
+        diff = ((p - y) ** 2 - base)[paired]
         if not ok.any():
             rows[label] = {"events": 0, "stops": 0} | dict.fromkeys(
                 ("brier", "ece", "auc", "brier_minus_logistic", "ci95_lo", "ci95_hi"), np.nan
             )
             continue
-        lo, hi = cluster_bootstrap_ci(diff, t["run_id"].to_numpy()[ok])
+        lo, hi = cluster_bootstrap_ci(diff, t["run_id"].to_numpy()[paired]) if paired.any() else (np.nan, np.nan)
         rows[label] = {
             "events": int(ok.sum()),
             "stops": int(y[ok].sum()),
             "brier": brier(p[ok], y[ok]),
             "ece": expected_calibration_error(p[ok], y[ok]),
             "auc": auc(p[ok], y[ok]),
-            "brier_minus_logistic": float(diff.mean()),
+            "brier_minus_logistic": float(diff.mean()) if paired.any() else np.nan,
             "ci95_lo": lo,
             "ci95_hi": hi,
         }
@@ -722,6 +819,18 @@ def worst_coverage_deviation(coverage: pd.DataFrame, model: str = "mdn_All", spl
     (horizon, stage, variable), columns levels."""
     pooled = pooled_coverage(coverage, model, split)
     return pooled.sub(pooled.index.get_level_values("level"), axis=0).abs().max(axis=1).unstack("level")
+
+
+def ood_warning(ev: Evaluation) -> str | None:
+    """One line on the test windows whose inputs lie out of the policies' training distribution
+    (:data:`~tlprob.policy.ood.OOD_THRESHOLD`), or None where there are none."""
+    flagged, total = int(ev.counts["out of distribution"].sum()), int(ev.counts["test windows"].sum())
+    if not flagged:
+        return None
+    return (
+        f"warning: {flagged} of {total} test windows ({100 * flagged / total:.1f} %) have inputs out of the "
+        f"policies' training distribution (OOD score >= {OOD_THRESHOLD}); their forecasts deserve less trust"
+    )
 
 
 def evaluated_splits(ev: Evaluation) -> list[str]:

@@ -14,18 +14,19 @@ import pandas as pd
 
 from tlprob.data.io import atomic_write
 from tlprob.data.windows import SCENARIOS
-from tlprob.evaluation.calibration import LEVELS
 from tlprob.evaluation.evaluate import (
     PASSSTOP_COLUMNS,
     Evaluation,
     evaluated_splits,
     format_passstop_counts,
+    ood_warning,
     passstop_counts,
     passstop_scores,
     pooled_coverage,
     worst_coverage_deviation,
 )
 from tlprob.evaluation.metrics import reliability
+from tlprob.inference.calibration import LEVELS
 from tlprob.policy.features import VARIANTS
 
 PAPER_MODELS = VARIANTS
@@ -93,7 +94,7 @@ def build_figures(ev: Evaluation) -> dict:
         for col, var in enumerate(("d", "v")):
             ax = axes[row, col]
             for level, color in zip(LEVELS, ("tab:blue", "tab:orange", "tab:green", "tab:red")):
-                for stage, style in (("raw", ":"), ("recalibrated", "-")):
+                for stage, style in (("raw", ":"), ("calibrated", "--"), ("recalibrated", "-")):
                     key = (horizon, stage, var, level)
                     if key in pooled.index:
                         y = pooled.loc[key].dropna()
@@ -114,7 +115,8 @@ def build_figures(ev: Evaluation) -> dict:
     axes[0, 0].set_ylabel("coverage")
     fig.suptitle("Coverage of central intervals by horizon step (mdn_All, test split)")
     figs["coverage"] = (
-        "Interval coverage against the horizon, before (dotted) and after (solid) recalibration",
+        "Interval coverage against the horizon: raw (dotted), with the models' own calibration (dashed, where "
+        "they have one) and recalibrated on this evaluation's fit split (solid)",
         _png(fig),
         cov_data,
     )
@@ -126,7 +128,9 @@ def build_figures(ev: Evaluation) -> dict:
     pit_data = {}
     short = [s for s in SCENARIOS if s != "GYR"]
     for ax, step in zip(axes, (4, 14, 24)):
-        for stage in ("raw", "recalibrated"):
+        for stage in ("raw", "calibrated", "recalibrated"):
+            if not any(f"All/{s}/{stage}/d" in ev.figures["pit"] for s in short):
+                continue  # no calibration among the models
             values = np.concatenate(
                 [
                     ev.figures["pit"][f"All/{s}/{stage}/d"][:, step]
@@ -145,7 +149,7 @@ def build_figures(ev: Evaluation) -> dict:
                 rvs=lambda n, random_state=None: random_state.uniform(size=n),
                 random_state=np.random.default_rng(0),
                 ax=ax,
-                plot_kwargs={"label": stage, "ls": "-" if stage == "recalibrated" else ":"},
+                plot_kwargs={"label": stage, "ls": {"raw": ":", "calibrated": "--"}.get(stage, "-")},
             )
             pit_data[f"step {step + 1} {stage}"] = np.histogram(values, bins=10, range=(0, 1))[0].tolist()
         ax.set_title(f"PIT of d at {0.2 * (step + 1):.1f} s")
@@ -163,7 +167,7 @@ def build_figures(ev: Evaluation) -> dict:
     rel_data = {}
     for ax, split in zip(axes[0], splits):
         ps = ev.passstop[ev.passstop.split == split]
-        for (col, label), marker in zip(PASSSTOP_COLUMNS.items(), "xos^"):
+        for (col, label), marker in zip(PASSSTOP_COLUMNS.items(), "xosd^"):
             ok = ps[col].notna().to_numpy()
             if not ok.any():  # Platt scaling refused: nothing recalibrated to show
                 continue
@@ -224,8 +228,10 @@ def render_report(ev: Evaluation, title: str = "tlprob evaluation") -> tuple[str
         "<p>Forecasts from causal histories (tracker on the measurements up to t0) of the embedded corpus's "
         "test split, "
         "scored against the noise-free truth. Scenario GYR: 15 s horizon; others 5 s.</p>",
-        _table(ev.counts, "Evaluation windows per scenario", digits=0),
+        _table(ev.counts, "Evaluation windows per scenario, and how many are out of distribution", digits=0),
     ]
+    if warning := ood_warning(ev):
+        parts.append(f"<p class='ood-warning'><strong>{html.escape(warning.capitalize())}.</strong></p>")
     for caption, t in tables.items():
         parts.append(_table(t, caption, best_min=True))
     parts.append(

@@ -37,7 +37,7 @@ from tlprob.inference.request import ForecastRequest
 #: ``signal_group`` and ``t0`` with a signal timeline.
 REQUEST_COLUMNS = {
     "trip_id": "the vehicle's id (integer), which names it in the output",
-    "tod": "time of day at t0, h in [0, 24)",
+    "tod": "time of day at t0, h in [0, 24); NaN: unknown",
     "d_hist": "list of the last 2 s of distances to the stop line, m, oldest first, on the 0.2 s grid",
     "v_hist": "list of the speeds at the same times, m/s (>= 0)",
     "fv_d_hist": "optional list: the front vehicle's front-bumper distance to the line, m (null: not seen)",
@@ -353,6 +353,7 @@ def forecast_batch(
         "seed": seed,
         "quantiles": list(quantiles),
         "model": {"variant": forecaster.variant, "models_dir": str(forecaster.models_dir or "shipped")},
+        "calibration": None if forecaster.calibration is None else forecaster.calibration.summary(),
     }
     atomic_write(out / "manifest.json", lambda tmp: Path(tmp).write_text(json.dumps(manifest, indent=2)))
     return result

@@ -1,7 +1,7 @@
 """Recalibration of the particle forecasts and of the pass/stop probability.
 
-*Trajectory intervals* (:class:`Recalibrator`), per variable and horizon step, fitted on
-validation windows:
+*Trajectory intervals* (:class:`Recalibrator`), per variable and horizon step, fitted on windows the
+policies were not trained on:
 
 1. a *spread factor* ``s_k`` about the particle median (``x' = m + s_k (x - m)``), the factor that
    brings the coverage of the 50/80/90/95% central intervals closest to nominal on average -- a
@@ -11,22 +11,30 @@ validation windows:
    level L of the rescaled particles is widened (or narrowed) by the ``⌈(n+1)L⌉/n`` quantile of
    the validation nonconformity ``max(lo - y, y - hi)``, which makes it cover L on exchangeable data.
 
-*Pass/stop*: Platt scaling of the logit of P(stop), fitted on validation events.
+*Pass/stop*: Platt scaling of the logit of P(stop), fitted on yellow-onset events.
+
+A :class:`Calibration` is both, fitted for one policy variant and stored beside the policies
+(``calibration_<variant>.json``, written by ``tlprob calibrate``); the forecaster applies it to its
+particle forecasts by default (:meth:`tlprob.Forecaster.forecast`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from scipy.optimize import minimize
 from scipy.special import expit, logit
 
 from tlprob.errors import DataError
-from tlprob.policy.decision import fit_logistic
 
 LEVELS = (0.5, 0.8, 0.9, 0.95)
 SCALES = np.exp(np.linspace(np.log(0.3), np.log(5.0), 57))
+#: The physical floor of each forecast variable, which rescaled particles and interval bounds keep:
+#: none for the distance ``d`` (m), 0 for the speed ``v`` (m/s).
+FLOORS = {"d": -np.inf, "v": 0.0}
 
 
 def quantile_bounds(samples: np.ndarray, levels=LEVELS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -39,46 +47,57 @@ def quantile_bounds(samples: np.ndarray, levels=LEVELS) -> tuple[np.ndarray, np.
 
 @dataclass
 class Recalibrator:
-    """Spread factors (F,) and conformal margins {level: (F,)} of one variable."""
+    """Spread factors (F,) and conformal margins {level: (F,)} of one variable, whose rescaled particles
+    and interval bounds are kept at or above ``floor`` (:data:`FLOORS`): fitted on the same floored
+    bounds it gives, so a speed interval of stopped vehicles is not narrowed past the speed they have."""
 
     scale: np.ndarray
     margins: dict
+    floor: float = -np.inf
 
     @classmethod
-    def fit(cls, samples: np.ndarray, truth: np.ndarray, levels=LEVELS) -> Recalibrator:
+    def fit(cls, samples: np.ndarray, truth: np.ndarray, levels=LEVELS, floor: float = -np.inf) -> Recalibrator:
         """Fit on validation particles (B, P, F) and truth (B, F)."""
-        return cls.fit_bounds(quantile_bounds(samples, levels), truth, levels)
+        return cls.fit_bounds(quantile_bounds(samples, levels), truth, levels, floor)
 
     @classmethod
-    def fit_bounds(cls, bounds: tuple, truth: np.ndarray, levels=LEVELS) -> Recalibrator:
+    def fit_bounds(cls, bounds: tuple, truth: np.ndarray, levels=LEVELS, floor: float = -np.inf) -> Recalibrator:
         """Fit on the :func:`quantile_bounds` of validation particles (for ``levels``) and truth (B, F)."""
         med, lo, hi = bounds
+        scaled = lambda s, q: np.maximum(med + s * (q - med), floor)
         lv = np.asarray(levels)[:, None]
         best = np.ones(truth.shape[1])
         err_best = np.full(truth.shape[1], np.inf)
         for s in SCALES:
-            cover = ((truth >= med + s * (lo - med)) & (truth <= med + s * (hi - med))).mean(1)  # (L, F)
+            cover = ((truth >= scaled(s, lo)) & (truth <= scaled(s, hi))).mean(1)  # (L, F)
             err = np.abs(cover - lv).mean(0)
             better = err < err_best
             best, err_best = np.where(better, s, best), np.where(better, err, err_best)
         n = len(truth)
         margins = {}
         for i, level in enumerate(levels):
-            score = np.maximum(med + best * (lo[i] - med) - truth, truth - (med + best * (hi[i] - med)))
+            score = np.maximum(scaled(best, lo[i]) - truth, truth - scaled(best, hi[i]))
             rank = min(1.0, np.ceil((n + 1) * level) / n)
             margins[level] = np.quantile(score, rank, axis=0, method="higher")
-        return cls(best, margins)
+        return cls(best, margins, floor)
+
+    def upto(self, steps: int) -> Recalibrator:
+        """The factors and margins of the first ``steps`` horizon steps; past the last fitted step, the
+        last step's are held."""
+        at = np.minimum(np.arange(steps), len(self.scale) - 1)
+        return Recalibrator(self.scale[at], {level: m[at] for level, m in self.margins.items()}, self.floor)
 
     def apply(self, samples: np.ndarray) -> np.ndarray:
-        """Rescaled particles (B, P, F)."""
+        """Rescaled particles (B, P, F), kept at or above the floor."""
         med = np.median(samples, axis=1, keepdims=True)
-        return med + self.scale[None, None, :] * (samples - med)
+        return np.maximum(med + self.scale[None, None, :] * (samples - med), self.floor)
 
     def interval(self, samples: np.ndarray, level: float) -> tuple[np.ndarray, np.ndarray]:
         """The recalibrated central interval of ``level`` (B, F) each, from raw particles."""
         med, lo, hi = quantile_bounds(samples, (level,))
         s, delta = self.scale[None, :], self.margins[level][None, :]
-        return med + s * (lo[0] - med) - delta, med + s * (hi[0] - med) + delta
+        bound = lambda q, sign: np.maximum(np.maximum(med + s * (q - med), self.floor) + sign * delta, self.floor)
+        return bound(lo[0], -1), bound(hi[0], 1)
 
 
 #: Platt scaling needs at least this many events, and this many of each outcome among them: with one
@@ -120,24 +139,120 @@ def apply_platt(prob: np.ndarray, ab: tuple[float, float]) -> np.ndarray:
     return expit(ab[0] * logit(np.clip(prob, 1e-4, 1 - 1e-4)) + ab[1])
 
 
-@dataclass
-class LogisticStopModel:
-    """The dilemma-zone standard: ``P(stop) = expit(w0 + w1·tts + w2·v)`` at yellow onset."""
+#: The file a :class:`Calibration` of a variant is stored in, in the models directory.
+FILE_NAME = "calibration_{variant}.json"
+FORMAT_VERSION = 1
 
-    w: np.ndarray
+
+@dataclass
+class Calibration:
+    """The recalibration of one policy variant's particle forecasts (``calibration_<variant>.json``).
+
+    Applied to a forecast (:meth:`apply`): ``d`` (m) and ``v`` (m/s) of each horizon step are rescaled
+    about the step's particle median by the spread factor of :attr:`d` and :attr:`v` (``v`` then floored
+    at 0, as in the fit: :data:`FLOORS`); the central intervals of the fitted levels are widened by the
+    conformal margins (:meth:`tlprob.inference.forecast.Forecast.interval`); P(stop) of a driver
+    deciding at a yellow light is Platt-scaled before the forecaster weights the modes to it
+    (:meth:`p_stop`). Beyond the last fitted step the last step's factor and margins hold.
+
+    Attributes:
+        variant, fv_variant: the HV and front-vehicle policies (context variants) it was fitted for.
+        dt: horizon step, s.
+        d, v: per horizon step, the :class:`Recalibrator` of ``d`` and of ``v``.
+        platt: ``(a, b)`` of :func:`apply_platt`, or None where there were too few events to fit it.
+        fitted_on: what it was fitted on: corpus, splits, windows and events (JSON-ready).
+    """
+
+    variant: str
+    fv_variant: str
+    dt: float
+    d: Recalibrator
+    v: Recalibrator
+    platt: tuple[float, float] | None = None
+    fitted_on: dict = field(default_factory=dict)
+
+    @property
+    def steps(self) -> int:
+        """Horizon steps fitted."""
+        return len(self.d.scale)
+
+    def apply(self, d: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The particles ``d``, ``v`` (B, P, F) rescaled per horizon step."""
+        steps = d.shape[-1]
+        return tuple(
+            getattr(self, var).upto(steps).apply(x).astype(x.dtype, copy=False) for var, x in (("d", d), ("v", v))
+        )
+
+    def margins(self, steps: int) -> dict:
+        """The conformal margins {"d": {level: (F,)}, "v": {...}} of the first ``steps`` steps (m, m/s)."""
+        return {var: getattr(self, var).upto(steps).margins for var in ("d", "v")}
+
+    def p_stop(self, p: np.ndarray) -> np.ndarray:
+        """Platt-scaled P(stop) of deciding drivers (unchanged without a Platt fit)."""
+        return np.asarray(p, float) if self.platt is None else apply_platt(p, self.platt)
+
+    def summary(self) -> dict:
+        """What a forecast's ``meta["calibration"]`` records: the variants, steps and what it was fitted on."""
+        return {
+            "variant": self.variant,
+            "fv_variant": self.fv_variant,
+            "steps": self.steps,
+            "platt": self.platt is not None,
+        } | self.fitted_on
+
+    def save(self, directory: str | Path) -> Path:
+        """Write ``directory/calibration_<variant>.json``."""
+        from tlprob.data.io import atomic_write
+
+        path = Path(directory) / FILE_NAME.format(variant=self.variant)
+        recal = lambda r: {
+            "scale": r.scale.tolist(),
+            "margins": {str(level): m.tolist() for level, m in r.margins.items()},
+            "floor": float(r.floor) if np.isfinite(r.floor) else None,
+        }
+        text = json.dumps(
+            {
+                "format_version": FORMAT_VERSION,
+                "variant": self.variant,
+                "fv_variant": self.fv_variant,
+                "dt": self.dt,
+                "d": recal(self.d),
+                "v": recal(self.v),
+                "platt": None if self.platt is None else list(self.platt),
+                "fitted_on": self.fitted_on,
+            },
+            indent=1,
+        )
+        atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+        return path
 
     @classmethod
-    def fit(cls, tts: np.ndarray, v: np.ndarray, stop: np.ndarray, l2: float = 1e-3) -> LogisticStopModel:
-        """Fit the weights by L2-penalised maximum likelihood (BFGS).
+    def load(cls, directory: str | Path, variant: str) -> Calibration | None:
+        """The calibration of ``variant`` in ``directory``; None where the directory has none.
 
-        Args:
-            tts: (N,) time to the stop line at yellow onset, d / v, s.
-            v: (N,) speed at yellow onset, m/s.
-            stop: (N,) whether the vehicle stopped (bool or 0/1).
-            l2: penalty on the squared slopes ``w1, w2`` (the intercept is not penalised).
+        Raises:
+            DataError: (``bad_model_file``) the file is not one this version wrote.
         """
-        return cls(fit_logistic(np.column_stack([tts, v]), stop, l2))
-
-    def predict(self, tts: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """P(stop) for times to the stop line ``tts`` (s) and speeds ``v`` (m/s) at yellow onset, broadcast together."""
-        return expit(self.w[0] + self.w[1] * np.asarray(tts) + self.w[2] * np.asarray(v))
+        path = Path(directory) / FILE_NAME.format(variant=variant)
+        if not path.is_file():
+            return None
+        try:
+            raw = json.loads(path.read_text())
+            recal = lambda r: Recalibrator(
+                np.asarray(r["scale"], float),
+                {float(level): np.asarray(m, float) for level, m in r["margins"].items()},
+                -np.inf if r["floor"] is None else float(r["floor"]),
+            )
+            d, v = recal(raw["d"]), recal(raw["v"])
+            ok = raw["format_version"] == FORMAT_VERSION and raw["variant"] == variant
+            ok = ok and len(d.scale) == len(v.scale) > 0
+            ok = ok and all(len(m) == len(d.scale) for r in (d, v) for m in r.margins.values())
+            platt = None if raw["platt"] is None else (float(raw["platt"][0]), float(raw["platt"][1]))
+            calibration = cls(variant, raw["fv_variant"], float(raw["dt"]), d, v, platt, raw.get("fitted_on", {}))
+        except (OSError, ValueError, KeyError, TypeError, IndexError) as exc:
+            raise DataError("bad_model_file", f"cannot read the calibration ({exc})", source=str(path)) from None
+        if not ok:
+            raise DataError(
+                "bad_model_file", f"not a calibration of {variant} of this tlprob version", source=str(path)
+            )
+        return calibration

@@ -14,6 +14,7 @@ from tlprob.data.io import Corpus
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
 from tlprob.data.summary import SPLIT_SEED
 from tlprob.data.windows import SOURCES, SPLITS, Windows, WindowSpec, assign_splits, build_grid, extract_windows
+from tlprob.errors import DataError
 from tlprob.inference.model import TeacherBatch
 from tlprob.policy.features import Normaliser
 
@@ -64,7 +65,20 @@ def teacher_batch(windows: Windows, index: np.ndarray | None = None) -> TeacherB
 
 
 def training_sequences(tracked: Corpus, spec: SequenceSpec = SequenceSpec()) -> dict[str, list[TeacherBatch]]:
-    """Teacher-forcing sequences of each split (``train``, ``val``, ``test``): one batch per set of ``spec``."""
+    """Teacher-forcing sequences of each split (``train``, ``val``, ``test``): one batch per set of ``spec``.
+
+    Raises:
+        DataError: (``nan``) a row without a time of day: the policies read it.
+    """
+    unknown = np.flatnonzero(~np.isfinite(tracked.tracks["tod"].to_numpy(float)))
+    if unknown.size:
+        raise DataError(
+            "nan",
+            "the time of day must be known to train on: the policies read it",
+            source="tracks",
+            row=int(unknown[0]),
+            column="tod",
+        )
     grid = build_grid(tracked, spec.window_spec(1))
     splits = assign_splits(tracked.tracks, seed=SPLIT_SEED)
     out: dict[str, list[TeacherBatch]] = {name: [] for name in SPLITS}

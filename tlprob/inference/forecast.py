@@ -75,6 +75,15 @@ class Forecast:
         meta: models, seed, particles, whether deterministic.
         ood_score: (B,) how far each vehicle's inputs at t0 lie from the policies' training data
             (:mod:`tlprob.policy.ood`), or None where the models have no OOD quantiles.
+        margins: the conformal margins of a calibrated forecast, {"d": {level: (F,)}, "v": {...}} (m,
+            m/s), which :meth:`interval` adds to the particles' central intervals; None: not calibrated.
+        rollout_outcomes: per particle (B, P), the outcome codes and red violations of the rollout
+            (:meth:`outcomes`), kept where calibration rescaled ``d`` and ``v`` after it; None: decided
+            from ``d`` and ``v``.
+
+    A calibrated forecast (``meta["calibrated"]``, :class:`tlprob.inference.calibration.Calibration`)
+    has ``d`` and ``v`` rescaled per step about the particle median; its modes are those of the
+    rollout, and ``a`` is the rollout's.
     """
 
     times: np.ndarray
@@ -91,6 +100,8 @@ class Forecast:
     t0: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
     ood_score: np.ndarray | None = None
+    margins: dict | None = None
+    rollout_outcomes: tuple[np.ndarray, np.ndarray] | None = None
 
     def __post_init__(self):
         B = self.n_vehicles
@@ -125,6 +136,10 @@ class Forecast:
             t0=self.t0,
             meta=dict(self.meta),
             ood_score=self.ood_score,
+            margins=self.margins,
+            rollout_outcomes=None
+            if self.rollout_outcomes is None
+            else tuple(np.take_along_axis(x, ancestors, axis=1) for x in self.rollout_outcomes),
         )
 
     # ------------------------------------------------------------------ views
@@ -289,6 +304,21 @@ class Forecast:
         """Quantiles ``(len(q), B, F)`` of ``var`` (``d`` m, ``v`` m/s, ``a`` m/s²) over particles; ``q`` in [0, 1]."""
         return np.quantile(getattr(self, var), np.atleast_1d(q), axis=1)
 
+    def interval(self, level: float = 0.9, var: str = "d") -> np.ndarray:
+        """Central interval (B, F, 2) of ``level`` of ``var`` (``d`` m, ``v`` m/s): the particles'
+        ``(1 ± level) / 2`` quantiles, widened by the conformal margin of a calibrated forecast where
+        ``level`` is one it was fitted for (:data:`tlprob.inference.calibration.LEVELS`); speeds are
+        floored at 0."""
+        if not 0 < level < 1:
+            raise ValueError(f"The 'level' parameter of interval must be in (0, 1). Got {level!r} instead.")
+        lo, hi = self.quantiles([(1 - level) / 2, (1 + level) / 2], var)
+        margin = (self.margins or {}).get(var, {}).get(level)
+        if margin is not None:
+            lo, hi = lo - margin, hi + margin
+        if var == "v":
+            lo, hi = np.maximum(lo, 0.0), np.maximum(hi, 0.0)
+        return np.stack([lo, hi], -1)
+
     def hdi(self, prob: float = 0.9, var: str = "d") -> np.ndarray:
         """Highest-density intervals (B, F, 2) of ``var`` (ArviZ, per vehicle and time)."""
         import arviz as az
@@ -316,7 +346,10 @@ class Forecast:
 
     # ------------------------------------------------------------------ modes
     def outcomes(self) -> tuple[np.ndarray, np.ndarray]:
-        """Per particle (B, P): outcome code (1 pass, 0 stop, -1 undecided) and whether a pass ran a red."""
+        """Per particle (B, P): outcome code (1 pass, 0 stop, -1 undecided) and whether a pass ran a red
+        (:attr:`rollout_outcomes` where it is set)."""
+        if self.rollout_outcomes is not None:
+            return self.rollout_outcomes
         d, v = self.d, self.v
         F = d.shape[-1]
         past = d <= -_EVENTS.overshoot

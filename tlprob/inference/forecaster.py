@@ -38,6 +38,7 @@ from tlprob.config import DEFAULT_GRID, TimeGrid
 from tlprob.data.schema import Phase
 from tlprob.data.signals import SignalTimeline
 from tlprob.errors import DataError
+from tlprob.inference.calibration import Calibration
 from tlprob.inference.fast import compiled_rollout
 from tlprob.inference.forecast import Forecast
 from tlprob.inference.history import requests_from_tracks
@@ -71,6 +72,10 @@ class Forecaster:
             process's settings. The default, 1, suits the small batches of a rollout, and keeps
             processes that forecast side by side from spinning threads on each other's cores
             (``benchmarks/bench_threads.py``).
+
+    Where a request's time of day is unknown (NaN), forecasts assume :attr:`default_tod`, the median
+    time of day of the policies' training windows (``ood.json``; :data:`DEFAULT_TOD` without it), and
+    say so in ``meta["tod_assumed"]`` (per vehicle) and ``meta["tod_assumed_h"]``.
 
     Forecasts draw from torch's CPU random stream under their own seed and give the caller's stream
     back unchanged. Threads may share a forecaster: their draws take turns (a lock), so each call
@@ -111,6 +116,19 @@ class Forecaster:
         self._packed: dict = {}
         self._decision = StopDecisionModel.load(self._models_dir()) if decision and Variant(variant).reads_tl else None
         self._ood = OODModel.load(self._models_dir())
+        self._calibration = Calibration.load(self._models_dir(), variant)
+        median_tod = np.nan if self._ood is None else self._ood.median("tod")
+        self.default_tod = median_tod if np.isfinite(median_tod) else DEFAULT_TOD
+        if self._calibration is not None and (
+            self._calibration.fv_variant != fv_variant or abs(self._calibration.dt - grid.dt) > 1e-9
+        ):
+            self._calibration = None  # fitted for another front-vehicle policy or grid: it does not apply
+
+    @property
+    def calibration(self) -> Calibration | None:
+        """The calibration :meth:`forecast` applies by default (``calibration_<variant>.json`` of the models,
+        fitted for this ``fv_variant`` and grid), or None."""
+        return self._calibration
 
     def _models_dir(self) -> Path:
         from tlprob.policy import default_models_dir
@@ -171,7 +189,7 @@ class Forecaster:
             v_hist=t(request.v_hist),
             tl_phase=t(phase, torch.long),
             tl_elapsed=t(np.nan_to_num(elapsed)),
-            tod=t(request.tod),
+            tod=t(np.where(np.isfinite(request.tod), request.tod, self.default_tod)),
             fv_present=t(request.fv_present, torch.bool),
             fv_d_hist=t(request.fv_d_hist),
             fv_v_hist=t(request.fv_v_hist),
@@ -188,8 +206,16 @@ class Forecaster:
         n_particles: int = 1000,
         seed: int = 0,
         compiled: bool | None = None,
+        calibrated: bool | None = None,
     ) -> Forecast:
         """Particles from the probabilistic (MDN) model: ``n_particles`` per vehicle over ``horizon`` s.
+
+        Calibrated by default: where the models have a :attr:`calibration`, it is applied (see
+        :class:`~tlprob.inference.calibration.Calibration`: ``d`` and ``v`` rescaled per step, speeds
+        kept within the rollout's bound, interval margins, Platt-scaled P(stop)) and
+        ``meta["calibrated"]`` is True, with what it was fitted on in ``meta["calibration"]``.
+        ``calibrated=False`` gives the rollout's raw particles; ``True`` raises
+        :class:`~tlprob.errors.DataError` (``bad_model_file``) where there is no calibration to apply.
 
         Same ``seed``, same particles. Where a driver is deciding at a yellow light
         (:func:`tlprob.policy.decision.deciding`), ``DECISION_OVERSAMPLE`` times as many particles are
@@ -202,8 +228,23 @@ class Forecaster:
         front vehicle of its own (which the kernel does not roll out).
         """
         _check_count(n_particles, seed)
+        if calibrated and self._calibration is None:
+            raise DataError(
+                "bad_model_file",
+                f"no calibration of {self.variant} for front-vehicle policy {self.fv_variant} and step "
+                f"{self.grid.dt} s among the models (fit one with `tlprob calibrate`)",
+                source=str(self._models_dir()),
+            )
+        calibration = self._calibration if calibrated is not False else None
         return self._run(
-            request, signals, horizon, "mdn", int(n_particles), int(seed), compiled=self._compiled(compiled)
+            request,
+            signals,
+            horizon,
+            "mdn",
+            int(n_particles),
+            int(seed),
+            compiled=self._compiled(compiled),
+            calibration=calibration,
         )
 
     def most_probable(
@@ -231,16 +272,31 @@ class Forecaster:
         condition: dict | None = None,
         prepared: tuple | None = None,
         compiled: bool = False,
+        calibration: Calibration | None = None,
     ):
         steps = self.grid.steps_for(horizon)
-        if prepared is None:  # the request's inputs, and its OOD score on the whole forecast
+        if prepared is None:  # the request's inputs, and on the whole forecast its OOD score and calibration
             prepared = self._inputs(request, signals, steps, particles, np.random.default_rng(seed))
-            result = self._run(request, signals, horizon, head, particles, seed, condition, prepared, compiled)
-            return replace(result, ood_score=self._ood_score(request, prepared[0]))
+            result = self._run(
+                request, signals, horizon, head, particles, seed, condition, prepared, compiled, calibration
+            )
+            result = replace(result, ood_score=self._ood_score(request, prepared[0]))
+            result.meta["calibrated"] = calibration is not None
+            if not np.isfinite(request.tod).all():
+                result.meta |= {"tod_assumed": (~np.isfinite(request.tod)).tolist(), "tod_assumed_h": self.default_tod}
+            if calibration is None:
+                return result
+            d, v = calibration.apply(result.d, result.v)
+            bound = np.maximum(request.v_hist[:, -1], self._net(head, self.variant).normaliser.v_max)
+            v = np.minimum(v, bound[:, None, None]).astype(v.dtype)  # the rollout's own speed bound
+            result.meta["calibration"] = calibration.summary()
+            return replace(result, d=d, v=v, margins=calibration.margins(steps), rollout_outcomes=result.outcomes())
         inputs, phase, status = prepared
         if head == "det":
             inputs = replace(inputs, x0_cov=None)
         p_stop = self._decide(request, phase, inputs) if head == "mdn" and condition is None else None
+        if p_stop is not None and calibration is not None:
+            p_stop = calibration.p_stop(p_stop)  # NaN (not deciding) stays NaN
         if p_stop is not None and not np.isfinite(p_stop).all():  # oversample only the deciding drivers
             deciding = np.flatnonzero(np.isfinite(p_stop))
             others = np.flatnonzero(~np.isfinite(p_stop))
@@ -254,6 +310,7 @@ class Forecaster:
                     seed,
                     prepared=_take_prepared((inputs, phase, status), idx),
                     compiled=compiled,
+                    calibration=calibration,
                 )
                 for idx in (deciding, others)
             ]
@@ -304,6 +361,12 @@ class Forecaster:
                 result, p_stop, particles // self.DECISION_OVERSAMPLE, np.random.default_rng([seed, 2])
             )
         return result
+
+    def ood_score(self, request: ForecastRequest, signals: SignalTimeline | None = None) -> np.ndarray | None:
+        """The out-of-distribution score (B,) that a forecast of ``request`` carries (:mod:`tlprob.policy.ood`),
+        without forecasting; None where the models have no OOD quantiles. ``signals`` as for :meth:`forecast`."""
+        inputs, _, _ = self._inputs(request, signals, 1, None, np.random.default_rng(0))
+        return self._ood_score(request, inputs)
 
     def _ood_score(self, request: ForecastRequest, inputs: RolloutInputs) -> np.ndarray | None:
         """:mod:`tlprob.policy.ood`'s score (B,) of the request's inputs at t0; None without OOD quantiles."""
@@ -394,6 +457,9 @@ class Forecaster:
         Args:
             observations: (B, F, 2) measured ``[d, v]`` at t0 + (k+1)·dt, NaN where not measured.
 
+        The posterior is not calibrated (``meta["calibrated"]`` False): a :attr:`calibration` is fitted on
+        forecasts from t0 alone.
+
         Returns:
             ``(forecast, ess)``: the conditioned forecast and, per vehicle (B,), the smallest effective
             sample size of the weights over the measured steps (``n_particles`` when nothing is measured).
@@ -451,7 +517,11 @@ class Forecaster:
             condition=data,
             prepared=(inputs, phase, status),
         )
-        posterior.meta |= {"conditioned_on_steps": int(seen.max() + 1) if seen.size else 0, "ess": ess.tolist()}
+        posterior.meta |= {
+            "conditioned_on_steps": int(seen.max() + 1) if seen.size else 0,
+            "ess": ess.tolist(),
+            "calibrated": False,
+        }
         return posterior, ess
 
     # ------------------------------------------------------------------ tables
@@ -477,6 +547,9 @@ class Forecaster:
         origins = last.to_numpy() if t0 is None else np.full(len(last), float(t0))
         return requests_from_tracks(tr, last.index.to_numpy(), origins, self.grid, self.tracker)
 
+
+#: The time of day (h) assumed where a request's is unknown and the models have no training median (``ood.json``).
+DEFAULT_TOD = 12.0
 
 #: Most particles per vehicle a forecast draws (memory: about 1.2 kB per particle and 5 s of horizon).
 MAX_PARTICLES = 100_000

@@ -21,7 +21,7 @@ class ForecastRequest:
 
     Attributes:
         d_hist, v_hist: (B, H) distance to the stop line and speed over the last 2 s, oldest first.
-        tod: (B,) time of day, h.
+        tod: (B,) time of day, h; NaN where unknown (the forecaster then assumes its models' median).
         fv_present: (B,) a front vehicle at t0.
         fv_d_hist, fv_v_hist: (B, H) its front bumper's distance to the line and its speed (NaN
             where it was not seen: filled assuming constant speed).
@@ -112,7 +112,7 @@ class ForecastRequest:
             raise error(
                 "out_of_range", f"tod must be one value or one per vehicle ({B}); got shape {np.shape(tod)}", "tod"
             ) from None
-        bad = ~((tod >= 0) & (tod < 24))
+        bad = np.isinf(tod) | (np.isfinite(tod) & ~((tod >= 0) & (tod < 24)))  # NaN: unknown
         if bad.any():
             raise error("out_of_range", f"tod = {tod[_first(bad)]} h is outside [0, 24)", "tod", _first(bad))
         if fv_d_hist is None and fv_v_hist is None:

@@ -16,6 +16,7 @@ from tlprob.policy.distributions import GaussianMixture
 from tlprob.policy.features import VARIANTS, Normaliser
 from tlprob.policy.modelfile import load_policy, save_policy
 from tlprob.policy.networks import PolicyConfig, PolicyNet
+from tlprob.policy.ood import OOD_THRESHOLD, OODModel
 
 
 def default_models_dir() -> Path:
@@ -26,6 +27,8 @@ def default_models_dir() -> Path:
 __all__ = [
     "GaussianMixture",
     "Normaliser",
+    "OOD_THRESHOLD",
+    "OODModel",
     "PolicyConfig",
     "PolicyNet",
     "StopDecisionModel",

@@ -6,12 +6,13 @@ G, Y, R (s), the front vehicle's gap ``d - fv_d`` (m) and closing speed ``v - fv
 is one, the deceleration needed to stop at the line ``v² / 2d`` (m/s², approaching vehicles) and the
 time of day (h).
 
-:class:`OODModel` stores each feature's training quantiles (``ood.json`` beside the policies). A vehicle's
-rank in a feature is the training share below its value, ``u``; its *tail* ``2 min(u, 1 - u)`` is 1 at the
-training median and 0 at or beyond the training extremes. The score is ``1 -`` the smallest tail over
-the features the vehicle has: 0.99 means some input lies in the outer 1 % of what the policies were
-trained on, 1 that it lies at or beyond the training range. Forecasts flag vehicles at or above
-:data:`OOD_THRESHOLD`.
+:class:`OODModel` stores each feature's training quantiles (``ood.json`` beside the policies). A
+vehicle's rank in a feature is the training share below its value, ``u`` (the mid-rank where training
+values equal it: a standing vehicle's speed 0 ranks in the middle of the training's many zeros); its
+*tail* ``2 min(u, 1 - u)`` is 1 at the training median and 0 at or beyond the training extremes. The
+score is ``1 -`` the smallest tail over the features the vehicle has: 0.99 means some input lies in
+the outer 1 % of what the policies were trained on, 1 that it lies at or beyond the training range.
+Forecasts flag vehicles at or above :data:`OOD_THRESHOLD`.
 """
 
 from __future__ import annotations
@@ -76,6 +77,10 @@ class OODModel:
                 q[j] = np.quantile(col, LEVELS)
         return cls(q, (fitted_on or {}) | {"values_per_feature": counts})
 
+    def median(self, feature: str) -> float:
+        """The training median of ``feature`` (one of :data:`FEATURES`); NaN where it had no values."""
+        return float(np.interp(0.5, LEVELS, self.quantiles[FEATURES.index(feature)]))
+
     def score(self, x: np.ndarray) -> np.ndarray:
         """The score (B,) of the feature rows ``x`` (B, len(FEATURES)): see the module's docs; NaN for a
         vehicle without any feature the model has quantiles of."""
@@ -84,9 +89,9 @@ class OODModel:
             q = self.quantiles[j]
             if not np.isfinite(q).all():
                 continue
-            u = np.interp(x[:, j], q, LEVELS)
+            u = _rank(x[:, j], q)
             tail = 2 * np.minimum(u, 1 - u)
-            tails[:, j] = np.where((x[:, j] <= q[0]) | (x[:, j] >= q[-1]), 0.0, tail)
+            tails[:, j] = np.where((x[:, j] < q[0]) | (x[:, j] > q[-1]), 0.0, tail)  # beyond the training range
             tails[~np.isfinite(x[:, j]), j] = np.nan
         has = np.isfinite(tails).any(1)
         return np.where(has, 1 - np.nanmin(np.where(has[:, None], tails, 1.0), axis=1), np.nan)
@@ -128,3 +133,12 @@ class OODModel:
         if not ok:
             raise DataError("bad_model_file", "not an OOD file of this tlprob version", source=str(path))
         return cls(q, raw.get("fitted_on", {}))
+
+
+def _rank(x: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """The training share below each value of ``x`` from the quantiles ``q`` at :data:`LEVELS`: interpolated
+    between them, and the mid-rank of the levels a value equals (a point mass of the training values)."""
+    first = np.clip(np.searchsorted(q, x, "left"), 0, len(q) - 1)
+    last = np.clip(np.searchsorted(q, x, "right") - 1, 0, len(q) - 1)
+    tied = q[first] == x
+    return np.where(tied, (LEVELS[first] + LEVELS[last]) / 2, np.interp(x, q, LEVELS))

@@ -47,6 +47,7 @@ __getattr__, __dir__ = _lazy_exports(
     __name__,
     {
         "CorpusSpec": "tlprob.data.sumo.corpus",
+        "IntersectionSpec": "tlprob.data.sumo.network",
         "generate_corpus": "tlprob.data.sumo.corpus",
         "plan_runs": "tlprob.data.sumo.corpus",
         "regenerate_run": "tlprob.data.sumo.corpus",
@@ -60,6 +61,7 @@ __getattr__, __dir__ = _lazy_exports(
 __all__ = [
     "CorpusSpec",
     "INSTALL_HINT",
+    "IntersectionSpec",
     "RunSpec",
     "SimulationConfig",
     "SumoNotInstalled",
