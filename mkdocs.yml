@@ -100,6 +100,7 @@ nav:
       - Pass/stop at yellow: results/passstop.md
       - Coverage, cross-fitted: results/coverage-crossfit.md
       - Calibrated forecasts: results/calibration.md
+      - Another intersection's settings: results/shift.md
       - Speed bound: results/speed-bound.md
       - Data pipeline: results/data.md
       - Loaders: results/loaders.md

@@ -55,6 +55,7 @@ RESULT_PAGES: tuple[tuple[str, tuple[str, ...], str], ...] = (
     ("results/loaders.md", ("loaders",), "python benchmarks/bench_loaders.py"),
     ("results/distributed.md", ("distributed",), "python benchmarks/bench_distributed.py"),
     ("results/calibration.md", ("calibration",), "python benchmarks/bench_calibration.py"),
+    ("results/shift.md", ("shift",), "python benchmarks/bench_shift.py"),
 )
 
 
