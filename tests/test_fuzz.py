@@ -287,8 +287,10 @@ def _check_canonical_tracks(tracks: pd.DataFrame, rows_kept: int) -> None:
         if c.required:
             assert c.name in tracks
     assert tracks["trip_id"].dtype == np.int64 and tracks["tl_phase"].dtype == np.int8
-    for name in ("time", "d", "v", "tod"):
+    for name in ("time", "d", "v"):
         assert tracks[name].dtype == np.float64 and np.isfinite(tracks[name]).all(), name
+    tod = tracks["tod"]  # empty or absent: unknown, never infinite
+    assert tod.dtype == np.float64 and not np.isinf(tod).any()
     for name, (lo, hi) in BOUNDS.items():
         if name in tracks:
             x = tracks[name].to_numpy()
