@@ -51,7 +51,6 @@ from tlprob.inference.calibration import (
 from tlprob.inference.forecaster import Forecaster
 from tlprob.inference.history import REQUEST_CHUNK, submit_requests
 from tlprob.inference.request import ForecastRequest
-from tlprob.policy import default_models_dir
 from tlprob.policy.features import VARIANTS
 from tlprob.policy.ood import OOD_THRESHOLD
 
@@ -359,10 +358,12 @@ def run_evaluation(
         for split_name, sets_ in splits.items()
         for scenario, es in sets_.items()
     }
-    own = {variant: Calibration.load(models_dir or default_models_dir(), variant) for variant in n_windows}
+    own = {}  # variant -> the calibration its forecaster applies by default (None: the models have none)
     draws = {}  # (variant, split, scenario) -> the handles of its chunks' particles
     for variant in n_windows:
-        forecaster = runner.share(Forecaster(models_dir, variant=variant))
+        local = Forecaster(models_dir, variant=variant)
+        own[variant] = local.calibration
+        forecaster = runner.share(local)
         for split_name, sets_ in splits.items():
             at = {s: picks[(variant, split_name, s)] for s in sets_}
             for s, handles in submit_particle_draws(
