@@ -4,7 +4,7 @@ Run: ``.venv/bin/python benchmarks/bench_speed_bound.py`` (or ``make bench``); w
 ``benchmarks/results/speed_bound.json``.
 
 A policy read beyond the speeds of its training data extrapolates its actions; the rollouts therefore
-never accelerate a vehicle past the policy's ``Normaliser.v_max`` (``tlprob.inference.model.kinematics``).
+never accelerate a vehicle past the policy's ``Normaliser.v_max`` (``tlprob.dynamics.kinematics``).
 On the embedded corpus's test split (every window origin one second apart, causal histories) this
 scores the four f_d per scenario with the shipped bound and with none (``v_max = inf``), in one run:
 mean ADN of position (m) and the fastest forecast speed (m/s). Then free-road starts at green at

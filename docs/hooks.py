@@ -157,7 +157,7 @@ def code_facts() -> Data:
 
 
 def const(name: str):
-    """A module-level constant of tlprob's source, read without importing it: ``const("tlprob.inference.model.A_MIN")``,
+    """A module-level constant of tlprob's source, read without importing it: ``const("tlprob.dynamics.A_MIN")``,
     or a class attribute: ``const("tlprob.inference.forecaster.Forecaster.DECISION_OVERSAMPLE")``.
     A dataclass field's default reads the same way (``const("tlprob.policy.networks.PolicyConfig.components")``)."""
     import ast

@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from tests.test_policy import _batch, _net
+from tlprob.dynamics import BEHIND_LINE
 from tlprob.inference.fast import _tanh, compiled_rollout
 from tlprob.inference.forecaster import Forecaster, ForecastRequest
 from tlprob.inference.model import RolloutInputs, trajectory_model
-from tlprob.policy.features import BEHIND_LINE
 
 FV_PRESENT = torch.tensor([True, False, True, True, False])
 

@@ -13,7 +13,7 @@ import torch
 from tlprob import DataError, Forecaster, ForecastRequest
 from tlprob.data import SignalTimeline
 from tlprob.data.schema import Phase
-from tlprob.inference.model import A_MAX, A_MIN
+from tlprob.dynamics import A_MAX, A_MIN
 
 G, Y, R = int(Phase.G), int(Phase.Y), int(Phase.R)
 

@@ -199,7 +199,7 @@ import numpy as np
 from tlprob.inference import fast
 z = lambda: np.zeros(4, np.float32)
 for _ in range(2):
-    fast._advance(z(), z(), z(), np.float32(0.2), np.float32(-8.0), np.float32(4.0), np.float32(20.0), z())
+    fast._advance(z(), z(), z(), np.float32(0.2), np.float32(20.0), z())
 """
     env = {"NUMBA_CACHE_DIR": str(tmp_path / "numba")}
     cold = python(code, tmp_path, env)

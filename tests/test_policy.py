@@ -13,24 +13,20 @@ from pyro import poutine
 from pyro.poutine.util import site_is_subsample
 
 from tlprob.data.schema import Phase
+from tlprob.dynamics import A_MAX, A_MIN, A_REQ_CAP
 from tlprob.errors import DataError
 from tlprob.inference.model import (
-    A_MIN,
     RolloutInputs,
     TeacherBatch,
-    kinematics,
     sequence_log_likelihood,
     sequence_squared_error,
     trajectory_model,
 )
 from tlprob.policy.features import (
-    A_REQ_CAP,
-    D_FLOOR,
     RED_ONSET_S,
     VARIANTS,
     Normaliser,
     context_size,
-    stop_line_feature,
 )
 from tlprob.policy.modelfile import load_policy, save_policy
 from tlprob.policy.networks import PolicyConfig, PolicyNet
@@ -90,32 +86,6 @@ def test_context_variants_and_explicit_absence(variant, size):
         assert tl[2].tolist() == [0.0, 0.0, 0.0, 0.0, 0.0, 1.0]  # past the line: the red is behind it
         assert torch.equal(tl[3], tl[2])
     assert torch.equal(ctx[:, -2:], ctx[:1, -2:].expand(4, 2))  # time of day
-
-
-@settings(max_examples=200, deadline=None)
-@given(st.floats(-50.0, 300.0), st.floats(0.0, 40.0))
-def test_stop_line_feature_is_the_needed_deceleration_bounded(d, v):
-    """In [0, 1]; the needed deceleration v²/(2d) over the cap ahead of the line (saturating where no
-    stop is possible), 0 behind it; it grows with speed and as the line nears."""
-    x = float(stop_line_feature(torch.tensor(d, dtype=torch.float64), torch.tensor(v, dtype=torch.float64))[0])
-    assert 0.0 <= x <= 1.0
-    need = v * v / (2 * max(d, D_FLOOR))  # at the line itself, taken D_FLOOR before it
-    if d <= 0:
-        assert x == 0.0
-    elif need < A_REQ_CAP:
-        assert x == pytest.approx(need / A_REQ_CAP, rel=1e-9)
-    else:
-        assert x == 1.0
-    if d > 0:
-        faster = float(
-            stop_line_feature(torch.tensor(d, dtype=torch.float64), torch.tensor(v + 1.0, dtype=torch.float64))[0]
-        )
-        assert faster >= x
-        if d / 2 > 0:  # still before the line (the smallest subnormal d halves to 0: on it)
-            nearer = float(
-                stop_line_feature(torch.tensor(d / 2, dtype=torch.float64), torch.tensor(v, dtype=torch.float64))[0]
-            )
-            assert nearer >= x
 
 
 @settings(max_examples=200, deadline=None)
@@ -220,22 +190,6 @@ def test_pyro_log_likelihood_equals_the_training_objective(d0):
     )
 
 
-def test_kinematics_follow_eq_6_7_keep_speed_nonnegative_and_bound_actions():
-    d, v, a = torch.tensor([50.0, 5.0, 5.0]), torch.tensor([10.0, 1.0, 3.0]), torch.tensor([-2.0, -9.0, -50.0])
-    d1, v1, a_eff = kinematics(d, v, a, 0.2)
-    torch.testing.assert_close(v1, torch.tensor([9.6, 0.0, 3.0 + A_MIN * 0.2]))
-    torch.testing.assert_close(d1, d - 0.5 * (v + v1) * 0.2)
-    torch.testing.assert_close(a_eff, torch.tensor([-2.0, -5.0, A_MIN]))
-
-
-def test_kinematics_never_accelerate_past_v_max_but_keep_a_faster_speed():
-    d, v, a = torch.full((4,), 50.0), torch.tensor([20.0, 21.0, 25.0, 25.0]), torch.tensor([3.0, 3.0, 3.0, -2.0])
-    _, v1, a_eff = kinematics(d, v, a, 0.2, v_max=21.0)
-    torch.testing.assert_close(v1, torch.tensor([20.6, 21.0, 25.0, 24.6]))  # capped, held, held, braking as asked
-    torch.testing.assert_close(a_eff, torch.tensor([3.0, 0.0, 0.0, -2.0]))
-    torch.testing.assert_close(kinematics(d, v, a, 0.2)[1], v + 0.2 * a)  # no bound by default
-
-
 @settings(max_examples=15, deadline=None)
 @given(st.floats(0.0, 30.0), st.floats(40.0, 400.0), st.sampled_from(VARIANTS), st.integers(0, 2**16))
 def test_shipped_policies_keep_speeds_physical_at_any_horizon(v0, d0, variant, seed):
@@ -243,7 +197,6 @@ def test_shipped_policies_keep_speeds_physical_at_any_horizon(v0, d0, variant, s
     MDN particles never go faster than the start or the policy's fastest training speed, whichever
     is higher, and every applied action is within [A_MIN, A_MAX]."""
     from tlprob import Forecaster, ForecastRequest
-    from tlprob.inference.model import A_MAX
 
     H, F, dt = 10, 300, 0.2
     request = ForecastRequest.from_arrays(

@@ -16,6 +16,7 @@ import pandas as pd
 
 from tlprob.data.io import Corpus
 from tlprob.data.schema import Phase
+from tlprob.dynamics import OVERSHOOT, STOP, STOP_SPEED, UNDECIDED, outcomes
 
 #: Time-to-stop-line bins, s, of the dilemma-zone table.
 TTS_BINS = (1.5, 2.0, 3.0, 4.0, 6.0)
@@ -31,8 +32,8 @@ class EventSpec:
     """
 
     min_speed: float = 5.0
-    stop_speed: float = 0.5
-    overshoot: float = 4.5
+    stop_speed: float = STOP_SPEED
+    overshoot: float = OVERSHOOT
     max_sample_gap: float = 0.15
 
 
@@ -98,14 +99,13 @@ def yellow_onset_events(
                     stop,
                     decided,
                 )
-                rest = np.flatnonzero((v[i:] < spec.stop_speed) & (d[i:] > -spec.overshoot))
-                past = np.flatnonzero(d[i:] <= -spec.overshoot)
-                if rest.size == 0 and past.size == 0:
+                outcome, _ = outcomes(d[i + 1 :], v[i + 1 :], v[i], spec.stop_speed, spec.overshoot)
+                if outcome == UNDECIDED:
                     undecided += 1
                     if with_undecided:
                         rows.append(row(i, False, False))
                     continue
-                stop = rest.size > 0 and (past.size == 0 or rest[0] < past[0])
+                stop = bool(outcome == STOP)
                 samples = [i]
                 if every is not None:
                     for t_k in onsets[j] + every * np.arange(1, int(durations[j] / every) + 1):

@@ -17,23 +17,30 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
+import torch
 
 from tlprob.config import DEFAULT_GRID, TimeGrid
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH, Phase
+from tlprob.dynamics import accel_estimate, advance
 from tlprob.inference.forecast import Forecast
-from tlprob.inference.model import A_MAX, A_MIN
 from tlprob.inference.request import ForecastRequest
 
 
+def _step(d: np.ndarray, v: np.ndarray, a, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 6-7 (:func:`tlprob.dynamics.advance`: bounded action, speed >= 0) on float arrays (B,)."""
+    t = lambda x: torch.as_tensor(np.broadcast_to(np.asarray(x, float), d.shape))
+    d_next, v_next = advance(t(d), t(v), t(a), dt)
+    return d_next.numpy(), v_next.numpy()
+
+
 def _roll(d0, v0, accel_fn, steps, dt):
-    """Integrate eq. 6-7 (speed >= 0, bounded action) with ``a = accel_fn(k, d, v)``; returns (B, F) arrays."""
+    """Integrate eq. 6-7 with ``a = accel_fn(k, d, v)``; returns (B, F) arrays of d, v and the applied action."""
     d, v = d0.astype(float).copy(), v0.astype(float).copy()
-    D, V, A = (np.empty((len(d), steps)) for _ in range(3))
+    D, V = (np.empty((len(d), steps)) for _ in range(2))
     for k in range(steps):
-        a = np.clip(accel_fn(k, d, v), A_MIN, A_MAX)
-        v_next = np.maximum(v + a * dt, 0.0)
-        D[:, k], V[:, k], A[:, k] = d - 0.5 * (v + v_next) * dt, v_next, (v_next - v) / dt
+        D[:, k], V[:, k] = _step(d, v, accel_fn(k, d, v), dt)
         d, v = D[:, k], V[:, k]
+    A = np.diff(V, axis=1, prepend=np.asarray(v0, float)[:, None]) / dt
     return D, V, A
 
 
@@ -101,7 +108,7 @@ class ConstantAcceleration:
         Arguments, result and errors as :meth:`ConstantVelocity.most_probable`.
         """
         steps = self.grid.steps_for(horizon)
-        a0 = (request.v_hist[:, -1] - request.v_hist[:, -3]) / (2 * self.grid.dt)
+        a0 = accel_estimate(request.v_hist, self.grid.dt)
         d, v, a = _roll(request.d_hist[:, -1], request.v_hist[:, -1], lambda k, d, v: a0, steps, self.grid.dt)
         return _forecast(request, d, v, a, _signal(request, steps), self.grid, self.name, horizon)
 
@@ -174,9 +181,7 @@ class IDM:
             a = idm_accel(p, v, gap, dv)
             # the front vehicle: the same IDM, leader only the line
             fa = idm_accel(p, state["fv"], self._line_gap(ph, state["fd"], state["fv"], f_committed), state["fv"])
-            f_next = np.maximum(state["fv"] + np.clip(fa, A_MIN, A_MAX) * dt, 0.0)
-            state["fd"] = state["fd"] - 0.5 * (state["fv"] + f_next) * dt
-            state["fv"] = f_next
+            state["fd"], state["fv"] = _step(state["fd"], state["fv"], fa, dt)
             return a
 
         d, v, a = _roll(d0, v0, accel, steps, dt)

@@ -16,6 +16,7 @@
   one-step scores of the policies on corpus windows.
 """
 
+from tlprob.dynamics import kinematics
 from tlprob.inference.batch import (
     BatchResult,
     forecast_batch,
@@ -26,7 +27,7 @@ from tlprob.inference.batch import (
 from tlprob.inference.forecast import Forecast
 from tlprob.inference.forecaster import MAX_PARTICLES, Forecaster
 from tlprob.inference.history import requests_from_tracks, requests_in_chunks
-from tlprob.inference.model import RolloutInputs, kinematics, trajectory_model
+from tlprob.inference.model import RolloutInputs, trajectory_model
 from tlprob.inference.request import ForecastRequest
 from tlprob.inference.scoring import dilemma_mixtures, one_step_scores, one_step_table, scenario_windows
 from tlprob.inference.signal_future import FALLBACKS, SignalFuture, signal_future

@@ -93,7 +93,7 @@ def training_sequences(tracked: Corpus, spec: SequenceSpec = SequenceSpec()) -> 
 def fit_normaliser(batch: TeacherBatch, dt: float) -> Normaliser:
     """Standardisation of the inputs and actions, from training sequences (FV at the origin) on a grid
     of step ``dt`` s; ``v_max`` spans the histories and the future speeds the actions lead to, so that
-    the speed bound of :func:`tlprob.inference.model.kinematics` never binds on the training data."""
+    the speed bound of :func:`tlprob.dynamics.kinematics` never binds on the training data."""
     present = batch.fv_present[:, 0].numpy()
     d0, v0 = batch.d_hist[:, -1].numpy(), batch.v_hist[:, -1].numpy()
     future_v = v0[:, None] + np.cumsum(batch.actions.numpy().astype(np.float64), axis=1) * dt

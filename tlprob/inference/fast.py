@@ -25,10 +25,16 @@ import torch
 from numba.core import event as numba_event
 
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
-from tlprob.inference.model import A_MAX, A_MIN, RolloutInputs, lstm_start, rollout_plates, start_state, static_shares
+from tlprob.dynamics import advance_nb, behind_line_nb, stop_line_need_nb
+from tlprob.inference.model import RolloutInputs, lstm_start, rollout_plates, start_state, static_shares
 from tlprob.policy.distributions import GaussianMixture
-from tlprob.policy.features import A_REQ_CAP, BEHIND_LINE, D_FLOOR, Variant, dynamic_size
+from tlprob.policy.features import Variant, dynamic_size
 from tlprob.policy.networks import PolicyNet
+
+#: The start of the sha256 of ``tlprob/dynamics.py``, whose numba forms the kernels here inline. numba keys
+#: its cache on this file alone: an edit of dynamics.py must come with this digest's update (checked by
+#: ``tests/test_fast.py``), which recompiles the kernels; otherwise cached ones would keep the old rules.
+DYNAMICS_DIGEST = "67ebc05b685e"
 
 _F32 = np.float32
 _TANH_LIMIT = _F32(7.90531110763549805)  # tanh is ±1 in float32 beyond this
@@ -181,16 +187,17 @@ def _lstm_step(net, d, v, h1, c1, h2, c2, h12):
 
 
 @_jit
-def _static_share(ahead, behind, uses_tl, d, behind_line, share):
+def _static_share(ahead, behind, uses_tl, d, share):
     """Into ``share`` (M, N): column ``n % S`` of the step's projected TL/TOD context ``(M, S)``, the
-    behind-the-line one where ``d <= behind_line`` (m) and the variant reads the signal. (S is 1 for
+    behind-the-line one where the vehicle has crossed (:func:`~tlprob.dynamics.behind_line_nb`) and the
+    variant reads the signal. (S is 1 for
     one vehicle and N for a signal future per particle: loops without an index modulo, which would not
     vectorise.)"""
     M, N = share.shape
     S = ahead.shape[1]
     crossed = np.empty(N, np.bool_)
     for n in range(N):
-        crossed[n] = uses_tl and d[n] <= behind_line
+        crossed[n] = uses_tl and behind_line_nb(d[n])
     for m in range(M):
         if S == 1:
             a, b = ahead[m, 0], behind[m, 0]
@@ -205,13 +212,11 @@ def _static_share(ahead, behind, uses_tl, d, behind_line, share):
 
 
 @_jit
-def _add_dynamic_share(share, cols, d, v, fv_seen, fd, fvv, fv_length, norm, line):
+def _add_dynamic_share(share, cols, d, v, fv_seen, fd, fvv, fv_length, norm):
     """In place: the dynamic context blocks times their columns ``cols`` (M, 4 or 1) of the head's
     first layer, added to ``share`` (M, N): with 4 columns the FV block (flag, standardised range and
     range rate from the FV state ``fd, fvv`` and its length ``fv_length`` (B,), N particle-major over B;
-    zeros where ``fv_seen`` is False), then the SL block
-    (:func:`tlprob.policy.features.stop_line_feature` of ``d, v``; ``line`` holds its constants
-    BEHIND_LINE, A_REQ_CAP, D_FLOOR)."""
+    zeros where ``fv_seen`` is False), then the SL block (:func:`~tlprob.dynamics.stop_line_need_nb` of ``d, v``)."""
     M, N = share.shape
     with_fv = cols.shape[1] == 4
     sl = cols.shape[1] - 1
@@ -222,8 +227,7 @@ def _add_dynamic_share(share, cols, d, v, fv_seen, fd, fvv, fv_length, norm, lin
         np.empty(N, np.float32),
     )
     for n in range(N):
-        x = min(v[n] * v[n] / (np.float32(2.0) * max(d[n], line[2])), line[1]) / line[1]
-        need[n] = x if d[n] > line[0] else _ZERO
+        need[n] = stop_line_need_nb(d[n], v[n])
         if with_fv and fv_seen[n]:
             flag[n] = _ONE
             r[n] = (d[n] - fd[n] - fv_length[n % fv_length.shape[0]] - norm[0]) / norm[1]
@@ -287,14 +291,12 @@ def _action(out, log_neg_log_u, eps, scale, a):
 
 
 @_jit
-def _advance(d, v, a, dt, a_min, a_max, v_max, applied):
-    """Eq. 6-7 in place on ``d, v`` (N,) as :func:`tlprob.inference.model.kinematics`: action bounded,
-    speed kept >= 0 and not raised past ``v_max``; the applied action into ``applied``."""
+def _advance(d, v, a, dt, v_max, applied):
+    """Eq. 6-7 in place on ``d, v`` (N,) (:func:`~tlprob.dynamics.advance_nb`); the applied action into ``applied``."""
     for n in range(d.shape[0]):
-        v_next = min(max(v[n] + min(max(a[n], a_min), a_max) * dt, _ZERO), max(v[n], v_max))
-        d[n] = d[n] - _HALF * (v[n] + v_next) * dt
+        d_next, v_next = advance_nb(d[n], v[n], a[n], dt, v_max)
         applied[n] = (v_next - v[n]) / dt
-        v[n] = v_next
+        d[n], v[n] = d_next, v_next
 
 
 @_jit
@@ -316,10 +318,7 @@ def _rollout(
     roll_fv,
     dt,
     fv_length,
-    a_min,
-    a_max,
     v_max,
-    line,
 ):
     """The steps of :func:`trajectory_model` for N = particles x vehicles (particle-major), the HV and,
     with ``roll_fv``, its FV; the states ``(d, v, h1, c1, h2, c2)`` ((N,) and (H, N)) are updated in
@@ -340,19 +339,17 @@ def _rollout(
     fv_share = np.empty((fv_ahead.shape[1], N), np.float32)
     a, fa, applied = np.empty(N, np.float32), np.empty(N, np.float32), np.empty(N, np.float32)
     for k in range(F):
-        _static_share(ahead[k], behind[k], hv_uses_tl, d, line[0], share)
-        _add_dynamic_share(share, hv[6], d, v, fv_seen, fd, fvv, fv_length, fv_norm, line)
+        _static_share(ahead[k], behind[k], hv_uses_tl, d, share)
+        _add_dynamic_share(share, hv[6], d, v, fv_seen, fd, fvv, fv_length, fv_norm)
         _action(_head(hv, h2, share), noise[0][k], noise[1][k], hv[11], a)
         if roll_fv:
-            _static_share(fv_ahead[k], fv_behind[k], fv_uses_tl, fd, line[0], fv_share)
-            _add_dynamic_share(
-                fv_share, fv[6], fd, fvv, fv_seen, fd, fvv, fv_length, fv_norm, line
-            )  # SL only: no FV block
+            _static_share(fv_ahead[k], fv_behind[k], fv_uses_tl, fd, fv_share)
+            _add_dynamic_share(fv_share, fv[6], fd, fvv, fv_seen, fd, fvv, fv_length, fv_norm)  # SL only: no FV block
             _action(_head(fv, fh2, fv_share), fv_noise[0][k], fv_noise[1][k], fv[11], fa)
-            _advance(fd, fvv, fa, dt, a_min, a_max, v_max[1], applied)
+            _advance(fd, fvv, fa, dt, v_max[1], applied)
             _lstm_step(fv, fd, fvv, fh1, fc1, fh2, fc2, fh12)
             out[3, :, k], out[4, :, k] = fd, fvv
-        _advance(d, v, a, dt, a_min, a_max, v_max[0], applied)
+        _advance(d, v, a, dt, v_max[0], applied)
         _lstm_step(hv, d, v, h1, c1, h2, c2, h12)
         out[0, :, k], out[1, :, k], out[2, :, k] = d, v, applied
     return out
@@ -475,10 +472,7 @@ def compiled_rollout(
         roll_fv,
         np.float32(dt),
         _fv_length(inputs),
-        np.float32(A_MIN),
-        np.float32(A_MAX),
         np.array([hv.normaliser.v_max, agents[f].normaliser.v_max], np.float32),
-        np.array([BEHIND_LINE, A_REQ_CAP, D_FLOOR], np.float32),
-    )  # constants as arguments: numba's cache would keep old globals
+    )
     names = ("d", "v", "a", "fv_d", "fv_v") if roll_fv else ("d", "v", "a")
     return {name: torch.from_numpy(res[i].reshape(shape + (steps,))) for i, name in enumerate(names)}

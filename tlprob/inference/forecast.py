@@ -7,8 +7,8 @@ particle's outcome (:meth:`Forecast.save` writes it as netCDF or parquet);
 :meth:`Forecast.to_inference_data` as ArviZ ``InferenceData`` (``chain`` = 1, ``draw`` = particle),
 with the truth as ``observed_data`` where it is known, so ArviZ's summaries and plots work on them.
 
-Pass/stop modes (:meth:`Forecast.modes`), defined as for observed yellow-onset events
-(:class:`tlprob.data.events.EventSpec`): a particle *stops* if it comes to rest before it is
+Pass/stop modes (:meth:`Forecast.modes`), by the rule of observed yellow-onset events
+(:func:`tlprob.dynamics.outcomes`): a particle *stops* if it comes to rest before it is
 ``overshoot`` metres past the stop line (a short overshoot is still a stop), *passes* if it gets
 farther first, and is *undecided* if neither happens within the horizon. The outcome follows what
 happens after t0: a vehicle standing at t0 stops if it still stands at the end of the horizon or comes
@@ -26,11 +26,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from tlprob.data.events import EventSpec
+from tlprob import dynamics
 from tlprob.data.io import atomic_write, save_figure
 from tlprob.data.schema import Phase
 
-_EVENTS = EventSpec()
 #: The file types :meth:`Forecast.save` writes: netCDF and parquet.
 FILE_SUFFIXES = (".nc", ".parquet")
 #: Smallest kernel bandwidth of the density estimates: metres for d, m/s for v.
@@ -352,23 +351,10 @@ class Forecast:
         (:attr:`rollout_outcomes` where it is set)."""
         if self.rollout_outcomes is not None:
             return self.rollout_outcomes
-        d, v = self.d, self.v
-        F = d.shape[-1]
-        past = d <= -_EVENTS.overshoot
-        # a stop is coming to rest after t0: a vehicle standing at t0 stops only where it stands still to
-        # the end of the horizon, or comes to rest again once it has moved
-        moving = v >= _EVENTS.stop_speed
-        moved = np.logical_or.accumulate(moving, axis=-1)
-        moved_before = np.concatenate([np.zeros_like(moved[..., :1]), moved[..., :-1]], axis=-1)
-        counts = moved_before | (np.asarray(self.v0) >= _EVENTS.stop_speed)[:, None, None]
-        counts[..., -1] = True
-        rest = (v < _EVENTS.stop_speed) & ~past & counts
-        first_past = np.where(past.any(-1), past.argmax(-1), F)
-        first_rest = np.where(rest.any(-1), rest.argmax(-1), F)
-        outcome = np.where(first_past < first_rest, 1, np.where(first_rest < first_past, 0, -1))
-        phase = self.tl_phase if self.tl_phase.ndim == 3 else np.broadcast_to(self.tl_phase[:, None, :], d.shape)
-        crossed = d <= 0.0
-        k = np.clip(np.where(crossed.any(-1), crossed.argmax(-1), F - 1), 0, F - 1)
+        outcome, crossed_at = dynamics.outcomes(self.d, self.v, np.asarray(self.v0)[:, None])
+        F = self.d.shape[-1]
+        phase = self.tl_phase if self.tl_phase.ndim == 3 else np.broadcast_to(self.tl_phase[:, None, :], self.d.shape)
+        k = np.minimum(crossed_at, F - 1)
         red = np.take_along_axis(phase, k[..., None], axis=-1)[..., 0] == int(Phase.R)
         return outcome, (outcome == 1) & red
 

@@ -35,9 +35,9 @@ from pyro.poutine.util import site_is_subsample
 from threadpoolctl import ThreadpoolController
 
 from tlprob.config import DEFAULT_GRID, TimeGrid
-from tlprob.data.events import EventSpec
 from tlprob.data.schema import Phase
 from tlprob.data.signals import SignalTimeline
+from tlprob.dynamics import BEHIND_LINE, OVERSHOOT, STOP_SPEED
 from tlprob.errors import DataError
 from tlprob.inference.calibration import Calibration
 from tlprob.inference.fast import compiled_rollout
@@ -47,7 +47,7 @@ from tlprob.inference.model import RolloutInputs, trajectory_model
 from tlprob.inference.request import ForecastRequest
 from tlprob.inference.signal_future import FALLBACKS, signal_future
 from tlprob.policy.decision import StopDecisionModel, deciding, request_features, yellow_remaining
-from tlprob.policy.features import BEHIND_LINE, VARIANTS, Variant
+from tlprob.policy.features import VARIANTS, Variant
 from tlprob.policy.modelfile import load_policy
 from tlprob.policy.ood import OODModel
 from tlprob.policy.ood import features as ood_features
@@ -563,16 +563,16 @@ HELD_AT = 1.0
 
 
 def held_line_shift(request: ForecastRequest, phase: np.ndarray) -> np.ndarray:
-    """(B,) m: for a vehicle at rest at t0 (below ``EventSpec.stop_speed``) less than ``EventSpec.overshoot``
-    past its stop line (``d <= 0``) while the signal over the first step is red or yellow, the shift that
-    puts it ``HELD_AT`` before the line; 0 for every other vehicle. Real drivers stop a little past the
-    line at red and wait there; to the policies a vehicle past the line has the signal behind it, so the
-    rollout moves it (its history and its front vehicle alike) to where they would hold it, and the
-    forecast moves it back. ``phase``: (B, F) or (P, B, F) codes."""
+    """(B,) m: for a vehicle at rest at t0 (below :data:`~tlprob.dynamics.STOP_SPEED`) less than
+    :data:`~tlprob.dynamics.OVERSHOOT` past its stop line (``d <= 0``) while the signal over the first
+    step is red or yellow, the shift that puts it ``HELD_AT`` before the line; 0 for every other
+    vehicle. Real drivers stop a little past the line at red and wait there; to the policies a vehicle
+    past the line has the signal behind it, so the rollout moves it (its history and its front vehicle
+    alike) to where they would hold it, and the forecast moves it back. ``phase``: (B, F) or (P, B, F)
+    codes."""
     d0, v0 = request.d_hist[:, -1], request.v_hist[:, -1]
     first = phase[..., 0] if phase.ndim == 2 else phase[0, :, 0]
-    spec = EventSpec()
-    held = (d0 <= BEHIND_LINE) & (d0 > -spec.overshoot) & (v0 < spec.stop_speed) & np.isin(first, [Phase.R, Phase.Y])
+    held = (d0 <= BEHIND_LINE) & (d0 > -OVERSHOOT) & (v0 < STOP_SPEED) & np.isin(first, [Phase.R, Phase.Y])
     return np.where(held, HELD_AT - d0, 0.0)
 
 

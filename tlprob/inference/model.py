@@ -3,7 +3,7 @@
 :func:`trajectory_model` is a Pyro model. At every step ``k`` the HV's action is a ``pyro.sample``
 site ``a_k`` drawn from the policy network (an MDN: the stochastic action prior; a deterministic
 policy: a point mass), the state advances by eq. 6-7 with the speed kept >= 0, the action
-bounded and no acceleration past the policy's fastest training speed (:func:`kinematics`), and,
+bounded and no acceleration past the policy's fastest training speed (:func:`tlprob.dynamics.kinematics`), and,
 when measurements are given, ``obs_k`` scores the new state under the tracker's
 measurement model. The front vehicle (FV) is either known over the horizon (teacher forcing) or
 rolled out alongside with its own policy (the paper uses f_d^NoFV), as sites ``fv_a_k``.
@@ -18,7 +18,6 @@ Shapes: B vehicles, P particles, H history samples, F steps; states inside are `
 
 from __future__ import annotations
 
-import math
 from contextlib import nullcontext
 from dataclasses import dataclass
 
@@ -28,37 +27,9 @@ import torch
 from pyro import poutine
 
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
-from tlprob.policy.features import Variant, dynamic_size, select_behind_line
+from tlprob.dynamics import advance, kinematics, select_behind_line
+from tlprob.policy.features import Variant, dynamic_size
 from tlprob.policy.networks import PolicyNet
-
-#: Physical bounds of an action, m/s²: emergency braking and the strongest acceleration.
-A_MIN, A_MAX = -9.0, 4.0
-
-
-def _advance(
-    d: torch.Tensor, v: torch.Tensor, a: torch.Tensor, dt: float, v_max: float = math.inf
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(d', v')`` of :func:`kinematics`, without the applied action (a rollout derives all of them at once)."""
-    v_next = torch.clamp(v + torch.clamp(a, A_MIN, A_MAX) * dt, min=0.0)
-    v_next = torch.minimum(v_next, torch.clamp(v, min=v_max))
-    return d - 0.5 * (v + v_next) * dt, v_next
-
-
-def kinematics(
-    d: torch.Tensor, v: torch.Tensor, a: torch.Tensor, dt: float, v_max: float = math.inf
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One step of the paper's eq. 6-7, with ``d`` the distance *to* the stop line (it decreases).
-
-    ``a`` is bounded to [A_MIN, A_MAX], the speed kept >= 0 and never raised past ``v_max`` (m/s; the
-    policy's :attr:`Normaliser.v_max <tlprob.policy.features.Normaliser>`, the fastest speed of its
-    training data: beyond it a policy extrapolates), while a vehicle already faster may keep its speed:
-    ``v' = min(max(0, v + a·dt), max(v, v_max))``, ``d' = d - (v + v')·dt/2``.
-
-    Returns:
-        ``(d', v', a_eff)`` with ``a_eff = (v' - v) / dt`` the action actually applied.
-    """
-    d_next, v_next = _advance(d, v, a, dt, v_max)
-    return d_next, v_next, (v_next - v) / dt
 
 
 def hv_context(net: PolicyNet, d, v, fv_present, fv_d, fv_v, tl_phase, tl_elapsed, tod):
@@ -222,11 +193,11 @@ def trajectory_model(
                 f_share = f_share + fv.project_context(f_dynamic, bias=False, weights=f_weights)
                 with poutine.mask(mask=inputs.fv_present):
                     fa = pyro.sample(f"fv_a_{k}", fv.distribution(fh, projected=f_share, weights=f_weights))
-                f_d, f_v = _advance(f_d, f_v, fa, dt, fv.normaliser.v_max)
+                f_d, f_v = advance(f_d, f_v, fa, dt, fv.normaliser.v_max)
                 fh, fhc = fv.step(torch.stack([f_d, f_v], -1), fhc, f_fused)
                 out["fv_d"].append(f_d)
                 out["fv_v"].append(f_v)
-            d, v = _advance(d, v, a, dt, hv.normaliser.v_max)
+            d, v = advance(d, v, a, dt, hv.normaliser.v_max)
             if observations is not None:
                 z = observations[..., k, :]  # a component not measured is NaN and does not count
                 seen = torch.isfinite(z).expand(shape + (2,))

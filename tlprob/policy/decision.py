@@ -33,8 +33,8 @@ from scipy.special import expit
 from tlprob.data.events import EventSpec
 from tlprob.data.io import atomic_write
 from tlprob.data.schema import Phase
+from tlprob.dynamics import A_REQ_CAP, accel_estimate, stop_line_need
 from tlprob.errors import DataError
-from tlprob.policy.features import A_REQ_CAP, stop_line_feature
 from tlprob.policy.modelfile import as_float, read_model_json, short_repr
 
 #: The decision model applies to vehicles at most this many seconds (d / v) from the line at t0, s.
@@ -60,12 +60,12 @@ def decision_features(d, v, accel, elapsed, remaining) -> np.ndarray:
 
     Args:
         d, v: (N,) distance to the stop line (m) and speed (m/s) at t0.
-        accel: (N,) mean acceleration over the last 0.4 s, m/s².
+        accel: (N,) mean acceleration over the last 0.4 s, m/s² (:func:`tlprob.dynamics.accel_estimate`).
         elapsed: (N,) time since yellow onset, s.
         remaining: (N,) time until the yellow ends (red onset), s; capped at ``REMAINING_CAP``.
     """
     d, v = np.asarray(d, float), np.asarray(v, float)
-    demand = A_REQ_CAP * stop_line_feature(torch.as_tensor(d), torch.as_tensor(v))[..., 0].numpy()
+    demand = A_REQ_CAP * stop_line_need(torch.as_tensor(d), torch.as_tensor(v)).numpy()
     return np.column_stack(
         [
             np.clip(d / np.maximum(v, 0.1), -TTS_CAP, TTS_CAP),
@@ -82,8 +82,7 @@ def request_features(
     d_hist: np.ndarray, v_hist: np.ndarray, dt: float, elapsed: np.ndarray, remaining: np.ndarray
 ) -> np.ndarray:
     """:func:`decision_features` from histories (B, H) on a grid of step ``dt`` s (the last sample is t0)."""
-    accel = (v_hist[:, -1] - v_hist[:, -3]) / (2 * dt)
-    return decision_features(d_hist[:, -1], v_hist[:, -1], accel, elapsed, remaining)
+    return decision_features(d_hist[:, -1], v_hist[:, -1], accel_estimate(v_hist, dt), elapsed, remaining)
 
 
 def yellow_remaining(phase: np.ndarray, elapsed: np.ndarray, dt: float) -> np.ndarray:

@@ -9,6 +9,7 @@ feature                      n   encoding
 front vehicle (FV)           3   present flag; standardised range and range rate, 0 when absent
 stop line (SL)               1   deceleration needed to stop at the line, v²/(2d), capped at
                                  ``A_REQ_CAP`` and divided by it; 0 behind the line
+                                 (:func:`tlprob.dynamics.stop_line_need`)
 traffic light (TL)           6   one-hot G/Y/R; standardised elapsed time (capped); no-data flag;
                                  behind-the-line flag
 time of day (TOD)            2   sin and cos of 2π·tod/24
@@ -38,6 +39,7 @@ import numpy as np
 import torch
 
 from tlprob.data.schema import Phase
+from tlprob.dynamics import select_behind_line, stop_line_need
 
 
 class Variant(StrEnum):
@@ -79,26 +81,6 @@ TL_FEATURES = 6
 #: A red light that began less than this long ago, s, still counts as a signal change
 #: (:meth:`Normaliser.signal_change`): the steps right after yellow, where stopping drivers finish braking.
 RED_ONSET_S = 5.0
-#: Distance to the stop line, m, at and below which a vehicle has crossed it (the signal is behind it).
-BEHIND_LINE = 0.0
-#: Deceleration needed to stop at the line, m/s², at which the stop-line feature saturates (above the
-#: emergency braking of 9 m/s²: a vehicle that needs more cannot stop).
-A_REQ_CAP = 10.0
-#: Distance below which the needed deceleration is taken at this distance, m (no division by ~0).
-D_FLOOR = 1e-3
-
-
-def stop_line_feature(d: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """The stop-line block ``(..., 1)``: ``min(v²/(2d), A_REQ_CAP) / A_REQ_CAP`` ahead of the line
-    (``d > BEHIND_LINE``, m; ``v`` m/s), 0 behind it."""
-    need = torch.clamp(v * v / (2 * torch.clamp(d, min=D_FLOOR)), max=A_REQ_CAP) / A_REQ_CAP
-    return torch.where(d > BEHIND_LINE, need, torch.zeros_like(need)).unsqueeze(-1)
-
-
-def select_behind_line(d: torch.Tensor, behind: torch.Tensor, ahead: torch.Tensor) -> torch.Tensor:
-    """Per vehicle, ``behind`` where it has crossed its stop line (``d <= BEHIND_LINE``, m) and ``ahead``
-    elsewhere; the two ``(..., C)`` alternatives broadcast against ``d``'s shape plus the feature dimension."""
-    return torch.where((d <= BEHIND_LINE).unsqueeze(-1), behind, ahead)
 
 
 def dynamic_size(variant: str) -> int:
@@ -115,7 +97,7 @@ def context_size(variant: str) -> int:
 class Normaliser:
     """Means and standard deviations of the raw inputs (SI units), fitted on training data, and
     ``v_max``, the fastest speed of that data (m/s): a rollout never accelerates a vehicle past it
-    (:func:`tlprob.inference.model.kinematics`), since a policy read beyond its data extrapolates its
+    (:func:`tlprob.dynamics.kinematics`), since a policy read beyond its data extrapolates its
     actions without bound. ``inf`` (a model file without it): no such bound.
     """
 
@@ -195,7 +177,7 @@ class Normaliser:
         """The blocks that change with the vehicles' states, ``(..., dynamic_size(variant))``: FV (where
         the variant has it) and SL."""
         return torch.cat(
-            [self.context_fv(variant, fv_present, fv_range, fv_range_rate), stop_line_feature(d, v)], dim=-1
+            [self.context_fv(variant, fv_present, fv_range, fv_range_rate), stop_line_need(d, v).unsqueeze(-1)], dim=-1
         )
 
     def context_fv(
