@@ -81,7 +81,7 @@ nav:
       - The embedded corpus: guide/corpus.md
       - Tracking: guide/tracking.md
       - Forecasting: guide/forecasting.md
-      - Conditioning on new measurements: guide/conditioning.md
+      - Conditioning, streaming and live: guide/conditioning.md
       - Evaluation and the report: guide/evaluation.md
       - Training the policies: guide/training.md
       - The dilemma-zone notebook: guide/notebook.md
@@ -99,6 +99,7 @@ nav:
       - Tracking: results/tracking.md
       - GPS bias: results/gps-bias.md
       - Pass/stop at yellow: results/passstop.md
+      - Pass/stop, streamed: results/streaming.md
       - Coverage, cross-fitted: results/coverage-crossfit.md
       - Calibrated forecasts: results/calibration.md
       - Another intersection's settings: results/shift.md

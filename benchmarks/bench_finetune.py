@@ -42,7 +42,7 @@ from tlprob.inference import TrainConfig, fit_decision, train_all
 from tlprob.policy import PolicyConfig, default_models_dir
 from tlprob.tracking import track
 
-MODELS = [PolicyConfig(variant="All", head=h) for h in ("det", "mdn")]
+MODELS = [PolicyConfig.shipped("All", h) for h in ("det", "mdn")]
 
 
 def first_minutes(corpus: Corpus, runs: list[int], minutes: float) -> Corpus:

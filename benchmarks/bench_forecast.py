@@ -3,11 +3,15 @@
 Run: ``.venv/bin/python benchmarks/bench_forecast.py``. Cases (the issue's targets in brackets):
 
 * 1000 particles x 25 steps (5 s) for one vehicle, mode probabilities included  [<= 30 ms]
-* the same for a driver deciding at yellow onset: the decision model mixes the modes of
-  ``Forecaster.DECISION_OVERSAMPLE`` x 1000 drawn particles                        [no target]
+* the same for a driver deciding at yellow onset, each particle drawing its intent  [<= 30 ms, <= 1.3x]
 * 1000 particles x 75 steps (15 s, GYR)                                           [<= 100 ms]
 * one deterministic 5 s forecast                                                  [<= 2 ms]
 * a batch of 1000 vehicles x 5 s deterministic                                    [<= 50 ms]
+* one step of the streaming particle filter, 1000 particles, the deciding driver  [<= 2 ms]
+* 40 filter steps in a row against 40 single steps (linear: nothing re-traced)    [<= 1x]
+* ``Forecaster.condition`` on 5, 10, 20 and 40 measured steps (200 particles)
+* one tick of the live API: the 16 vehicles nearest their line in a busy run of the
+  embedded corpus, 200 particles x 5 s each, their filters and trackers kept  [<= 100 ms]
 * the paper's way: a naive loop over particles, each step re-encoding the particle's last 2 s
   with the LSTM at batch size 1 (the paper reports 5-10 s for 1000 rollouts on a laptop).
 
@@ -31,7 +35,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tlprob.inference import Forecaster, ForecastRequest, kinematics
+import tlprob
+from tlprob.inference import Forecaster, ForecastRequest, LiveIntersection, ParticleFilter, kinematics
 
 
 def median_ms(fn, repeats: int) -> float:
@@ -73,6 +78,64 @@ def naive_paper_loop(net, request, particles: int, steps: int, dt: float) -> np.
     return out
 
 
+def filter_timings(f: Forecaster, request: ForecastRequest) -> dict:
+    """One filter step at 1000 particles (median), 40 steps in a row against 40 single steps, and
+    ``condition`` on 5-40 measured steps (200 particles)."""
+    dt = f.grid.dt
+    truth = np.stack([45.0 - 15.0 * dt * np.arange(1, 61), np.full(60, 15.0)], -1)  # keeps going
+    pf = ParticleFilter(f, n_particles=1000, seed=0)
+    pf.init(request)
+    singles = []
+    for k in range(40):
+        t = time.perf_counter()
+        pf.step(truth[None, k])
+        singles.append(time.perf_counter() - t)
+    pf = ParticleFilter(f, n_particles=1000, seed=0)
+    pf.init(request)
+    t = time.perf_counter()
+    for k in range(40):
+        pf.step(truth[None, k])
+    forty = time.perf_counter() - t
+    out = {
+        "filter_step_1000_particles_ms": float(np.median(singles[2:]) * 1000),
+        "filter_40_steps_ms": forty * 1000,
+        "filter_40_steps_over_40_single_steps": forty / (40 * float(np.median(singles[2:]))),
+    }
+    for n in (5, 10, 20, 40):
+        obs = np.full((1, 50, 2), np.nan)
+        obs[0, :n] = truth[:n]
+        out[f"condition_{n}_steps_200_particles_ms"] = median_ms(
+            lambda obs=obs: f.condition(request, obs, horizon=10.0, n_particles=200), 5
+        )
+    return out
+
+
+def live_tick_timings(f: Forecaster, vehicles: int = 16) -> dict:
+    """Ticks of the live API over the busiest run of the embedded corpus, kept to the ``vehicles`` nearest
+    their line: 2.5 s to fill their histories, then 10 ticks (0.1 s apart) timed."""
+    corpus = tlprob.default_corpus()
+    tracks = corpus.tracks[(corpus.tracks.d > 0) & (corpus.tracks.d < 150)]
+    run, busiest = tracks.groupby(["run_id", "time"]).size().idxmax()
+    at = tracks[(tracks.run_id == run) & np.isclose(tracks.time, busiest)].nsmallest(vehicles, "d")
+    kept = corpus.tracks[(corpus.tracks.run_id == run) & corpus.tracks.vehicle_id.isin(at.vehicle_id)].copy()
+    kept["fv_range"] = np.where(kept.fv_present, kept.fv_range, np.nan)
+    times = np.sort(kept.time.unique())
+    times = times[(times >= busiest - 2.5) & (times < busiest + 1.0 - 1e-9)]
+    live = LiveIntersection(f, n_particles=200, run_id=int(run))
+    timed = []
+    for t in times:
+        rows = kept[np.isclose(kept.time, t)][[*LiveIntersection.COLUMNS, "fv_range", "fv_range_rate"]]
+        started = time.perf_counter()
+        tick = live.tick(float(t), rows, corpus.signals)
+        if t >= busiest - 1e-9:
+            timed.append((time.perf_counter() - started) * 1000)
+    return {
+        "live_tick_16_vehicles_ms": float(np.median(timed)),
+        "live_tick_16_vehicles_max_ms": float(np.max(timed)),
+        "live_tick_vehicles_ready": int(tick.vehicles.ready.sum()),
+    }
+
+
 def main() -> None:
     torch.set_num_threads(1)
     f = Forecaster()
@@ -111,6 +174,11 @@ def main() -> None:
         "deterministic_1000_x_5s_ms": median_ms(lambda: f.most_probable(many), 20),
         "deterministic_1000_x_5s_pyro_model_ms": median_ms(lambda: f.most_probable(many, compiled=False), 20),
     }
+    results["deciding_over_green"] = (
+        results["particles_1000_x_5s_deciding_at_yellow_ms"] / results["particles_1000_x_5s_with_modes_ms"]
+    )
+    results |= filter_timings(f, deciding)
+    results |= live_tick_timings(f)
     mdn = f._net("mdn", "All")
     started = time.perf_counter()
     naive_paper_loop(mdn, one, 1000, 25, dt)
@@ -127,6 +195,11 @@ def main() -> None:
         "blas_threads": os.environ["OPENBLAS_NUM_THREADS"],
         "targets_ms": {
             "particles_1000_x_5s_with_modes_ms": 30,
+            "particles_1000_x_5s_deciding_at_yellow_ms": 30,
+            "deciding_over_green": 1.3,
+            "filter_step_1000_particles_ms": 2,
+            "filter_40_steps_over_40_single_steps": 1.0,
+            "live_tick_16_vehicles_ms": 100,
             "particles_1000_x_15s_ms": 100,
             "deterministic_1_x_5s_ms": 2,
             "deterministic_1000_x_5s_ms": 50,

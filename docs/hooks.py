@@ -49,6 +49,11 @@ RESULT_PAGES: tuple[tuple[str, tuple[str, ...], str], ...] = (
     ("results/tracking.md", ("tracking",), "python benchmarks/bench_tracking.py"),
     ("results/gps-bias.md", ("gps_bias",), "python benchmarks/bench_gps_bias.py"),
     ("results/passstop.md", ("passstop",), "python benchmarks/bench_passstop.py"),
+    (
+        "results/streaming.md",
+        ("streaming",),
+        "python benchmarks/bench_streaming.py --before <models of 164b11c>",
+    ),
     ("results/coverage-crossfit.md", ("coverage_crossfit",), "python benchmarks/bench_coverage_crossfit.py"),
     ("results/speed-bound.md", ("speed_bound",), "python benchmarks/bench_speed_bound.py"),
     ("results/data.md", ("data",), "python benchmarks/bench_data.py"),
@@ -158,7 +163,7 @@ def code_facts() -> Data:
 
 def const(name: str):
     """A module-level constant of tlprob's source, read without importing it: ``const("tlprob.dynamics.A_MIN")``,
-    or a class attribute: ``const("tlprob.inference.forecaster.Forecaster.DECISION_OVERSAMPLE")``.
+    or a class attribute: ``const("tlprob.inference.live.LiveIntersection.COLUMNS")``.
     A dataclass field's default reads the same way (``const("tlprob.policy.networks.PolicyConfig.components")``)."""
     import ast
 

@@ -143,7 +143,7 @@ def test_platt_scaling_moves_the_decision_models_p_stop(corpus, tmp_path):
     p = fc.meta["decision"]["p_stop"][0]
     assert 0 < raw < p < 1
     assert p == pytest.approx(1 / (1 + np.exp(-(np.log(raw / (1 - raw)) + 2.0))), rel=1e-6)
-    assert fc.modes()["p_stop_bound"].iloc[0] == pytest.approx(p, abs=0.01)
+    assert fc.modes()["p_stop_intent"].iloc[0] == pytest.approx(p, abs=0.06)  # 400 draws of the prior
 
 
 def test_tlprob_calibrate_writes_models_that_forecast_calibrated(calibrated_models, corpus, capsys):

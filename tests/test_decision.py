@@ -164,18 +164,20 @@ def test_a_deciding_driver_stops_with_the_decision_models_probability():
     p = decision["p_stop"][0]
     assert 0.1 < p < 0.9
     modes = result.modes().iloc[0]
-    # stop-bound particles (not past the line 8 s later) carry P(stop): systematic resampling leaves the
-    # share within a particle of it
-    assert modes.p_stop_bound == pytest.approx(p, abs=1.5e-3) and modes.p_stop > p - 0.05
-    assert modes.p_stop_bound == pytest.approx(1 - modes.p_pass)
-    assert modes.p_stop_rollout == pytest.approx(decision["p_stop_rollout"][0])
+    # each particle drew its intent from P(stop) once (1000 draws: within 4 standard deviations) ...
+    assert modes.p_stop_intent == pytest.approx(p, abs=4 * np.sqrt(p * (1 - p) / 1000))
+    assert modes.p_stop_intent == pytest.approx(decision["p_stop_intent"][0])
+    # ... and keeps it: the particles that intend to stop stop, the others pass
+    outcome, red = result.outcomes()
+    stop_intent = result.intent[0] == 1
+    assert (outcome[0][stop_intent] != 1).mean() >= 0.85 and (outcome[0][~stop_intent] == 1).mean() >= 0.7
+    assert modes.p_stop_bound == pytest.approx(p, abs=0.08) and modes.p_stop_bound == pytest.approx(1 - modes.p_pass)
     again = forecaster.forecast(yellow, horizon=8.0, n_particles=1000, seed=0)
     np.testing.assert_array_equal(again.d, result.d)  # same seed, same particles
-    # the rollout's own mode shares without the decision model
-    alone = Forecaster(decision=False).forecast(yellow, horizon=8.0, n_particles=4000, seed=0)
-    assert "decision" not in alone.meta and alone.modes().iloc[0].p_stop == pytest.approx(
-        modes.p_stop_rollout, abs=0.02
-    )
+    np.testing.assert_array_equal(again.intent, result.intent)
+    # without the decision model: no intent, the policy's own step-by-step choice
+    alone = Forecaster(decision=False).forecast(yellow, horizon=8.0, n_particles=1000, seed=0)
+    assert "decision" not in alone.meta and alone.intent is None and alone.modes().p_stop_intent.isna().all()
 
 
 def test_drivers_not_deciding_and_variants_blind_to_the_signal_are_left_to_the_rollout():
@@ -187,7 +189,7 @@ def test_drivers_not_deciding_and_variants_blind_to_the_signal_are_left_to_the_r
     np.testing.assert_array_equal(a.d, b.d)
     assert "decision" not in a.meta
     modes = a.modes()
-    assert not modes.decision_applied.any() and (modes.p_stop_rollout == modes.p_stop_bound).all()
+    assert not modes.decision_applied.any() and modes.p_stop_intent.isna().all() and a.intent is None
     yellow = _request(45.0, 15.0, [(Y, 0, 0.0), (R, 18, 0.0)], F=25)
     assert "decision" not in Forecaster(variant="NoTL").forecast(yellow, n_particles=100, seed=0).meta
     assert "decision" in Forecaster(variant="NoFV").forecast(yellow, n_particles=100, seed=0).meta

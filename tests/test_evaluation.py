@@ -314,7 +314,7 @@ def test_evaluation_with_an_independent_calibration_corpus_scores_its_test_split
     assert {"val", "test", "calibration train", "calibration test"} <= set(ps["split"])
     forecast = ps["split"] != "train"
     assert ps.loc[forecast, "p_model"].between(0, 1).all() and ps.loc[~forecast, "p_model"].isna().all()
-    assert ps.loc[forecast, "p_rollout"].between(0, 1).all()
+    assert ps.loc[forecast & ps["decision_applied"], "p_intent"].between(0, 1).all()
     # the 8 short runs give the calibration corpus's training split too few yellow onsets to fit Platt
     # scaling on: it is refused, said so, and nothing is recalibrated
     counts = passstop_counts(ps, "calibration test")

@@ -93,6 +93,34 @@ def test_compiled_particles_are_the_pyro_models_for_the_same_seed(case):
     assert not torch.allclose(other["d"], fast["d"])
 
 
+def test_compiled_particles_draw_the_pyro_models_intents():
+    """Drivers deciding at t0 (a finite prior P(stop)) draw an intent per particle, the others none: the
+    kernel draws the same intents as the model, in its order, and gives the same particles."""
+    hv, fv = _intent_net(), _net("NoFV", head="mdn", seed=1)
+    inputs = _inputs(x0_cov=True)
+    inputs.p_stop = torch.tensor([0.3, float("nan"), 0.9, float("nan"), 0.5])
+    ref, fast = _both(hv, fv, inputs, particles=200)
+    _assert_same(ref, fast)
+    intent = fast["intent"]
+    assert intent.shape == (200, 5) and (intent[:, [1, 3]] == 0).all()
+    share = (intent[:, [0, 2, 4]] == 1).float().mean(0)
+    torch.testing.assert_close(share, torch.tensor([0.3, 0.9, 0.5]), atol=0.12, rtol=0)
+    no_prior = _inputs(x0_cov=True)
+    assert "intent" not in _both(hv, fv, no_prior, particles=8)[1]
+
+
+def _intent_net(seed=0):
+    """An MDN of variant All with the intent input, its intent column made strong enough to matter."""
+    from tests.test_policy import NORM
+    from tlprob.policy.networks import PolicyConfig, PolicyNet
+
+    torch.manual_seed(seed)
+    net = PolicyNet(PolicyConfig.shipped("All", "mdn"), NORM)
+    with torch.no_grad():
+        net.mlp[0].weight[:, -1] = 2.0 * torch.randn(net.config.mlp_hidden)
+    return net
+
+
 def test_the_front_vehicles_length_sets_the_range_the_policy_sees():
     """A front vehicle L long whose front bumper is at fv_d is, to the HV, the nominal vehicle at
     fv_d + L - 4.5: with the FV's states known, the same HV forecast; rolled out, the compiled kernel

@@ -149,9 +149,10 @@ def test_threads_forecasting_at_once_get_the_serial_particles(forecaster):
 
 
 @pytest.mark.parametrize("front_vehicle", [False, True])
-def test_only_the_deciding_driver_draws_extra_particles(forecaster, front_vehicle):
+def test_only_the_deciding_driver_draws_an_intent(forecaster, front_vehicle):
     """A batch with one driver at yellow onset and one at green (the latter behind a front vehicle or not):
-    each gets the particles it gets alone."""
+    the one at yellow draws a pass/stop intent per particle, the other none, and the batch is drawn as
+    many particles as it asks for."""
     at_yellow = _cruising(d0=45.0, v0=15.0)
     at_green = _cruising(d0=80.0, v0=12.0)
     yellow = (
@@ -174,15 +175,14 @@ def test_only_the_deciding_driver_draws_extra_particles(forecaster, front_vehicl
         **fv,
     )
     both = forecaster.forecast(batch, horizon=8.0, n_particles=200, seed=4)
-    for b in (0, 1):
-        alone = forecaster.forecast(batch.take([b]), horizon=8.0, n_particles=200, seed=4)
-        np.testing.assert_array_equal(both.d[b], alone.d[0])
+    assert both.d.shape == (2, 200, 40) and both.intent.shape == (2, 200)
     if front_vehicle:
         assert np.isfinite(both.fv_d[0]).all() and np.isnan(both.fv_d[1]).all()
     decision = both.meta["decision"]
     assert decision["applied"] == [False, True] and decision["p_stop"][0] is None and 0 < decision["p_stop"][1] < 1
     modes = both.modes()
-    assert modes.p_stop_bound.iloc[0] == modes.p_stop_rollout.iloc[0]
+    assert np.isnan(modes.p_stop_intent.iloc[0]) and 0 < modes.p_stop_intent.iloc[1] < 1
+    assert (both.intent[0] == 0).all() and set(np.unique(both.intent[1])) <= {-1, 1}
 
 
 def test_a_timeline_of_millisecond_phases_asked_past_its_end_is_quick(forecaster):

@@ -183,6 +183,9 @@ POLICY_CASES = {
     "scale_floor_nan": config("config", "scale_floor", raw="NaN"),
     "scale_floor_huge": config("config", "scale_floor", value=1e308),
     "scale_floor_string": config("config", "scale_floor", value="0.05"),
+    "intent_string": config("config", "intent", value="yes"),
+    "intent_int": config("config", "intent", value=1),
+    "intent_for_a_policy_blind_to_the_signal": config("config", "variant", value="NoTL"),
     "dt_zero": config("dt", value=0.0),
     "dt_negative": config("dt", value=-0.2),
     "dt_nan": config("dt", raw="NaN"),
@@ -357,6 +360,20 @@ def test_a_decision_model_at_the_bounds_gives_finite_probabilities(models):
     assert np.isfinite(StopDecisionModel.load(models).predict(X)).all()
 
 
+def test_a_version_4_file_is_a_policy_without_the_intent_input(models):
+    """Files written before the intent input (format 4, no ``intent`` in the config) still load; a version-4
+    file that names ``intent`` does not."""
+    stem = models / "mdn_NoTL"
+    body = json.loads(stem.with_suffix(".json").read_text())
+    old = body | {"format_version": 4, "config": {k: v for k, v in body["config"].items() if k != "intent"}}
+    stem.with_suffix(".json").write_text(json.dumps(old))
+    net, meta = load_policy(stem)
+    assert meta["format_version"] == 4 and net.config.intent is False
+    stem.with_suffix(".json").write_text(json.dumps(old | {"format_version": 3}))
+    with pytest.raises(DataError, match="format version 3 is not one of"):
+        load_policy(stem)
+
+
 def test_every_config_field_is_checked():
     """The checks of :mod:`tlprob.policy.modelfile` name each field; a new field needs a check too."""
     assert {f.name for f in fields(PolicyConfig)} == {
@@ -366,6 +383,7 @@ def test_every_config_field_is_checked():
         "lstm_hidden",
         "mlp_hidden",
         "scale_floor",
+        "intent",
     }
     assert all(f.name == "v_max" or f.name.endswith(("_mean", "_std")) for f in fields(Normaliser))
 

@@ -43,7 +43,7 @@ def forecast(forecaster, request_, corpus):
 
 
 def test_forecasts_name_their_trips_and_origins(forecaster, forecast, request_, corpus):
-    assert forecast.meta["decision"]["applied"] == [False, True]  # so the two were rolled out apart
+    assert forecast.meta["decision"]["applied"] == [False, True]  # only the second draws an intent
     np.testing.assert_array_equal(forecast.vehicle, TRIPS)
     np.testing.assert_array_equal(forecast.t0, request_.t0)
     assert forecast.t0[1] == 633.0
@@ -84,6 +84,12 @@ def test_dataset_says_what_it_forecasts(forecast):
     flags = dict(zip(ds.outcome.attrs["flag_meanings"].split(), ds.outcome.attrs["flag_values"].tolist()))
     assert flags == {"undecided": -1, "stop": 0, "pass": 1}
     np.testing.assert_array_equal(ds.outcome, forecast.outcomes()[0])
+    np.testing.assert_array_equal(ds.intent, forecast.intent)
+    assert dict(zip(ds.intent.attrs["flag_meanings"].split(), ds.intent.attrs["flag_values"].tolist())) == {
+        "stop": 1,
+        "go": -1,
+        "none": 0,
+    }
     np.testing.assert_allclose((ds.outcome == flags["pass"]).mean("particle"), ds.p_pass)
     phases = dict(zip(ds.tl_phase.attrs["flag_meanings"].split(), ds.tl_phase.attrs["flag_values"].tolist()))
     assert phases == {p.name: int(p) for p in Phase}

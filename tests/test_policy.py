@@ -53,6 +53,7 @@ def _batch(B=6, H=10, F=12, seed=0):
         torch.randint(0, 4, (B, F), generator=g),
         30 * torch.rand(B, F, generator=g),
         24 * torch.rand(B, generator=g),
+        torch.randint(-1, 2, (B,), generator=g).float(),
     )
 
 

@@ -3,7 +3,8 @@
 Implements Oh & Peng, "Impact of Traffic Lights on Trajectory Forecasting of Human-driven Vehicles
 Near Signalized Intersections", on top of a SUMO corpus, Kalman tracking and Pyro policy models.
 
-The quick start lives here (loaders, the embedded corpus, tracking, :class:`Forecaster`); each
+The quick start lives here (loaders, the embedded corpus, tracking, :class:`Forecaster`, the streaming
+:class:`ParticleFilter` and :class:`LiveIntersection`); each
 subpackage's face holds the rest of its user-facing names: :mod:`tlprob.data` (schema, loaders,
 windows, events), :mod:`tlprob.tracking`, :mod:`tlprob.policy`, :mod:`tlprob.inference`
 (forecasting, training, scoring), :mod:`tlprob.evaluation` (metrics, baselines, calibration, the
@@ -35,6 +36,8 @@ _EXPORTS = {
     "Forecast": "tlprob.inference",
     "ForecastRequest": "tlprob.inference",
     "Forecaster": "tlprob.inference",
+    "LiveIntersection": "tlprob.inference",
+    "ParticleFilter": "tlprob.inference",
 }
 
 
@@ -76,7 +79,9 @@ __all__ = [
     "Forecast",
     "ForecastRequest",
     "Forecaster",
+    "LiveIntersection",
     "OnlineTracker",
+    "ParticleFilter",
     "Phase",
     "SignalTimeline",
     "TimeGrid",

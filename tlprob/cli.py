@@ -104,7 +104,7 @@ def _train(args: argparse.Namespace) -> int:
     from tlprob.policy.networks import PolicyConfig
     from tlprob.tracking import track
 
-    configs = [PolicyConfig(variant=v, head=h) for h in args.heads for v in args.variants]
+    configs = [PolicyConfig.shipped(v, h) for h in args.heads for v in args.variants]
     settings = {"seed": args.seed, "max_train": args.max_train, "signal_weight": args.signal_weight}
     if args.epochs is not None:
         settings["epochs"] = args.epochs

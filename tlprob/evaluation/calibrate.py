@@ -2,11 +2,11 @@
 
 For each MDN variant, particle forecasts of the corpus's windows (the causal histories of
 :func:`~tlprob.evaluation.ablation.submit_evaluation_sets`, up to ``prob_windows`` per scenario) give
-the spread factors and conformal margins per horizon step (:func:`fit_recalibrators`: the 5 s
-scenarios pooled for the first 5 s, GYR's 15 s windows beyond), and the forecasts of the corpus's
-yellow-onset events give the Platt scaling of the decision model's P(stop), fitted on the events where
-it weighted the modes. The result, one :class:`~tlprob.inference.calibration.Calibration` per variant,
-is written beside a copy of the models.
+the spread factors and conformal margins per horizon step (:func:`fit_recalibrators`: the 5 s scenarios
+pooled for the first 5 s, GYR's 15 s windows beyond), and the forecasts of the corpus's yellow-onset events
+give the Platt scaling of the decision model's P(stop), fitted on the share of stop intents of the events
+where it drew them. The result, one :class:`~tlprob.inference.calibration.Calibration` per variant, is
+written beside a copy of the models.
 """
 
 from __future__ import annotations
@@ -100,9 +100,11 @@ def fit_calibration(
         for variant in variants
     }
     events = _event_table(passstop, runner)
-    fit_on = events[events["decision_applied"].to_numpy(bool) & events["p_model"].notna().to_numpy()]
+    # Platt scaling maps the intent prior to the observed stops: it is fitted on the share of stop intents
+    # (the prior, drawn), as the forecaster applies it to the prior before the draw
+    fit_on = events[events["decision_applied"].to_numpy(bool) & events["p_intent"].notna().to_numpy()]
     try:
-        platt, refused = fit_platt(fit_on["p_model"].to_numpy(), fit_on["stop"].to_numpy(), source or "corpus"), None
+        platt, refused = fit_platt(fit_on["p_intent"].to_numpy(), fit_on["stop"].to_numpy(), source or "corpus"), None
     except DataError as exc:
         platt, refused = None, str(exc)
     fitted_on = {

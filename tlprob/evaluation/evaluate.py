@@ -588,13 +588,13 @@ def _event_table(submitted: tuple, runner: Runner) -> pd.DataFrame:
     rows = []
     for name, (ev, _) in scored.items():
         if name not in pending:
-            rows.append(ev.assign(p_model=np.nan, p_rollout=np.nan, decision_applied=False))
+            rows.append(ev.assign(p_model=np.nan, p_intent=np.nan, decision_applied=False))
             continue
         m = pd.concat([next(modes) for _ in pending[name][0]], ignore_index=True)
         rows.append(
             ev.assign(
                 p_model=m["p_stop_bound"].to_numpy(),
-                p_rollout=m["p_stop_rollout"].to_numpy(),
+                p_intent=m["p_stop_intent"].to_numpy(),
                 decision_applied=m["decision_applied"].to_numpy(bool),
             )
         )
@@ -618,13 +618,14 @@ def event_probabilities(
     the measurements up to then), with the signal over ``passstop_horizon`` seconds read from the corpus's
     timeline; P(stop) is the share of particles that have not passed the line by then
     (:meth:`tlprob.inference.forecast.Forecast.stop_bound`; any driver within ``max_tts`` of the line who
-    goes has passed it by then), after the forecaster's decision model mixed the modes; ``p_rollout`` is
-    the rollout's own share before it. Only the history needs to be recorded: an event's outcome is known
-    once the vehicle has stopped or passed, however soon its record ends after that. The events left out
-    are counted per split and reason (:data:`DROP_REASONS`) in ``attrs["dropped"]``. The histories are
-    tracked in chunks (:func:`~tlprob.inference.history.submit_requests`) and the events forecast
-    :data:`PARTICLE_CHUNK` at a time (seed ``config.seed`` plus the chunk's first event), each from its
-    tracked chunk, on ``runner`` (default: serially, no progress bar).
+    goes has passed it by then), with the particles' intents drawn from the forecaster's decision model;
+    ``p_intent`` is the share of particles that intend to stop (NaN where no intent was drawn). Only the
+    history needs to be recorded: an event's outcome is known once the vehicle has stopped or passed,
+    however soon its record ends after that. The events left out are counted per split and reason
+    (:data:`DROP_REASONS`) in ``attrs["dropped"]``. The histories are tracked in chunks
+    (:func:`~tlprob.inference.history.submit_requests`) and the events forecast :data:`PARTICLE_CHUNK` at a
+    time (seed ``config.seed`` plus the chunk's first event), each from its tracked chunk, on ``runner``
+    (default: serially, no progress bar).
     """
     runner = runner or Runner(progress=False)
     return _event_table(_submit_events(corpus, short, forecaster, config, forecast_splits, runner), runner)
@@ -713,7 +714,7 @@ def finish_pass_stop(submitted: tuple, runner: Runner | None = None) -> pd.DataF
     table["p_model_recalibrated"] = np.where(table["p_model"].isna(), np.nan, recalibrated)
     if models_calibration is None:
         table["p_model_calibrated"] = np.nan
-    else:  # as the forecaster applies it: to the decision model's P(stop), where that weighted the modes
+    else:  # as the forecaster applies it: to the decision model's P(stop), where it drew the intents
         p = table["p_model"].to_numpy(float)
         calibrated = np.where(table["decision_applied"].to_numpy(bool), models_calibration.p_stop(p), p)
         table["p_model_calibrated"] = np.where(np.isfinite(p), calibrated, np.nan)
@@ -764,7 +765,7 @@ def format_passstop_counts(counts: dict) -> str:
 
 #: The P(stop) columns of the pass/stop table and their labels in the scores.
 PASSSTOP_COLUMNS = {
-    "p_rollout": "MDN rollout alone",
+    "p_intent": "MDN forecast, stop intents",
     "p_model": "MDN forecast",
     "p_model_calibrated": "MDN forecast, calibrated (the models' own)",
     "p_model_recalibrated": "MDN forecast, recalibrated",

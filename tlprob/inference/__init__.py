@@ -6,6 +6,9 @@
   :func:`requests_in_chunks` the same in chunks on a :class:`tlprob.distributed.Runner`.
 * :func:`forecast_batch`: a requests table (:func:`requests_frame`, :func:`request_from_frame`) in,
   partitioned parquet of quantiles and mode probabilities out.
+* :class:`ParticleFilter`: the streaming filter (``init``/``step``/``forecast``/``p_stop``) over the
+  model, :func:`forecast_many` many filters' forecasts in one pass; :class:`LiveIntersection`: per-tick
+  forecasts and P(stop) of every vehicle at an intersection.
 * :func:`trajectory_model`: the Pyro model itself; :class:`RolloutInputs` its inputs and
   :func:`kinematics` its eq. 6-7 step (m, m/s, m/s²).
 * :class:`SignalFuture` / :func:`signal_future`: the signal over the horizon, from the SPaT timeline or
@@ -27,19 +30,25 @@ from tlprob.inference.batch import (
 from tlprob.inference.forecast import Forecast
 from tlprob.inference.forecaster import MAX_PARTICLES, Forecaster
 from tlprob.inference.history import requests_from_tracks, requests_in_chunks
+from tlprob.inference.live import LiveIntersection, LiveTick
 from tlprob.inference.model import RolloutInputs, trajectory_model
 from tlprob.inference.request import ForecastRequest
 from tlprob.inference.scoring import dilemma_mixtures, one_step_scores, one_step_table, scenario_windows
 from tlprob.inference.signal_future import FALLBACKS, SignalFuture, signal_future
+from tlprob.inference.smc import FilterCollapse, ParticleFilter, forecast_many
 from tlprob.inference.train import TrainConfig, fit_decision, fit_ood, train_all
 
 __all__ = [
     "BatchResult",
     "FALLBACKS",
+    "FilterCollapse",
     "Forecast",
     "ForecastRequest",
     "Forecaster",
+    "LiveIntersection",
+    "LiveTick",
     "MAX_PARTICLES",
+    "ParticleFilter",
     "RolloutInputs",
     "SignalFuture",
     "TrainConfig",
@@ -47,6 +56,7 @@ __all__ = [
     "fit_decision",
     "fit_ood",
     "forecast_batch",
+    "forecast_many",
     "kinematics",
     "one_step_scores",
     "one_step_table",

@@ -26,9 +26,9 @@ from numba.core import event as numba_event
 
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
 from tlprob.dynamics import advance_nb, behind_line_nb, stop_line_need_nb
-from tlprob.inference.model import RolloutInputs, lstm_start, rollout_plates, start_state, static_shares
+from tlprob.inference.model import RolloutInputs, draw_intent, lstm_start, rollout_plates, start_state, static_shares
 from tlprob.policy.distributions import GaussianMixture
-from tlprob.policy.features import Variant, dynamic_size
+from tlprob.policy.features import Variant, context_size, dynamic_size
 from tlprob.policy.networks import PolicyNet
 
 #: The start of the sha256 of ``tlprob/dynamics.py``, whose numba forms the kernels here inline. numba keys
@@ -128,9 +128,9 @@ def pack(net: PolicyNet, fused=None) -> tuple:
     blocks are doubled), the first layer's matrix split into its state and recurrent columns; head:
     the first layer's LSTM and dynamic-context (FV, SL) columns (the TL and TOD columns enter as
     projections made once per forecast), then the second and last layers with the action
-    de-standardisation folded in (:meth:`PolicyNet.head_weights`). Last, the MDN's
-    ``(scale floor, a_std)``. ``fused``: the net's ``fused_lstm(raw_state=True)`` when the caller has it
-    already.
+    de-standardisation folded in (:meth:`PolicyNet.head_weights`). Then the MDN's
+    ``(scale floor, a_std)``, and last the intent input's column (empty for a net without it).
+    ``fused``: the net's ``fused_lstm(raw_state=True)`` when the caller has it already.
     """
     f32 = lambda t: np.ascontiguousarray(t.detach().numpy(), dtype=np.float32)
     (w0, b0), (w1, b1) = fused or net.fused_lstm(raw_state=True)
@@ -138,6 +138,8 @@ def pack(net: PolicyNet, fused=None) -> tuple:
     (l1, _), (l2, c2), (l3, c3) = net.head_weights()
     n_dyn = dynamic_size(net.config.variant)
     scale = np.array([net.config.scale_floor, net.normaliser.a_std], np.float32)
+    start = H + context_size(net.config.variant)
+    intent = f32(l1[:, start]) if net.config.intent else np.zeros(0, np.float32)
     return (
         f32(w0[:2].T),
         f32(w0[2:].T),
@@ -151,6 +153,7 @@ def pack(net: PolicyNet, fused=None) -> tuple:
         f32(l3),
         f32(c3),
         scale,
+        intent,
     )
 
 
@@ -254,6 +257,16 @@ def _silu_add(z, add):
 
 
 @_jit
+def _add_intent_share(share, col, intent):
+    """In place: ``share`` (M, N) plus the intent input ``intent`` (N,) times its column ``col`` (M,)."""
+    M, N = share.shape
+    for m in range(M):
+        w = col[m]
+        for n in range(N):
+            share[m, n] += intent[n] * w
+
+
+@_jit
 def _head(net, h2, share):
     """The MLP head's outputs (n_out, N) in SI units from the top LSTM output and the context's share."""
     l1h, l2, c2, l3, c3 = net[5], net[7], net[8], net[9], net[10]
@@ -268,26 +281,97 @@ def _head(net, h2, share):
     return out
 
 
+@_inline
+def _softplus(raw):
+    return raw if raw > 20.0 else np.log1p(np.exp(raw))  # torch's threshold
+
+
+@_inline
+def _prior_draw(out, n, log_neg_log_u, eps, scale):
+    """Particle ``n``'s draw from the MDN's mixture: the component by Gumbel-max on the logits
+    (``log_neg_log_u`` = log(-log u), (K,)), then ``loc + scale·eps`` of that component,
+    ``scale = floor + a_std·softplus(raw)`` (``scale`` holds floor, a_std)."""
+    K = out.shape[0] // 3
+    best = 0
+    top = out[0, n] - log_neg_log_u[0]
+    for j in range(1, K):
+        score = out[j, n] - log_neg_log_u[j]
+        if score > top:
+            best, top = j, score
+    return out[K + best, n] + (scale[0] + scale[1] * _softplus(out[2 * K + best, n])) * eps
+
+
 @_jit
 def _action(out, log_neg_log_u, eps, scale, a):
-    """Into ``a`` (N,): the deterministic head's action, or the MDN's draw: the component by Gumbel-max
-    on the logits (``log_neg_log_u`` = log(-log u), (N, K)), then ``loc + scale·eps`` of that component,
-    ``scale = floor + a_std·softplus(raw)`` (``scale`` holds floor, a_std)."""
+    """Into ``a`` (N,): the deterministic head's action, or the MDN's draw (:func:`_prior_draw`)."""
     n_out, N = out.shape
     if n_out == 1:
         a[:] = out[0]
         return
-    K = n_out // 3
     for n in range(N):
-        best = 0
-        top = out[0, n] - log_neg_log_u[n, 0]
+        a[n] = _prior_draw(out, n, log_neg_log_u[n], eps[n], scale)
+
+
+_LOG_2PI = np.log(2.0 * np.pi)
+
+
+@_jit
+def _adapted_action(out, log_neg_log_u, eps, scale, d, v, dt, z, sigma, a, loglik):
+    """Into ``a`` (N,): the MDN's action drawn from its posterior given ``z`` (B, 2), the measured
+    ``[d, v]`` after the step (the fully adapted proposal: per mixture component, the Gaussian action
+    ``a`` and the Gaussian measurement, of sigmas ``sigma``, of ``d' = d - v·dt - a·dt²/2`` and
+    ``v' = v + a·dt``, eq. 6-7 without their bounds), and added to ``loglik`` (N,) the log predictive
+    density of ``z``, the particle's incremental weight. A component of ``z`` that is NaN is not
+    measured; where neither is, the prior draw (:func:`_prior_draw`) and nothing added."""
+    n_out, N = out.shape
+    K = n_out // 3
+    B = z.shape[0]
+    bd, bv = -0.5 * dt * dt, dt
+    sd2, sv2 = sigma[0] * sigma[0], sigma[1] * sigma[1]
+    for n in range(N):
+        zd, zv = z[n % B, 0], z[n % B, 1]
+        has_d, has_v = not np.isnan(zd), not np.isnan(zv)
+        if not (has_d or has_v):
+            a[n] = _prior_draw(out, n, log_neg_log_u[n], eps[n], scale)
+            continue
+        top_logit = out[0, n]
         for j in range(1, K):
-            score = out[j, n] - log_neg_log_u[n, j]
+            top_logit = max(top_logit, out[j, n])
+        norm = 0.0
+        for j in range(K):
+            norm += np.exp(out[j, n] - top_logit)
+        log_norm = top_logit + np.log(norm)
+        cd, cv = d[n] - v[n] * dt, v[n]
+        total, top, m_best, sd_best = -np.inf, -np.inf, 0.0, 0.0
+        for j in range(K):
+            mu = float(out[K + j, n])
+            s = scale[0] + scale[1] * _softplus(out[2 * K + j, n])
+            s2 = float(s) * float(s)
+            rd, rv = zd - cd - bd * mu, zv - cv - bv * mu
+            precision, shift = 1.0 / s2, mu / s2
+            if has_d and has_v:
+                sdd, svv, sdv = s2 * bd * bd + sd2, s2 * bv * bv + sv2, s2 * bd * bv
+                det = sdd * svv - sdv * sdv
+                log_pred = -0.5 * ((svv * rd * rd - 2.0 * sdv * rd * rv + sdd * rv * rv) / det + np.log(det)) - _LOG_2PI
+                precision += bd * bd / sd2 + bv * bv / sv2
+                shift += bd * (zd - cd) / sd2 + bv * (zv - cv) / sv2
+            elif has_d:
+                var = s2 * bd * bd + sd2
+                log_pred = -0.5 * (rd * rd / var + np.log(var) + _LOG_2PI)
+                precision += bd * bd / sd2
+                shift += bd * (zd - cd) / sd2
+            else:
+                var = s2 * bv * bv + sv2
+                log_pred = -0.5 * (rv * rv / var + np.log(var) + _LOG_2PI)
+                precision += bv * bv / sv2
+                shift += bv * (zv - cv) / sv2
+            lw = out[j, n] - log_norm + log_pred
+            total = lw if total == -np.inf else max(total, lw) + np.log1p(np.exp(-abs(total - lw)))
+            score = lw - log_neg_log_u[n, j]
             if score > top:
-                best, top = j, score
-        raw = out[2 * K + best, n]
-        softplus = raw if raw > 20.0 else np.log1p(np.exp(raw))  # torch's threshold
-        a[n] = out[K + best, n] + (scale[0] + scale[1] * softplus) * eps[n]
+                top, m_best, sd_best = score, shift / precision, 1.0 / np.sqrt(precision)
+        a[n] = m_best + sd_best * eps[n]
+        loglik[n] += total
 
 
 @_jit
@@ -307,6 +391,7 @@ def _rollout(
     ahead,
     behind,
     noise,
+    intent,
     present,
     fv_norm,
     fv,
@@ -319,10 +404,18 @@ def _rollout(
     dt,
     fv_length,
     v_max,
+    z,
+    z_fv,
+    sigma,
+    loglik,
 ):
     """The steps of :func:`trajectory_model` for N = particles x vehicles (particle-major), the HV and,
     with ``roll_fv``, its FV; the states ``(d, v, h1, c1, h2, c2)`` ((N,) and (H, N)) are updated in
-    place; ``ahead``/``behind`` are (F, M, S); ``v_max`` (2,) the speed bounds of the HV and FV policies.
+    place; ``ahead``/``behind`` are (F, M, S); ``intent`` (N,) the HV's intent input (empty: none drawn);
+    ``v_max`` (2,) the speed bounds of the HV and FV policies. With measurements ``z`` and ``z_fv``
+    ((F, B, 2) of the HV and the FV after each step, NaN where not measured; (F, 0, 2): none) the MDN
+    actions are drawn from their :func:`_adapted_action` proposal and ``loglik`` (N,) gathers the
+    incremental log-weights (sigmas ``sigma``).
     Returns ``d, v, a, fv_d, fv_v`` stacked, (5, N, F)."""
     d, v, h1, c1, h2, c2 = state
     fd, fvv, fh1, fc1, fh2, fc2 = fv_state
@@ -341,11 +434,20 @@ def _rollout(
     for k in range(F):
         _static_share(ahead[k], behind[k], hv_uses_tl, d, share)
         _add_dynamic_share(share, hv[6], d, v, fv_seen, fd, fvv, fv_length, fv_norm)
-        _action(_head(hv, h2, share), noise[0][k], noise[1][k], hv[11], a)
+        if intent.shape[0] > 0:
+            _add_intent_share(share, hv[12], intent)
+        if z.shape[1] > 0:
+            _adapted_action(_head(hv, h2, share), noise[0][k], noise[1][k], hv[11], d, v, dt, z[k], sigma, a, loglik)
+        else:
+            _action(_head(hv, h2, share), noise[0][k], noise[1][k], hv[11], a)
         if roll_fv:
             _static_share(fv_ahead[k], fv_behind[k], fv_uses_tl, fd, fv_share)
             _add_dynamic_share(fv_share, fv[6], fd, fvv, fv_seen, fd, fvv, fv_length, fv_norm)  # SL only: no FV block
-            _action(_head(fv, fh2, fv_share), fv_noise[0][k], fv_noise[1][k], fv[11], fa)
+            f_out = _head(fv, fh2, fv_share)
+            if z_fv.shape[1] > 0:
+                _adapted_action(f_out, fv_noise[0][k], fv_noise[1][k], fv[11], fd, fvv, dt, z_fv[k], sigma, fa, loglik)
+            else:
+                _action(f_out, fv_noise[0][k], fv_noise[1][k], fv[11], fa)
             _advance(fd, fvv, fa, dt, v_max[1], applied)
             _lstm_step(fv, fd, fvv, fh1, fc1, fh2, fc2, fh12)
             out[3, :, k], out[4, :, k] = fd, fvv
@@ -355,16 +457,16 @@ def _rollout(
     return out
 
 
-def _prepare(net: PolicyNet, fused, d_hist, v_hist, d0, v0, inputs: RolloutInputs, steps: int, N: int) -> tuple:
-    """The kernel's inputs for one agent, by the model's own code: its state ``(d, v, h1, c1, h2, c2)``
-    after the history and the origin ``d0, v0`` (particle x vehicle tensors), in the kernel's layout
-    (copies: the kernel updates them in place), and the projected TL/TOD context ``(F, M, S)`` ahead of
-    and behind the stop line. ``fused``: the net's :meth:`PolicyNet.fused_lstm` for SI states."""
+def _agent_state(net: PolicyNet, fused, d_hist, v_hist, d0, v0, N: int) -> tuple:
+    """One agent's kernel state ``(d, v, h1, c1, h2, c2)`` after its history and the origin ``d0, v0``
+    (particle x vehicle tensors), by the model's own code (:func:`lstm_start`), in the kernel's layout:
+    ``(N,)`` and ``(H, N)`` copies (the kernel updates them in place). ``fused``: the net's
+    :meth:`PolicyNet.fused_lstm` for SI states."""
     H = net.config.lstm_hidden
     _, (hs, cs) = lstm_start(net, d_hist[:, :-1], v_hist[:, :-1], d0, v0, fused)
     rows = lambda x: np.array(x.reshape(N).numpy(), dtype=np.float32)
     features_first = lambda x: np.array(x.reshape(N, H).numpy().T, dtype=np.float32, order="C")
-    state = (
+    return (
         rows(d0),
         rows(v0),
         features_first(hs[0]),
@@ -372,11 +474,15 @@ def _prepare(net: PolicyNet, fused, d_hist, v_hist, d0, v0, inputs: RolloutInput
         features_first(hs[1]),
         features_first(cs[1]),
     )
-    shares = [
+
+
+def _kernel_shares(net: PolicyNet, inputs: RolloutInputs, steps: int) -> list[np.ndarray]:
+    """The projected TL/TOD context of ``inputs``' signal over ``steps``, ahead of and behind the stop line
+    (:func:`static_shares`), each ``(F, M, S)`` float32 (S: 1 per vehicle, or one per particle)."""
+    return [
         np.ascontiguousarray(x[:steps].reshape(steps, -1, x.shape[-1]).transpose(1, 2).numpy(), dtype=np.float32)
         for x in static_shares(net, inputs)
     ]
-    return state, *shares
 
 
 def _fv_length(inputs) -> np.ndarray:
@@ -410,6 +516,210 @@ def _draw_noise(nets: list[PolicyNet], shape: tuple[int, ...], steps: int) -> li
     return noise
 
 
+class KernelState:
+    """The kernel's state of a rollout of N = particles x vehicles (particle-major: ``n = p·B + b``), as
+    :func:`trajectory_model` has it at t0: each agent's ``(d, v, h1, c1, h2, c2)`` (the HV's and, where a
+    front vehicle is rolled out, the FV's), the HV's intent input ``(N,)`` (empty where none is drawn), and
+    the weights in the kernel's form. :meth:`run` advances it in place; :meth:`take` reorders particles.
+
+    Built by :meth:`start`, with the model's own start: the same draws of ``x0`` and of the intents.
+    """
+
+    def __init__(self, hv, fv, packed, state, fv_state, intent, present, fv_length, shape):
+        self.hv, self.fv, self.packed = hv, fv, packed
+        self.state, self.fv_state, self.intent = state, fv_state, intent
+        self.present, self.fv_length, self.shape = present, fv_length, shape
+
+    @property
+    def roll_fv(self) -> bool:
+        """A front vehicle is rolled out alongside."""
+        return self.fv is not None
+
+    @classmethod
+    def start(
+        cls,
+        hv: PolicyNet,
+        inputs: RolloutInputs,
+        fv: PolicyNet | None = None,
+        particles: int | None = None,
+        cache: dict | None = None,
+    ) -> tuple[KernelState, torch.Tensor | None]:
+        """The state at t0 and the drawn intents (``(P, B)`` or ``(B,)``; None where none is drawn), drawing
+        from torch's stream as the model does (inside the model's plates). ``cache`` as for
+        :func:`compiled_rollout`.
+
+        Raises:
+            ValueError: as :func:`compiled_rollout`.
+        """
+        if inputs.fv_future is not None:
+            raise ValueError("the compiled rollout rolls the FV out; with a known FV future use trajectory_model")
+        roll_fv = fv is not None and bool(inputs.fv_present.any())
+        if roll_fv and Variant(fv.config.variant).reads_fv:
+            raise ValueError(
+                "the compiled rollout rolls the FV out with a policy that has no FV block (NoFV or NoFVTL)"
+            )
+        cache = cache if cache is not None else {}
+        B = inputs.batch
+        shape = (particles, B) if particles else (B,)
+        N = int(np.prod(shape))
+        with torch.inference_mode():
+            vehicle_plate, particle_plate = rollout_plates(B, particles)
+            with vehicle_plate, particle_plate:
+                d0, v0 = start_state(inputs, shape)  # the model's own start: the same draw of x0
+                intent = draw_intent(hv, inputs, shape)  # and of the intents
+            agents = [hv, fv] if roll_fv else [hv]
+            for net in agents:  # the torch and the kernel forms of the weights, once per net
+                if id(net) not in cache:
+                    lstm = net.fused_lstm(raw_state=True)
+                    cache[id(net)] = (lstm, pack(net, lstm))
+            fused, packed = zip(*(cache[id(net)] for net in agents))
+            state = _agent_state(hv, fused[0], inputs.d_hist, inputs.v_hist, d0, v0, N)
+            if roll_fv:
+                fv_d0, fv_v0 = inputs.fv_d_hist[:, -1].expand(shape), inputs.fv_v_hist[:, -1].expand(shape)
+                fv_state = _agent_state(fv, fused[1], inputs.fv_d_hist, inputs.fv_v_hist, fv_d0, fv_v0, N)
+            else:  # the HV's arrays stand in for the FV's (never read; a copy, as the kernel writes them)
+                fv_state = tuple(x.copy() for x in state)
+        intent_in = np.zeros(0, np.float32) if intent is None else np.array(intent.reshape(N).numpy(), np.float32)
+        packed = (packed[0], packed[-1])
+        kernel = cls(
+            hv,
+            fv if roll_fv else None,
+            packed,
+            state,
+            fv_state,
+            intent_in,
+            inputs.fv_present.numpy().astype(np.bool_),
+            _fv_length(inputs),
+            shape,
+        )
+        return kernel, intent
+
+    @property
+    def agents(self) -> list[PolicyNet]:
+        """The policies rolled out: the HV's, then the FV's where there is one."""
+        return [self.hv, self.fv] if self.roll_fv else [self.hv]
+
+    def shares(self, inputs: RolloutInputs, steps: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """The HV's and the FV's projected TL/TOD context over ``steps`` under the signal of ``inputs`` (its
+        ``tl_phase``/``tl_elapsed`` from this state's time on, and ``tod``): what :meth:`run` reads."""
+        hv_shares = _kernel_shares(self.hv, inputs, steps)
+        return hv_shares, (_kernel_shares(self.fv, inputs, steps) if self.roll_fv else hv_shares)
+
+    def run(
+        self,
+        shares: tuple[list[np.ndarray], list[np.ndarray]],
+        steps: int,
+        dt: float,
+        noise: list[tuple[np.ndarray, np.ndarray]],
+        measured: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    ):
+        """Advance ``steps`` steps in place, under the projected signal ``shares`` (:meth:`shares`), with the
+        random numbers ``noise`` (per agent, as :func:`_draw_noise` gives them). ``measured``: ``(z, z_fv,
+        sigma)``, the HV's and FV's measured ``[d, v]`` after each step ((F, B, 2), NaN where not measured)
+        and the measurement sigmas (m, m/s): the actions are then drawn given them (:func:`_adapted_action`).
+
+        Returns:
+            ``d, v, a, fv_d, fv_v`` stacked, ``(5, N, F)``, and the log-weights the measurements give each
+            particle, ``(N,)`` (0 without measurements).
+        """
+        hv, fv = self.hv, self.fv or self.hv
+        shares, fv_shares = shares
+        n = hv.normaliser
+        empty = np.zeros((steps, 0, 2))
+        loglik = np.zeros(int(np.prod(self.shape)))
+        out = _rollout(
+            self.packed[0],
+            Variant(hv.config.variant).reads_tl,
+            self.state,
+            *shares,
+            noise[0],
+            self.intent,
+            self.present,
+            np.array([n.r_mean, n.r_std, n.rr_mean, n.rr_std], np.float32),
+            self.packed[1],
+            Variant(fv.config.variant).reads_tl,
+            self.fv_state,
+            *fv_shares,
+            noise[-1],
+            self.roll_fv,
+            np.float32(dt),
+            self.fv_length,
+            np.array([hv.normaliser.v_max, fv.normaliser.v_max], np.float32),
+            *(measured or (empty, empty, np.ones(2))),
+            loglik,
+        )
+        return out, loglik
+
+    @classmethod
+    def stack(cls, states: list[KernelState]) -> KernelState:
+        """One state of the vehicles of ``states`` side by side (in order), each with the same particles per
+        vehicle, policies and front-vehicle rollout: :meth:`run` on it advances them all in one pass, as
+        :meth:`run` on each would (with :func:`stack_shares` and :func:`stack_noise` of theirs)."""
+        first = states[0]
+        P = first.shape[0]
+        if any(s.shape[0] != P or s.hv is not first.hv or s.fv is not first.fv for s in states):
+            raise ValueError("only states of the same particles per vehicle, policies and front vehicle stack")
+        by_vehicle = lambda x: x.reshape(x.shape[:-1] + (P, -1))
+        join = lambda xs: np.ascontiguousarray(np.concatenate(xs, -1).reshape(xs[0].shape[:-2] + (-1,)))
+        agent = lambda name: tuple(
+            join([by_vehicle(getattr(s, name)[i]) for s in states]) for i in range(len(first.state))
+        )
+        with_intent = any(s.intent.size for s in states)
+        intents = [s.intent if s.intent.size else np.zeros(int(np.prod(s.shape)), np.float32) for s in states]
+        B = sum(s.shape[1] for s in states)
+        return cls(
+            first.hv,
+            first.fv,
+            first.packed,
+            agent("state"),
+            agent("fv_state"),
+            join([by_vehicle(x) for x in intents]) if with_intent else np.zeros(0, np.float32),
+            np.concatenate([s.present for s in states]),
+            np.concatenate([s.fv_length for s in states]),
+            (P, B),
+        )
+
+    def split(self, res: np.ndarray, sizes: list[int]) -> list[np.ndarray]:
+        """A stacked state's :meth:`run` output ``(5, P·B, F)`` cut back into its states' (vehicles ``sizes``)."""
+        P = self.shape[0]
+        by_vehicle = res.reshape(res.shape[0], P, -1, res.shape[-1])
+        edges = np.cumsum([0, *sizes])
+        return [by_vehicle[:, :, lo:hi].reshape(res.shape[0], -1, res.shape[-1]) for lo, hi in zip(edges, edges[1:])]
+
+    def copy(self) -> KernelState:
+        """Another state of the same particles; it shares their arrays until its :meth:`take` (which
+        :meth:`run` writes in place: take first)."""
+        return KernelState(**vars(self))
+
+    def take(self, index: np.ndarray) -> None:
+        """Replace the particles by ``index`` (N,) of them (each entry a flat particle index), in place."""
+        pick = lambda x: np.ascontiguousarray(x[..., index])
+        self.state = tuple(pick(x) for x in self.state)
+        self.fv_state = tuple(pick(x) for x in self.fv_state)
+        if self.intent.size:
+            self.intent = pick(self.intent)
+
+
+def stack_shares(shares: list[tuple[list[np.ndarray], list[np.ndarray]]]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The :meth:`KernelState.shares` of states stacked by :meth:`KernelState.stack` (one signal per vehicle)."""
+    join = lambda xs: np.ascontiguousarray(np.concatenate(xs, -1))
+    return tuple([join([s[agent][i] for s in shares]) for i in range(2)] for agent in range(2))
+
+
+def stack_noise(
+    noises: list[list[tuple[np.ndarray, np.ndarray]]], particles: int
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The random numbers of states stacked by :meth:`KernelState.stack`, from each state's own (per agent,
+    ``(F, N, K)`` and ``(F, N)``), so that the stack draws what each would alone."""
+
+    def join(xs):
+        per_vehicle = [x.reshape((x.shape[0], particles, -1) + x.shape[2:]) for x in xs]
+        joined = np.concatenate(per_vehicle, 2)
+        return np.ascontiguousarray(joined.reshape((joined.shape[0], -1) + joined.shape[3:]))
+
+    return [tuple(join([n[agent][i] for n in noises]) for i in range(2)) for agent in range(len(noises[0]))]
+
+
 def compiled_rollout(
     hv: PolicyNet,
     inputs: RolloutInputs,
@@ -421,58 +731,20 @@ def compiled_rollout(
 ) -> dict[str, torch.Tensor]:
     """``trajectory_model(hv, inputs, steps, dt, fv=fv, particles=particles)`` evaluated by the kernel:
     the same outputs (``d``, ``v``, ``a`` and, with an FV rolled out, ``fv_d``, ``fv_v``, each
-    ``(…, F)``), and for the same torch seed the same particles. ``cache``: a dict that keeps the
-    weights in the kernel's form between calls (keyed by the net's id: for nets that do not change).
+    ``(…, F)``, and the drawn ``intent`` (…) where there is one), and for the same torch seed the same
+    particles. ``cache``: a dict that keeps the weights in the kernel's form between calls (keyed by the
+    net's id: for nets that do not change).
 
     Raises:
         ValueError: a front vehicle known over the horizon (``inputs.fv_future``: use the model), or
             an FV rolled out by a policy that itself reads a front vehicle.
     """
-    if inputs.fv_future is not None:
-        raise ValueError("the compiled rollout rolls the FV out; with a known FV future use trajectory_model")
-    roll_fv = fv is not None and bool(inputs.fv_present.any())
-    if roll_fv and Variant(fv.config.variant).reads_fv:
-        raise ValueError("the compiled rollout rolls the FV out with a policy that has no FV block (NoFV or NoFVTL)")
-    cache = cache if cache is not None else {}
-    B = inputs.batch
-    shape = (particles, B) if particles else (B,)
-    N = int(np.prod(shape))
+    kernel, intent = KernelState.start(hv, inputs, fv, particles, cache)
     with torch.inference_mode():
-        vehicle_plate, particle_plate = rollout_plates(B, particles)
-        with vehicle_plate, particle_plate:
-            d0, v0 = start_state(inputs, shape)  # the model's own start: the same draw of x0
-        agents = [hv, fv] if roll_fv else [hv]
-        for net in agents:  # the torch and the kernel forms of the weights, once per net
-            if id(net) not in cache:
-                lstm = net.fused_lstm(raw_state=True)
-                cache[id(net)] = (lstm, pack(net, lstm))
-        fused, packed = zip(*(cache[id(net)] for net in agents))
-        prepared = [_prepare(hv, fused[0], inputs.d_hist, inputs.v_hist, d0, v0, inputs, steps, N)]
-        if roll_fv:
-            fv_d0, fv_v0 = inputs.fv_d_hist[:, -1].expand(shape), inputs.fv_v_hist[:, -1].expand(shape)
-            prepared.append(_prepare(fv, fused[1], inputs.fv_d_hist, inputs.fv_v_hist, fv_d0, fv_v0, inputs, steps, N))
-        noise = _draw_noise(agents, shape, steps)
-    # without an FV, the HV's arrays stand in for the FV's (never read; the state a copy, as it is written)
-    f = 1 if roll_fv else 0
-    fv_state = prepared[1][0] if roll_fv else tuple(x.copy() for x in prepared[0][0])
-    n = hv.normaliser
-    fv_norm = np.array([n.r_mean, n.r_std, n.rr_mean, n.rr_std], np.float32)
-    res = _rollout(
-        packed[0],
-        Variant(hv.config.variant).reads_tl,
-        *prepared[0],
-        noise[0],
-        inputs.fv_present.numpy().astype(np.bool_),
-        fv_norm,
-        packed[f],
-        Variant(agents[f].config.variant).reads_tl,
-        fv_state,
-        *prepared[f][1:],
-        noise[f],
-        roll_fv,
-        np.float32(dt),
-        _fv_length(inputs),
-        np.array([hv.normaliser.v_max, agents[f].normaliser.v_max], np.float32),
-    )
-    names = ("d", "v", "a", "fv_d", "fv_v") if roll_fv else ("d", "v", "a")
-    return {name: torch.from_numpy(res[i].reshape(shape + (steps,))) for i, name in enumerate(names)}
+        noise = _draw_noise(kernel.agents, kernel.shape, steps)
+        res, _ = kernel.run(kernel.shares(inputs, steps), steps, dt, noise)
+    names = ("d", "v", "a", "fv_d", "fv_v") if kernel.roll_fv else ("d", "v", "a")
+    out = {name: torch.from_numpy(res[i].reshape(kernel.shape + (steps,))) for i, name in enumerate(names)}
+    if intent is not None:
+        out["intent"] = intent
+    return out

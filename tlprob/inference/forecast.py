@@ -50,8 +50,8 @@ _MODE_VARS = {
     "p_undecided": "share of particles undecided at the end of the horizon",
     "p_stop_bound": "share of particles not past the line at the end of the horizon (p_stop + p_undecided)",
     "red_violation_rate": "share of particles that pass and cross the line in red",
-    "decision_applied": "the decision model's P(stop) weighted the modes",
-    "p_stop_rollout": "stop-bound share of the rollout before the decision model weighted it",
+    "decision_applied": "the particles' pass/stop intents were drawn from the decision model's P(stop)",
+    "p_stop_intent": "share of particles that intend to stop (NaN: no intent drawn)",
     "ood_score": "how far the inputs at t0 lie from the training data, 0-1 (tlprob.policy.ood; NaN: not scored)",
     "out_of_distribution": "ood_score at or above tlprob.policy.ood.OOD_THRESHOLD",
 }
@@ -81,6 +81,8 @@ class Forecast:
         rollout_outcomes: per particle (B, P), the outcome codes and red violations of the rollout
             (:meth:`outcomes`), kept where calibration rescaled ``d`` and ``v`` after it; None: decided
             from ``d`` and ``v``.
+        intent: per particle (B, P) int8, the pass/stop intent the particle was drawn with (1 stop,
+            -1 go, 0 none: a driver not deciding at t0), or None where no vehicle had one drawn.
 
     A calibrated forecast (``meta["calibrated"]``, :class:`tlprob.inference.calibration.Calibration`)
     has ``d`` and ``v`` rescaled per step about the particle median; its modes are those of the
@@ -103,6 +105,7 @@ class Forecast:
     ood_score: np.ndarray | None = None
     margins: dict | None = None
     rollout_outcomes: tuple[np.ndarray, np.ndarray] | None = None
+    intent: np.ndarray | None = None
 
     def __post_init__(self):
         B = self.n_vehicles
@@ -141,6 +144,7 @@ class Forecast:
             rollout_outcomes=None
             if self.rollout_outcomes is None
             else tuple(np.take_along_axis(x, ancestors, axis=1) for x in self.rollout_outcomes),
+            intent=None if self.intent is None else np.take_along_axis(self.intent, ancestors, axis=1),
         )
 
     # ------------------------------------------------------------------ views
@@ -152,11 +156,11 @@ class Forecast:
         with ``units`` (``1``: a share) and ``long_name``: the particles ``d``, ``v``, ``a`` (and ``fv_d``,
         ``fv_v``); per vehicle ``t0``, ``d0``, ``v0``, ``signal_status``, the columns of :meth:`modes` and
         ``p_stop_decision`` (the decision model's P(stop), NaN where it did not apply); per particle
-        ``outcome`` (the codes of :meth:`outcomes`, named by CF ``flag_values``/``flag_meanings``) and
-        ``red_violation``; ``tl_phase``, the signal phase the step to ``time`` was driven under (the phase
-        at ``time - dt``; per particle where the future was sampled). Attributes: :attr:`meta`, numbers
-        and strings as they are, bools as 0/1, dicts and lists as JSON strings named ``<key>_json``
-        (``decision_json``).
+        ``outcome`` (the codes of :meth:`outcomes`, named by CF ``flag_values``/``flag_meanings``),
+        ``red_violation`` and, where drawn, ``intent``; ``tl_phase``, the signal phase the step to ``time``
+        was driven under (the phase at ``time - dt``; per particle where the future was sampled).
+        Attributes: :attr:`meta`, numbers and strings as they are, bools as 0/1, dicts and lists as JSON
+        strings named ``<key>_json`` (``decision_json``).
         """
         import xarray as xr
 
@@ -207,6 +211,16 @@ class Forecast:
             red,
             {"long_name": "the particle passes, crossing the line in red"},
         )
+        if self.intent is not None:
+            data["intent"] = (
+                ("vehicle", "particle"),
+                self.intent.astype(np.int8),
+                {
+                    "long_name": "the pass/stop intent the particle was drawn with",
+                    "flag_values": np.array([1, -1, 0], np.int8),
+                    "flag_meanings": "stop go none",
+                },
+            )
         phase_dims = particles if self.tl_phase.ndim == 3 else ("vehicle", "time")
         data["tl_phase"] = (
             phase_dims,
@@ -372,21 +386,22 @@ class Forecast:
     def modes(self) -> pd.DataFrame:
         """Per vehicle: probabilities of pass, stop, undecided and the red-light-violation rate.
 
-        Vehicles already past the line at t0 (``approaching`` False) trivially pass. ``p_stop_bound`` is
-        the share of :meth:`stop_bound` particles, ``p_stop + p_undecided``. ``decision_applied`` says
-        where the forecaster mixed the modes with its decision model (``meta["decision"]``): there
-        ``p_stop_bound`` is the decision model's P(stop) and ``p_stop_rollout`` the rollout's own share
-        before the mixing; elsewhere the two are equal. ``ood_score`` is :attr:`ood_score` (NaN where not
-        scored) and ``out_of_distribution`` flags the vehicles at or above
+        Vehicles already past the line at t0 (``approaching`` False) trivially pass. ``p_stop_bound`` is the
+        share of :meth:`stop_bound` particles, ``p_stop + p_undecided``. ``decision_applied`` says where the
+        particles' intents were drawn from the decision model's P(stop) (``meta["decision"]``), and
+        ``p_stop_intent`` is there the share of particles that intend to stop (NaN elsewhere): the model's
+        P(stop), which ``p_stop_bound`` follows as far as the drivers keep their intent. ``ood_score`` is
+        :attr:`ood_score` (NaN where not scored) and ``out_of_distribution`` flags the vehicles at or above
         :data:`tlprob.policy.ood.OOD_THRESHOLD`.
         """
         from tlprob.policy.ood import OOD_THRESHOLD
 
         outcome, red = self.outcomes()
         p_stop_bound = self._stop_bound(outcome).mean(1)
-        decision = self.meta.get(
-            "decision", {"applied": np.zeros(self.n_vehicles, bool), "p_stop_rollout": p_stop_bound}
-        )
+        applied = np.asarray(self.meta.get("decision", {}).get("applied", np.zeros(self.n_vehicles, bool)), bool)
+        p_stop_intent = np.full(self.n_vehicles, np.nan)
+        if self.intent is not None:
+            p_stop_intent = np.where(applied, (self.intent == 1).mean(1), np.nan)
         ood = np.full(self.n_vehicles, np.nan) if self.ood_score is None else np.asarray(self.ood_score, float)
         return pd.DataFrame(
             {
@@ -396,8 +411,8 @@ class Forecast:
                 "p_undecided": (outcome == -1).mean(1),
                 "p_stop_bound": p_stop_bound,
                 "red_violation_rate": red.mean(1),
-                "decision_applied": decision["applied"],
-                "p_stop_rollout": decision["p_stop_rollout"],
+                "decision_applied": applied,
+                "p_stop_intent": p_stop_intent,
                 "ood_score": ood,
                 "out_of_distribution": ood >= OOD_THRESHOLD,
             }

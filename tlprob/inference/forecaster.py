@@ -12,9 +12,9 @@ day and either the signal over the horizon or where to read it (run, signal grou
 :meth:`Forecaster.forecast` draws particles from :func:`trajectory_model` under a particle plate
 (the MDN policy), :meth:`Forecaster.most_probable` rolls the deterministic policy out through the
 same model (both evaluated by the compiled kernel of :mod:`tlprob.inference.fast` by default: the same
-trajectories, faster). For drivers deciding at a yellow light, the particles of each mode (pass,
-stop) are weighted to the probabilities of the decision model (:mod:`tlprob.policy.decision`) and
-resampled. :meth:`Forecaster.condition` weights particles by new measurements (the model's
+trajectories, faster). For drivers deciding at a yellow light, each particle's pass/stop intent is drawn from
+the decision model (:mod:`tlprob.policy.decision`) at t0 and kept over the horizon: a latent of the
+same model. :meth:`Forecaster.condition` weights particles by new measurements (the model's
 observation sites), resamples and re-forecasts.
 """
 
@@ -23,15 +23,13 @@ from __future__ import annotations
 import functools
 import threading
 from contextlib import contextmanager
-from dataclasses import fields, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pyro
 import torch
-from pyro import poutine
-from pyro.poutine.util import site_is_subsample
 from threadpoolctl import ThreadpoolController
 
 from tlprob.config import DEFAULT_GRID, TimeGrid
@@ -49,6 +47,7 @@ from tlprob.inference.signal_future import FALLBACKS, signal_future
 from tlprob.policy.decision import StopDecisionModel, deciding, request_features, yellow_remaining
 from tlprob.policy.features import VARIANTS, Variant
 from tlprob.policy.modelfile import load_policy
+from tlprob.policy.networks import INTENT_STOP
 from tlprob.policy.ood import OODModel
 from tlprob.policy.ood import features as ood_features
 from tlprob.tracking.models import TrackerParams
@@ -65,9 +64,10 @@ class Forecaster:
             :mod:`tlprob.inference.signal_future`): ``"sample"``, ``"hold"`` or ``"error"``.
         grid: time grid (must match the models').
         tracker: measurement model used by :meth:`condition` and :meth:`request_from_tracks`.
-        decision: mix the modes of drivers deciding at a yellow light with the decision model's
-            P(stop) (``models_dir/decision.json``); False: the rollout's own mode shares. Only the
-            TL-aware variants (All, NoFV) can: the decision model reads the signal.
+        decision: draw the intent of drivers deciding at a yellow light from the decision model's
+            P(stop) (``models_dir/decision.json``); False: no intent drawn, the policy's own per-step
+            mode choice. Only the TL-aware variants (All, NoFV) can: the decision model reads the signal,
+            and only their MDNs read an intent.
 
         threads: torch, BLAS and OpenMP threads a forecast runs on (restored after it); None: the
             process's settings. The default, 1, suits the small batches of a rollout, and keeps
@@ -84,10 +84,6 @@ class Forecaster:
     back unchanged. Threads may share a forecaster: their draws take turns (a lock), so each call
     returns the particles it returns alone.
     """
-
-    #: Particles drawn per particle returned for a batch with a deciding driver, so that the rarer
-    #: mode keeps distinct particles when it is weighted up.
-    DECISION_OVERSAMPLE = 4
 
     def __init__(
         self,
@@ -223,14 +219,14 @@ class Forecaster:
         :class:`~tlprob.errors.DataError` (``bad_model_file``) where there is no calibration to apply.
 
         Same ``seed``, same particles. Where a driver is deciding at a yellow light
-        (:func:`tlprob.policy.decision.deciding`), ``DECISION_OVERSAMPLE`` times as many particles are
-        drawn for that driver (the rest of the batch is rolled out apart, at ``n_particles``), weighted
-        so that the stop-bound ones carry the decision model's P(stop), and ``n_particles`` of them
-        resampled (systematically); ``meta["decision"]`` says where it applied, with both
-        probabilities. ``compiled`` evaluates the model with the kernel of
-        :mod:`tlprob.inference.fast` (the same particles for the same seed, tested; about 2x faster),
-        ``False`` runs the Pyro model itself; by default the kernel, unless the FV policy reads a
-        front vehicle of its own (which the kernel does not roll out).
+        (:func:`tlprob.policy.decision.deciding`) and the policy reads an intent, each particle draws its
+        pass/stop intent once, at t0, from the decision model's P(stop) (Platt-scaled where calibrated), and
+        keeps it over the horizon (:func:`~tlprob.inference.model.draw_intent`); the forecast's
+        :attr:`~tlprob.inference.forecast.Forecast.intent` holds the draws and ``meta["decision"]`` says
+        where it applied, with the prior and the share of stop intents. ``compiled`` evaluates the model
+        with the kernel of :mod:`tlprob.inference.fast` (the same particles for the same seed, tested; about
+        2x faster), ``False`` runs the Pyro model itself; by default the kernel, unless the FV policy reads
+        a front vehicle of its own (which the kernel does not roll out).
         """
         _check_count(n_particles, seed)
         if calibrated and self._calibration is None:
@@ -274,69 +270,40 @@ class Forecaster:
         head,
         particles,
         seed,
-        condition: dict | None = None,
-        prepared: tuple | None = None,
         compiled: bool = False,
         calibration: Calibration | None = None,
     ):
+        """The forecast of ``request``: its inputs, the rollout, its OOD score, and the calibration applied."""
         steps = self.grid.steps_for(horizon)
-        if prepared is None:  # the request's inputs, and on the whole forecast its OOD score and calibration
-            prepared = self._inputs(request, signals, steps, particles, np.random.default_rng(seed))
-            result = self._run(
-                request, signals, horizon, head, particles, seed, condition, prepared, compiled, calibration
-            )
-            result = replace(result, ood_score=self._ood_score(request, prepared[0]))
-            result.meta["calibrated"] = calibration is not None
-            if (held := held_line_shift(request, prepared[1]) != 0).any():
-                result.meta["held_at_line"] = held.tolist()
-            if not np.isfinite(request.tod).all():
-                result.meta |= {"tod_assumed": (~np.isfinite(request.tod)).tolist(), "tod_assumed_h": self.default_tod}
-            if calibration is None:
-                return result
-            d, v = calibration.apply(result.d, result.v)
-            bound = np.maximum(request.v_hist[:, -1], self._net(head, self.variant).normaliser.v_max)
-            v = np.minimum(v, bound[:, None, None]).astype(v.dtype)  # the rollout's own speed bound
-            result.meta["calibration"] = calibration.summary()
-            return replace(result, d=d, v=v, margins=calibration.margins(steps), rollout_outcomes=result.outcomes())
-        inputs, phase, status = prepared
+        inputs, phase, status = self._inputs(request, signals, steps, particles, np.random.default_rng(seed))
+        result = self._rollout(request, inputs, phase, status, horizon, head, particles, seed, compiled, calibration)
+        result = replace(result, ood_score=self._ood_score(request, inputs))
+        result.meta["calibrated"] = calibration is not None
+        if (held := held_line_shift(request, phase) != 0).any():
+            result.meta["held_at_line"] = held.tolist()
+        if not np.isfinite(request.tod).all():
+            result.meta |= {"tod_assumed": (~np.isfinite(request.tod)).tolist(), "tod_assumed_h": self.default_tod}
+        if calibration is None:
+            return result
+        d, v = calibration.apply(result.d, result.v)
+        bound = np.maximum(request.v_hist[:, -1], self._net(head, self.variant).normaliser.v_max)
+        v = np.minimum(v, bound[:, None, None]).astype(v.dtype)  # the rollout's own speed bound
+        result.meta["calibration"] = calibration.summary()
+        return replace(result, d=d, v=v, margins=calibration.margins(steps), rollout_outcomes=result.outcomes())
+
+    def _rollout(self, request, inputs, phase, status, horizon, head, particles, seed, compiled, calibration):
+        """The rollout of ``inputs`` (the request's, from :meth:`_inputs`) as a :class:`Forecast`."""
+        steps = self.grid.steps_for(horizon)
+        hv, fv = self._net(head, self.variant), self._net(head, self.fv_variant)
         if head == "det":
             inputs = replace(inputs, x0_cov=None)
-        p_stop = self._decide(request, phase, inputs) if head == "mdn" and condition is None else None
-        if p_stop is not None and calibration is not None:
-            p_stop = calibration.p_stop(p_stop)  # NaN (not deciding) stays NaN
-        if p_stop is not None and not np.isfinite(p_stop).all():  # oversample only the deciding drivers
-            deciding = np.flatnonzero(np.isfinite(p_stop))
-            others = np.flatnonzero(~np.isfinite(p_stop))
-            parts = [
-                self._run(
-                    request.take(idx),
-                    signals,
-                    horizon,
-                    head,
-                    particles,
-                    seed,
-                    prepared=_take_prepared((inputs, phase, status), idx),
-                    compiled=compiled,
-                    calibration=calibration,
-                )
-                for idx in (deciding, others)
-            ]
-            return _concat_forecasts(parts, np.concatenate([deciding, others]))
-        if p_stop is not None:
-            particles *= self.DECISION_OVERSAMPLE
-            if phase.ndim == 3:  # sampled signal futures, one per particle: each serves DECISION_OVERSAMPLE particles
-                k = self.DECISION_OVERSAMPLE
-                phase = np.concatenate([phase] * k, 0)
-                inputs = replace(
-                    inputs, tl_phase=inputs.tl_phase.repeat(k, 1, 1), tl_elapsed=inputs.tl_elapsed.repeat(k, 1, 1)
-                )
-        hv, fv = self._net(head, self.variant), self._net(head, self.fv_variant)
-        model = trajectory_model if condition is None else poutine.condition(trajectory_model, data=condition)
+        elif inputs.p_stop is None and hv.config.intent:
+            inputs = replace(inputs, p_stop=self._prior(request, phase, inputs, calibration))
         with _seeded(seed), _threads(self.threads), torch.inference_mode(), pyro.validation_enabled(False):
-            if compiled and condition is None:
+            if compiled:
                 out = compiled_rollout(hv, inputs, steps, self.grid.dt, fv=fv, particles=particles, cache=self._packed)
             else:
-                out = model(hv, inputs, steps, self.grid.dt, fv=fv, particles=particles)
+                out = trajectory_model(hv, inputs, steps, self.grid.dt, fv=fv, particles=particles)
         to_np = lambda x: (x.unsqueeze(0) if particles is None else x).movedim(0, 1).numpy()  # (B, P, F)
         phase_out = np.moveaxis(phase, 0, 1) if phase.ndim == 3 else phase
         has_fv = "fv_d" in out
@@ -355,6 +322,7 @@ class Forecaster:
             fv_v=np.where(fv_mask, to_np(out["fv_v"]), np.nan) if has_fv else None,
             vehicle=request.trip_id,
             t0=request.t0,
+            intent=to_np(out["intent"]).astype(np.int8) if "intent" in out else None,
             meta={
                 "model": f"{head}_{self.variant}",
                 "fv_model": f"{head}_{self.fv_variant}",
@@ -364,10 +332,14 @@ class Forecaster:
                 "horizon_s": horizon,
             },
         )
-        if p_stop is not None:
-            result = self._mix_modes(
-                result, p_stop, particles // self.DECISION_OVERSAMPLE, np.random.default_rng([seed, 2])
-            )
+        if "intent" in out:
+            decides = torch.isfinite(inputs.p_stop).numpy()
+            share = (result.intent == INTENT_STOP).mean(1)
+            result.meta["decision"] = {
+                "applied": decides.tolist(),
+                "p_stop": [float(p) if a else None for p, a in zip(inputs.p_stop.numpy(), decides)],
+                "p_stop_intent": [float(x) if a else None for x, a in zip(share, decides)],
+            }
         return result
 
     def ood_score(self, request: ForecastRequest, signals: SignalTimeline | None = None) -> np.ndarray | None:
@@ -393,56 +365,45 @@ class Forecaster:
         )
         return self._ood.score(x)
 
-    def _decide(self, request: ForecastRequest, phase: np.ndarray, inputs: RolloutInputs) -> np.ndarray | None:
-        """P(stop) (B,) of the decision model where it applies (NaN elsewhere), or None if it applies nowhere."""
+    def _prior(
+        self, request: ForecastRequest, phase: np.ndarray, inputs: RolloutInputs, calibration: Calibration | None
+    ) -> torch.Tensor | None:
+        """The intent prior of :meth:`intent_prior` for ``request`` at its t0, as a tensor."""
+        p_stop = self.intent_prior(request.d_hist, request.v_hist, phase, inputs.tl_elapsed.numpy(), calibration)
+        return None if p_stop is None else torch.as_tensor(p_stop, dtype=torch.float32)
+
+    def intent_prior(
+        self,
+        d_hist: np.ndarray,
+        v_hist: np.ndarray,
+        phase: np.ndarray,
+        elapsed: np.ndarray,
+        calibration: Calibration | None = None,
+    ) -> np.ndarray | None:
+        """The decision model's P(stop) (B,) of the drivers deciding at a yellow light now
+        (:func:`tlprob.policy.decision.deciding`), Platt-scaled by ``calibration``, NaN for the others; None
+        where the forecaster has no decision model or no driver decides.
+
+        Args:
+            d_hist, v_hist: (B, H) histories on the grid, the last sample now.
+            phase, elapsed: (B, F) or (P, B, F) the signal from now on (a yellow's end read from it; sampled
+                futures averaged over).
+        """
         if self._decision is None:
             return None
         phase0 = phase[..., 0] if phase.ndim == 2 else phase[0, :, 0]
-        d0, v0 = request.d_hist[:, -1], request.v_hist[:, -1]
-        mask = deciding(phase0 == int(Phase.Y), d0, v0)
+        mask = deciding(phase0 == int(Phase.Y), d_hist[:, -1], v_hist[:, -1])
         if not mask.any():
             return None
-        elapsed = inputs.tl_elapsed.numpy()
         remaining = yellow_remaining(phase, elapsed, self.grid.dt)  # (B,), or (P, B) with sampled futures
         elapsed0 = elapsed[..., 0] if elapsed.ndim == 2 else elapsed[0, :, 0]
-        P = (
-            1 if remaining.ndim == 1 else len(remaining)
-        )  # switch times sampled: P(stop) averaged over the signal futures
+        P = 1 if remaining.ndim == 1 else len(remaining)  # switch times sampled: averaged over the futures
         tile = lambda x: np.tile(x, (P,) + (1,) * (x.ndim - 1))
-        X = request_features(
-            tile(request.d_hist), tile(request.v_hist), self.grid.dt, tile(elapsed0), remaining.reshape(-1)
-        )
-        return np.where(mask, self._decision.predict(X).reshape(P, -1).mean(0), np.nan)
-
-    def _mix_modes(self, result: Forecast, p_stop: np.ndarray, particles: int, rng: np.random.Generator) -> Forecast:
-        """``particles`` of ``result``'s per vehicle, resampled so that the stop-bound share is ``p_stop``
-        where it is finite (and the rollout has particles of both modes), uniformly elsewhere
-        (:meth:`Forecast.stop_bound`: has not passed the line by the end of the horizon).
-        """
-        stop_bound = result.stop_bound()  # (B, P)
-        share = stop_bound.mean(1)
-        applied = np.isfinite(p_stop) & (share > 0) & (share < 1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            w = np.where(stop_bound, (p_stop / share)[:, None], ((1 - p_stop) / (1 - share))[:, None])
-        w = np.where(applied[:, None], w, 1.0)
-        # stop-bound particles first, so that each mode is one run of the CDF: systematic resampling then
-        # gives it floor or ceil of particles·P(mode) (scattered, its count could drift by several)
-        order = np.argsort(~stop_bound, axis=1, kind="stable")
-        w = np.take_along_axis(w, order, axis=1)
-        picked = _systematic_resample((w / w.sum(1, keepdims=True)).T, rng, particles).T  # (B, particles)
-        picked = rng.permuted(picked, axis=1)  # exchangeable again: no block of one mode first
-        ancestors = np.take_along_axis(order, picked, axis=1)
-        mixed = result.resampled(ancestors)
-        mixed.meta |= {
-            "particles": particles,
-            "decision": {
-                "applied": applied.tolist(),
-                "p_stop": [float(p) if a else None for p, a in zip(p_stop, applied)],
-                "p_stop_rollout": share.tolist(),
-                "oversample": self.DECISION_OVERSAMPLE,
-            },
-        }
-        return mixed
+        X = request_features(tile(d_hist), tile(v_hist), self.grid.dt, tile(elapsed0), remaining.reshape(-1))
+        p_stop = np.where(mask, self._decision.predict(X).reshape(P, -1).mean(0), np.nan)
+        if calibration is not None:
+            p_stop = calibration.p_stop(p_stop)  # NaN (not deciding) stays NaN
+        return p_stop
 
     # ------------------------------------------------------------------ conditioning
     def condition(
@@ -456,11 +417,12 @@ class Forecaster:
     ) -> tuple[Forecast, np.ndarray]:
         """Forecast again given noisy measurements of ``[d, v]`` made after t0.
 
-        Sequential importance resampling on the model (a particle filter): the particles advance
-        step by step; at every step with a measurement they are weighted by its likelihood under the
-        model's observation site (the tracker's measurement model) and resampled, so the weights do
-        not degenerate over a long window of precise measurements. After the last measurement the
-        futures are drawn from the model conditioned on the resampled pasts.
+        The streaming particle filter (:class:`~tlprob.inference.smc.ParticleFilter`) run over the
+        measured steps: each step proposes the particles' actions from the model given the measurement,
+        weights them by it under the tracker's measurement model and resamples where the weights have
+        degenerated; the intents of deciding drivers are weighted alike. After the last measurement the
+        futures are drawn from the model, from the filtered particles; the steps up to it are the
+        particles' filtered paths.
 
         Args:
             observations: (B, F, 2) measured ``[d, v]`` at t0 + (k+1)·dt, NaN where not measured.
@@ -471,66 +433,29 @@ class Forecaster:
         Returns:
             ``(forecast, ess)``: the conditioned forecast and, per vehicle (B,), the smallest effective
             sample size of the weights over the measured steps (``n_particles`` when nothing is measured).
+
+        Raises:
+            FilterCollapse: (:class:`tlprob.inference.smc.FilterCollapse`) a measurement implausible under
+                every particle.
         """
+        from tlprob.inference.smc import ParticleFilter
+
         steps = self.grid.steps_for(horizon)
         _check_count(n_particles, seed)
         obs = np.asarray(observations, float)
         if obs.shape != (request.batch, steps, 2):
             raise ValueError(f"observations must be (B, F, 2) = ({request.batch}, {steps}, 2); got {obs.shape}")
-        inputs, phase, status = self._inputs(request, signals, steps, n_particles, np.random.default_rng(seed))
-        hv, fv = self._net("mdn", self.variant), self._net("mdn", self.fv_variant)
-        obs = obs + np.stack([held_line_shift(request, phase), np.zeros(request.batch)], -1)[:, None, :]
-        obs_t = torch.as_tensor(obs, dtype=torch.float32)
-        sigma = (self.tracker.d_sigma, self.tracker.v_sigma)
-        rng = np.random.default_rng([seed, 1])
         seen = np.flatnonzero(np.isfinite(obs).any(-1).any(0))  # steps with any measured component
-        data: dict[str, torch.Tensor] = {}
+        last = int(seen.max() + 1) if seen.size else 0
+        filt = ParticleFilter(self, n_particles, seed, keep_paths=True)
+        filt.init(request, signals)
         ess = np.full(request.batch, float(n_particles))
-        for i, k in enumerate(seen):
-            with _seeded(seed + 1 + i), _threads(self.threads), torch.inference_mode(), pyro.validation_enabled(False):
-                tr = poutine.trace(poutine.condition(trajectory_model, data=data)).get_trace(
-                    hv,
-                    inputs,
-                    int(k) + 1,
-                    self.grid.dt,
-                    fv=fv,
-                    particles=n_particles,
-                    observations=obs_t[:, : k + 1],
-                    obs_sigma=sigma,
-                )
-                tr.compute_log_prob(site_filter=lambda name, site: name == f"obs_{k}")
-            logw = tr.nodes[f"obs_{k}"]["log_prob"]  # (P, B)
-            w = torch.softmax(logw.double(), 0).numpy()
-            ess = np.minimum(ess, 1.0 / (w**2).sum(0))
-            idx = _systematic_resample(w, rng)  # (P, B) ancestors
-            pick = lambda x: torch.as_tensor(
-                np.take_along_axis(x.numpy(), idx.reshape(idx.shape + (1,) * (x.dim() - 2)), axis=0)
-            )
-            data = {
-                name: pick(site["value"])
-                for name, site in tr.nodes.items()
-                if site["type"] == "sample" and not site_is_subsample(site) and not name.startswith("obs_")
-            }
-            if inputs.tl_phase.dim() == 3:  # sampled signal futures travel with their particles
-                phase = np.take_along_axis(phase, idx[..., None], axis=0)
-                inputs = replace(
-                    inputs, tl_phase=torch.as_tensor(phase, dtype=torch.long), tl_elapsed=pick(inputs.tl_elapsed)
-                )
-        posterior = self._run(
-            request,
-            signals,
-            horizon,
-            "mdn",
-            n_particles,
-            seed + len(seen) + 1,
-            condition=data,
-            prepared=(inputs, phase, status),
-        )
-        posterior.meta |= {
-            "conditioned_on_steps": int(seen.max() + 1) if seen.size else 0,
-            "ess": ess.tolist(),
-            "calibrated": False,
-        }
+        for k in range(last):
+            step_ess = filt.step(obs[:, k])
+            if k in seen:
+                ess = np.minimum(ess, step_ess)
+        posterior = filt.forecast(horizon, since_t0=True)
+        posterior.meta |= {"conditioned_on_steps": last, "ess": ess.tolist()}
         return posterior, ess
 
     # ------------------------------------------------------------------ tables
@@ -624,66 +549,6 @@ def _check_count(n_particles, seed) -> None:
         )
     if not (is_int(seed) and 0 <= seed < 2**63):
         raise ValueError(f"The 'seed' parameter must be an int in [0, 2**63). Got {seed!r} instead.")
-
-
-def _take_prepared(prepared: tuple, index: np.ndarray) -> tuple:
-    """The rollout inputs, signal phases and statuses of :meth:`Forecaster._inputs` for vehicles ``index``."""
-    inputs, phase, status = prepared
-    at = torch.as_tensor(index, dtype=torch.long)
-    per_particle = inputs.tl_phase.dim() == 3  # (P, B, F): the vehicles are dim 1
-    dims = {"tl_phase": int(per_particle), "tl_elapsed": int(per_particle)}
-    inputs = replace(
-        inputs,
-        **{
-            f.name: getattr(inputs, f.name).index_select(dims.get(f.name, 0), at)
-            for f in fields(inputs)
-            if f.name != "fv_future" and getattr(inputs, f.name) is not None
-        },
-    )
-    return inputs, (phase[:, index] if per_particle else phase[index]), status[index]
-
-
-def _concat_forecasts(parts: list[Forecast], index: np.ndarray) -> Forecast:
-    """One forecast of the vehicles of ``parts`` (in order), put back in the request's order:
-    ``index[i]`` is the request position of the i-th vehicle of the concatenation."""
-    order = np.argsort(index)
-
-    def cat(name: str) -> np.ndarray | None:
-        values = [getattr(f, name) for f in parts]
-        if all(v is None for v in values):
-            return None
-        # a part without a front vehicle rolled none out: NaN, as for a vehicle without one in a batch with some
-        return np.concatenate([np.full(f.d.shape, np.nan) if v is None else v for v, f in zip(values, parts)])[order]
-
-    meta = dict(parts[0].meta)
-    if any("decision" in f.meta for f in parts):
-        lists = [
-            f.meta.get("decision")
-            or {
-                "applied": [False] * f.n_vehicles,
-                "p_stop": [None] * f.n_vehicles,
-                "p_stop_rollout": f.stop_bound().mean(1).tolist(),
-            }
-            for f in parts
-        ]
-        meta["decision"] = {key: [x for d in lists for x in d[key]] for key in ("applied", "p_stop", "p_stop_rollout")}
-        meta["decision"] = {key: [values[i] for i in order] for key, values in meta["decision"].items()}
-        meta["decision"]["oversample"] = Forecaster.DECISION_OVERSAMPLE
-    return Forecast(
-        times=parts[0].times,
-        d=cat("d"),
-        v=cat("v"),
-        a=cat("a"),
-        d0=cat("d0"),
-        v0=cat("v0"),
-        tl_phase=cat("tl_phase"),
-        signal_status=cat("signal_status"),
-        fv_d=cat("fv_d"),
-        fv_v=cat("fv_v"),
-        vehicle=cat("vehicle"),
-        t0=cat("t0"),
-        meta=meta,
-    )
 
 
 def _systematic_resample(w: np.ndarray, rng: np.random.Generator, n: int | None = None) -> np.ndarray:

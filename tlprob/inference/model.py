@@ -29,7 +29,7 @@ from pyro import poutine
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
 from tlprob.dynamics import advance, kinematics, select_behind_line
 from tlprob.policy.features import Variant, dynamic_size
-from tlprob.policy.networks import PolicyNet
+from tlprob.policy.networks import INTENT_GO, INTENT_STOP, PolicyNet
 
 
 def hv_context(net: PolicyNet, d, v, fv_present, fv_d, fv_v, tl_phase, tl_elapsed, tod):
@@ -56,6 +56,8 @@ class RolloutInputs:
             starts from a draw of it (site ``x0``), shifting the whole history.
         fv_length: optional (B,) m, the FV's length: the HV's range is ``d - fv_d - fv_length``
             (None: :data:`~tlprob.data.schema.NOMINAL_VEHICLE_LENGTH`).
+        p_stop: optional (B,) prior P(stop) of the drivers deciding at a yellow light at t0 (the
+            decision model's), NaN for the others: their intent is drawn from it (site ``intent``).
     """
 
     d_hist: torch.Tensor
@@ -69,6 +71,7 @@ class RolloutInputs:
     fv_future: tuple[torch.Tensor, torch.Tensor] | None = None
     x0_cov: torch.Tensor | None = None
     fv_length: torch.Tensor | None = None
+    p_stop: torch.Tensor | None = None
 
     @property
     def batch(self) -> int:
@@ -102,6 +105,19 @@ def start_state(inputs: RolloutInputs, shape: tuple[int, ...]) -> tuple[torch.Te
         x0 = pyro.sample("x0", dist.MultivariateNormal(torch.zeros(B, 2), covariance_matrix=inputs.x0_cov))
         d, v = d + x0[..., 0], torch.clamp(v + x0[..., 1], min=0.0)
     return d, v
+
+
+def draw_intent(net: PolicyNet, inputs: RolloutInputs, shape: tuple[int, ...]) -> torch.Tensor | None:
+    """The intent input of shape ``shape`` (``(P, B)`` or ``(B,)``), inside :func:`rollout_plates`: for the
+    vehicles with a finite ``inputs.p_stop``, site ``intent`` ~ Bernoulli(P(stop)) once per particle,
+    :data:`~tlprob.policy.networks.INTENT_STOP` where it is 1 and ``INTENT_GO`` where 0; 0 for the other
+    vehicles (their draw is masked out). None where the net has no intent input or no vehicle decides."""
+    if not net.config.intent or inputs.p_stop is None or not bool(torch.isfinite(inputs.p_stop).any()):
+        return None
+    decides = torch.isfinite(inputs.p_stop)
+    prior = dist.Bernoulli(probs=torch.where(decides, inputs.p_stop, torch.full_like(inputs.p_stop, 0.5)))
+    z = pyro.sample("intent", prior.mask(decides))
+    return torch.where(decides, torch.where(z > 0.5, INTENT_STOP, INTENT_GO), 0.0).expand(shape)
 
 
 def static_shares(net: PolicyNet, inputs: RolloutInputs) -> tuple[torch.Tensor, torch.Tensor]:
@@ -142,20 +158,23 @@ def trajectory_model(
         particles: draw this many particles per vehicle (plate ``particles``, dim -2).
 
     Returns:
-        ``d``, ``v`` (…, F) states at t0 + (k+1)·dt, ``a`` (…, F) applied actions, and, with an FV,
-        ``fv_d``, ``fv_v``; ``…`` is (P, B) with particles, else (B,).
+        ``d``, ``v`` (…, F) states at t0 + (k+1)·dt, ``a`` (…, F) applied actions, with an FV rolled
+        out ``fv_d``, ``fv_v``, and where intents were drawn (:func:`draw_intent`) ``intent`` (…);
+        ``…`` is (P, B) with particles, else (B,).
     """
     B = inputs.batch
     shape = (particles, B) if particles else (B,)
     vehicle_plate, particle_plate = rollout_plates(B, particles)
     with vehicle_plate, particle_plate:
         d, v = start_state(inputs, shape)
+        intent = draw_intent(hv, inputs, shape)
         fused = hv.fused_lstm(raw_state=True)  # the LSTM reads [d, v] in SI units: no per-step normalisation
         v_start = v
         h, hc = lstm_start(hv, inputs.d_hist[:, :-1], inputs.v_hist[:, :-1], d, v, fused)
         uses_tl = Variant(hv.config.variant).reads_tl
         weights = hv.head_weights()
         ahead, behind = static_shares(hv, inputs)
+        intent_share = None if intent is None else hv.intent_share(intent, weights)  # the same at every step
 
         rolled_fv = inputs.fv_future is None and fv is not None and bool(inputs.fv_present.any())
         if rolled_fv:
@@ -180,6 +199,8 @@ def trajectory_model(
                 present, f_d_k, f_v_k = no_fv, d, v
             dynamic = hv.normaliser.context_dynamic(hv.config.variant, d, v, present, d - f_d_k - fv_length, f_v_k - v)
             share = share + hv.project_context(dynamic, bias=False, weights=weights)
+            if intent_share is not None:
+                share = share + intent_share
             a = pyro.sample(
                 f"a_{k}",
                 hv.distribution(h, projected=share, weights=weights),
@@ -210,6 +231,8 @@ def trajectory_model(
             out["d"].append(d)
             out["v"].append(v)
     result = {k: torch.stack(x, -1) for k, x in out.items() if x}
+    if intent is not None:
+        result["intent"] = intent
     # the actions applied, (v' - v) / dt of every step (kinematics' a_eff), all at once
     result["a"] = torch.diff(result["v"], dim=-1, prepend=v_start.unsqueeze(-1)) / dt
     return result
@@ -223,6 +246,9 @@ class TeacherBatch:
         d_hist, v_hist: (B, H) HV history (m, m/s); actions: (B, F) a_k = (v_{k+1} - v_k)/dt, m/s².
         fv_present, fv_d, fv_v: (B, F) the FV at t0 + k·dt from the data.
         tl_phase, tl_elapsed: (B, F); tod: (B,).
+        intent: (B,) the hindsight intent of a driver deciding at a yellow light at t0, the outcome
+            that followed (:data:`~tlprob.policy.networks.INTENT_STOP` or ``INTENT_GO``), 0 for every
+            other sequence; read by policies with the intent input only.
     """
 
     d_hist: torch.Tensor
@@ -234,6 +260,7 @@ class TeacherBatch:
     tl_phase: torch.Tensor
     tl_elapsed: torch.Tensor
     tod: torch.Tensor
+    intent: torch.Tensor
 
     def inputs(self) -> RolloutInputs:
         """The same sequences as rollout inputs with the FV known (teacher forcing)."""
@@ -259,7 +286,7 @@ def teacher_forced_outputs(net: PolicyNet, batch: TeacherBatch, dt: float):
     :func:`trajectory_model` does, so both score the same thing.
 
     Returns:
-        ``(h, context)``: ``(B, F, H)`` and ``(B, F, C)``.
+        ``(h, context)``: ``(B, F, H)`` and ``(B, F, C)`` (``C + 1`` with the intent input, last).
     """
     d, v = batch.d_hist[:, -1], batch.v_hist[:, -1]
     ds, vs = [d], [v]
@@ -284,6 +311,8 @@ def teacher_forced_outputs(net: PolicyNet, batch: TeacherBatch, dt: float):
         batch.tl_elapsed,
         batch.tod[:, None].expand_as(fut_d),
     )
+    if net.config.intent:  # the intent input, after the context
+        ctx = torch.cat([ctx, batch.intent[:, None, None].expand(ctx.shape[:-1] + (1,)).to(ctx.dtype)], -1)
     return h, ctx
 
 

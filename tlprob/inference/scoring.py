@@ -47,6 +47,7 @@ def _first_step(batch):
         cut(batch.tl_phase),
         cut(batch.tl_elapsed),
         batch.tod,
+        batch.intent,
     )
 
 

@@ -40,7 +40,7 @@ from tlprob.errors import DataError
 from tlprob.inference.model import TeacherBatch, step_log_likelihood, step_squared_error
 from tlprob.policy.features import Normaliser
 from tlprob.policy.modelfile import load_policy, save_policy
-from tlprob.policy.networks import PolicyConfig, PolicyNet
+from tlprob.policy.networks import INTENT_GO, INTENT_STOP, PolicyConfig, PolicyNet
 
 #: Default ``TrainConfig.signal_weight`` per head. The MSE-trained f_d gains from it: its yellow-light
 #: mistakes were bias, not noise (docs/results/policy-seeds.md); the MDN beat the non-TL variants without it.
@@ -110,9 +110,14 @@ class TrainConfig:
         return asdict(self)
 
 
-def loss_sum(net: PolicyNet, batch: TeacherBatch, dt: float, signal_weight: float = 1.0) -> torch.Tensor:
+def loss_sum(
+    net: PolicyNet, batch: TeacherBatch, dt: float, signal_weight: float = 1.0, go_weight: float = 1.0
+) -> torch.Tensor:
     """Sum over sequences and steps: NLL of the actions (MDN, nats; eq. 5) or squared error (MLP; eq. 4),
-    each step weighted by ``signal_weight`` where :meth:`Normaliser.signal_change` marks it, by 1 elsewhere."""
+    each step weighted by ``signal_weight`` where :meth:`Normaliser.signal_change` marks it, by 1 elsewhere,
+    and each sequence of a driver who went (intent :data:`~tlprob.policy.networks.INTENT_GO`) by
+    ``go_weight``. A weight that depends only on the policy's inputs (the context, the intent) leaves the
+    conditional density of the action given them the loss's minimiser."""
     if net.config.head == "mdn":
         log_p, ctx = step_log_likelihood(net, batch, dt)
         per_step = -log_p
@@ -120,12 +125,20 @@ def loss_sum(net: PolicyNet, batch: TeacherBatch, dt: float, signal_weight: floa
         per_step, ctx = step_squared_error(net, batch, dt)
     if signal_weight != 1.0:
         per_step = per_step * (1 + (signal_weight - 1) * net.normaliser.signal_change(net.config.variant, ctx))
-    return per_step.sum(-1).sum()  # sequences first: unweighted, the same sum as the sequence objectives
+    per_sequence = per_step.sum(-1)
+    if go_weight != 1.0:
+        per_sequence = per_sequence * torch.where(batch.intent == INTENT_GO, go_weight, 1.0)
+    return per_sequence.sum()  # sequences first: the same sum as the sequence objectives
 
 
 @torch.no_grad()
 def evaluate(
-    net: PolicyNet, batches: list[TeacherBatch], dt: float, chunk: int = 2048, signal_weight: float = 1.0
+    net: PolicyNet,
+    batches: list[TeacherBatch],
+    dt: float,
+    chunk: int = 2048,
+    signal_weight: float = 1.0,
+    go_weight: float = 1.0,
 ) -> float:
     """Loss per action over every step of every sequence of ``batches`` (weighted as :func:`loss_sum`)."""
     net.eval()
@@ -133,9 +146,29 @@ def evaluate(
     for batch in batches:
         for lo in range(0, len(batch.actions), chunk):
             part = batch.index(slice(lo, lo + chunk))
-            total += float(loss_sum(net, part, dt, signal_weight))
+            total += float(loss_sum(net, part, dt, signal_weight, go_weight))
             steps += part.actions.numel()
     return total / steps
+
+
+def _decision_sets(data: dict[str, list[TeacherBatch]], split: str, config: PolicyConfig) -> list[TeacherBatch]:
+    """The decision sequences of ``split`` (:class:`~tlprob.inference.data.SequenceSpec`) where the policy
+    reads the intent; none for the others."""
+    from tlprob.inference.data import DECISIONS
+
+    return list(data.get(f"{split}{DECISIONS}", [])) if config.intent else []
+
+
+#: Largest weight :func:`_go_weight` gives a sequence of a driver who went.
+MAX_GO_WEIGHT = 10.0
+
+
+def _go_weight(sets: list[TeacherBatch]) -> float:
+    """The weight that makes the training sequences of drivers who went weigh as much as those of drivers
+    who stopped (at most ``MAX_GO_WEIGHT``): at a yellow light most drivers the policy is told about stop."""
+    stops = sum(int((t.intent == INTENT_STOP).sum()) for t in sets)
+    goes = sum(int((t.intent == INTENT_GO).sum()) for t in sets)
+    return float(min(max(stops / goes, 1.0), MAX_GO_WEIGHT)) if goes else 1.0
 
 
 def _checkpoints(directory: Path) -> list[Path]:
@@ -214,7 +247,8 @@ def train_policy(
     """Train one policy; returns the best network (by validation loss) and the training history.
 
     Args:
-        data: ``train`` and ``val`` teacher-forcing sequences (a list of sets of different lengths).
+        data: ``train`` and ``val`` teacher-forcing sequences (a list of sets of different lengths), and for
+            a policy with the intent input ``train_decisions`` and ``val_decisions`` too.
         work_dir: where the checkpoints of this model go.
         resume: continue from the newest checkpoint in ``work_dir`` if there is one; ValueError if it was made
             with another architecture or other settings (:func:`resume_conflicts`).
@@ -242,7 +276,8 @@ def train_policy(
             raise ValueError(f"cannot fine-tune {config.name} from a network of another architecture or normaliser")
         net.load_state_dict(init.state_dict())
     opt = torch.optim.Adam(net.parameters(), lr=train.lr)
-    trainsets = list(data["train"])
+    trainsets, valsets = (list(data[split]) + _decision_sets(data, split, config) for split in ("train", "val"))
+    go_weight = _go_weight(trainsets) if config.intent else 1.0
     if train.max_train is not None:
         rng = np.random.default_rng(train.seed)
         trainsets = [
@@ -264,6 +299,7 @@ def train_policy(
         "best_state": None,
         "config": config.to_dict(),
         "train": train.to_dict(),
+        "go_weight": go_weight,
     }
     start = 0
     if resume and _checkpoints(work):
@@ -276,7 +312,9 @@ def train_policy(
             tqdm.write(f"{config.name}: resuming after epoch {start} ({latest})")
     best_tensors = load_file(work / "best.safetensors") if (resume and (work / "best.safetensors").is_file()) else None
     if init is not None and start == 0:  # the initial weights are the ones to beat
-        state["init_val"] = state["best_val"] = evaluate(net, data["val"], dt, signal_weight=train.signal_weight)
+        state["init_val"] = state["best_val"] = evaluate(
+            net, valsets, dt, signal_weight=train.signal_weight, go_weight=go_weight
+        )
         best_tensors = {k: v.detach().clone().contiguous() for k, v in net.state_dict().items()}
         atomic_write(work / "best.safetensors", lambda tmp: save_file(best_tensors, tmp))
         if log_epochs:
@@ -308,7 +346,7 @@ def train_policy(
         )
         for s, idx in bar:
             batch = trainsets[s].index(torch.as_tensor(idx))
-            loss = loss_sum(net, batch, dt, train.signal_weight) / scale
+            loss = loss_sum(net, batch, dt, train.signal_weight, go_weight) / scale
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), train.grad_clip)
@@ -316,7 +354,7 @@ def train_policy(
             losses.append(loss.item() * scale / batch.actions.numel())
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
         bar.close()
-        val = evaluate(net, data["val"], dt, signal_weight=train.signal_weight)
+        val = evaluate(net, valsets, dt, signal_weight=train.signal_weight, go_weight=go_weight)
         state["history"].append(
             {
                 "epoch": epoch,
@@ -411,6 +449,7 @@ def _train_job(args) -> dict:
         "history": state["history"],
         "train_seconds_this_run": seconds,
         "train": train.to_dict(),
+        "go_weight": state.get("go_weight", 1.0),
     }
     if origin is not None:
         metrics["fine_tuned_from"] = origin | {"val_loss_before": state.get("init_val")}

@@ -35,7 +35,10 @@ from tlprob.policy.networks import HEADS, PolicyConfig, PolicyNet
 #: Version 2: the TL block of the context has the behind-the-line flag (6 features instead of 5).
 #: Version 3: every variant's context has the stop-line block (needed deceleration) after the FV block.
 #: Version 4: the deterministic head is named ``"det"`` in the config, as in the file names.
-FORMAT_VERSION = 4
+#: Version 5: the config says whether the head reads the driver's intent (``intent``).
+FORMAT_VERSION = 5
+#: Versions :func:`load_policy` reads: a version-4 file is a policy without the intent input.
+READ_VERSIONS = (4, 5)
 #: Largest JSON file read, bytes (the shipped configs are about 3 KB, a decision model under 1 KB).
 MAX_JSON_BYTES = 1_000_000
 #: Allowed hidden units of the LSTM and MLP layers (shipped: 24 and 48). The bound keeps the largest
@@ -135,9 +138,11 @@ def _check_keys(raw, cls, what: str, source: str, optional: bool) -> None:
         raise DataError("bad_model_file", f"{what} has unknown keys {short_repr(unknown)}", source=source)
 
 
-def _config(raw, source: str) -> PolicyConfig:
+def _config(raw, source: str, version: int) -> PolicyConfig:
     """The :class:`PolicyConfig` of a config's ``config`` entry, each field checked (type and range) first.
-    Every field must be present: :func:`save_policy` writes them all."""
+    Every field must be present (:func:`save_policy` writes them all), ``intent`` only from version 5 on."""
+    if version == 4 and isinstance(raw, dict) and "intent" not in raw:
+        raw = raw | {"intent": False}
     _check_keys(raw, PolicyConfig, "config", source, optional=False)
 
     def bad(name, rule):
@@ -155,6 +160,8 @@ def _config(raw, source: str) -> PolicyConfig:
     ):
         if type(raw[name]) is not int or not lo <= raw[name] <= hi:
             raise bad(name, f"an integer in {lo}..{hi}")
+    if type(raw["intent"]) is not bool:
+        raise bad("intent", "true or false")
     floor = as_float(raw["scale_floor"])
     if floor is None or not 0 < floor <= MAX_SCALE_FLOOR:
         raise bad("scale_floor", f"a number in (0, {MAX_SCALE_FLOOR}]")
@@ -192,9 +199,9 @@ def _read(stem: Path) -> tuple[dict, PolicyConfig, Normaliser]:
     source = str(path)
     meta = read_model_json(path)
     version = meta.get("format_version") if isinstance(meta, dict) else None
-    if type(version) is not int or version != FORMAT_VERSION:
+    if type(version) is not int or version not in READ_VERSIONS:
         raise DataError(
-            "bad_model_file", f"format version {short_repr(version)} is not {FORMAT_VERSION}", source=source
+            "bad_model_file", f"format version {short_repr(version)} is not one of {READ_VERSIONS}", source=source
         )
     for key in ("config", "normaliser", "dt", "weights_sha256"):
         if key not in meta:
@@ -208,7 +215,7 @@ def _read(stem: Path) -> tuple[dict, PolicyConfig, Normaliser]:
         raise DataError(
             "bad_model_file", f"'weights_sha256' is not a string: {short_repr(meta['weights_sha256'])}", source=source
         )
-    return meta, _config(meta["config"], source), _normaliser(meta["normaliser"], source)
+    return meta, _config(meta["config"], source, version), _normaliser(meta["normaliser"], source)
 
 
 def read_meta(stem: str | os.PathLike) -> dict:

@@ -20,6 +20,8 @@ from tlprob.policy.distributions import GaussianMixture
 from tlprob.policy.features import Normaliser, Variant, context_size
 
 HEADS = ("det", "mdn")
+#: Values of the intent input (:attr:`PolicyConfig.intent`): the driver will stop, or go; 0 is no intent drawn.
+INTENT_STOP, INTENT_GO = 1.0, -1.0
 
 
 @dataclass(frozen=True)
@@ -34,6 +36,9 @@ class PolicyConfig:
         mlp_hidden: hidden units of the two MLP layers after the concatenation with the context.
         scale_floor: smallest standard deviation of a mixture component, m/s² (keeps the
             likelihood finite where accelerations are exactly 0, e.g. standing vehicles).
+        intent: the head reads the driver's pass/stop intent, one input after the context
+            (:data:`INTENT_STOP`, :data:`INTENT_GO`, or 0 where none is drawn: a driver not deciding at a
+            yellow light at t0). Only the TL-aware MDNs have it (:meth:`shipped`).
     """
 
     variant: str = "All"
@@ -42,6 +47,13 @@ class PolicyConfig:
     lstm_hidden: int = 24
     mlp_hidden: int = 48
     scale_floor: float = 0.05
+    intent: bool = False
+
+    @classmethod
+    def shipped(cls, variant: str, head: str) -> PolicyConfig:
+        """The architecture ``tlprob train`` gives ``head`` x ``variant``: the defaults, with the intent input
+        for the MDNs that read the signal (the decision model's prior draws their intent)."""
+        return cls(variant=variant, head=head, intent=head == "mdn" and Variant.of(variant).reads_tl)
 
     def __post_init__(self) -> None:
         Variant.of(self.variant)
@@ -50,6 +62,11 @@ class PolicyConfig:
         if self.components < 1 or (self.head == "mdn" and self.components < 2):
             raise ValueError(
                 f"The 'components' parameter of PolicyConfig must be >= 2 for an MDN. Got {self.components!r} instead."
+            )
+        if self.intent and not (self.head == "mdn" and Variant.of(self.variant).reads_tl):
+            raise ValueError(
+                "The 'intent' parameter of PolicyConfig is for MDNs of a variant that reads the signal (All, NoFV). "
+                f"Got intent for {self.head}_{self.variant} instead."
             )
         if not self.scale_floor > 0:
             raise ValueError(
@@ -80,7 +97,7 @@ class PolicyNet(nn.Module):
         self.lstm = nn.LSTM(2, config.lstm_hidden, num_layers=2, batch_first=True)
         n_out = 3 * config.components if config.head == "mdn" else 1
         self.mlp = nn.Sequential(
-            nn.Linear(config.lstm_hidden + context_size(config.variant), config.mlp_hidden),
+            nn.Linear(config.lstm_hidden + context_size(config.variant) + config.intent, config.mlp_hidden),
             nn.SiLU(),
             nn.Linear(config.mlp_hidden, config.mlp_hidden),
             nn.SiLU(),
@@ -184,6 +201,15 @@ class PolicyNet(nn.Module):
         w1, b1 = (weights or self._head_weights())[0]
         start = self.config.lstm_hidden + first
         return F.linear(context, w1[:, start : start + context.shape[-1]], b1 if bias else None)
+
+    def intent_share(self, intent: torch.Tensor, weights=None) -> torch.Tensor:
+        """The share ``(..., mlp_hidden)`` of the intent input ``intent`` (``(...)``; see
+        :attr:`PolicyConfig.intent`) in the head's first layer, no bias; zeros for a net without it."""
+        if not self.config.intent:
+            return intent.new_zeros(intent.shape + (self.config.mlp_hidden,))
+        return self.project_context(
+            intent.unsqueeze(-1), first=context_size(self.config.variant), bias=False, weights=weights
+        )
 
     def head_weights(self):
         """The head's layers ``((w1, b1), (w2, b2), (w3, b3))`` with the action de-standardisation folded in."""

@@ -1,0 +1,155 @@
+"""The streaming particle filter: its proposal by hand, what measurements do to P(stop), the protocol's errors."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.stats import multivariate_normal
+
+from tests.test_decision import G, R, Y, _request
+from tlprob import Forecaster
+from tlprob.inference.fast import _adapted_action
+from tlprob.inference.smc import FilterCollapse, ParticleFilter, forecast_many
+
+
+@pytest.fixture(scope="module")
+def forecaster():
+    return Forecaster()
+
+
+def test_the_adapted_proposal_weighs_by_the_exact_predictive_density():
+    """One particle, a 3-component mixture: the log-weight is log Σ_j π_j N(z; c + b·μ_j, s_j² b bᵀ + Σ) with
+    c = [d - v·dt, v], b = [-dt²/2, dt]; with one component of z missing, the same on the other alone."""
+    dt, sigma = np.float32(0.2), np.array([1.0, 0.1])
+    logits, loc, raw = np.array([0.3, -1.0, 0.5]), np.array([-3.0, 0.2, 1.0]), np.array([-0.5, 0.0, 0.4])
+    out = np.concatenate([logits, loc, raw]).astype(np.float32)[:, None]
+    scale = np.array([0.05, 1.3], np.float32)
+    s = 0.05 + 1.3 * np.log1p(np.exp(raw))
+    pi = np.exp(logits) / np.exp(logits).sum()
+    d, v = np.array([30.0], np.float32), np.array([12.0], np.float32)
+    c, b = np.array([30.0 - 12.0 * 0.2, 12.0]), np.array([-0.02, 0.2])
+    no_noise = np.zeros((1, 3), np.float32), np.zeros(1, np.float32)
+    for z in ([27.0, 11.5], [27.0, np.nan], [np.nan, 12.3]):
+        z = np.array([z])
+        seen = np.isfinite(z[0])
+        expected = np.log(
+            sum(
+                p
+                * multivariate_normal(
+                    (c + b * m)[seen], (sj**2 * np.outer(b, b) + np.diag(sigma**2))[np.ix_(seen, seen)]
+                ).pdf(z[0][seen])
+                for p, m, sj in zip(pi, loc, s)
+            )
+        )
+        a, loglik = np.zeros(1, np.float32), np.zeros(1)
+        _adapted_action(
+            out, np.zeros((1, 3), np.float32), np.zeros(1, np.float32), scale, d, v, dt, z, sigma, a, loglik
+        )
+        assert loglik[0] == pytest.approx(expected, rel=1e-4)
+    a, loglik = np.zeros(1, np.float32), np.zeros(1)
+    _adapted_action(out, *no_noise, scale, d, v, dt, np.full((1, 2), np.nan), sigma, a, loglik)
+    assert loglik[0] == 0.0 and a[0] == pytest.approx(loc[2] + 0.0, abs=1e-6)  # not measured: the prior's draw
+
+
+def _stream(forecaster, request, truth, steps, seed=0, **kwargs):
+    """P(stop) before and after each of ``steps`` measurements of ``truth`` ((F, 2) [d, v]), and the filter."""
+    pf = ParticleFilter(forecaster, n_particles=1000, seed=seed, **kwargs)
+    pf.init(request)
+    p = [pf.p_stop()[0]]
+    for k in range(steps):
+        pf.step(truth[None, k])
+        p.append(pf.p_stop()[0])
+    return np.array(p), pf
+
+
+def test_measurements_of_a_braking_driver_raise_p_stop_and_of_a_driver_going_on_lower_it(forecaster):
+    """45 m from the line at 15 m/s as the light turns yellow: 1 s of a driver braking at 3 m/s² and of one
+    keeping 15 m/s, measured without noise, take P(stop) to either side of the prior."""
+    request = _request(45.0, 15.0, [(Y, 0, 0.0), (R, 18, 0.0)], F=60)
+    t = 0.2 * np.arange(1, 11)
+    braking = np.stack([45.0 - 15.0 * t + 1.5 * t**2, 15.0 - 3.0 * t], -1)
+    going = np.stack([45.0 - 15.0 * t, np.full(10, 15.0)], -1)
+    up, _ = _stream(forecaster, request, braking, 5)
+    down, pf = _stream(forecaster, request, going, 5)
+    assert 0.2 < up[0] < 0.8 and up[0] == down[0]  # the prior: the decision model's
+    assert up[-1] > up[0] + 0.15 and down[-1] < down[0] - 0.15
+    fc = pf.forecast(5.0)
+    assert fc.times.size == 25 and fc.meta["filtered_steps"] == 5 and fc.modes().p_pass.iloc[0] > 0.6
+
+
+def test_the_same_seed_gives_the_same_stream_and_missing_measurements_leave_the_weights(forecaster):
+    request = _request(45.0, 15.0, [(Y, 0, 0.0), (R, 18, 0.0)], F=60)
+    t = 0.2 * np.arange(1, 6)
+    truth = np.stack([45.0 - 15.0 * t, np.full(5, 15.0)], -1)
+    a, _ = _stream(forecaster, request, truth, 5, seed=4)
+    b, pf = _stream(forecaster, request, truth, 5, seed=4)
+    np.testing.assert_array_equal(a, b)
+    w = pf.weights()
+    pf.step(np.full((1, 2), np.nan))
+    np.testing.assert_allclose(pf.weights(), w)
+    assert pf.k == 6
+
+
+def test_a_driver_who_comes_to_a_yellow_after_t0_draws_an_intent_then(forecaster):
+    """At green at t0 no intent is drawn (P(stop) NaN); once the light turns yellow 0.6 s later, the
+    driver decides, and from then on P(stop) is the weighted share of stop intents."""
+    request = _request(60.0, 15.0, [(G, 0, 20.0), (Y, 3, 0.0), (R, 21, 0.0)], F=60)
+    t = 0.2 * np.arange(1, 8)
+    truth = np.stack([60.0 - 15.0 * t, np.full(7, 15.0)], -1)
+    p, _ = _stream(forecaster, request, truth, 6)
+    assert np.isnan(p[:4]).all() and np.isfinite(p[4:]).all()
+
+
+def test_a_measurement_far_from_every_particle_collapses_the_filter_with_a_clear_error(forecaster):
+    request = _request(45.0, 15.0, [(Y, 0, 0.0), (R, 18, 0.0)], F=60)
+    pf = ParticleFilter(forecaster, n_particles=200, seed=0, min_ess=5.0)
+    pf.init(request)
+    with pytest.raises(FilterCollapse, match="collapsed at step 1") as caught:
+        pf.step(np.array([[45.0 - 3.0 + 80.0, 15.0]]))  # 80 m behind where it can be
+    assert caught.value.vehicles.tolist() == [0] and caught.value.ess[0] < 5.0
+
+
+def test_bad_use_of_the_filter_is_refused(forecaster):
+    with pytest.raises(RuntimeError, match="init"):
+        ParticleFilter(forecaster).step(np.zeros((1, 2)))
+    with pytest.raises(ValueError, match="n_particles"):
+        ParticleFilter(forecaster, n_particles=0)
+    pf = ParticleFilter(forecaster, n_particles=50)
+    pf.init(_request(45.0, 15.0, [(G, 0, 5.0)], F=30))
+    with pytest.raises(ValueError, match=r"\(B, 2\)"):
+        pf.step(np.zeros(2))
+    with pytest.raises(ValueError, match="keeps its paths"):
+        pf.forecast(5.0, since_t0=True)
+    with pytest.raises(ValueError, match="tl_phase and tl_elapsed"):
+        pf.step(np.zeros((1, 2)) + np.nan, tl_phase=np.zeros((2, 5)), tl_elapsed=np.zeros((2, 5)))
+
+
+def test_forecasts_of_many_filters_in_one_pass_are_each_filters_own(forecaster):
+    """forecast_many stacks the filters (with and without a front vehicle apart) into one kernel pass per
+    group: each forecast equals the one its filter gives alone."""
+    requests = [
+        _request(45.0, 15.0, [(Y, 0, 0.0), (R, 18, 0.0)], F=60),
+        _request(80.0, 14.0, [(G, 0, 5.0)], F=60),
+        _request(30.0, 10.0, [(R, 0, 5.0)], F=60),
+    ]
+    ahead = _request(55.0, 12.0, [(G, 0, 5.0)], F=60)
+    requests.append(replace(ahead, fv_present=np.array([True]), fv_d_hist=ahead.d_hist - 20.0, fv_v_hist=ahead.v_hist))
+
+    def filters():
+        out = []
+        for i, request in enumerate(requests):
+            pf = ParticleFilter(forecaster, n_particles=64, seed=i)
+            pf.init(request)
+            pf.step(np.array([[request.d_hist[0, -1] - 2.8, request.v_hist[0, -1]]]))
+            out.append(pf)
+        return out
+
+    together = forecast_many(filters(), 5.0)
+    alone = [pf.forecast(5.0) for pf in filters()]
+    assert together[3].fv_d is not None and together[0].fv_d is None  # two groups
+    for a, b in zip(together, alone):
+        np.testing.assert_allclose(a.d, b.d, atol=1e-4)
+        if b.intent is not None:
+            np.testing.assert_array_equal(a.intent, b.intent)
