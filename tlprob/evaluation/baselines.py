@@ -28,7 +28,7 @@ from tlprob.inference.request import ForecastRequest
 
 def _step(d: np.ndarray, v: np.ndarray, a, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 6-7 (:func:`tlprob.dynamics.advance`: bounded action, speed >= 0) on float arrays (B,)."""
-    t = lambda x: torch.as_tensor(np.broadcast_to(np.asarray(x, float), d.shape))
+    t = lambda x: torch.from_numpy(np.array(np.broadcast_to(np.asarray(x, float), d.shape)))  # a writable copy
     d_next, v_next = advance(t(d), t(v), t(a), dt)
     return d_next.numpy(), v_next.numpy()
 
