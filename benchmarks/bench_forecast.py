@@ -8,7 +8,8 @@ Run: ``.venv/bin/python benchmarks/bench_forecast.py``. Cases (the issue's targe
 * one deterministic 5 s forecast                                                  [<= 2 ms]
 * a batch of 1000 vehicles x 5 s deterministic                                    [<= 50 ms]
 * one step of the streaming particle filter, 1000 particles, the deciding driver  [<= 2 ms]
-* 40 filter steps in a row against 40 single steps (linear: nothing re-traced)    [<= 1x]
+* 40 filter steps in a row against the same 40 steps timed one by one, and the mean of
+  steps 1-10 against steps 31-40 (linear: nothing re-traced)                      [<= 1x]
 * ``Forecaster.condition`` on 5, 10, 20 and 40 measured steps (200 particles)
 * one tick of the live API: the 16 vehicles nearest their line in a busy run of the
   embedded corpus, 200 particles x 5 s each, their filters and trackers kept  [<= 100 ms]
@@ -71,6 +72,8 @@ def naive_paper_loop(net, request, particles: int, steps: int, dt: float) -> np.
                     net.config.variant, d[:, -1], v[:, -1], fv_none, fv_zero, fv_zero
                 )
                 ctx = torch.cat([dynamic, net.normaliser.behind_line(net.config.variant, static[:, k], d[:, -1])], -1)
+                if net.config.intent:  # no intent drawn: a driver at green
+                    ctx = torch.cat([ctx, torch.zeros(1, 1)], -1)
                 a = net.distribution(seq[:, -1], ctx).sample()
                 d_new, v_new, _ = kinematics(d[:, -1], v[:, -1], a, dt)
                 d, v = torch.cat([d, d_new[:, None]], 1), torch.cat([v, v_new[:, None]], 1)
@@ -99,7 +102,9 @@ def filter_timings(f: Forecaster, request: ForecastRequest) -> dict:
     out = {
         "filter_step_1000_particles_ms": float(np.median(singles[2:]) * 1000),
         "filter_40_steps_ms": forty * 1000,
-        "filter_40_steps_over_40_single_steps": forty / (40 * float(np.median(singles[2:]))),
+        "filter_40_steps_over_40_single_steps": forty / float(np.sum(singles)),
+        "filter_steps_1_to_10_ms": float(np.mean(singles[:10]) * 1000),
+        "filter_steps_31_to_40_ms": float(np.mean(singles[30:]) * 1000),
     }
     for n in (5, 10, 20, 40):
         obs = np.full((1, 50, 2), np.nan)
