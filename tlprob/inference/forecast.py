@@ -59,6 +59,18 @@ _MODE_VARS = {
 _OUTCOME_CODES = {"undecided": -1, "stop": 0, "pass": 1}
 
 
+def decision_meta(applied: np.ndarray, p_stop: np.ndarray, intent: np.ndarray) -> dict:
+    """``meta["decision"]`` of a forecast whose particles drew pass/stop intents: where they were drawn
+    (``applied``, (B,) bool), the P(stop) of each vehicle there (the prior they were drawn from, or a
+    filter's posterior; None elsewhere) and the share of particles that intend to stop (``intent``, (B, P))."""
+    share = (np.asarray(intent) == 1).mean(1)
+    return {
+        "applied": np.asarray(applied, bool).tolist(),
+        "p_stop": [float(p) if a else None for p, a in zip(p_stop, applied)],
+        "p_stop_intent": [float(x) if a else None for x, a in zip(share, applied)],
+    }
+
+
 @dataclass
 class Forecast:
     """Forecast trajectories of B vehicles (SI units).

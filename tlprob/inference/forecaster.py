@@ -39,7 +39,7 @@ from tlprob.dynamics import BEHIND_LINE, OVERSHOOT, STOP_SPEED
 from tlprob.errors import DataError
 from tlprob.inference.calibration import Calibration
 from tlprob.inference.fast import compiled_rollout
-from tlprob.inference.forecast import Forecast
+from tlprob.inference.forecast import Forecast, decision_meta
 from tlprob.inference.history import requests_from_tracks
 from tlprob.inference.model import RolloutInputs, trajectory_model
 from tlprob.inference.request import ForecastRequest
@@ -47,7 +47,6 @@ from tlprob.inference.signal_future import FALLBACKS, signal_future
 from tlprob.policy.decision import StopDecisionModel, deciding, request_features, yellow_remaining
 from tlprob.policy.features import VARIANTS, Variant
 from tlprob.policy.modelfile import load_policy
-from tlprob.policy.networks import INTENT_STOP
 from tlprob.policy.ood import OODModel
 from tlprob.policy.ood import features as ood_features
 from tlprob.tracking.models import TrackerParams
@@ -333,13 +332,8 @@ class Forecaster:
             },
         )
         if "intent" in out:
-            decides = torch.isfinite(inputs.p_stop).numpy()
-            share = (result.intent == INTENT_STOP).mean(1)
-            result.meta["decision"] = {
-                "applied": decides.tolist(),
-                "p_stop": [float(p) if a else None for p, a in zip(inputs.p_stop.numpy(), decides)],
-                "p_stop_intent": [float(x) if a else None for x, a in zip(share, decides)],
-            }
+            p_stop = inputs.p_stop.numpy()
+            result.meta["decision"] = decision_meta(np.isfinite(p_stop), p_stop, result.intent)
         return result
 
     def ood_score(self, request: ForecastRequest, signals: SignalTimeline | None = None) -> np.ndarray | None:
@@ -549,13 +543,3 @@ def _check_count(n_particles, seed) -> None:
         )
     if not (is_int(seed) and 0 <= seed < 2**63):
         raise ValueError(f"The 'seed' parameter must be an int in [0, 2**63). Got {seed!r} instead.")
-
-
-def _systematic_resample(w: np.ndarray, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
-    """Systematic resampling of weights (P, B) (columns sum to 1) -> ``n`` (default P) ancestor indices (n, B)."""
-    P, B = w.shape
-    n = P if n is None else n
-    u = (rng.random(B) + np.arange(n)[:, None]) / n
-    cdf = np.cumsum(w, 0)
-    cdf[-1] = 1.0
-    return np.stack([np.searchsorted(cdf[:, b], u[:, b]) for b in range(B)], 1)

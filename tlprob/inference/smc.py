@@ -33,7 +33,7 @@ import torch
 from tlprob.data.signals import SignalTimeline
 from tlprob.errors import DataError
 from tlprob.inference.fast import KernelState, stack_noise, stack_shares
-from tlprob.inference.forecast import Forecast
+from tlprob.inference.forecast import Forecast, decision_meta
 from tlprob.inference.request import ForecastRequest
 from tlprob.inference.signal_future import signal_future
 from tlprob.policy.decision import REMAINING_CAP
@@ -192,7 +192,7 @@ class ParticleFilter:
             raise FilterCollapse(collapsed, self.k, ess[collapsed])
         self.collapsed[collapsed] = True
         self.ess = ess
-        self._remember(w, kernel)
+        self._remember(w)
         low = ess < self.resample_below * P
         if low.any():
             self._resample(np.flatnonzero(low), w)
@@ -228,8 +228,6 @@ class ParticleFilter:
 
     def _forecast_start(self, horizon: float, since_t0: bool) -> _ForecastStart:
         """What :meth:`forecast` rolls out: the particles resampled to equal weights, the signal and the noise."""
-        from tlprob.inference.forecaster import _systematic_resample
-
         kernel = self._require()
         total = self.forecaster.grid.steps_for(horizon)
         steps = total - self.k if since_t0 else total
@@ -238,9 +236,7 @@ class ParticleFilter:
                 f"a forecast since t0 needs a filter that keeps its paths and a horizon of at least its "
                 f"{self.k} steps; got keep_paths={self.keep_paths}, {total} steps"
             )
-        B = self.request.batch
-        ancestors = _systematic_resample(self.weights(), self._rng)  # (P, B)
-        flat = (ancestors * B + np.arange(B)).reshape(-1)
+        flat = _flat(systematic_resample(self.weights(), self._rng))
         future = kernel.copy()
         future.take(flat)
         return _ForecastStart(future, flat, self._signal_shares(steps), self._noise(steps), steps, horizon, since_t0)
@@ -285,12 +281,7 @@ class ParticleFilter:
             },
         )
         if intent is not None:
-            share = (intent == 1).mean(1)
-            result.meta["decision"] = {
-                "applied": self._has_intent.tolist(),
-                "p_stop": [float(p) if a else None for p, a in zip(self.p_stop(), self._has_intent)],
-                "p_stop_intent": [float(x) if a else None for x, a in zip(share, self._has_intent)],
-            }
+            result.meta["decision"] = decision_meta(self._has_intent, self.p_stop(), intent)
         return result
 
     def _traced(self, flat: np.ndarray) -> np.ndarray:
@@ -306,12 +297,13 @@ class ParticleFilter:
 
     def means(self) -> tuple[np.ndarray, np.ndarray]:
         """(B,) the weighted means of ``d`` (m, to the real stop line) and ``v`` (m/s) now."""
-        kernel = self._require()
-        w = self.weights()
-        P = self.n_particles
-        d = (w * kernel.state[0].reshape(P, -1)).sum(0) - self._shift
-        v = (w * kernel.state[1].reshape(P, -1)).sum(0)
-        return d, v
+        d, v = self._weighted_state(self.weights())
+        return d - self._shift, v
+
+    def _weighted_state(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(B,) the means of the particles' ``d`` (to the model's line) and ``v`` under weights ``w`` (P, B)."""
+        kernel, P = self._require(), self.n_particles
+        return tuple((w * x.reshape(P, -1)).sum(0) for x in kernel.state[:2])
 
     # ------------------------------------------------------------------ internals
     def _require(self) -> KernelState:
@@ -328,15 +320,12 @@ class ParticleFilter:
         if self._phase.shape[1] < steps:
             self._extend_signal(steps)
         if self._shares is None:
-            self._shares = self._kernel.shares(self._signal_inputs(self._phase.shape[1]), self._phase.shape[1])
+            self._shares = self._kernel.shares(self._signal_inputs(), self._phase.shape[1])
         return tuple([x[:steps] for x in agent] for agent in self._shares)
 
-    def _signal_inputs(self, steps: int):
-        """The rollout inputs with the signal from the current step over ``steps`` steps (re-read from the
-        timeline, or the last phase held, where what the filter holds is shorter)."""
-        if self._phase.shape[1] < steps:
-            self._extend_signal(steps)
-        t = lambda x, dtype=torch.float32: torch.as_tensor(np.ascontiguousarray(x[:, :steps]), dtype=dtype)
+    def _signal_inputs(self):
+        """The rollout inputs with the signal the filter holds, from the current step on."""
+        t = lambda x, dtype=torch.float32: torch.as_tensor(np.ascontiguousarray(x), dtype=dtype)
         return replace(self.inputs, tl_phase=t(self._phase, torch.long), tl_elapsed=t(np.nan_to_num(self._elapsed)))
 
     def _extend_signal(self, steps: int) -> None:
@@ -385,12 +374,10 @@ class ParticleFilter:
             out.append((np.log(-np.log(u)), self._rng.standard_normal((steps, N), np.float32)))
         return out
 
-    def _remember(self, w: np.ndarray, kernel: KernelState) -> None:
+    def _remember(self, w: np.ndarray) -> None:
         """Append the weighted mean state of each vehicle to the histories the decision model reads."""
-        P = self.n_particles
-        d = (w * kernel.state[0].reshape(P, -1)).sum(0)
-        v = (w * kernel.state[1].reshape(P, -1)).sum(0)
-        self._means = [np.concatenate([h[:, 1:], x[:, None]], 1) for h, x in zip(self._means, (d, v))]
+        now = self._weighted_state(w)
+        self._means = [np.concatenate([h[:, 1:], x[:, None]], 1) for h, x in zip(self._means, now)]
 
     def _draw_new_intents(self) -> None:
         """For drivers who are now deciding at a yellow light and have no intent yet, draw each particle's."""
@@ -398,10 +385,11 @@ class ParticleFilter:
         hv = f._net("mdn", f.variant)
         if not hv.config.intent or self._has_intent.all():
             return
-        signal = self._signal_inputs(f.grid.steps_for(REMAINING_CAP))
-        p_stop = f.intent_prior(
-            self._means[0], self._means[1], signal.tl_phase.numpy(), signal.tl_elapsed.numpy(), f.calibration
-        )
+        steps = f.grid.steps_for(REMAINING_CAP)
+        if self._phase.shape[1] < steps:
+            self._extend_signal(steps)
+        phase, elapsed = self._phase[:, :steps], np.nan_to_num(self._elapsed[:, :steps])
+        p_stop = f.intent_prior(self._means[0], self._means[1], phase, elapsed, f.calibration)
         if p_stop is None:
             return
         new = np.isfinite(p_stop) & ~self._has_intent
@@ -416,12 +404,10 @@ class ParticleFilter:
 
     def _resample(self, vehicles: np.ndarray, w: np.ndarray) -> None:
         """Systematic resampling of ``vehicles``' particles, their weights made equal, ``d``/``v`` roughened."""
-        from tlprob.inference.forecaster import _systematic_resample
-
         P, B = self.n_particles, self.request.batch
         ancestors = np.tile(np.arange(P)[:, None], (1, B))
-        ancestors[:, vehicles] = _systematic_resample(w[:, vehicles], self._rng)
-        flat = (ancestors * B + np.arange(B)).reshape(-1)
+        ancestors[:, vehicles] = systematic_resample(w[:, vehicles], self._rng)
+        flat = _flat(ancestors)
         self._kernel.take(flat)
         if self.keep_paths:
             self._ancestry[-1] = flat
@@ -472,6 +458,21 @@ def forecast_many(filters: list[ParticleFilter], horizon: float = 5.0) -> list[F
         for i, piece in zip(members, stacked.split(res, [p.state.shape[1] for p in parts])):
             results[i] = filters[i]._forecast_result(starts[i], piece)
     return results
+
+
+def systematic_resample(w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Systematic resampling of weights (P, B) (columns sum to 1) -> ancestor indices (P, B)."""
+    P, B = w.shape
+    u = (rng.random(B) + np.arange(P)[:, None]) / P
+    cdf = np.cumsum(w, 0)
+    cdf[-1] = 1.0
+    return np.stack([np.searchsorted(cdf[:, b], u[:, b]) for b in range(B)], 1)
+
+
+def _flat(ancestors: np.ndarray) -> np.ndarray:
+    """Ancestors (P, B) of each vehicle's particles as flat particle indices (N,) of the kernel's layout."""
+    P, B = ancestors.shape
+    return (ancestors * B + np.arange(B)).reshape(-1)
 
 
 def _measured(x, shape: tuple[int, int], name: str) -> np.ndarray:
