@@ -64,7 +64,7 @@ def coverage_at_5s(corpus, tracker: TrackerParams, forecaster: Forecaster) -> di
 
 def main() -> None:
     corpus = default_corpus()
-    noise = SensorNoise(**corpus.meta["spec"]["noise"] | BIAS)
+    noise = SensorNoise.from_dict(corpus.meta["spec"]["noise"] | BIAS)
     biased = replace(corpus, tracks=add_sensor_noise(corpus.tracks, noise, np.random.default_rng(7)))
     tr = biased.tracks
     split = tr["trip_id"].map(assign_splits(tr, seed=SPLIT_SEED)).to_numpy()

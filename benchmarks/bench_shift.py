@@ -22,7 +22,6 @@ import argparse
 import json
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import bench_calibration
@@ -49,11 +48,10 @@ cloudpickle.register_pickle_by_value(bench_calibration)  # the workers cannot im
 
 def shifted_spec(runs: int, seed: int):
     """The shifted corpus's :class:`~tlprob.data.sumo.CorpusSpec`."""
-    from tlprob.data.sumo import CorpusSpec, IntersectionSpec
+    from tlprob.data.sumo import CorpusSpec, FamilySpec
 
-    spec = CorpusSpec(seed=seed, n_runs=runs, cycles=(130.0, 145.0, 160.0), yellows=(4.5, 5.0))
-    faster = replace(spec.simulation, intersection=IntersectionSpec(speed_limit=70 / 3.6))
-    return replace(spec, simulation=faster)
+    family = FamilySpec(speed_limits_kmh=(70.0,), cycles=(130.0, 145.0, 160.0), yellow_speeds=("p85",))
+    return CorpusSpec(seed=seed, n_runs=runs, n_sites=min(runs, 4), family=family)
 
 
 def _ood_chunk(forecaster, request, truth_d, truth_v, horizon: float, particles: int, seed: int):

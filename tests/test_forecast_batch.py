@@ -103,7 +103,7 @@ def _cli(*args):
 @pytest.mark.slow
 def test_cli_forecast_batch_of_a_tracks_table_at_origins(tmp_path):
     origins = tmp_path / "origins.csv"
-    origins.write_text("trip_id,t0\n8000433,633.0\n8000433,640.0\n8000433,650.0\n")
+    origins.write_text("trip_id,t0\n12000071,302.5\n12000071,309.5\n12000071,319.5\n")
     done = _cli(
         str(ROOT / "examples" / "trip.csv"),
         "--origins",
@@ -121,7 +121,7 @@ def test_cli_forecast_batch_of_a_tracks_table_at_origins(tmp_path):
     assert done.returncode == 0, done.stderr
     assert "forecast 3 vehicles x 100 particles in 1 partitions" in done.stdout
     vehicles = pd.read_parquet(tmp_path / "out" / "vehicles")
-    assert list(vehicles["t0"]) == [633.0, 640.0, 650.0] and (vehicles["signal_status"] == "v2i").all()
+    assert list(vehicles["t0"]) == [302.5, 309.5, 319.5] and (vehicles["signal_status"] == "v2i").all()
     quantiles = pd.read_parquet(tmp_path / "out" / "quantiles")
     assert len(quantiles) == 3 * 40 and (quantiles["d_q05"] <= quantiles["d_q95"]).all()
 
@@ -130,7 +130,7 @@ def test_cli_forecast_batch_refuses_bad_input_on_one_line(tmp_path):
     bad = tmp_path / "requests.parquet"
     pd.DataFrame({"trip_id": [1], "tod": [8.0], "d_hist": [[50.0] * 10]}).to_parquet(bad)
     origins = tmp_path / "origins.csv"
-    origins.write_text("trip_id,t0\n8000433,abc\n")
+    origins.write_text("trip_id,t0\n12000071,abc\n")
     cases = {
         (str(bad), "--out", str(tmp_path / "o1")): "column 'v_hist': a requests table needs v_hist",
         (str(tmp_path / "missing.parquet"), "--out", str(tmp_path / "o2")): "not a parquet file or dataset",
@@ -149,7 +149,7 @@ def test_cli_forecast_batch_on_an_existing_cluster_matches_the_serial_run(tmp_pa
     from distributed import LocalCluster
 
     origins = tmp_path / "origins.csv"
-    origins.write_text("trip_id,t0\n8000433,633.0\n8000433,640.0\n")
+    origins.write_text("trip_id,t0\n12000071,302.5\n12000071,309.5\n")
     args = [str(ROOT / "examples" / "trip.csv"), "--origins", str(origins)]
     args += ["--signals", str(ROOT / "examples" / "signals.csv"), "--horizon", "8", "--quiet"]
     with LocalCluster(

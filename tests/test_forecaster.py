@@ -221,12 +221,12 @@ def test_cli_forecast_writes_netcdf_and_a_fan_chart(corpus, tmp_path):
 
 
 def test_conditioning_on_a_long_window_of_precise_measurements_keeps_its_particles(forecaster, corpus):
-    """Sequential resampling: 2 s of GPS measurements of a braking driver (trip 8000433 of the corpus,
-    yellow at 633.0 s) do not collapse the particle set to a few ancestors, and the forecast turns to stop."""
-    trip = corpus.tracks[corpus.tracks.trip_id == 8000433]
-    req = forecaster.request_from_tracks(corpus.tracks, trip_id=8000433, t0=633.0)
+    """Sequential resampling: 2 s of GPS measurements of a braking driver (trip 12000071 of the corpus,
+    yellow at 302.5 s) do not collapse the particle set to a few ancestors, and the forecast turns to stop."""
+    trip = corpus.tracks[corpus.tracks.trip_id == 12000071]
+    req = forecaster.request_from_tracks(corpus.tracks, trip_id=12000071, t0=302.5)
     prior = forecaster.forecast(req, corpus.signals, horizon=8.0, n_particles=1000, seed=0)
-    seen = 633.0 + prior.times[:10]
+    seen = 302.5 + prior.times[:10]
     obs = np.full((1, prior.times.size, 2), np.nan)
     obs[0, :10] = np.stack([np.interp(seen, trip.time, trip.d), np.interp(seen, trip.time, trip.v)], -1)
     post, ess = forecaster.condition(req, obs, corpus.signals, horizon=8.0, n_particles=1000, seed=0)

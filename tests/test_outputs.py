@@ -21,9 +21,9 @@ from tlprob import Forecaster, ForecastRequest
 from tlprob.data.schema import Phase
 from tlprob.inference.history import requests_from_tracks
 
-#: Trip 29 at its 101st sample (not at a yellow light) and trip 8000433 at 633.0 s (deciding at a yellow):
+#: Trip 29 at its 101st sample (not at a yellow light) and trip 12000071 at 302.5 s (deciding at a yellow):
 #: the forecaster rolls them out apart and puts them back together in this order.
-TRIPS = np.array([29, 8000433])
+TRIPS = np.array([29, 12000071])
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +33,7 @@ def forecaster():
 
 @pytest.fixture(scope="module")
 def request_(corpus):
-    t0 = [float(corpus.tracks[corpus.tracks.trip_id == 29].time.iloc[100]), 633.0]
+    t0 = [float(corpus.tracks[corpus.tracks.trip_id == 29].time.iloc[100]), 302.5]
     return requests_from_tracks(corpus.tracks, TRIPS, t0)
 
 
@@ -46,9 +46,9 @@ def test_forecasts_name_their_trips_and_origins(forecaster, forecast, request_, 
     assert forecast.meta["decision"]["applied"] == [False, True]  # only the second draws an intent
     np.testing.assert_array_equal(forecast.vehicle, TRIPS)
     np.testing.assert_array_equal(forecast.t0, request_.t0)
-    assert forecast.t0[1] == 633.0
+    assert forecast.t0[1] == 302.5
     one = forecaster.most_probable(request_.take([1]), corpus.signals)
-    assert one.vehicle.tolist() == [8000433] and one.t0.tolist() == [633.0]
+    assert one.vehicle.tolist() == [12000071] and one.t0.tolist() == [302.5]
     d, v = request_.d_hist[0], request_.v_hist[0]
     given = dict(tl_phase=np.zeros((1, 25), int), tl_elapsed=np.arange(25.0)[None])
     unnamed = forecaster.most_probable(ForecastRequest.from_arrays(d, v, 8.0, **given))
@@ -60,7 +60,7 @@ def test_forecasts_name_their_trips_and_origins(forecaster, forecast, request_, 
 def test_dataset_says_what_it_forecasts(forecast):
     ds = forecast.dataset()
     assert ds.vehicle.values.tolist() == TRIPS.tolist() and ds.sizes == {"vehicle": 2, "particle": 200, "time": 25}
-    assert ds.sel(time=0.6, vehicle=8000433)["d"].shape == (200,)
+    assert ds.sel(time=0.6, vehicle=12000071)["d"].shape == (200,)
     np.testing.assert_array_equal(ds.time, np.round(0.2 * np.arange(1, 26), 9))
     units = {
         "d": "m",
@@ -75,7 +75,7 @@ def test_dataset_says_what_it_forecasts(forecast):
     }
     assert {name: ds[name].attrs["units"] for name in units} == units
     assert all("long_name" in ds[name].attrs for name in ds.variables)
-    assert ds.t0.sel(vehicle=8000433) == 633.0 and ds.signal_status.values.tolist() == ["v2i", "v2i"]
+    assert ds.t0.sel(vehicle=12000071) == 302.5 and ds.signal_status.values.tolist() == ["v2i", "v2i"]
     modes = forecast.modes()
     for column in modes:
         np.testing.assert_array_equal(ds[column].values, modes[column].to_numpy(), err_msg=column)
@@ -130,7 +130,7 @@ def test_inference_data_groups(forecast):
         xr.testing.assert_identical(idata[group], idata.predictions)
     assert idata.predictions.vehicle.values.tolist() == TRIPS.tolist() and idata.predictions.attrs["seed"] == 0
     assert idata.observed_data["d"].dims == ("vehicle", "time") and idata.observed_data["d"].attrs["units"] == "m"
-    assert idata.predictions_constant_data.t0.sel(vehicle=8000433) == 633.0
+    assert idata.predictions_constant_data.t0.sel(vehicle=12000071) == 302.5
     assert "observed_data" not in forecast.to_inference_data().groups()
     with pytest.raises(ValueError, match="'truth'"):
         forecast.to_inference_data(truth={"x": forecast.mean("d")})
@@ -140,9 +140,9 @@ def test_inference_data_groups(forecast):
 
 @pytest.fixture(scope="module")
 def observed(forecaster, request_, corpus):
-    """InferenceData of trip 8000433's forecast over 1 s, against what the trip did then."""
+    """InferenceData of trip 12000071's forecast over 1 s, against what the trip did then."""
     fc = forecaster.forecast(request_.take([1]), corpus.signals, horizon=1.0, n_particles=100, seed=0)
-    trip = corpus.tracks[corpus.tracks.trip_id == 8000433]
+    trip = corpus.tracks[corpus.tracks.trip_id == 12000071]
     at = fc.t0[:, None] + fc.times
     return fc.to_inference_data(truth={"d": np.interp(at, trip.time, trip.d), "v": np.interp(at, trip.time, trip.v)})
 
@@ -155,12 +155,12 @@ def figures():
 
 def test_arviz_summary_on_defaults(observed):
     table = az.summary(observed)
-    assert len(table) == 3 * 5 and "d[8000433, 0.6]" in table.index
+    assert len(table) == 3 * 5 and "d[12000071, 0.6]" in table.index
 
 
 def test_arviz_plot_posterior_on_defaults(observed, figures):
     assert np.size(az.plot_posterior(observed)) == 3 * 5  # d, v, a at 5 times
-    assert np.size(az.plot_posterior(observed, coords={"vehicle": 8000433, "time": 0.6})) == 3
+    assert np.size(az.plot_posterior(observed, coords={"vehicle": 12000071, "time": 0.6})) == 3
 
 
 def test_arviz_plot_forest_on_defaults(observed, figures):

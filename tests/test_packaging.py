@@ -160,7 +160,7 @@ for info in pkgutil.walk_packages(tlprob.__path__, "tlprob."):
 tracks, _ = tlprob.load_tracks({str(ROOT / "examples" / "trip.csv")!r})
 signals = tlprob.load_signals({str(ROOT / "examples" / "signals.csv")!r})
 forecaster = tlprob.Forecaster()
-forecast = forecaster.forecast(forecaster.request_from_tracks(tracks, trip_id=8000433, t0=633.0), signals, horizon=8.0,
+forecast = forecaster.forecast(forecaster.request_from_tracks(tracks, trip_id=12000071, t0=302.5), signals, horizon=8.0,
                                n_particles=200, seed=0)
 assert 0 <= forecast.modes()["p_stop"].iloc[0] <= 1
 from tlprob.evaluation import EvaluationConfig, run_evaluation, passstop_scores

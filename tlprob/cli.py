@@ -33,7 +33,7 @@ def _simulate(args: argparse.Namespace) -> int:
     from tlprob.data import summarize
     from tlprob.data.sumo import CorpusSpec, generate_corpus
 
-    spec = CorpusSpec(seed=args.seed, n_runs=args.runs, duration=args.duration)
+    spec = CorpusSpec(seed=args.seed, n_runs=args.runs, duration=args.duration, n_sites=args.family)
     started = time.perf_counter()
     with _runner(args) as runner:
         corpus = generate_corpus(spec, runner)
@@ -583,6 +583,15 @@ def _simulate_options(p: argparse.ArgumentParser) -> None:
         type=_positive_float,
         default=spec.duration,
         help="recorded departures per run, s (default %(default)g)",
+    )
+    p.add_argument(
+        "--family",
+        type=_positive_int,
+        default=spec.n_sites,
+        metavar="N",
+        help="intersections drawn from the family (lanes, speed limit, signal timing, control, driver mix, "
+        "demand, heavy vehicles), every two differing in at least two of lanes, speed limit, yellow, "
+        "control and driver mix; run k simulates site k %% N (default %(default)s)",
     )
     p.add_argument(
         "--seed", type=_seed, default=spec.seed, help="root seed (default %(default)s: the embedded corpus's)"

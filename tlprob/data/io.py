@@ -163,6 +163,15 @@ def load_signals(path: str | os.PathLike) -> SignalTimeline:
     return SignalTimeline.from_frame(table, source=str(path), csv=is_csv)
 
 
+def json_tuples(value):
+    """``value`` read from JSON with every list a tuple again, nested ones too (the frozen configs' fields)."""
+    if isinstance(value, list):
+        return tuple(json_tuples(v) for v in value)
+    if isinstance(value, dict):
+        return {k: json_tuples(v) for k, v in value.items()}
+    return value
+
+
 def atomic_write(path: Path, write) -> None:
     """Write through a temporary file in the same directory, then rename: never a half-written file."""
     path.parent.mkdir(parents=True, exist_ok=True)

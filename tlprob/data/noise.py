@@ -19,7 +19,11 @@ positive speeds half the time, as real GPS receivers do. Radar range stays > 0.
 Real GPS positions also drift slowly (multipath, atmosphere): with ``d_bias_sigma > 0`` each trip's
 position carries a first-order Gauss-Markov bias of that stationary standard deviation (m) and
 correlation time ``d_bias_tau`` (s), started from its stationary distribution, on top of the white
-error (the tracker's matching state: ``TrackerParams.gps_bias_sigma``). The embedded corpus has none.
+error (the tracker's matching state: ``TrackerParams.gps_bias_sigma``).
+
+Loggers also drop out: with ``dropout_rate > 0`` each trip loses, at that many per second of its
+duration (Poisson), a stretch of ``dropout_length`` seconds (uniform) of samples, truth included (nothing
+was logged). A window never spans a dropout longer than :attr:`tlprob.data.WindowSpec.max_gap`.
 """
 
 from __future__ import annotations
@@ -51,8 +55,16 @@ class SensorNoise:
     resolution: float = 0.01
     d_bias_sigma: float = 0.0
     d_bias_tau: float = 20.0
+    dropout_rate: float = 0.0
+    dropout_length: tuple[float, float] = (0.3, 1.5)
 
     def __post_init__(self) -> None:
+        low, high = self.dropout_length
+        if not (np.isfinite(self.dropout_rate) and self.dropout_rate >= 0 and 0 < low <= high < np.inf):
+            raise ValueError(
+                f"The dropouts of SensorNoise must have dropout_rate >= 0 and 0 < dropout_length[0] <= "
+                f"dropout_length[1]. Got {self.dropout_rate!r}, {self.dropout_length!r} instead."
+            )
         if not (
             np.isfinite(self.d_bias_sigma)
             and self.d_bias_sigma >= 0
@@ -70,8 +82,15 @@ class SensorNoise:
         return float(getattr(self, f"{quantity}_sigma"))
 
     def to_dict(self) -> dict:
-        """JSON-ready dict of the fields; ``SensorNoise(**d)`` is the inverse."""
+        """JSON-ready dict of the fields; inverse of :meth:`from_dict`."""
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> SensorNoise:
+        """Rebuild the model from :meth:`to_dict` output (the JSON list of ``dropout_length`` as a tuple)."""
+        from tlprob.data.io import json_tuples
+
+        return cls(**json_tuples(d))
 
 
 def add_sensor_noise(tracks: pd.DataFrame, noise: SensorNoise, rng: np.random.Generator) -> pd.DataFrame:
@@ -81,8 +100,11 @@ def add_sensor_noise(tracks: pd.DataFrame, noise: SensorNoise, rng: np.random.Ge
         tracks: a table with the ``*_true`` columns of :data:`MEASURED` (``fv_*`` NaN when absent), and
             ``trip_id`` and ``time`` (s) where ``noise`` has a GPS bias.
         noise: the sensor model.
-        rng: the generator every draw comes from (same state, same noise; the bias is drawn last, so
-            the white errors are those of the same noise without it).
+        rng: the generator every draw comes from (same state, same noise; the bias and then the
+            dropouts are drawn last, so the white errors are those of the same noise without them).
+
+    Returns:
+        The noisy table, less the rows lost in dropouts.
     """
     out = tracks.copy()
     n = len(out)
@@ -101,7 +123,23 @@ def add_sensor_noise(tracks: pd.DataFrame, noise: SensorNoise, rng: np.random.Ge
         if measured == "fv_range":
             x = np.maximum(x, noise.resolution)
         out[measured] = x
+    if noise.dropout_rate > 0:
+        lost = dropouts(out["trip_id"].to_numpy(), out["time"].to_numpy(float), noise, rng)
+        out = out[~lost].reset_index(drop=True)
     return out
+
+
+def dropouts(trip_id: np.ndarray, time: np.ndarray, noise: SensorNoise, rng: np.random.Generator) -> np.ndarray:
+    """(n,) bool, the samples lost in logger dropouts: per trip, Poisson(``dropout_rate`` x its duration)
+    stretches starting uniformly within the trip, each ``dropout_length`` seconds long (uniform)."""
+    lost = np.zeros(len(time), dtype=bool)
+    for rows in pd.Series(np.arange(len(time))).groupby(trip_id, sort=False).indices.values():
+        t = time[rows]
+        t0, t1 = t.min(), t.max()
+        starts = rng.uniform(t0, t1, rng.poisson(noise.dropout_rate * (t1 - t0)))
+        for start, length in zip(starts, rng.uniform(*noise.dropout_length, len(starts))):
+            lost[rows[(t >= start) & (t < start + length)]] = True
+    return lost
 
 
 def gauss_markov(

@@ -23,6 +23,8 @@ tl_elapsed        s          time since the current phase began, >= 0; empty for
 tod               h          time of day in hours since midnight, [0, 24); empty or absent: unknown
 a                 m/s²       longitudinal acceleration (optional; IMU)
 run_id            --         recording session (optional, default 0)
+site_id           --         the intersection (site) of the recording session (optional); trips of one
+                             site never span two splits (:func:`tlprob.data.assign_splits`)
 vehicle_id        --         the car/driver making the trip (optional, default trip_id)
 signal_group      --         the signal group (approach) that controls the trip (optional, "main")
 fv_id             --         id of the detected FV, -1 when absent (optional)
@@ -101,6 +103,7 @@ TRACK_COLUMNS: tuple[Column, ...] = (
     Column("tod", "float", "h", False, "time of day, hours since midnight in [0, 24); empty: unknown"),
     Column("a", "float", "m/s²", False, "longitudinal acceleration"),
     Column("run_id", "int", "", False, "recording session; default 0"),
+    Column("site_id", "int", "", False, "intersection of the recording session; splits keep sites apart"),
     Column("vehicle_id", "int", "", False, "car/driver making the trip; default trip_id"),
     Column("signal_group", "str", "", False, "signal group controlling the trip; default 'main'"),
     Column("fv_id", "int", "", False, "id of the front vehicle, -1 when absent"),
@@ -480,7 +483,7 @@ def validate_tracks(table: pd.DataFrame, source: str = "<table>", csv: bool = Fa
     _check_units(frame, where)
 
     # Trip-level identity must be constant within a trip.
-    for col in ("run_id", "vehicle_id", "signal_group"):
+    for col in ("run_id", "vehicle_id", "signal_group") + (("site_id",) if "site_id" in frame else ()):
         varies = frame.groupby("trip_id", sort=False)[col].transform("nunique").to_numpy() > 1
         bad = _first(varies)
         if bad is not None:

@@ -364,26 +364,29 @@ MIN_SPLIT_COMPONENTS = 6
 def assign_splits(
     tracks: pd.DataFrame, fractions: tuple[float, float, float] = (0.7, 0.15, 0.15), seed: int = 0
 ) -> pd.Series:
-    """Assign every trip to ``train``, ``val`` or ``test`` so that no vehicle and no run spans two splits.
+    """Assign every trip to ``train``, ``val`` or ``test`` so that no vehicle, no run and no site spans two splits.
 
-    Trips sharing a run or a vehicle form connected components; components are taken in order of
-    their median time of day (so every split sees the whole day) and each goes to the split furthest
-    below its target share of the rows assigned so far (ties broken by a seeded draw). Where there
-    are fewer than :data:`MIN_SPLIT_COMPONENTS` components (a few recordings), the components are
-    each vehicle's trips alone, and a run spans splits.
+    Trips sharing a run, a vehicle or (where the tracks have ``site_id``) a site form connected
+    components; components are taken in order of their median time of day (so every split sees the
+    whole day) and each goes to the split furthest below its target share of the rows assigned so far
+    (ties broken by a seeded draw). Where there are fewer than :data:`MIN_SPLIT_COMPONENTS` components,
+    sites are let span splits (a few sites), then runs too (a few recordings: the components are each
+    vehicle's trips alone).
 
     Returns:
         The split name of every trip, indexed by ``trip_id``; ``attrs["grouped_by"]`` says how trips
-        were kept together: ``"run and vehicle"`` or ``"vehicle"``.
+        were kept together: ``"site, run and vehicle"``, ``"run and vehicle"`` or ``"vehicle"``.
     """
     if len(fractions) != 3 or min(fractions) < 0 or not np.isclose(sum(fractions), 1.0):
         raise ValueError(
             f"The 'fractions' parameter of assign_splits must be 3 shares summing to 1. Got {fractions!r} instead."
         )
-    trips = tracks.groupby("trip_id").agg(
+    by_site = "site_id" in tracks
+    agg = dict(
         run_id=("run_id", "first"), vehicle_id=("vehicle_id", "first"), rows=("time", "size"), tod=("tod", "median")
     )
-    # union-find over runs and vehicles
+    trips = tracks.groupby("trip_id").agg(**agg, **({"site_id": ("site_id", "first")} if by_site else {}))
+    # union-find over sites, runs and vehicles
     parent: dict = {}
 
     def find(x):
@@ -392,12 +395,20 @@ def assign_splits(
             x = parent[x]
         return x
 
-    for run, veh in zip(trips["run_id"], trips["vehicle_id"]):
-        a, b = find(("run", run)), find(("veh", veh))
+    def union(a, b):
+        a, b = find(a), find(b)
         if a != b:
             parent[a] = b
-    trips["component"] = [find(("run", r)) for r in trips["run_id"]]
-    grouped_by = "run and vehicle"
+
+    for run, veh in zip(trips["run_id"], trips["vehicle_id"]):
+        union(("run", run), ("veh", veh))
+    trips["component"], grouped_by = [find(("run", r)) for r in trips["run_id"]], "run and vehicle"
+    if by_site:
+        for run, site in zip(trips["run_id"], trips["site_id"]):
+            union(("run", run), ("site", site))
+        by_sites = [find(("run", r)) for r in trips["run_id"]]
+        if len(set(by_sites)) >= MIN_SPLIT_COMPONENTS:
+            trips["component"], grouped_by = by_sites, "site, run and vehicle"
     if trips["component"].nunique() < MIN_SPLIT_COMPONENTS:
         trips["component"], grouped_by = trips["vehicle_id"], "vehicle"
     comps = trips.groupby("component").agg(rows=("rows", "sum"), tod=("tod", "median"))

@@ -1,5 +1,6 @@
 """The SUMO corpus generator: a simulated signalized intersection and its human-like drivers.
 
+* :mod:`~tlprob.data.sumo.family`: the family of intersections (:class:`Site`, :class:`FamilySpec`).
 * :mod:`~tlprob.data.sumo.network`: the four-arm intersection, built with netconvert.
 * :mod:`~tlprob.data.sumo.signal_plan`: fixed-time and actuated two-phase signal programs.
 * :mod:`~tlprob.data.sumo.demand`: time-of-day Poisson demand per approach.
@@ -47,6 +48,9 @@ __getattr__, __dir__ = _lazy_exports(
     __name__,
     {
         "CorpusSpec": "tlprob.data.sumo.corpus",
+        "FamilySpec": "tlprob.data.sumo.family",
+        "Site": "tlprob.data.sumo.family",
+        "draw_sites": "tlprob.data.sumo.family",
         "IntersectionSpec": "tlprob.data.sumo.network",
         "generate_corpus": "tlprob.data.sumo.corpus",
         "plan_runs": "tlprob.data.sumo.corpus",
@@ -60,11 +64,14 @@ __getattr__, __dir__ = _lazy_exports(
 
 __all__ = [
     "CorpusSpec",
+    "FamilySpec",
     "INSTALL_HINT",
     "IntersectionSpec",
     "RunSpec",
     "SimulationConfig",
+    "Site",
     "SumoNotInstalled",
+    "draw_sites",
     "generate_corpus",
     "import_sumo",
     "plan_runs",

@@ -8,7 +8,7 @@ information about how drivers move.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -75,6 +75,10 @@ class DemandProfile:
             out.extend((float(t), approach) for t in times[keep])
         out.sort()
         return out
+
+    def scaled(self, factor: float) -> DemandProfile:
+        """This profile with every hourly flow multiplied by ``factor``."""
+        return replace(self, arterial_veh_per_hour=tuple(factor * f for f in self.arterial_veh_per_hour))
 
     def to_dict(self) -> dict:
         """JSON-ready dict of the fields (flows in veh/h); read back by :meth:`SimulationConfig.from_dict`."""

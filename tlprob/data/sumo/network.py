@@ -1,9 +1,10 @@
 """The simulated intersection: one signalized four-arm arterial crossing, built with netconvert.
 
-Arms point north, east, south and west; each has ``lanes`` through lanes per direction and only
-through movements (as the paper's host vehicles). The east-west road is the arterial. The signal
-program (fixed-time or actuated) is written separately by :mod:`tlprob.data.sumo.signal_plan`, so
-one network serves every run.
+Arms point north, east, south and west; each has ``lanes`` lanes per direction, all of them for
+through traffic (the paper's host vehicles) and the leftmost shared with permissive left turns,
+which yield to the opposing through traffic (so a through driver may wait behind one at green). The
+east-west road is the arterial. The signal program (fixed-time or actuated) is written separately by
+:mod:`tlprob.data.sumo.signal_plan`, so one network serves every run.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ sumolib = import_sumo("sumolib")
 APPROACHES: tuple[str, ...] = ("N", "E", "S", "W")
 #: The arm a through movement from each approach leaves on.
 OPPOSITE = {"N": "S", "S": "N", "E": "W", "W": "E"}
+#: The arm a left turn from each approach leaves on (traffic from the north heads south: its left is east).
+LEFT = {"N": "E", "E": "S", "S": "W", "W": "N"}
 #: Approaches served by the arterial (longer green, more demand) and by the cross street.
 ARTERIAL, CROSS_STREET = ("E", "W"), ("N", "S")
 TLS_ID = "C"
@@ -36,11 +39,14 @@ class IntersectionSpec:
             is this minus half the junction width; >= 250 m as the paper's data needs).
         lanes: through lanes per direction.
         speed_limit: posted speed, m/s (15.65 m/s = 35 mph).
+        stop_line_setback: the painted stop line lies this far before the end of each approach lane
+            (where SUMO stops a vehicle at red), m; recorded distances are to the painted line.
     """
 
     arm_length: float = 320.0
     lanes: int = 2
     speed_limit: float = 15.65
+    stop_line_setback: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -51,13 +57,15 @@ class Network:
         net_file: the SUMO ``.net.xml``.
         approach_length: length of every approach lane, m; a vehicle at lane position ``p`` on an
             approach is ``approach_length - p`` metres from its stop line.
-        links: signal-program link indices of each approach.
+        links: signal-program link indices of each approach's through movements.
+        left_links: signal-program link indices of each approach's left turns (permissive: ``g``).
         n_links: number of links the traffic light controls.
     """
 
     net_file: Path
     approach_length: float
     links: dict[str, tuple[int, ...]]
+    left_links: dict[str, tuple[int, ...]]
     n_links: int
 
     @staticmethod
@@ -66,9 +74,9 @@ class Network:
         return f"{approach}_in"
 
     @staticmethod
-    def route(approach: str) -> tuple[str, str]:
-        """Edges of the through route from ``approach``."""
-        return f"{approach}_in", f"{OPPOSITE[approach]}_out"
+    def route(approach: str, left: bool = False) -> tuple[str, str]:
+        """Edges of the through route (or the left turn) from ``approach``."""
+        return f"{approach}_in", f"{(LEFT if left else OPPOSITE)[approach]}_out"
 
 
 def _binary(name: str) -> str:
@@ -94,6 +102,10 @@ def build_network(spec: IntersectionSpec, workdir: str | os.PathLike) -> Network
             connections.append(
                 f'  <connection from="{a}_in" to="{OPPOSITE[a]}_out" fromLane="{lane}" toLane="{lane}"/>'
             )
+        leftmost = spec.lanes - 1
+        connections.append(
+            f'  <connection from="{a}_in" to="{LEFT[a]}_out" fromLane="{leftmost}" toLane="{leftmost}"/>'
+        )
     (workdir / "net.nod.xml").write_text("<nodes>\n" + "\n".join(nodes) + "\n</nodes>\n")
     (workdir / "net.edg.xml").write_text("<edges>\n" + "\n".join(edges) + "\n</edges>\n")
     (workdir / "net.con.xml").write_text("<connections>\n" + "\n".join(connections) + "\n</connections>\n")
@@ -122,13 +134,15 @@ def build_network(spec: IntersectionSpec, workdir: str | os.PathLike) -> Network
     if len(lengths) != 1:
         raise RuntimeError(f"approach lanes differ in length: {sorted(lengths)}")
     links: dict[str, list[int]] = {a: [] for a in APPROACHES}
-    tls = net.getTLS(TLS_ID)
-    for in_lane, _out_lane, index in tls.getConnections():
-        links[in_lane.getEdge().getID()[0]].append(index)
-    n_links = 1 + max(i for idx in links.values() for i in idx)
+    left_links: dict[str, list[int]] = {a: [] for a in APPROACHES}
+    for in_lane, out_lane, index in net.getTLS(TLS_ID).getConnections():
+        a = in_lane.getEdge().getID()[0]
+        (left_links if out_lane.getEdge().getID() == f"{LEFT[a]}_out" else links)[a].append(index)
+    n_links = 1 + max(i for idx in (*links.values(), *left_links.values()) for i in idx)
     return Network(
         net_file=net_file,
         approach_length=lengths.pop(),
         links={a: tuple(sorted(v)) for a, v in links.items()},
+        left_links={a: tuple(sorted(v)) for a, v in left_links.items()},
         n_links=n_links,
     )

@@ -1,7 +1,8 @@
 """Signal programs for the simulated intersection: fixed-time and actuated two-phase plans.
 
 Each plan serves the arterial (E-W) and the cross street (N-S) in turn, each green followed by a
-yellow and an all-red clearance: ``[arterial G, Y, all-red, cross G, Y, all-red]``.
+yellow and an all-red clearance: ``[arterial G, Y, all-red, cross G, Y, all-red]``; left turns are
+permissive during their approach's green (``g``: they yield to the opposing through traffic).
 """
 
 from __future__ import annotations
@@ -79,6 +80,8 @@ def write_program(plan: SignalPlan, network: Network, path: str | Path) -> Path:
         for approach in green:
             for i in network.links[approach]:
                 s[i] = char
+            for i in network.left_links[approach]:
+                s[i] = "g" if char == "G" else char  # permissive: yields to the opposing through traffic
         return "".join(s)
 
     def green(duration: float, approaches: tuple[str, ...]) -> str:

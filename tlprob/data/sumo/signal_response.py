@@ -5,20 +5,27 @@ only looks ahead as far as its brake gap, so it meets a yellow or red at exactly
 it needs its full deceleration. The pass/stop decision then becomes a coin-flip of perception
 errors, late stoppers brake from 15 m/s to 0 within one step at the line, and overshooting
 stoppers lock the junction. :class:`SignalResponse` replaces that part with a documented rule,
-driving SUMO through libsumo with SUMO's own parameters of each driver:
+driving SUMO through libsumo with SUMO's own parameters of each driver. Distances are to the
+painted stop line, which lies ``stop_line_setback`` metres before the end of SUMO's lane (where SUMO
+itself would stop a vehicle at red), so drivers can stop a little past the line:
 
-* **Decision at yellow onset.** Every driver within ``decision_horizon`` seconds of the line
-  stops if, after its perception-reaction time ``y`` (``jmDriveAfterYellowTime``), it can still
-  stop with its comfortable deceleration ``b`` (``decel``): ``d - v·y >= v²/(2b)`` -- SUMO's rule,
-  evaluated at onset. Drivers who go are *committed*: SUMO lets them through the yellow and, since
-  every driver has ``jmDriveAfterRedTime = 0``, through an early red they reach unable to stop.
-* **Stopping.** A driver who stops brakes at the constant deceleration that brings it to rest just
-  before the line (or behind a standing queue): stop-deciders ``y`` seconds after onset, every other
-  driver facing a yellow or red once the deceleration needed reaches its braking onset
-  ``brake_onset · b`` (cautious drivers early and gently, assertive ones late and hard). SUMO's
+* **Decision at yellow onset.** Every driver within ``decision_horizon`` seconds of the line stops
+  if its time to the line ``d / v`` is at least its own threshold ``stop_tts`` and it can still stop
+  after its perception-reaction time ``y`` (``jmDriveAfterYellowTime``) braking at most the hardest
+  any driver accepts for a signal.
+  Drivers who go are *committed*: SUMO lets them through the yellow and, since every driver has
+  ``jmDriveAfterRedTime = 0``, through an early red they reach unable to stop.
+* **Stopping.** A driver who stops brakes at constant deceleration for its spot ``stop_offset``
+  metres before the line (negative: past it), or behind a standing queue: stop-deciders ``y`` seconds
+  after onset, at the deceleration needed or their own preferred ``stop_decel`` if that is harder
+  (they then stop short and roll up to their spot at walking pace); every other driver facing a yellow
+  or red once the deceleration needed reaches its braking onset ``brake_onset · b`` (cautious drivers
+  early and gently, assertive ones late and hard). At rest it is held there until green. SUMO's
   safe-speed checks stay on, so a slower leader always takes precedence.
-* A driver that would need more than ``max(hardest braking, b)`` is committed and drives on; red-light
-  runners are left to SUMO's ``jmDriveAfterRedTime``. At green every braking order is taken back.
+* A driver that would need more than ``max(hardest braking, b)`` is committed and drives on. A red-light
+  runner that would reach the line within the yellow and its ``drive_after_red`` is committed at onset
+  (SUMO's ``jmDriveAfterRedTime`` lets it through); otherwise it decides and stops like everyone.
+* At green every braking order is taken back, and SUMO's ``startupDelay`` of each driver delays its start.
 """
 
 from __future__ import annotations
@@ -28,8 +35,18 @@ import pandas as pd
 
 from tlprob.data.sumo.drivers import DriverPopulation
 
-#: Drivers who stop aim to halt this far before the stop line (or behind the queue), m.
+#: Drivers who stop behind a standing queue aim to halt this far behind it, m.
 STOP_MARGIN = 0.5
+#: SUMO's default speed mode (every check on), and the one of a driver braking for the signal: every check
+#: but the vType's ``decel`` (its comfortable braking in car-following), so that it brakes as hard as its stop
+#: needs (up to ``emergencyDecel``), as SUMO would otherwise cap the braking order silently.
+SPEED_MODE_DEFAULT, SPEED_MODE_SIGNAL_STOP = 31, 31 & ~4
+#: A braking driver slower than this is at rest and held there until green, m/s.
+REST_SPEED = 0.05
+#: A driver that stopped more than CREEP_FROM metres short of its spot rolls up to it at CREEP_SPEED (m/s),
+#: braking at CREEP_DECEL (m/s²) from CREEP_STOP metres before it.
+CREEP_FROM, CREEP_SPEED, CREEP_DECEL = 0.5, 1.0, 2.0
+CREEP_STOP = CREEP_SPEED**2 / (2 * CREEP_DECEL) + CREEP_SPEED * 0.1
 
 
 class SignalResponse:
@@ -39,21 +56,40 @@ class SignalResponse:
         ls: the started libsumo module.
         edges: approach edge of each approach.
         drivers: the sampled drivers (row ``k`` is vehicle ``"k"``): ``decel``, ``drive_after_yellow``,
-            ``brake_onset`` and ``red_runner``.
+            ``stop_tts``, ``stop_offset``, ``brake_onset`` and ``red_runner``.
         population: where ``decision_horizon`` (s) and ``hardest_signal_braking`` (m/s²) come from.
+        setback: how far the painted stop line lies before the end of each approach lane, m.
+        yellow: the yellow interval, s.
     """
 
-    def __init__(self, ls, edges: dict[str, str], drivers: pd.DataFrame, population: DriverPopulation):
-        self.ls, self.edges = ls, edges
+    def __init__(
+        self,
+        ls,
+        edges: dict[str, str],
+        drivers: pd.DataFrame,
+        population: DriverPopulation,
+        setback: float,
+        yellow: float,
+    ):
+        self.ls, self.edges, self.setback = ls, edges, setback
         self.decel = drivers["decel"].to_numpy()
         self.reaction = drivers["drive_after_yellow"].to_numpy()
+        self.stop_tts = drivers["stop_tts"].to_numpy()
+        self.stop_offset = drivers["stop_offset"].to_numpy()
+        self.stop_decel = drivers["stop_decel"].to_numpy()
         self.onset = drivers["brake_onset"].to_numpy() * self.decel
-        self.limit = np.maximum(self.decel, population.hardest_signal_braking)
+        self.hardest = population.hardest_signal_braking
+        self.limit = np.maximum(self.decel, self.hardest)
         self.red_runner = drivers["red_runner"].to_numpy()
+        self.drive_after_red = drivers["drive_after_red"].to_numpy()
+        self.yellow = yellow
         self.decision_horizon = population.decision_horizon
         self.phase = {a: "G" for a in edges}
         self.committed: dict[str, set[str]] = {a: set() for a in edges}  # drive on, no braking order
         self.braking: dict[str, set[str]] = {a: set() for a in edges}  # braking order given
+        self.held: set[str] = set()  # at rest after a braking order, held until green
+        self.creep: set[str] = set()  # braked harder than needed: rolls up to its spot once at rest
+        self.creeping: set[str] = set()
         self.pending: list[tuple[float, str, str]] = []  # (time, approach, vehicle) of stop-deciders
 
     def phase_changed(self, approach: str, phase: str, now: float) -> None:
@@ -63,18 +99,24 @@ class SignalResponse:
             for vid in self.braking[approach]:
                 if vid in self._on_edge(approach):
                     self.ls.vehicle.setSpeed(vid, -1)  # hand control back to car-following
+                    self.ls.vehicle.setSpeedMode(vid, SPEED_MODE_DEFAULT)
+                self.held.discard(vid)
+                self.creep.discard(vid)
+                self.creeping.discard(vid)
             self.braking[approach].clear()
             self.committed[approach].clear()
             self.pending = [p for p in self.pending if p[1] != approach]
         elif phase == "Y":
             for vid in self._on_edge(approach):
                 k = int(vid)
-                if self.red_runner[k]:
-                    continue
                 d, v = self._state(vid)
                 if v < 1.0 or d > self.decision_horizon * v:
                     continue
-                if d - v * self.reaction[k] >= v * v / (2.0 * self.decel[k]):
+                if self.red_runner[k] and d <= v * (self.yellow + self.drive_after_red[k]):
+                    self.committed[approach].add(vid)  # runs the early red
+                    continue
+                room = d - self.stop_offset[k] - v * self.reaction[k]
+                if d >= v * self.stop_tts[k] and room > 0.0 and v * v / (2.0 * room) <= self.hardest:
                     self.pending.append((now + self.reaction[k], approach, vid))
                 else:
                     self.committed[approach].add(vid)
@@ -90,14 +132,25 @@ class SignalResponse:
         for approach, phase in self.phase.items():
             if phase == "G":
                 continue
+            on_edge = set(self._on_edge(approach))
+            for vid in (self.braking[approach] - self.held) & on_edge:
+                d, v = self._state(vid)
+                short = d - self.stop_offset[int(vid)]  # how far it still is from where it means to stop
+                if vid in self.creeping:
+                    if short <= CREEP_STOP or self._standing_leader(vid, short) is not None:
+                        self.ls.vehicle.slowDown(vid, 0.0, CREEP_SPEED / CREEP_DECEL)  # and is held at rest
+                        self.creeping.discard(vid)
+                        self.creep.discard(vid)
+                elif v < REST_SPEED:
+                    if vid in self.creep and short > CREEP_FROM and self._standing_leader(vid, short) is None:
+                        self.ls.vehicle.setSpeed(vid, CREEP_SPEED)  # stopped short: rolls up to its spot
+                        self.creeping.add(vid)
+                    else:
+                        self.ls.vehicle.setSpeed(vid, 0.0)  # stays (SUMO would creep on to the lane end)
+                        self.held.add(vid)
             waiting = {p[2] for p in self.pending}
-            for vid in self._on_edge(approach):
-                if (
-                    vid in self.braking[approach]
-                    or vid in self.committed[approach]
-                    or vid in waiting
-                    or self.red_runner[int(vid)]
-                ):
+            for vid in on_edge:
+                if vid in self.braking[approach] or vid in self.committed[approach] or vid in waiting:
                     continue
                 self._brake(approach, vid, forced=False)
 
@@ -106,23 +159,37 @@ class SignalResponse:
         return self.ls.edge.getLastStepVehicleIDs(self.edges[approach])
 
     def _state(self, vid: str) -> tuple[float, float]:
-        """Distance to the stop line, m, and speed, m/s."""
+        """Distance to the painted stop line, m, and speed, m/s."""
         v = self.ls.vehicle
-        return self.ls.lane.getLength(v.getLaneID(vid)) - v.getLanePosition(vid), v.getSpeed(vid)
+        lane_end = self.ls.lane.getLength(v.getLaneID(vid)) - v.getLanePosition(vid)
+        return lane_end - self.setback, v.getSpeed(vid)
+
+    def _standing_leader(self, vid: str, within: float):
+        """The gap to a standing leader within ``within`` metres (plus the setback), m; None if there is none."""
+        leader = self.ls.vehicle.getLeader(vid, max(within, 0.0) + self.setback)
+        if leader is not None and leader[0] and self.ls.vehicle.getSpeed(leader[0]) < 0.5:
+            return leader[1]
+        return None
 
     def _brake(self, approach: str, vid: str, forced: bool) -> None:
         k = int(vid)
         d, v = self._state(vid)
         if v < 0.5:
             return
-        target = d - STOP_MARGIN
-        leader = self.ls.vehicle.getLeader(vid, d)
-        if leader is not None and leader[0] and self.ls.vehicle.getSpeed(leader[0]) < 0.5:
-            target = min(target, leader[1] - STOP_MARGIN)
+        target = d - self.stop_offset[k]
+        gap = self._standing_leader(vid, d)
+        first = gap is None or gap - STOP_MARGIN >= target
+        if not first:
+            target = gap - STOP_MARGIN
         need = v * v / (2.0 * max(target, 0.1))
         if need > self.limit[k]:
             self.committed[approach].add(vid)  # cannot stop any more: drives on
             return
         if forced or need >= self.onset[k]:
-            self.ls.vehicle.slowDown(vid, 0.0, 2.0 * max(target, 0.1) / v)
+            # a stop-decider first in line brakes at least as hard as it likes to (and then rolls up to its spot)
+            decel = max(need, self.stop_decel[k]) if forced and first else need
+            self.ls.vehicle.setSpeedMode(vid, SPEED_MODE_SIGNAL_STOP)
+            self.ls.vehicle.slowDown(vid, 0.0, v / decel)
             self.braking[approach].add(vid)
+            if decel > need:
+                self.creep.add(vid)
