@@ -106,6 +106,7 @@ nav:
       - Fine-tuning: results/finetune.md
       - Speed bound: results/speed-bound.md
       - Realism of the drivers: results/realism.md
+      - Unseen intersections: results/transfer.md
       - Data pipeline: results/data.md
       - Loaders: results/loaders.md
       - Batch work on Dask: results/distributed.md

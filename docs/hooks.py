@@ -57,6 +57,7 @@ RESULT_PAGES: tuple[tuple[str, tuple[str, ...], str], ...] = (
     ("results/coverage-crossfit.md", ("coverage_crossfit",), "python benchmarks/bench_coverage_crossfit.py"),
     ("results/speed-bound.md", ("speed_bound",), "python benchmarks/bench_speed_bound.py"),
     ("results/realism.md", ("realism",), "python benchmarks/bench_realism.py"),
+    ("results/transfer.md", ("transfer",), "python benchmarks/bench_transfer.py"),
     ("results/data.md", ("data",), "python benchmarks/bench_data.py"),
     ("results/loaders.md", ("loaders",), "python benchmarks/bench_loaders.py"),
     ("results/distributed.md", ("distributed",), "python benchmarks/bench_distributed.py"),

@@ -10,6 +10,7 @@ import pandas as pd
 import pytest
 
 from tlprob.data import load_corpus
+from tlprob.data.sumo import CorpusSpec
 
 
 def _tlprob(*args, check=True):
@@ -23,7 +24,19 @@ def _tlprob(*args, check=True):
 def small_corpus(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim") / "corpus"
     done = _tlprob(
-        "simulate", "--out", str(out), "--runs", "2", "--duration", "120", "--seed", "5", "--scheduler", "none"
+        "simulate",
+        "--out",
+        str(out),
+        "--runs",
+        "2",
+        "--duration",
+        "120",
+        "--seed",
+        "5",
+        "--family",
+        "2",
+        "--scheduler",
+        "none",
     )
     return out, done.stdout
 
@@ -35,6 +48,9 @@ def test_simulate_writes_a_loadable_corpus(small_corpus):
     assert {"d", "d_true", "tl_phase", "tl_elapsed"} <= set(corpus.tracks.columns)
     assert corpus.drivers is not None and set(corpus.drivers.index) == set(corpus.tracks.trip_id)
     assert corpus.meta["spec"]["seed"] == 5 and len(corpus.meta["runs"]) == 2
+    sites = corpus.meta["sites"]  # one per run, drawn from the seed, differing in two attributes or more
+    assert [s["site_id"] for s in sites] == [0, 1] and set(corpus.tracks.site_id) == {0, 1}
+    assert sites == [s.to_dict() for s in CorpusSpec(seed=5, n_sites=2).sites()]
     assert "windows per scenario and split" in stdout and "dilemma zone" in stdout
 
 
@@ -50,6 +66,8 @@ def test_simulate_is_deterministic(small_corpus, tmp_path):
         "120",
         "--seed",
         "5",
+        "--family",
+        "2",
         "--workers",
         "2",
         "--quiet",
