@@ -272,7 +272,7 @@ def test_a_front_vehicles_length_places_its_front_bumper_and_travels_with_the_re
     nominal = ForecastRequest.from_arrays(d, v, 8.0, d - 20, v, fv_length=np.nan)
     assert nominal.fv_length[0] == NOMINAL_VEHICLE_LENGTH
     trip = corpus.tracks[corpus.tracks["fv_present"]]["trip_id"].iloc[0]
-    rows = corpus.tracks[corpus.tracks["trip_id"] == trip]
+    rows = corpus.tracks[corpus.tracks["trip_id"] == trip].drop(columns="fv_length")  # as recorded without lengths
     t0 = float(rows["time"][rows["fv_present"] & (rows["time"] > rows["time"].iloc[0] + 3)].iloc[0])
     plain = requests_from_tracks(rows, [trip], [t0])
     truck, _ = validate_tracks(rows.assign(fv_length=np.where(rows["fv_present"], 12.0, np.nan)))
