@@ -349,7 +349,8 @@ def test_a_corpus_of_two_recordings_is_split_by_vehicle_and_evaluated(corpus):
     small = _runs(corpus, sorted(corpus.tracks["run_id"].unique())[:2])
     splits = assign_splits(small.tracks, seed=0)
     assert splits.attrs["grouped_by"] == "vehicle" and set(splits) == {"train", "val", "test"}
-    assert assign_splits(corpus.tracks, seed=0).attrs["grouped_by"] == "run and vehicle"
+    assert assign_splits(corpus.tracks, seed=0).attrs["grouped_by"] == "site, run and vehicle"  # 12 sites
+    assert assign_splits(corpus.tracks.drop(columns="site_id"), seed=0).attrs["grouped_by"] == "run and vehicle"
     config = EvaluationConfig(max_point_windows=15, prob_windows=8, particles=20, median_particles=10, idm_windows=30)
     ev = run_evaluation(small, config=config, progress=False)
     assert ev.counts["test windows"].sum() > 0 and (ev.coverage["split"] == "test").all()

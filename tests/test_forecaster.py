@@ -131,11 +131,11 @@ def test_bad_input_gives_clear_errors(forecaster, tmp_path):
 
 
 def test_missing_v2i_samples_switch_times_from_the_signal_history(forecaster, corpus):
-    """The timeline of run 18's group N ends 0.5 s after t0, 9.5 s into a green; its past greens lasted
-    10-15 s, its yellows 4 s: each particle's future goes G -> Y -> R, switching where a past duration of
-    each phase puts it, and the particles draw every first switch those durations allow."""
+    """The timeline of run 8's group N (actuated) ends 0.5 s after t0, 9.5 s into a green; its past greens
+    lasted 10-17 s, its yellows 4.3 s: each particle's future goes G -> Y -> R, switching where a past
+    duration of each phase puts it, and the particles draw every first switch those durations allow."""
     sig = corpus.signals.to_frame()
-    run, group = 18, "N"
+    run, group = 8, "N"
     own = sig[(sig.run_id == run) & (sig.signal_group == group)].reset_index(drop=True)
     cut = own.start.iloc[26]
     timeline = SignalTimeline.from_frame(sig[(sig.run_id != run) | (sig.signal_group != group) | (sig.start < cut)])
