@@ -457,7 +457,8 @@ def _red_running(trips: _Trips) -> dict[str, Measurement]:
             continue
         crossings += 1
         k = lo + past
-        if phase[k] == Phase.R and outcomes(d[k:hi], v[k:hi], v[k - 1])[0] == OUTCOME_PASS:
+        # moving at the line (v0 = inf): its first rest within OVERSHOOT past it is a stop, however slow it crossed
+        if phase[k] == Phase.R and outcomes(d[k:hi], v[k:hi], np.inf)[0] == OUTCOME_PASS:
             entries.append(elapsed[k])
     within = np.asarray(entries) <= 2.0
     return {

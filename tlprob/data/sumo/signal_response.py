@@ -18,7 +18,8 @@ itself would stop a vehicle at red), so drivers can stop a little past the line:
 * **Stopping.** A driver who stops brakes at constant deceleration for its spot ``stop_offset``
   metres before the line (negative: past it), or behind a standing queue: stop-deciders ``y`` seconds
   after onset, at the deceleration needed or their own preferred ``stop_decel`` if that is harder
-  (they then stop short and roll up to their spot at walking pace); every other driver facing a yellow
+  (they then ease off once the deceleration their spot needs falls to ``EASE_SHARE`` of it, and brake
+  at that to their spot); every other driver facing a yellow
   or red once the deceleration needed reaches its braking onset ``brake_onset · b`` (cautious drivers
   early and gently, assertive ones late and hard). At rest it is held there until green. SUMO's
   safe-speed checks stay on, so a slower leader always takes precedence.
@@ -43,10 +44,8 @@ STOP_MARGIN = 0.5
 SPEED_MODE_DEFAULT, SPEED_MODE_SIGNAL_STOP = 31, 31 & ~4
 #: A braking driver slower than this is at rest and held there until green, m/s.
 REST_SPEED = 0.05
-#: A driver that stopped more than CREEP_FROM metres short of its spot rolls up to it at CREEP_SPEED (m/s),
-#: braking at CREEP_DECEL (m/s²) from CREEP_STOP metres before it.
-CREEP_FROM, CREEP_SPEED, CREEP_DECEL = 0.5, 1.0, 2.0
-CREEP_STOP = CREEP_SPEED**2 / (2 * CREEP_DECEL) + CREEP_SPEED * 0.1
+#: A stop-decider braking harder than its spot needs eases off once the need falls to this share of its braking.
+EASE_SHARE = 0.7
 
 
 class SignalResponse:
@@ -88,8 +87,7 @@ class SignalResponse:
         self.committed: dict[str, set[str]] = {a: set() for a in edges}  # drive on, no braking order
         self.braking: dict[str, set[str]] = {a: set() for a in edges}  # braking order given
         self.held: set[str] = set()  # at rest after a braking order, held until green
-        self.creep: set[str] = set()  # braked harder than needed: rolls up to its spot once at rest
-        self.creeping: set[str] = set()
+        self.easing: dict[str, float] = {}  # braking harder than needed: the need at which it eases off, m/s²
         self.pending: list[tuple[float, str, str]] = []  # (time, approach, vehicle) of stop-deciders
 
     def phase_changed(self, approach: str, phase: str, now: float) -> None:
@@ -101,8 +99,7 @@ class SignalResponse:
                     self.ls.vehicle.setSpeed(vid, -1)  # hand control back to car-following
                     self.ls.vehicle.setSpeedMode(vid, SPEED_MODE_DEFAULT)
                 self.held.discard(vid)
-                self.creep.discard(vid)
-                self.creeping.discard(vid)
+                self.easing.pop(vid, None)
             self.braking[approach].clear()
             self.committed[approach].clear()
             self.pending = [p for p in self.pending if p[1] != approach]
@@ -135,19 +132,16 @@ class SignalResponse:
             on_edge = set(self._on_edge(approach))
             for vid in (self.braking[approach] - self.held) & on_edge:
                 d, v = self._state(vid)
-                short = d - self.stop_offset[int(vid)]  # how far it still is from where it means to stop
-                if vid in self.creeping:
-                    if short <= CREEP_STOP or self._standing_leader(vid, short) is not None:
-                        self.ls.vehicle.slowDown(vid, 0.0, CREEP_SPEED / CREEP_DECEL)  # and is held at rest
-                        self.creeping.discard(vid)
-                        self.creep.discard(vid)
-                elif v < REST_SPEED:
-                    if vid in self.creep and short > CREEP_FROM and self._standing_leader(vid, short) is None:
-                        self.ls.vehicle.setSpeed(vid, CREEP_SPEED)  # stopped short: rolls up to its spot
-                        self.creeping.add(vid)
-                    else:
-                        self.ls.vehicle.setSpeed(vid, 0.0)  # stays (SUMO would creep on to the lane end)
-                        self.held.add(vid)
+                if vid in self.easing:
+                    short = d - self.stop_offset[int(vid)]  # how far it still is from where it means to stop
+                    need = v * v / (2.0 * max(short, 0.1))
+                    if need <= self.easing[vid] and self._standing_leader(vid, short) is None:
+                        self.ls.vehicle.slowDown(vid, 0.0, max(v, 0.1) / max(need, 0.1))  # to its spot
+                        del self.easing[vid]
+                if v < REST_SPEED:
+                    self.ls.vehicle.setSpeed(vid, 0.0)  # stays (SUMO would creep on to the lane end)
+                    self.held.add(vid)
+                    self.easing.pop(vid, None)
             waiting = {p[2] for p in self.pending}
             for vid in on_edge:
                 if vid in self.braking[approach] or vid in self.committed[approach] or vid in waiting:
@@ -186,10 +180,10 @@ class SignalResponse:
             self.committed[approach].add(vid)  # cannot stop any more: drives on
             return
         if forced or need >= self.onset[k]:
-            # a stop-decider first in line brakes at least as hard as it likes to (and then rolls up to its spot)
+            # a stop-decider first in line brakes at least as hard as it likes to (and then eases off)
             decel = max(need, self.stop_decel[k]) if forced and first else need
             self.ls.vehicle.setSpeedMode(vid, SPEED_MODE_SIGNAL_STOP)
             self.ls.vehicle.slowDown(vid, 0.0, v / decel)
             self.braking[approach].add(vid)
             if decel > need:
-                self.creep.add(vid)
+                self.easing[vid] = EASE_SHARE * decel
