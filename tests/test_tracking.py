@@ -36,7 +36,7 @@ def simulate_model(model, times, rng, x0=(120.0, 12.0, 0.0)):
 
 
 def test_transition_tends_to_constant_acceleration_kinematics():
-    model = TrackerParams(ego_tau=1e7, ego_accel_sigma=1e-6, ego_rate_noise=0.0).ego()
+    model = TrackerParams(ego_tau=1e7, ego_accel_sigma=1e-6, ego_rate_noise=0.0, gps_bias_sigma=0.0).ego()
     F, Q = model.transition(0.2)
     np.testing.assert_allclose(F, [[1, -0.2, -0.02], [0, 1, 0.2], [0, 0, 1]], atol=1e-6)
     assert np.abs(Q).max() < 1e-12
@@ -108,8 +108,9 @@ def test_batch_engine_equals_filterpy_reference(corpus, which):
 
 def test_online_tracker_equals_the_offline_filter(corpus):
     g = _corpus_trips(corpus, 1, step=1234)[0]
-    offline = run_track(TrackerParams().ego(), g.time.to_numpy(), g[["d", "v", "a"]].to_numpy())
-    tracker = OnlineTracker()
+    plain = TrackerParams(gps_bias_sigma=0.0)  # no bias state: the filter's [d, v, a] are its whole state
+    offline = run_track(plain.ego(), g.time.to_numpy(), g[["d", "v", "a"]].to_numpy())
+    tracker = OnlineTracker(plain)
     means, covs = [], []
     for row in g.itertuples():
         tracker.update(row.time, d=row.d, v=row.v, a=row.a)
@@ -121,7 +122,7 @@ def test_online_tracker_equals_the_offline_filter(corpus):
 
 def test_filter_is_consistent_on_data_from_its_own_model_with_irregular_steps():
     rng = np.random.default_rng(3)
-    model = TrackerParams().ego()
+    model = TrackerParams(gps_bias_sigma=0.0).ego()
     results, truths = [], []
     for _ in range(60):
         times = np.cumsum(rng.uniform(0.05, 0.3, 150))
@@ -214,7 +215,7 @@ def test_simulated_gps_bias_is_a_gauss_markov_process_per_trip():
 
 def test_dropouts_grow_the_uncertainty_and_are_survived():
     rng = np.random.default_rng(5)
-    model = TrackerParams().ego()
+    model = TrackerParams(gps_bias_sigma=0.0).ego()
     times = np.round(np.arange(0, 30, 0.1), 6)
     truth, z = simulate_model(model, times, rng, x0=(300.0, 14.0, 0.0))
     keep = (times < 10.0) | (times >= 14.0)  # a 4 s dropout
@@ -315,7 +316,9 @@ def test_bad_input_gives_the_documented_errors():
 
 def test_estimate_params_recovers_the_noise_of_simulated_sensors():
     rng = np.random.default_rng(11)
-    true = TrackerParams(d_sigma=0.5, v_sigma=0.2, a_sigma=0.3, ego_tau=2.0, ego_accel_sigma=0.8, ego_rate_noise=0.05)
+    true = TrackerParams(
+        d_sigma=0.5, v_sigma=0.2, a_sigma=0.3, ego_tau=2.0, ego_accel_sigma=0.8, ego_rate_noise=0.05, gps_bias_sigma=0.0
+    )
     frames = []
     for k in range(30):
         times = np.round(np.arange(0, 30, 0.1), 6)
@@ -332,25 +335,25 @@ def test_estimate_params_recovers_the_noise_of_simulated_sensors():
 
 
 def test_online_filter_is_consistent_on_the_corpus(corpus):
-    """With the corpus's own sensor model (its GPS bias a state of the filter), the filter's errors match
-    its covariances; the default filter, which has no bias state, is overconfident on these positions."""
+    """The default filter has the corpus's GPS bias as a state: its errors match its covariances. A filter
+    without the bias state is overconfident on these positions."""
     from tlprob.data import SensorNoise
     from tlprob.tracking import track
     from tlprob.tracking.assess import nees_test
 
     noise = SensorNoise.from_dict(corpus.meta["spec"]["noise"])
+    assert (TrackerParams().gps_bias_sigma, TrackerParams().gps_bias_tau) == (noise.d_bias_sigma, noise.d_bias_tau)
     sub = replace(corpus, tracks=corpus.tracks[corpus.tracks.run_id % 3 == 0].reset_index(drop=True))
-    matched = TrackerParams(gps_bias_sigma=noise.d_bias_sigma, gps_bias_tau=noise.d_bias_tau)
     results = {
         name: nees_test(track(sub, p, progress=False)[0].tracks)
-        for name, p in (("matched", matched), ("default", TrackerParams()))
+        for name, p in (("default", TrackerParams()), ("no bias state", TrackerParams(gps_bias_sigma=0.0)))
     }
     for state in ("ego_dv", "lead"):
-        row = results["matched"].loc[state]
+        row = results["default"].loc[state]
         # within 10 % of its degrees of freedom: the chi-square band of a perfect model is narrower, and
         # the filter's kinematic model is not SUMO's drivers (ANEES of d, v was 2.10 for 2 on these runs)
-        assert 0.9 * row.dof <= row.anees <= 1.1 * row.dof, results["matched"]
-    assert results["default"].loc["ego_dv", "anees"] > 3 * results["default"].loc["ego_dv", "dof"]
+        assert 0.9 * row.dof <= row.anees <= 1.1 * row.dof, results["default"]
+    assert results["no bias state"].loc["ego_dv", "anees"] > 3 * results["no bias state"].loc["ego_dv", "dof"]
 
 
 def test_smoother_beats_savitzky_golay_on_every_quantity(tracked_corpus):

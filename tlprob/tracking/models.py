@@ -47,7 +47,8 @@ from scipy.special import log_ndtr
 class TrackerParams:
     """Noise and logic parameters of the trackers (SI units; sigmas are standard deviations).
 
-    The defaults are the corpus's documented sensor sigmas and the process parameters that
+    The defaults are the corpus's documented sensor sigmas (its GPS bias included:
+    ``tlprob.data.sumo.corpus.FAMILY_NOISE``) and the process parameters that
     :func:`tlprob.tracking.estimate_params` (``fit_measurement=False``, 100 trips, seed 0) fits on
     the train split of the embedded corpus: ``python benchmarks/bench_tracking.py --fit``.
 
@@ -87,7 +88,7 @@ class TrackerParams:
     censor_speed: float = 0.005
     standstill_after: int = 5
     init_accel_sigma: float = 1.5
-    gps_bias_sigma: float = 0.0
+    gps_bias_sigma: float = 0.5
     gps_bias_tau: float = 20.0
 
     def __post_init__(self) -> None:
