@@ -41,6 +41,7 @@ class _Vehicle:
     fv_v: list[float] = field(default_factory=list)
     filter: ParticleFilter | None = None
     last_seen: float = -np.inf
+    last_grid: float | None = None  # the grid time of the newest history entry, s
 
 
 @dataclass
@@ -136,7 +137,7 @@ class LiveIntersection:
             )
             vehicle.last_seen = time
             if on_grid:
-                self._on_grid_step(row, vehicle, futures[vehicle.signal_group], time)
+                self._on_grid_step(row, vehicle, futures[vehicle.signal_group], time, signals)
             seen.append(row.vehicle_id)
         ready = [vid for vid in seen if self._vehicles[vid].filter is not None]
         filters = [self._vehicles[vid].filter for vid in ready]
@@ -164,20 +165,33 @@ class LiveIntersection:
         )
         return {g: (future.phase[i : i + 1], future.elapsed[i : i + 1]) for i, g in enumerate(groups)}
 
-    def _on_grid_step(self, row, vehicle: _Vehicle, future, time: float) -> None:
-        """At a grid time: the tracker's estimate into the history, and the filter started or stepped."""
-        tracker, H = vehicle.tracker, self.forecaster.grid.history_steps
+    def _on_grid_step(self, row, vehicle: _Vehicle, future, time: float, signals: SignalTimeline) -> None:
+        """At a grid time: the tracker's estimate into the history, and the filter started or stepped.
+
+        Grid times the vehicle was not measured at (a dropout) get the history interpolated between the
+        estimates on either side, and a filter step that only propagates."""
+        tracker, grid = vehicle.tracker, self.forecaster.grid
+        H = grid.history_steps
         d, v = (float(x) for x in tracker.ego_mean[:2])
         lead = tracker.lead_mean
         length = float(getattr(row, "fv_length", NOMINAL_VEHICLE_LENGTH))
         fv_d, fv_v = (np.nan, np.nan) if lead is None else (d - lead[0] - length, v + lead[1])
         had_fv = bool(np.isfinite(vehicle.fv_d[-1])) if vehicle.fv_d else None
-        for name, x in (("d", d), ("v", v), ("fv_d", fv_d), ("fv_v", fv_v)):
-            getattr(vehicle, name).append(x)
-            del getattr(vehicle, name)[:-H]
+        missed = 0 if vehicle.last_grid is None else max(round((time - vehicle.last_grid) / grid.dt) - 1, 0)
+        now = {"d": d, "v": v, "fv_d": fv_d, "fv_v": fv_v}
+        for name, x in now.items():
+            buffer = getattr(vehicle, name)
+            if missed and buffer:
+                buffer.extend(np.interp(np.arange(1, missed + 1), [0, missed + 1], [buffer[-1], x]).tolist())
+            buffer.append(x)
+            del buffer[:-H]
+        vehicle.last_grid = time
         if vehicle.filter is not None and had_fv == bool(np.isfinite(fv_d)):
             fv_z = np.array([[fv_d, fv_v]]) if np.isfinite(fv_d) else None
             try:
+                for k in range(missed, 0, -1):  # propagate through the grid times it was not measured at
+                    gone = self._signal_futures(time - (k + 1) * grid.dt, {vehicle.signal_group}, signals)
+                    vehicle.filter.step(np.full((1, 2), np.nan), None, *gone[vehicle.signal_group])
                 vehicle.filter.step(np.array([[float(row.d), float(row.v)]]), fv_z, *future)
                 return
             except FilterCollapse:

@@ -24,7 +24,7 @@ class ForecastRequest:
         tod: (B,) time of day, h; NaN where unknown (the forecaster then assumes its models' median).
         fv_present: (B,) a front vehicle at t0.
         fv_d_hist, fv_v_hist: (B, H) its front bumper's distance to the line and its speed (NaN
-            where it was not seen: filled assuming constant speed).
+            where it was not seen: filled assuming constant speed); zeros where there is none at t0.
         x0_cov: (B, 2, 2) covariance of ``[d, v]`` at t0, or None (start from the point estimate).
         run_id, signal_group, t0: where to read the signal timeline (t0 in the run's clock, s).
         tl_phase, tl_elapsed: (B, F) or longer: the signal over the horizon given directly.
@@ -145,6 +145,7 @@ class ForecastRequest:
                 )
             present = np.isfinite(fv_d[:, -1]) & np.isfinite(fv_v[:, -1])
             fv_d, fv_v = _backfill(fv_d, fv_v, grid.dt)
+            fv_d[~present], fv_v[~present] = 0.0, 0.0  # no FV at t0: never read (masked), as with none at all
         if x0_cov is not None:
             try:
                 x0_cov = np.broadcast_to(np.asarray(x0_cov, float), (B, 2, 2)).copy()
