@@ -38,7 +38,7 @@ corpus: $(STAMP)
 models: $(STAMP)
 	$(BIN)/tlprob train --out tlprob/assets/models --work runs/train
 
-# An independent 192-run corpus (seed 7, about 8 min) to recalibrate on and to score on beside the test split
+# An independent 192-run corpus (seed 7, about 13 min) to recalibrate on and to score on beside the test split
 runs/calibration/meta.json: | $(STAMP)
 	$(BIN)/tlprob simulate --out runs/calibration --runs 192 --seed 7
 
