@@ -51,16 +51,17 @@ def plot(reports: dict[str, dict], path: Path) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--before", help="another corpus directory to measure on the same table")
+    parser.add_argument("--before-name", default="the corpus before", help="its heading on the results page")
     args = parser.parse_args()
     corpora = {"embedded corpus": default_corpus()}
     if args.before:
-        corpora["the corpus before (--before)"] = load_corpus(args.before)
+        corpora[args.before_name] = load_corpus(args.before)
     reports = {}
     for name, corpus in corpora.items():
         report = validate_realism(corpus)
         print(f"{name}:\n{report.to_text()}\n")
         reports[name] = report.to_dict()
-    out = {"before": args.before, "corpora": reports}
+    out = {"before": args.before_name if args.before else None, "corpora": reports}
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(out, indent=2))
     plot(reports, FIGURE)

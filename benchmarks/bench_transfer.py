@@ -12,8 +12,8 @@ their own:
 On each, nothing is fitted: every window is scored (``--windows`` per scenario) with the shipped models
 as they are, and with the IDM fitted on the embedded corpus's training split.
 
-1. **Position error** per scenario: ADN (5 s; GYR 15 s) of ``mdn_All`` (the median of its particles),
-   f_d ``All`` and ``NoTL``, constant velocity and the IDM.
+1. **Position error** per scenario: ADN (5 s; GYR 15 s) of ``mdn_All`` and ``mdn_NoTL`` (the median of
+   their particles), f_d ``All`` and ``NoTL``, constant velocity and the IDM.
 2. **Coverage** of ``mdn_All``'s 90 % intervals of position at the horizon, with the shipped calibration.
 3. **Queue discharge.** For queue leaders standing at the line when the light turns green, the forecast
    (``mdn_All``'s particles from the green onset) against the truth: the start-up delay (s until 0.5 m/s)
@@ -44,7 +44,7 @@ from tlprob.evaluation import (
 )
 from tlprob.inference import ForecastRequest
 
-MODELS = ("mdn_All", "All", "NoTL", "CV", "IDM")
+MODELS = ("mdn_All", "mdn_NoTL", "All", "NoTL", "CV", "IDM")
 STOP_SPEED = 0.5  # m/s: moving, as the field targets measure the start-up delay
 
 
@@ -121,6 +121,22 @@ def discharge(corpus, forecaster: Forecaster, particles: int, r) -> dict:
     }
 
 
+def targets(result: dict) -> dict:
+    """The issue's transfer targets on the held-out corpus, per scenario: held-out over in-distribution ADN
+    of ``mdn_All`` (target <= 1.3), ``mdn_All`` below CV and the IDM, ``mdn_All`` over ``mdn_NoTL`` (<= 0.5
+    in RG and GYR), and the 90 % coverage less 0.9 (within 0.05)."""
+    cin, out = result["corpora"]["in-distribution"], result["corpora"]["held-out"]
+    return {
+        s: {
+            "adn_ratio": row["mdn_All"] / cin["adn"][s]["mdn_All"],
+            "below_cv_and_idm": bool(row["mdn_All"] < row["CV"] and row["mdn_All"] < row["IDM"]),
+            "over_mdn_notl": row["mdn_All"] / row["mdn_NoTL"],
+            "coverage_gap": out["coverage_d_90"][s] - 0.9,
+        }
+        for s, row in out["adn"].items()
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sites", type=int, default=4, help="held-out sites")
@@ -139,6 +155,7 @@ def main() -> None:
         idm = fit_idm(ForecastRequest.concat([e.request for e in fit]), np.concatenate([e.truth_d for e in fit]), 5.0)
         models = {
             "mdn_All": ParticleMedian(Forecaster(variant="All"), 100, 0),
+            "mdn_NoTL": ParticleMedian(Forecaster(variant="NoTL"), 100, 0),
             "All": Forecaster(variant="All"),
             "NoTL": Forecaster(variant="NoTL"),
             "CV": ConstantVelocity(),
@@ -171,6 +188,7 @@ def main() -> None:
                 "discharge": discharge(corpus, forecaster, args.particles, r),
             }
             print(name, json.dumps(result["corpora"][name]["adn"], indent=1))
+    result["targets"] = targets(result)
     result["seconds"] = time.perf_counter() - started
     out = Path(__file__).parent / "results" / "transfer.json"
     out.write_text(json.dumps(result, indent=1))

@@ -267,6 +267,7 @@ def test_a_vehicle_standing_just_past_the_line_at_red_waits_there(forecaster, co
     assert fc.meta["held_at_line"] == [True, False]
     assert fc.d0[0] == -2.0 and np.quantile(np.abs(fc.d[0, :, -1] + 2.0), 0.9) < 1.0  # it waits where it stands
     assert fc.modes()["p_stop"].iloc[0] > 0.9
-    assert (fc.d[1, :, -1] < -30).all()  # a vehicle that has driven past the line goes on
+    # a vehicle that has driven past the line goes on: every particle passes (none rests within 4.5 m of it)
+    assert fc.modes()["p_pass"].iloc[1] == 1.0 and np.median(fc.d[1, :, -1]) < -30
     f_d = forecaster.most_probable(request, horizon=8.0, compiled=compiled).d
     assert abs(f_d[0, 0, -1] + 2.0) < 1.0

@@ -54,8 +54,9 @@ def test_ticks_keep_each_vehicle_and_forecast_it_once_its_history_is_full(corpus
 
 def test_a_driver_at_a_yellow_gets_p_stop_and_one_at_green_none(corpus):
     """Trip 12000071 of the corpus is in a dilemma at the yellow of 302.5 s and brakes from 303.7 s on: before
-    the yellow its P(stop) is NaN (no intent drawn), from the yellow on it is a probability, and the
-    forecast's share of passing particles falls once the driver brakes."""
+    the yellow its P(stop) is NaN (no intent drawn); the filter draws intents on its first grid step that
+    starts in the yellow (302.6 to 302.8 s), and from then on P(stop) is a probability; the forecast's share
+    of passing particles falls once the driver brakes."""
     trip = corpus.tracks[corpus.tracks.trip_id == 12000071]
     run = int(trip.run_id.iloc[0])
     live = LiveIntersection(n_particles=200, run_id=run)
@@ -64,8 +65,8 @@ def test_a_driver_at_a_yellow_gets_p_stop_and_one_at_green_none(corpus):
         rows = rows[rows.vehicle_id == trip.vehicle_id.iloc[0]]
         out = live.tick(time, rows, corpus.signals).vehicles.iloc[0]
         p[round(time, 1)] = out.p_stop, out.p_pass
-    assert np.isnan(p[302.3][0]) and 0 < p[302.7][0] < 1
-    assert p[304.7][1] < p[302.7][1] - 0.3
+    assert np.isnan(p[302.3][0]) and np.isnan(p[302.7][0]) and 0 < p[302.8][0] < 1
+    assert p[304.7][1] < p[302.8][1] - 0.3
 
 
 def test_bad_ticks_are_refused_with_a_clear_error(corpus, busy_run):

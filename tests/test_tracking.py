@@ -325,7 +325,7 @@ def test_estimate_params_recovers_the_noise_of_simulated_sensors():
         truth, z = simulate_model(true.ego(), times, rng, x0=(400.0, 14.0, 0.0))
         frames.append(_tracks_from(times, truth, z, trip=k))
     tracks, _ = validate_tracks(pd.concat(frames, ignore_index=True))
-    fitted = estimate_params(tracks, TrackerParams(), max_tracks=30)
+    fitted = estimate_params(tracks, TrackerParams(gps_bias_sigma=0.0), max_tracks=30)
     for name in ("d_sigma", "v_sigma", "a_sigma"):
         assert getattr(fitted, name) == pytest.approx(getattr(true, name), rel=0.1), name
     assert fitted.gps_bias_sigma < 0.15, fitted  # no bias in these positions: next to none fitted
