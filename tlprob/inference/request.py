@@ -145,7 +145,6 @@ class ForecastRequest:
                 )
             present = np.isfinite(fv_d[:, -1]) & np.isfinite(fv_v[:, -1])
             fv_d, fv_v = _backfill(fv_d, fv_v, grid.dt)
-            fv_d[~present], fv_v[~present] = 0.0, 0.0  # no FV at t0: never read (masked), as with none at all
         if x0_cov is not None:
             try:
                 x0_cov = np.broadcast_to(np.asarray(x0_cov, float), (B, 2, 2)).copy()
@@ -245,12 +244,13 @@ def _where_arrays(where: dict, B: int, error) -> dict:
 
 
 def _backfill(fv_d: np.ndarray, fv_v: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Fill the samples before an FV was first seen by constant-speed extrapolation backwards."""
+    """Fill the samples before an FV was first seen by constant-speed extrapolation backwards; zeros for a
+    vehicle with no FV at the last sample (t0), whose FV history is never read (masked)."""
     fv_d, fv_v = fv_d.copy(), fv_v.copy()
     for b in range(len(fv_d)):
         seen = np.flatnonzero(np.isfinite(fv_d[b]) & np.isfinite(fv_v[b]))
-        if seen.size == 0:
-            fv_d[b], fv_v[b] = 0.0, 0.0  # no FV: never read (masked)
+        if seen.size == 0 or seen[-1] != fv_d.shape[1] - 1:
+            fv_d[b], fv_v[b] = 0.0, 0.0  # no FV at t0
             continue
         first = seen[0]
         k = np.arange(first)
