@@ -12,6 +12,9 @@ import pytest
 from tlprob.data import load_corpus
 from tlprob.data.sumo import CorpusSpec
 
+#: Two short runs at two family sites, seed 5: the corpus of the simulate tests.
+SMALL_SIMULATION = ("--runs", "2", "--duration", "120", "--seed", "5", "--family", "2")
+
 
 def _tlprob(*args, check=True):
     done = subprocess.run([sys.executable, "-m", "tlprob.cli", *args], capture_output=True, text=True, timeout=600)
@@ -23,21 +26,7 @@ def _tlprob(*args, check=True):
 @pytest.fixture(scope="module")
 def small_corpus(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim") / "corpus"
-    done = _tlprob(
-        "simulate",
-        "--out",
-        str(out),
-        "--runs",
-        "2",
-        "--duration",
-        "120",
-        "--seed",
-        "5",
-        "--family",
-        "2",
-        "--scheduler",
-        "none",
-    )
+    done = _tlprob("simulate", "--out", str(out), *SMALL_SIMULATION, "--scheduler", "none")
     return out, done.stdout
 
 
@@ -56,22 +45,7 @@ def test_simulate_writes_a_loadable_corpus(small_corpus):
 
 def test_simulate_is_deterministic(small_corpus, tmp_path):
     out, _ = small_corpus
-    _tlprob(
-        "simulate",
-        "--out",
-        str(tmp_path / "again"),
-        "--runs",
-        "2",
-        "--duration",
-        "120",
-        "--seed",
-        "5",
-        "--family",
-        "2",
-        "--workers",
-        "2",
-        "--quiet",
-    )
+    _tlprob("simulate", "--out", str(tmp_path / "again"), *SMALL_SIMULATION, "--workers", "2", "--quiet")
     a, b = pd.read_parquet(out / "tracks.parquet"), pd.read_parquet(tmp_path / "again" / "tracks.parquet")
     pd.testing.assert_frame_equal(a, b)
 
