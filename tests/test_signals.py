@@ -27,6 +27,17 @@ def test_state_and_elapsed_with_merged_red():
     assert tl.onsets(0, "E", Phase.R).tolist() == [53.5]  # all-red and cross green are one red
 
 
+def test_a_time_a_rounding_error_before_a_switch_reads_the_new_phase():
+    """Times t0 + k·dt from two origins meet a switch at 30.3 s a rounding error apart (30.1 + 0.2 and
+    29.9 + 2·0.2): both read the phase that begins there, elapsed 0."""
+    tl = _timeline([("E", 0, 30.3, "Y"), ("E", 30.3, 60, "R")])
+    times = np.array([30.1 + 0.2, 29.9 + 2 * 0.2, 30.3 - 1e-3])
+    assert times[0] != times[1]  # float rounding
+    phase, elapsed = tl.state_at(0, "E", times)
+    assert phase.tolist() == [Phase.R, Phase.R, Phase.Y]
+    np.testing.assert_allclose(elapsed, [0.0, 0.0, 30.299], atol=1e-6)
+
+
 def test_outside_and_gaps_read_no_data():
     tl = _timeline([("N", 10, 20, "G"), ("N", 30, 40, "R")])
     phase, elapsed = tl.state_at(0, "N", np.array([5.0, 25.0, 45.0]))

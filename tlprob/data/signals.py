@@ -32,6 +32,10 @@ from tlprob.errors import DataError
 
 SIGNAL_COLUMNS = ("run_id", "signal_group", "start", "end", "phase")
 
+#: A time this close before a switch, s, reads the phase that begins there: times computed as ``t0 + k·dt``
+#: from different origins land on either side of a switch by rounding, and would read different phases.
+SWITCH_TOLERANCE_S = 1e-6
+
 
 @dataclass(frozen=True)
 class _Group:
@@ -136,17 +140,18 @@ class SignalTimeline:
 
         Returns:
             ``(phase, elapsed)``: int8 :class:`Phase` codes and seconds since the phase began, both of
-            ``times``' shape. Outside the timeline or in a gap the phase is ``NO_DATA``; elapsed is NaN
+            ``times``' shape. A time within :data:`SWITCH_TOLERANCE_S` before a switch reads the phase
+            that begins there. Outside the timeline or in a gap the phase is ``NO_DATA``; elapsed is NaN
             for ``NO_DATA`` and ``UNKNOWN``.
         """
         g = self._group(run_id, group)
-        t = np.asarray(times, dtype=np.float64)
+        t = np.asarray(times, dtype=np.float64) + SWITCH_TOLERANCE_S
         i = np.searchsorted(g.start, t, side="right") - 1
         inside = (i >= 0) & (t < g.end[np.clip(i, 0, None)])
         ic = np.clip(i, 0, None)
         phase = np.where(inside, g.phase[ic], np.int8(Phase.NO_DATA)).astype(np.int8)
         timed = inside & np.isin(phase, [int(p) for p in Phase.known()])
-        elapsed = np.where(timed, t - g.start[ic], np.nan)
+        elapsed = np.where(timed, np.maximum(t - SWITCH_TOLERANCE_S - g.start[ic], 0.0), np.nan)
         return phase, elapsed
 
     def require_coverage(self, run_id: int, group: str, t_start: float, t_end: float) -> None:
