@@ -12,14 +12,16 @@ Run: ``.venv/bin/python benchmarks/bench_forecast.py``. Cases (the issue's targe
   steps 1-10 against steps 31-40 (linear: nothing re-traced)                      [<= 1x]
 * ``Forecaster.condition`` on 5, 10, 20 and 40 measured steps (200 particles)
 * one tick of the live API: the 16 vehicles nearest their line in a busy run of the
-  embedded corpus, 200 particles x 5 s each, their filters and trackers kept  [<= 100 ms]
+  embedded corpus, 200 particles x 5 s each, their filters and trackers kept, on one core and on all
+  the cores (the live API's default: the kernel splits the particles over them)  [<= 100 ms]
 * the paper's way: a naive loop over particles, each step re-encoding the particle's last 2 s
   with the LSTM at batch size 1 (the paper reports 5-10 s for 1000 rollouts on a laptop).
 
 All run the shipped MDN/deterministic ``All`` policies (no front vehicle: one-vehicle timings), by
 default through the compiled kernel (:mod:`tlprob.inference.fast`); the ``*_pyro_model_ms`` rows run
 the same forecasts through the Pyro model itself, in the same run, for the ratio. torch and the BLAS
-that the kernel calls are held to one thread.
+that the kernel calls are held to one thread; the ``*all_cores*`` rows and ``live_tick_16_vehicles_ms``
+run the kernel's workers on every core (one BLAS thread each).
 """
 
 from __future__ import annotations
@@ -38,6 +40,9 @@ import torch
 
 import tlprob
 from tlprob.inference import Forecaster, ForecastRequest, LiveIntersection, ParticleFilter, kinematics
+
+#: The cores this process may use: the live API's default forecaster runs its kernel on all of them.
+CORES = len(os.sched_getaffinity(0))
 
 
 def median_ms(fn, repeats: int) -> float:
@@ -115,9 +120,9 @@ def filter_timings(f: Forecaster, request: ForecastRequest) -> dict:
     return out
 
 
-def live_tick_timings(f: Forecaster, vehicles: int = 16) -> dict:
+def live_tick_timings(f: Forecaster, key: str, vehicles: int = 16) -> dict:
     """Ticks of the live API over the busiest run of the embedded corpus, kept to the ``vehicles`` nearest
-    their line: 2.5 s to fill their histories, then 10 ticks (0.1 s apart) timed."""
+    their line: 2.5 s to fill their histories, then 10 ticks (0.1 s apart) timed; results named ``key``."""
     corpus = tlprob.default_corpus()
     tracks = corpus.tracks[(corpus.tracks.d > 0) & (corpus.tracks.d < 150)]
     run, busiest = tracks.groupby(["run_id", "time"]).size().idxmax()
@@ -135,9 +140,9 @@ def live_tick_timings(f: Forecaster, vehicles: int = 16) -> dict:
         if t >= busiest - 1e-9:
             timed.append((time.perf_counter() - started) * 1000)
     return {
-        "live_tick_16_vehicles_ms": float(np.median(timed)),
-        "live_tick_16_vehicles_max_ms": float(np.max(timed)),
-        "live_tick_vehicles_ready": int(tick.vehicles.ready.sum()),
+        f"{key}_ms": float(np.median(timed)),
+        f"{key}_max_ms": float(np.max(timed)),
+        f"{key}_vehicles_ready": int(tick.vehicles.ready.sum()),
     }
 
 
@@ -183,7 +188,15 @@ def main() -> None:
         results["particles_1000_x_5s_deciding_at_yellow_ms"] / results["particles_1000_x_5s_with_modes_ms"]
     )
     results |= filter_timings(f, deciding)
-    results |= live_tick_timings(f)
+    results |= live_tick_timings(f, "live_tick_16_vehicles_one_core")
+    all_cores = Forecaster(threads=CORES)  # what LiveIntersection runs on by default
+    results |= live_tick_timings(all_cores, "live_tick_16_vehicles")
+    results["particles_1000_x_5s_with_modes_all_cores_ms"] = median_ms(
+        lambda: all_cores.forecast(one, n_particles=1000).modes(), 30
+    )
+    results["live_tick_speedup_on_all_cores"] = (
+        results["live_tick_16_vehicles_one_core_ms"] / results["live_tick_16_vehicles_ms"]
+    )
     mdn = f._net("mdn", "All")
     started = time.perf_counter()
     naive_paper_loop(mdn, one, 1000, 25, dt)
@@ -197,6 +210,7 @@ def main() -> None:
     out = {
         "machine": platform.processor() or platform.machine(),
         "torch_threads": 1,
+        "cores": CORES,
         "blas_threads": os.environ["OPENBLAS_NUM_THREADS"],
         "targets_ms": {
             "particles_1000_x_5s_with_modes_ms": 30,

@@ -6,10 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from hypothesis import given
+from hypothesis import strategies as st
 
 from tests.test_policy import _batch, _net
 from tlprob.dynamics import BEHIND_LINE
-from tlprob.inference.fast import _tanh, compiled_rollout
+from tlprob.inference.fast import MIN_PARTICLES_PER_WORKER, _tanh, compiled_rollout, worker_chunks
 from tlprob.inference.forecaster import Forecaster, ForecastRequest
 from tlprob.inference.model import RolloutInputs, trajectory_model
 
@@ -165,6 +167,31 @@ def test_forecaster_gives_the_same_forecast_compiled_and_through_the_pyro_model(
     np.testing.assert_allclose(fast.fv_d, model.fv_d, atol=2e-4)
     assert fast.modes().equals(model.modes())
     np.testing.assert_allclose(f.most_probable(request).d, f.most_probable(request, compiled=False).d, atol=2e-4)
+
+
+def test_kernel_workers_give_the_serial_particles():
+    """A forecaster on two threads splits each rollout's particles over two kernel workers: the particles,
+    intents and modes of one thread (to float32 rounding: BLAS blocks the products by batch width)."""
+    d = 40 + 14 * 0.2 * np.arange(9, -1, -1)
+    phase = np.array([[1] * 15 + [2] * 10])  # yellow at t0: each particle draws an intent
+    request = ForecastRequest.from_arrays(
+        d, np.full(10, 14.0), 8.0, d + 20.0, np.full(10, 13.0), x0_cov=np.diag([0.05, 0.01]),
+        tl_phase=phase, tl_elapsed=np.arange(25)[None] * 0.2,
+    )  # fmt: skip
+    one, two = (Forecaster(threads=n).forecast(request, n_particles=1000, seed=3) for n in (1, 2))
+    np.testing.assert_allclose(two.d, one.d, atol=2e-4)
+    np.testing.assert_allclose(two.fv_d, one.fv_d, atol=2e-4)
+    np.testing.assert_array_equal(two.intent, one.intent)
+    assert two.modes().equals(one.modes())
+
+
+@given(st.integers(1, 3000), st.integers(1, 40), st.integers(1, 8))
+def test_worker_chunks_cover_the_particles_in_order(particles, vehicles, workers):
+    chunks = worker_chunks(particles, vehicles, workers)
+    assert chunks[0][0] == 0 and chunks[-1][1] == particles
+    assert all(hi == lo for (_, hi), (lo, _) in zip(chunks, chunks[1:]))
+    assert 1 <= len(chunks) <= workers and all(hi > lo for lo, hi in chunks)
+    assert len(chunks) == 1 or min(hi - lo for lo, hi in chunks) * vehicles >= MIN_PARTICLES_PER_WORKER - vehicles
 
 
 def test_compiled_rollout_refuses_what_it_does_not_evaluate():

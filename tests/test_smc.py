@@ -92,6 +92,27 @@ def test_the_same_seed_gives_the_same_stream_and_missing_measurements_leave_the_
     assert pf.k == 6
 
 
+def test_a_spat_message_that_repeats_the_held_signal_changes_nothing_and_a_new_one_applies(forecaster):
+    """Stepped with the signal it holds as a SPaT message each step, the filter is the one stepped without
+    messages; a message that moves the red 2 s earlier changes its forecast."""
+    request = _request(45.0, 15.0, [(Y, 0, 0.0), (R, 18, 0.0)], F=60)
+    t = 0.2 * np.arange(1, 6)
+    truth = np.stack([45.0 - 15.0 * t, np.full(5, 15.0)], -1)
+    plain, repeated, earlier = (ParticleFilter(forecaster, n_particles=300, seed=2) for _ in range(3))
+    for pf in (plain, repeated, earlier):
+        pf.init(request)
+    red_sooner = _request(45.0, 15.0, [(Y, 0, 0.0), (R, 8, 0.0)], F=60)
+    for k in range(5):
+        plain.step(truth[None, k])
+        repeated.step(truth[None, k], tl_phase=request.tl_phase[:, k:], tl_elapsed=request.tl_elapsed[:, k:])
+        earlier.step(truth[None, k], tl_phase=red_sooner.tl_phase[:, k:], tl_elapsed=red_sooner.tl_elapsed[:, k:])
+    np.testing.assert_array_equal(repeated.weights(), plain.weights())
+    np.testing.assert_array_equal(repeated.forecast(5.0).d, plain.forecast(5.0).d)
+    np.testing.assert_array_equal(earlier.forecast(5.0).tl_phase, red_sooner.tl_phase[:, 5:30])
+    np.testing.assert_array_equal(plain.forecast(5.0).tl_phase, request.tl_phase[:, 5:30])
+    assert not np.allclose(earlier.forecast(5.0).d, plain.forecast(5.0).d)
+
+
 def test_a_driver_who_comes_to_a_yellow_after_t0_draws_an_intent_then(forecaster):
     """At green at t0 no intent is drawn (P(stop) NaN); once the light turns yellow 0.6 s later, the
     driver decides, and from then on P(stop) is the weighted share of stop intents."""

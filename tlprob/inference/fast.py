@@ -17,12 +17,15 @@ does not: training, scoring, conditioning (Pyro traces) and a front vehicle know
 
 from __future__ import annotations
 
+import functools
 import logging
+from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
 import torch
 from numba.core import event as numba_event
+from threadpoolctl import ThreadpoolController
 
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
 from tlprob.dynamics import advance_nb, behind_line_nb, stop_line_need_nb
@@ -58,9 +61,12 @@ _HALF = _F32(0.5)
 _ZERO = _F32(0.0)
 _ONE = _F32(1.0)
 
-# error_model="numpy": a float division never raises, so the loops vectorise.
-_jit = numba.njit(cache=True, error_model="numpy")
-_inline = numba.njit(cache=True, error_model="numpy", inline="always")
+# error_model="numpy": a float division never raises, so the loops vectorise; "contract": a product and a sum
+# may fuse into one FMA (what torch's CPU kernels do too; no other fast-math, so NaN tests hold); nogil: the
+# kernel's workers (KernelState.run) run side by side.
+_FLAGS = {"cache": True, "error_model": "numpy", "fastmath": {"contract"}}
+_jit = numba.njit(nogil=True, **_FLAGS)
+_inline = numba.njit(inline="always", **_FLAGS)
 
 log = logging.getLogger(__name__)
 
@@ -612,40 +618,83 @@ class KernelState:
         dt: float,
         noise: list[tuple[np.ndarray, np.ndarray]],
         measured: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+        workers: int = 1,
     ):
         """Advance ``steps`` steps in place, under the projected signal ``shares`` (:meth:`shares`), with the
         random numbers ``noise`` (per agent, as :func:`_draw_noise` gives them). ``measured``: ``(z, z_fv,
         sigma)``, the HV's and FV's measured ``[d, v]`` after each step ((F, B, 2), NaN where not measured)
         and the measurement sigmas (m, m/s): the actions are then drawn given them (:func:`_adapted_action`).
+        ``workers``: threads that each roll out a contiguous share of the particles (:func:`worker_chunks`;
+        BLAS on one thread each meanwhile); the particles are independent, so the result is the serial one.
 
         Returns:
             ``d, v, a, fv_d, fv_v`` stacked, ``(5, N, F)``, and the log-weights the measurements give each
             particle, ``(N,)`` (0 without measurements).
         """
         hv, fv = self.hv, self.fv or self.hv
-        shares, fv_shares = shares
         n = hv.normaliser
         empty = np.zeros((steps, 0, 2))
+        fixed = (
+            np.array([n.r_mean, n.r_std, n.rr_mean, n.rr_std], np.float32),
+            Variant(hv.config.variant).reads_tl,
+            Variant(fv.config.variant).reads_tl,
+            np.float32(dt),
+            np.array([hv.normaliser.v_max, fv.normaliser.v_max], np.float32),
+            measured or (empty, empty, np.ones(2)),
+        )
+        B = self.shape[-1] if len(self.shape) == 2 else int(np.prod(self.shape))
+        chunks = worker_chunks(self.shape[0], B, workers) if len(self.shape) == 2 else [(0, 1)]
+        if len(chunks) == 1:
+            return self._rollout(shares, noise, fixed)
+        N = int(np.prod(self.shape))
+        flat = [(lo * B, hi * B) for lo, hi in chunks]
+        cut = lambda x, lo, hi: np.ascontiguousarray(x[..., lo:hi])
+        per_particle = lambda x, lo, hi: cut(x, lo, hi) if x.shape[-1] == N and N != B else x  # (F, M, S): S = N
+        pieces = []
+        for lo, hi in flat:
+            piece = KernelState(
+                self.hv,
+                self.fv,
+                self.packed,
+                tuple(cut(x, lo, hi) for x in self.state),
+                tuple(cut(x, lo, hi) for x in self.fv_state),
+                cut(self.intent, lo, hi) if self.intent.size else self.intent,
+                self.present,
+                self.fv_length,
+                ((hi - lo) // B, B),
+            )
+            part_shares = tuple([per_particle(x, lo, hi) for x in agent] for agent in shares)
+            part_noise = [tuple(np.ascontiguousarray(x[:, lo:hi]) for x in agent) for agent in noise]
+            pieces.append((piece, part_shares, part_noise))
+        with thread_pools().limit(limits=1):
+            results = list(_pool(len(pieces)).map(lambda p: p[0]._rollout(p[1], p[2], fixed), pieces))
+        self.state = tuple(np.concatenate([p[0].state[i] for p in pieces], -1) for i in range(len(self.state)))
+        self.fv_state = tuple(np.concatenate([p[0].fv_state[i] for p in pieces], -1) for i in range(len(self.fv_state)))
+        return np.concatenate([r[0] for r in results], 1), np.concatenate([r[1] for r in results])
+
+    def _rollout(self, shares, noise, fixed):
+        """:meth:`run` on this thread: the kernel's :func:`_rollout` over all of this state's particles."""
+        fv_norm, hv_uses_tl, fv_uses_tl, dt, v_max, measured = fixed
         loglik = np.zeros(int(np.prod(self.shape)))
         out = _rollout(
             self.packed[0],
-            Variant(hv.config.variant).reads_tl,
+            hv_uses_tl,
             self.state,
-            *shares,
+            *shares[0],
             noise[0],
             self.intent,
             self.present,
-            np.array([n.r_mean, n.r_std, n.rr_mean, n.rr_std], np.float32),
+            fv_norm,
             self.packed[1],
-            Variant(fv.config.variant).reads_tl,
+            fv_uses_tl,
             self.fv_state,
-            *fv_shares,
+            *shares[1],
             noise[-1],
             self.roll_fv,
-            np.float32(dt),
+            dt,
             self.fv_length,
-            np.array([hv.normaliser.v_max, fv.normaliser.v_max], np.float32),
-            *(measured or (empty, empty, np.ones(2))),
+            v_max,
+            *measured,
             loglik,
         )
         return out, loglik
@@ -700,6 +749,31 @@ class KernelState:
             self.intent = pick(self.intent)
 
 
+#: Fewest particles (all vehicles together) a kernel worker thread takes: below it, a thread costs more than it saves.
+MIN_PARTICLES_PER_WORKER = 256
+
+
+def worker_chunks(particles: int, vehicles: int, workers: int) -> list[tuple[int, int]]:
+    """The contiguous particle ranges ``[lo, hi)`` that :meth:`KernelState.run`'s ``workers`` threads take of
+    ``particles`` per vehicle (each range holds every vehicle's particles ``lo..hi-1``): as many as
+    ``workers`` allows with at least :data:`MIN_PARTICLES_PER_WORKER` particles each, and one for one worker."""
+    n = max(1, min(workers, particles * vehicles // MIN_PARTICLES_PER_WORKER, particles))
+    edges = np.linspace(0, particles, n + 1).round().astype(int)
+    return list(zip(edges[:-1].tolist(), edges[1:].tolist()))
+
+
+@functools.cache
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """The threads that run the kernel's shares (kept for the process: the kernel releases the GIL)."""
+    return ThreadPoolExecutor(workers, thread_name_prefix="tlprob-kernel")
+
+
+@functools.cache
+def thread_pools() -> ThreadpoolController:
+    """The BLAS and OpenMP libraries of this process (found once: numpy's, scipy's and torch's are loaded by then)."""
+    return ThreadpoolController()
+
+
 def stack_shares(shares: list[tuple[list[np.ndarray], list[np.ndarray]]]) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """The :meth:`KernelState.shares` of states stacked by :meth:`KernelState.stack` (one signal per vehicle)."""
     join = lambda xs: np.ascontiguousarray(np.concatenate(xs, -1))
@@ -728,12 +802,13 @@ def compiled_rollout(
     fv: PolicyNet | None = None,
     particles: int | None = None,
     cache: dict | None = None,
+    workers: int = 1,
 ) -> dict[str, torch.Tensor]:
     """``trajectory_model(hv, inputs, steps, dt, fv=fv, particles=particles)`` evaluated by the kernel:
     the same outputs (``d``, ``v``, ``a`` and, with an FV rolled out, ``fv_d``, ``fv_v``, each
     ``(…, F)``, and the drawn ``intent`` (…) where there is one), and for the same torch seed the same
     particles. ``cache``: a dict that keeps the weights in the kernel's form between calls (keyed by the
-    net's id: for nets that do not change).
+    net's id: for nets that do not change). ``workers``: threads of the kernel (:meth:`KernelState.run`).
 
     Raises:
         ValueError: a front vehicle known over the horizon (``inputs.fv_future``: use the model), or
@@ -742,7 +817,7 @@ def compiled_rollout(
     kernel, intent = KernelState.start(hv, inputs, fv, particles, cache)
     with torch.inference_mode():
         noise = _draw_noise(kernel.agents, kernel.shape, steps)
-        res, _ = kernel.run(kernel.shares(inputs, steps), steps, dt, noise)
+        res, _ = kernel.run(kernel.shares(inputs, steps), steps, dt, noise, workers=workers)
     names = ("d", "v", "a", "fv_d", "fv_v") if kernel.roll_fv else ("d", "v", "a")
     out = {name: torch.from_numpy(res[i].reshape(kernel.shape + (steps,))) for i, name in enumerate(names)}
     if intent is not None:

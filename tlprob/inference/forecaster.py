@@ -20,7 +20,6 @@ observation sites), resamples and re-forecasts.
 
 from __future__ import annotations
 
-import functools
 import threading
 from contextlib import contextmanager
 from dataclasses import replace
@@ -30,7 +29,6 @@ import numpy as np
 import pandas as pd
 import pyro
 import torch
-from threadpoolctl import ThreadpoolController
 
 from tlprob.config import DEFAULT_GRID, TimeGrid
 from tlprob.data.schema import Phase
@@ -38,7 +36,7 @@ from tlprob.data.signals import SignalTimeline
 from tlprob.dynamics import BEHIND_LINE, OVERSHOOT, STOP_SPEED
 from tlprob.errors import DataError
 from tlprob.inference.calibration import Calibration
-from tlprob.inference.fast import compiled_rollout
+from tlprob.inference.fast import compiled_rollout, thread_pools
 from tlprob.inference.forecast import Forecast, decision_meta
 from tlprob.inference.history import requests_from_tracks
 from tlprob.inference.model import RolloutInputs, trajectory_model
@@ -69,9 +67,11 @@ class Forecaster:
             and only their MDNs read an intent.
 
         threads: torch, BLAS and OpenMP threads a forecast runs on (restored after it); None: the
-            process's settings. The default, 1, suits the small batches of a rollout, and keeps
+            process's settings. The compiled kernel splits a rollout's particles over this many threads
+            (:attr:`kernel_workers`). The default, 1, suits the small batches of a rollout, and keeps
             processes that forecast side by side from spinning threads on each other's cores
-            (``benchmarks/bench_threads.py``).
+            (``benchmarks/bench_threads.py``); one process that forecasts alone (the live API) gains
+            from all the cores.
 
     Where a request's time of day is unknown (NaN), forecasts assume :attr:`default_tod`, the median
     time of day of the policies' training windows (``ood.json``; :data:`DEFAULT_TOD` without it), and
@@ -121,6 +121,18 @@ class Forecaster:
             self._calibration.fv_variant != fv_variant or abs(self._calibration.dt - grid.dt) > 1e-9
         ):
             self._calibration = None  # fitted for another front-vehicle policy or grid: it does not apply
+
+    @property
+    def kernel_workers(self) -> int:
+        """Threads the compiled kernel splits a rollout's particles over: :attr:`threads` (1 where None)."""
+        return self.threads or 1
+
+    @property
+    def kernel_threads(self) -> int | None:
+        """torch and BLAS threads around the compiled kernel's calls: one, as its :attr:`kernel_workers` take
+        the cores (torch's idle OpenMP threads would spin on them); None (the process's) where
+        :attr:`threads` is None."""
+        return None if self.threads is None else 1
 
     @property
     def calibration(self) -> Calibration | None:
@@ -298,9 +310,12 @@ class Forecaster:
             inputs = replace(inputs, x0_cov=None)
         elif inputs.p_stop is None and hv.config.intent:
             inputs = replace(inputs, p_stop=self._prior(request, phase, inputs, calibration))
-        with _seeded(seed), _threads(self.threads), torch.inference_mode(), pyro.validation_enabled(False):
+        threads = self.kernel_threads if compiled else self.threads
+        with _seeded(seed), _threads(threads), torch.inference_mode(), pyro.validation_enabled(False):
             if compiled:
-                out = compiled_rollout(hv, inputs, steps, self.grid.dt, fv=fv, particles=particles, cache=self._packed)
+                out = compiled_rollout(
+                    hv, inputs, steps, self.grid.dt, fv, particles, self._packed, self.kernel_workers
+                )
             else:
                 out = trajectory_model(hv, inputs, steps, self.grid.dt, fv=fv, particles=particles)
         to_np = lambda x: (x.unsqueeze(0) if particles is None else x).movedim(0, 1).numpy()  # (B, P, F)
@@ -522,16 +537,10 @@ def _threads(n: int | None):
     before = torch.get_num_threads()
     torch.set_num_threads(n)
     try:
-        with _thread_pools().limit(limits=n):
+        with thread_pools().limit(limits=n):
             yield
     finally:
         torch.set_num_threads(before)
-
-
-@functools.cache
-def _thread_pools() -> ThreadpoolController:
-    """The BLAS and OpenMP libraries of this process (found once: numpy's, scipy's and torch's are loaded by then)."""
-    return ThreadpoolController()
 
 
 def _check_count(n_particles, seed) -> None:

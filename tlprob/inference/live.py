@@ -11,6 +11,7 @@ per vehicle from its filtered particles: nothing is re-filtered from the start.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -66,7 +67,8 @@ class LiveIntersection:
     """Per-tick forecasts and P(stop) of the vehicles approaching one intersection.
 
     Args:
-        forecaster: the policies, decision model, grid and tracker parameters (default: the shipped models).
+        forecaster: the policies, decision model, grid and tracker parameters (default: the shipped models, on
+            every core this process may use: the kernel splits each tick's particles over them).
         n_particles: particles of each vehicle's filter.
         horizon: forecast horizon, s.
         seed: seeds every vehicle's filter (with its id, so that vehicles draw apart).
@@ -80,7 +82,7 @@ class LiveIntersection:
     def __init__(self, forecaster=None, n_particles: int = 200, horizon: float = 5.0, seed: int = 0, run_id: int = 0):
         from tlprob.inference.forecaster import Forecaster
 
-        self.forecaster = forecaster or Forecaster()
+        self.forecaster = forecaster or Forecaster(threads=len(os.sched_getaffinity(0)))
         self.n_particles, self.horizon, self.seed, self.run_id = n_particles, horizon, seed, run_id
         self.forecaster.grid.steps_for(horizon)  # a horizon off the grid is refused now
         self._vehicles: dict = {}

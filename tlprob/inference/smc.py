@@ -127,7 +127,7 @@ class ParticleFilter:
         if hv.config.intent:
             inputs = replace(inputs, p_stop=f._prior(request, phase, inputs, f.calibration))
         self.inputs = inputs
-        with _seeded(self.seed), _threads(f.threads):
+        with _seeded(self.seed), _threads(f.kernel_threads):
             self._kernel, intent = KernelState.start(hv, inputs, fv, self.n_particles, f._packed)
         B, P = request.batch, self.n_particles
         self._has_intent = np.zeros(B, bool) if intent is None else torch.isfinite(inputs.p_stop).numpy()
@@ -175,8 +175,15 @@ class ParticleFilter:
         shifted = lambda x: np.stack([x[:, 0] + self._shift, x[:, 1]], -1)[None]  # to the model's line, (1, B, 2)
         fv_z = np.full((B, 2), np.nan) if z_fv is None else np.where(self.request.fv_present[:, None], z_fv, np.nan)
         measured = (shifted(z), shifted(fv_z) if kernel.roll_fv else np.zeros((1, 0, 2)), self.sigma)
-        with _threads(self.forecaster.threads):
-            res, loglik = kernel.run(self._signal_shares(1), 1, self.forecaster.grid.dt, self._noise(1), measured)
+        with _threads(self.forecaster.kernel_threads):
+            res, loglik = kernel.run(
+                self._signal_shares(1),
+                1,
+                self.forecaster.grid.dt,
+                self._noise(1),
+                measured,
+                self.forecaster.kernel_workers,
+            )
         if self.keep_paths:
             self._paths.append(res[:, :, 0].copy())
             self._ancestry.append(None)
@@ -222,8 +229,10 @@ class ParticleFilter:
         from tlprob.inference.forecaster import _threads
 
         start = self._forecast_start(horizon, since_t0)
-        with _threads(self.forecaster.threads):
-            res, _ = start.state.run(start.shares, start.steps, self.forecaster.grid.dt, start.noise)
+        with _threads(self.forecaster.kernel_threads):
+            res, _ = start.state.run(
+                start.shares, start.steps, self.forecaster.grid.dt, start.noise, workers=self.forecaster.kernel_workers
+            )
         return self._forecast_result(start, res)
 
     def _forecast_start(self, horizon: float, since_t0: bool) -> _ForecastStart:
@@ -357,12 +366,23 @@ class ParticleFilter:
         self.signal_status = np.full(request.batch, "held", dtype=object)
 
     def _set_signal(self, phase: np.ndarray, elapsed: np.ndarray, status: np.ndarray | None = None) -> None:
+        """Hold the signal ``phase``/``elapsed`` (B, F') from the current step on. Where the one held already
+        starts as it does and covers at least half of it (a SPaT message that repeats what was announced),
+        the held one and its projection stay: a filter stepped with every message projects once per half span."""
         B = self.request.batch
         if phase.ndim != 2 or phase.shape[0] != B or elapsed.shape != phase.shape or phase.shape[1] < 1:
             raise ValueError(f"tl_phase and tl_elapsed must both be (B, F') = ({B}, >= 1); got {phase.shape}")
+        self.signal_status = np.full(B, "given", dtype=object) if status is None else status
+        held = self._phase.shape[1]
+        if (
+            self._shares is not None
+            and 2 * held >= phase.shape[1]
+            and np.array_equal(phase[:, :held], self._phase)
+            and np.allclose(elapsed[:, :held], self._elapsed, rtol=0, atol=1e-6, equal_nan=True)
+        ):
+            return
         self._phase, self._elapsed = phase.astype(np.int64), elapsed.astype(float)
         self._shares = None
-        self.signal_status = np.full(B, "given", dtype=object) if status is None else status
 
     def _noise(self, steps: int) -> list[tuple[np.ndarray, np.ndarray]]:
         """The random numbers of ``steps`` steps of every agent's mixture draws, from the filter's stream, in
@@ -448,12 +468,13 @@ def forecast_many(filters: list[ParticleFilter], horizon: float = 5.0) -> list[F
         parts = [starts[i] for i in members]
         stacked = KernelState.stack([p.state for p in parts])
         P, steps = stacked.shape[0], parts[0].steps
-        with _threads(filters[members[0]].forecaster.threads):
+        with _threads(filters[members[0]].forecaster.kernel_threads):
             res, _ = stacked.run(
                 stack_shares([p.shares for p in parts]),
                 steps,
                 filters[members[0]].forecaster.grid.dt,
                 stack_noise([p.noise for p in parts], P),
+                workers=filters[members[0]].forecaster.kernel_workers,
             )
         for i, piece in zip(members, stacked.split(res, [p.state.shape[1] for p in parts])):
             results[i] = filters[i]._forecast_result(starts[i], piece)
