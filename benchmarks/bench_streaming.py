@@ -12,6 +12,10 @@ the signal from the corpus's timeline, and fed the GPS measurements of the steps
 
 * ``intent``: the filter's P(stop), the weighted share of stop intents;
 * ``forecast``: the share of the filter's forecast particles (``HORIZON_S`` ahead) that have not passed;
+* ``exact``: the reference the filter approximates, P(stop | the *true* speeds since onset) with the
+  intent enumerated exactly (:meth:`tlprob.inference.Forecaster.intent_posterior`; no measurement noise);
+* ``speed_logistic``: what the true speeds since onset tell at all, a logistic on time to the line, speed
+  and the true acceleration since onset, fitted on the training split (:func:`speed_logistic`);
 
 each scored by Brier score and ECE, with the difference from a logistic model on time to the line and
 speed at onset (fitted on the calibration corpus's training split, true states) and a 95 % interval from
@@ -31,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from tlprob import DEFAULT_GRID as GRID
-from tlprob.data import SPLIT_SEED, assign_splits, load_corpus, yellow_onset_events
+from tlprob.data import SPLIT_SEED, assign_splits, fit_logistic, load_corpus, yellow_onset_events
 from tlprob.evaluation import LogisticStopModel, brier, cluster_bootstrap_ci, expected_calibration_error, reliability
 from tlprob.inference import Forecaster, ParticleFilter, requests_from_tracks
 
@@ -40,6 +44,7 @@ PARTICLES = 200
 HORIZON_S = 8.0
 DELAYS = 5  # grid steps after onset: 0.2 .. 1.0 s
 CHUNK = 100  # events per filter
+KINDS = ("intent", "forecast", "exact")  # the filter's two P(stop), and the exact posterior on true speeds
 
 
 def onset_events(corpus):
@@ -52,23 +57,30 @@ def onset_events(corpus):
     return events[events["t0"].to_numpy() - start >= GRID.history_s + 1e-6].reset_index(drop=True)
 
 
-def measurements(corpus, events) -> np.ndarray:
-    """(n, DELAYS, 2) measured [d, v] at t0 + k·dt, k = 1..DELAYS (NaN beyond a trip's record)."""
-    out = np.full((len(events), DELAYS, 2), np.nan)
+def measurements(corpus, events) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """At t0 + k·dt, k = 1..DELAYS (NaN beyond a trip's record): the measured [d, v] (n, DELAYS, 2), the
+    true speed (n, DELAYS) and the true [d, v] of the front vehicle (n, DELAYS, 2; NaN where none)."""
+    z, v_true, fv = (np.full((len(events), DELAYS) + tail, np.nan) for tail in ((2,), (), (2,)))
     by_trip = corpus.tracks.groupby("trip_id")
     for i, (trip, t0) in enumerate(zip(events.trip_id, events.t0)):
         tr = by_trip.get_group(trip)
         t = t0 + GRID.dt * np.arange(1, DELAYS + 1)
         inside = t <= tr.time.iloc[-1] + 1e-9
-        out[i, inside, 0] = np.interp(t[inside], tr.time, tr.d)
-        out[i, inside, 1] = np.interp(t[inside], tr.time, tr.v)
-    return out
+        at = lambda column: np.interp(t[inside], tr.time, tr[column])
+        z[i, inside, 0], z[i, inside, 1], v_true[i, inside] = at("d"), at("v"), at("v_true")
+        ahead = np.interp(t[inside], tr.time, tr.fv_present.astype(float)) == 1.0
+        fv_d = at("d_true") - at("fv_range_true") - at("fv_length")
+        fv[i, inside, 0] = np.where(ahead, fv_d, np.nan)
+        fv[i, inside, 1] = np.where(ahead, at("v_true") + at("fv_range_rate_true"), np.nan)
+    return z, v_true, fv
 
 
-def stream(forecaster, corpus, events, z) -> dict[str, np.ndarray]:
-    """P(stop) of every event after each delay, by intent and by forecast, and the filters' collapses."""
+def stream(forecaster, corpus, events, observed) -> dict[str, np.ndarray]:
+    """P(stop) of every event after each delay, by intent, by forecast and, from the true speeds, by the
+    exact enumeration of the intent (:meth:`Forecaster.intent_posterior`), and the filters' collapses."""
+    z, v_true, fv_true = observed
     n = len(events)
-    intent, bound = np.full((DELAYS + 1, n), np.nan), np.full((DELAYS + 1, n), np.nan)
+    intent, bound, exact = (np.full((DELAYS + 1, n), np.nan) for _ in range(3))
     collapsed = np.zeros(n, bool)
     for lo in range(0, n, CHUNK):
         part = slice(lo, min(lo + CHUNK, n))
@@ -84,7 +96,37 @@ def stream(forecaster, corpus, events, z) -> dict[str, np.ndarray]:
             intent[k, part] = pf.p_stop()
             bound[k, part] = pf.forecast(HORIZON_S).modes().p_stop_bound.to_numpy()
         collapsed[part] = pf.collapsed
-    return {"intent": intent, "forecast": bound, "collapsed": collapsed}
+        recorded = np.isfinite(v_true[part]).all(1)  # the whole second after onset on record
+        if recorded.any():
+            keep = np.flatnonzero(recorded)
+            posterior = forecaster.intent_posterior(
+                request.take(keep), v_true[part][keep], fv_true[part][keep], corpus.signals
+            )
+            if posterior is not None:
+                exact[:, lo + keep] = posterior.T
+    return {"intent": intent, "forecast": bound, "exact": exact, "collapsed": collapsed}
+
+
+def speed_logistic(train, train_v, test, test_v) -> np.ndarray:
+    """(DELAYS + 1, n) P(stop) of the test events from a logistic on time to the line and speed at onset,
+    their product, and the true mean acceleration since onset with its product with time to the line
+    (after each delay; fitted on the training events): how much the first second of a driver's *true*
+    speeds tells of the outcome, whatever the model."""
+    from scipy.special import expit
+
+    def features(events, v, k):
+        onset = events[["tts", "v"]].to_numpy()
+        accel = (v[:, k - 1] - events.v.to_numpy()) / (k * GRID.dt) if k else np.zeros(len(events))
+        return np.column_stack([onset, onset[:, 0] * onset[:, 1], accel, accel * onset[:, 0]])
+
+    out = np.full((DELAYS + 1, len(test)), np.nan)
+    for k in range(DELAYS + 1):
+        X, Xt = features(train, train_v, k), features(test, test_v, k)
+        seen = np.isfinite(X).all(1)
+        mean, sd = X[seen].mean(0), X[seen].std(0) + 1e-9
+        w = fit_logistic((X[seen] - mean) / sd, train.stop.to_numpy()[seen])
+        out[k] = expit(w[0] + ((Xt - mean) / sd) @ w[1:])
+    return out
 
 
 def scores(p: np.ndarray, events, logistic: np.ndarray) -> dict:
@@ -133,7 +175,7 @@ def persistence(forecaster, corpus, events) -> dict:
 
 
 def plot(result: dict, path: Path) -> None:
-    """Reliability diagrams at onset and after 0.6 s and 1.0 s, intent and forecast P(stop)."""
+    """Reliability diagrams at onset and after 0.6 s and 1.0 s, of each kind of P(stop)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -143,7 +185,7 @@ def plot(result: dict, path: Path) -> None:
     fig, axes = plt.subplots(1, len(delays), figsize=(11, 3.6), sharey=True)
     for ax, delay in zip(axes, delays):
         ax.plot([0, 1], [0, 1], color="0.6", lw=1, ls="--")
-        for kind, colour in (("intent", "C0"), ("forecast", "C1")):
+        for kind, colour in zip(KINDS, ("C0", "C1", "C2")):
             s = result["delays"][delay][kind]
             rel = s["reliability"]
             ax.plot(rel["predicted"], rel["observed"], "o-", color=colour, label=f"{kind} (Brier {s['brier']:.3f})")
@@ -167,7 +209,9 @@ def main() -> None:
     logistic = LogisticStopModel.fit(train.tts.to_numpy(), train.v.to_numpy(), train.stop.to_numpy())
     p_logistic = logistic.predict(test.tts.to_numpy(), test.v.to_numpy())
     forecaster = Forecaster()
-    streamed = stream(forecaster, corpus, test, measurements(corpus, test))
+    observed = measurements(corpus, test)
+    streamed = stream(forecaster, corpus, test, observed)
+    streamed["speed_logistic"] = speed_logistic(train, measurements(corpus, train)[1], test, observed[1])
     result = {
         "calibration_corpus": corpus.meta.get("spec", {}).get("seed"),
         "max_tts": MAX_TTS,
@@ -178,7 +222,9 @@ def main() -> None:
         "collapsed": int(streamed["collapsed"].sum()),
         "logistic_brier": brier(p_logistic, test.stop.to_numpy()),
         "delays": {
-            f"{k * GRID.dt:.1f}": {kind: scores(streamed[kind][k], test, p_logistic) for kind in ("intent", "forecast")}
+            f"{k * GRID.dt:.1f}": {
+                kind: scores(streamed[kind][k], test, p_logistic) for kind in (*KINDS, "speed_logistic")
+            }
             for k in range(DELAYS + 1)
         },
         "persistence": {"shipped": persistence(forecaster, corpus, test)},

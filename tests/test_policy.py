@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pyro import poutine
+from pyro.infer import TraceEnum_ELBO, config_enumerate
 from pyro.poutine.util import site_is_subsample
 
 from tlprob.data.schema import Phase
@@ -18,6 +20,7 @@ from tlprob.errors import DataError
 from tlprob.inference.model import (
     RolloutInputs,
     TeacherBatch,
+    intent_marginal,
     sequence_log_likelihood,
     sequence_squared_error,
     trajectory_model,
@@ -189,6 +192,37 @@ def test_pyro_log_likelihood_equals_the_training_objective(d0):
     torch.testing.assert_close(
         trace.log_prob_sum(), sequence_log_likelihood(net, batch, 0.2).sum(), atol=1e-3, rtol=1e-5
     )
+
+
+def test_enumerating_the_intent_in_the_pyro_model_gives_the_exact_marginal_and_posterior():
+    """With the intent site enumerated (config_enumerate, TraceEnum_ELBO, no guide), the model's loss is
+    -Σ log Σ_z p(z) p(a | z) of intent_marginal, and its marginal of the site is intent_marginal's
+    posterior; a driver who does not decide (NaN prior) counts once, with intent 0."""
+    torch.manual_seed(3)
+    net = PolicyNet(PolicyConfig(variant="All", head="mdn", intent=True), NORM)
+    batch = _batch()
+    batch.intent = torch.zeros(6)
+    p_stop = torch.tensor([0.3, float("nan"), 0.9, 0.05, float("nan"), 0.6])
+    inputs = replace(batch.inputs(), p_stop=p_stop)
+    model = config_enumerate(trajectory_model, default="parallel")
+    args = (net, inputs, batch.actions.shape[1], 0.2)
+    elbo = TraceEnum_ELBO(max_plate_nesting=1)
+    loss = elbo.differentiable_loss(model, lambda *a, **k: None, *args, actions=batch.actions)
+    log_marginal, posterior, per_intent = intent_marginal(net, batch, 0.2, p_stop)
+    torch.testing.assert_close(loss, -log_marginal.sum(), atol=1e-3, rtol=1e-5)
+    marginal = elbo.compute_marginals(model, lambda *a, **k: None, *args, actions=batch.actions)["intent"]
+    decides = torch.isfinite(p_stop)
+    torch.testing.assert_close(marginal.probs[decides], posterior[decides, -1], atol=1e-5, rtol=1e-4)
+    # after 5 of the 12 steps: the model of the first 5
+    short = TeacherBatch(*(x[:, :5] if x.dim() == 2 and x.shape[1] == 12 else x for x in vars(batch).values()))
+    prefix = elbo.compute_marginals(
+        model, lambda *a, **k: None, net, replace(short.inputs(), p_stop=p_stop), 5, 0.2, actions=short.actions
+    )["intent"]
+    torch.testing.assert_close(prefix.probs[decides], posterior[decides, 4], atol=1e-5, rtol=1e-4)
+    assert torch.isnan(posterior[~decides]).all()
+    # the go branch is what a hindsight label of go scores
+    batch.intent = torch.full((6,), -1.0)
+    torch.testing.assert_close(per_intent[..., 1].sum(1), sequence_log_likelihood(net, batch, 0.2))
 
 
 @settings(max_examples=15, deadline=None)

@@ -12,6 +12,7 @@ from tests.test_decision import G, R, Y, _request
 from tlprob import Forecaster
 from tlprob.inference.fast import _adapted_action
 from tlprob.inference.smc import FilterCollapse, ParticleFilter, forecast_many
+from tlprob.tracking import TrackerParams
 
 
 @pytest.fixture(scope="module")
@@ -53,9 +54,9 @@ def test_the_adapted_proposal_weighs_by_the_exact_predictive_density():
     assert loglik[0] == 0.0 and a[0] == pytest.approx(loc[2] + 0.0, abs=1e-6)  # not measured: the prior's draw
 
 
-def _stream(forecaster, request, truth, steps, seed=0, **kwargs):
+def _stream(forecaster, request, truth, steps, seed=0, n_particles=1000, **kwargs):
     """P(stop) before and after each of ``steps`` measurements of ``truth`` ((F, 2) [d, v]), and the filter."""
-    pf = ParticleFilter(forecaster, n_particles=1000, seed=seed, **kwargs)
+    pf = ParticleFilter(forecaster, n_particles=n_particles, seed=seed, **kwargs)
     pf.init(request)
     p = [pf.p_stop()[0]]
     for k in range(steps):
@@ -77,6 +78,31 @@ def test_measurements_of_a_braking_driver_raise_p_stop_and_of_a_driver_going_on_
     assert up[-1] > up[0] + 0.15 and down[-1] < down[0] - 0.15
     fc = pf.forecast(5.0)
     assert fc.times.size == 25 and fc.meta["filtered_steps"] == 5 and fc.modes().p_pass.iloc[0] > 0.6
+
+
+def test_the_exact_intent_posterior_is_what_the_filter_approximates(forecaster):
+    """Yellow onset 45 m from the line at 15 m/s: 1 s of braking at 3 m/s² and of holding 15 m/s. The
+    intent enumerated exactly on the speeds (Forecaster.intent_posterior) starts at the forecast's prior
+    and moves away from it; a 2000-particle filter fed the same states with next to no measurement noise
+    gives the same P(stop) at every step (to its sampling error)."""
+    request = _request(45.0, 15.0, [(Y, 0, 0.0), (R, 18, 0.0)], F=60)
+    exact_states = Forecaster(tracker=replace(TrackerParams(), d_sigma=0.05, v_sigma=0.01))
+    start = replace(request, x0_cov=np.diag([1e-6, 1e-6])[None])
+    t = 0.2 * np.arange(1, 6)
+    prior = forecaster.intent_prior(request.d_hist, request.v_hist, request.tl_phase, request.tl_elapsed)
+    for accel, direction in ((-3.0, 1), (0.0, -1)):
+        v = 15.0 + accel * t
+        exact = forecaster.intent_posterior(request, v[None])
+        assert exact.shape == (1, 6) and exact[0, 0] == pytest.approx(forecaster.calibration.p_stop(prior)[0])
+        assert direction * (exact[0, -1] - exact[0, 0]) > 0.3
+        states = np.stack([45.0 - 15.0 * t - 0.5 * accel * t**2, v], -1)
+        filtered, _ = _stream(exact_states, start, states, 5, n_particles=2000)
+        np.testing.assert_allclose(exact[0], filtered, atol=0.03)
+    with pytest.raises(ValueError, match=r"v must be \(B, K\)"):
+        forecaster.intent_posterior(request, np.zeros(5))
+    with pytest.raises(ValueError, match="front vehicle"):
+        forecaster.intent_posterior(replace(request, fv_present=np.array([True])), np.zeros((1, 5)))
+    assert forecaster.intent_posterior(_request(45.0, 15.0, [(G, 0, 5.0)], F=60), np.full((1, 5), 15.0)) is None
 
 
 def test_the_same_seed_gives_the_same_stream_and_missing_measurements_leave_the_weights(forecaster):

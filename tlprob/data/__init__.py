@@ -8,8 +8,8 @@
 * Windows: :func:`build_grid`, :func:`extract_windows` (:class:`WindowSpec` -> :class:`Windows`),
   :data:`SCENARIOS`, :func:`assign_splits`; :func:`default_windows`, the 5 s and 15 s windows of a
   corpus split with :data:`SPLIT_SEED`.
-* Events: :func:`yellow_onset_events` (:class:`EventSpec`), :func:`summarize` (:class:`CorpusSummary`)
-  and :func:`plot_dilemma`.
+* Events: :func:`yellow_onset_events` (:class:`EventSpec`), :func:`fit_logistic` (the stop models' fit),
+  :func:`summarize` (:class:`CorpusSummary`) and :func:`plot_dilemma`.
 * Sensor noise: :class:`SensorNoise`, :func:`add_sensor_noise`.
 * Realism: :data:`FIELD_TARGETS`, published field measurements of drivers at signals;
   :func:`measure_realism` and :func:`validate_realism` (:class:`RealismReport`) hold a corpus against them;
@@ -25,7 +25,7 @@ from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 
-from tlprob.data.events import EventSpec, yellow_onset_events
+from tlprob.data.events import EventSpec, fit_logistic, yellow_onset_events
 from tlprob.data.io import Corpus, load_corpus, load_signals, load_tracks, save_signals, save_tracks
 from tlprob.data.noise import SensorNoise, add_sensor_noise
 from tlprob.data.realism import FIELD_TARGETS, RealismReport, measure_realism, queues_at_green, validate_realism
@@ -68,6 +68,7 @@ __all__ = [
     "default_corpus_path",
     "default_windows",
     "extract_windows",
+    "fit_logistic",
     "load_corpus",
     "load_signals",
     "load_tracks",

@@ -39,7 +39,7 @@ from tlprob.inference.calibration import Calibration
 from tlprob.inference.fast import compiled_rollout, thread_pools
 from tlprob.inference.forecast import Forecast, decision_meta
 from tlprob.inference.history import requests_from_tracks
-from tlprob.inference.model import RolloutInputs, trajectory_model
+from tlprob.inference.model import RolloutInputs, TeacherBatch, intent_marginal, trajectory_model
 from tlprob.inference.request import ForecastRequest
 from tlprob.inference.signal_future import FALLBACKS, signal_future
 from tlprob.policy.decision import StopDecisionModel, deciding, request_features, yellow_remaining
@@ -413,6 +413,74 @@ class Forecaster:
         if calibration is not None:
             p_stop = calibration.p_stop(p_stop)  # NaN (not deciding) stays NaN
         return p_stop
+
+    def intent_posterior(
+        self,
+        request: ForecastRequest,
+        v: np.ndarray,
+        fv: np.ndarray | None = None,
+        signals: SignalTimeline | None = None,
+        calibrated: bool = True,
+    ) -> np.ndarray | None:
+        """P(stop) of each driver deciding at a yellow light at t0 given how it drove since: the intent
+        enumerated exactly (:func:`~tlprob.inference.model.intent_marginal`) under the forecast's own prior
+        (:meth:`intent_prior`, Platt-scaled where ``calibrated`` and the models have a calibration), the
+        trajectory after t0 taken as exact (no measurement noise: for measurements, the
+        :class:`~tlprob.inference.smc.ParticleFilter`). For recorded tracks: when did the intent show?
+
+        Args:
+            v: (B, K) the HV's speed at t0 + k·dt, k = 1..K, m/s; its actions are read off it
+                (a_k = (v_{k+1} - v_k)/dt, from the request's last speed) and its positions follow.
+            fv: (B, K, 2) its front vehicle's ``[d, v]`` (m to the HV's line, m/s) at the same times, NaN
+                where it has none; needed where the request has a front vehicle (None: none at any step).
+            signals: as for :meth:`forecast`; the prior reads the signal as the filter does (the request's,
+                or 60 s of the timeline's).
+
+        Returns:
+            (B, K + 1) P(stop) at t0 (the prior) and after each step, NaN for the drivers not deciding at
+            t0; None where the policy reads no intent or no driver decides.
+
+        Raises:
+            ValueError: ``v`` or ``fv`` of the wrong shape, or no ``fv`` for a request with a front vehicle.
+        """
+        v = np.asarray(v, float)
+        B = request.batch
+        if v.ndim != 2 or v.shape[0] != B or v.shape[1] < 1:
+            raise ValueError(f"v must be (B, K) = ({B}, >= 1) speeds after t0; got {v.shape}")
+        K = v.shape[1]
+        if fv is None and request.fv_present.any():
+            raise ValueError("the request has a front vehicle: give its states after t0 as fv (B, K, 2)")
+        fv = np.full((B, K, 2), np.nan) if fv is None else np.asarray(fv, float)
+        if fv.shape != (B, K, 2):
+            raise ValueError(f"fv must be (B, K, 2) = ({B}, {K}, 2); got {fv.shape}")
+        from tlprob.inference.smc import SIGNAL_SPAN_S
+
+        net = self._net("mdn", self.variant)
+        given = None if request.tl_phase is None else request.tl_phase.shape[-1]
+        span = max(K, given or self.grid.steps_for(SIGNAL_SPAN_S))  # the prior reads the yellow's end: as the filter
+        inputs, phase, _ = self._inputs(request, signals, span, None, np.random.default_rng(0))
+        prior = self._prior(request, phase, inputs, self._calibration if calibrated else None)
+        if not net.config.intent or prior is None:
+            return None
+        t = lambda x: torch.as_tensor(x, dtype=torch.float32)
+        speeds = np.concatenate([request.v_hist[:, -1:], v], 1)
+        present = np.isfinite(fv).all(-1)
+        shift = held_line_shift(request, phase)[:, None]
+        batch = TeacherBatch(
+            inputs.d_hist,
+            inputs.v_hist,
+            t(np.diff(speeds, axis=1) / self.grid.dt),
+            torch.as_tensor(present),
+            t(np.where(present, fv[..., 0] + shift, 0.0)),
+            t(np.where(present, fv[..., 1], 0.0)),
+            inputs.tl_phase[:, :K],
+            inputs.tl_elapsed[:, :K],
+            inputs.tod,
+            torch.zeros(B),
+        )
+        with torch.inference_mode():
+            _, posterior, _ = intent_marginal(net, batch, self.grid.dt, prior)
+        return np.concatenate([prior.numpy()[:, None], posterior.numpy()], 1)
 
     # ------------------------------------------------------------------ conditioning
     def condition(

@@ -111,13 +111,19 @@ def draw_intent(net: PolicyNet, inputs: RolloutInputs, shape: tuple[int, ...]) -
     """The intent input of shape ``shape`` (``(P, B)`` or ``(B,)``), inside :func:`rollout_plates`: for the
     vehicles with a finite ``inputs.p_stop``, site ``intent`` ~ Bernoulli(P(stop)) once per particle,
     :data:`~tlprob.policy.networks.INTENT_STOP` where it is 1 and ``INTENT_GO`` where 0; 0 for the other
-    vehicles (their draw is masked out). None where the net has no intent input or no vehicle decides."""
+    vehicles (their prior is a point mass on 0). None where the net has no intent input or no vehicle decides.
+
+    The site may be enumerated (``config_enumerate``, ``TraceEnum_ELBO``): the input then carries the
+    enumeration dimension on the left, and a vehicle that does not decide counts once (its point mass), so
+    the model's marginal likelihood is :func:`intent_marginal`'s."""
     if not net.config.intent or inputs.p_stop is None or not bool(torch.isfinite(inputs.p_stop).any()):
         return None
     decides = torch.isfinite(inputs.p_stop)
-    prior = dist.Bernoulli(probs=torch.where(decides, inputs.p_stop, torch.full_like(inputs.p_stop, 0.5)))
-    z = pyro.sample("intent", prior.mask(decides))
-    return torch.where(decides, torch.where(z > 0.5, INTENT_STOP, INTENT_GO), 0.0).expand(shape)
+    z = pyro.sample(
+        "intent", dist.Bernoulli(probs=torch.where(decides, inputs.p_stop, torch.zeros_like(inputs.p_stop)))
+    )
+    intent = torch.where(decides, torch.where(z > 0.5, INTENT_STOP, INTENT_GO), 0.0)
+    return intent.expand(torch.broadcast_shapes(intent.shape, shape))
 
 
 def static_shares(net: PolicyNet, inputs: RolloutInputs) -> tuple[torch.Tensor, torch.Tensor]:
@@ -320,6 +326,39 @@ def step_log_likelihood(net: PolicyNet, batch: TeacherBatch, dt: float) -> tuple
     """log p(a_k | history, context) per step, ``(B, F)`` (nats; MDN heads), and the contexts ``(B, F, C)``."""
     h, ctx = teacher_forced_outputs(net, batch, dt)
     return net.log_prob(h, ctx, batch.actions), ctx
+
+
+def intent_marginal(
+    net: PolicyNet, batch: TeacherBatch, dt: float, p_stop: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The intent of each sequence marginalised exactly, for a policy that reads one (MDN head).
+
+    Args:
+        p_stop: (B,) the prior P(stop) of the sequences whose driver decides at t0 (the decision model's),
+            NaN for the others (their intent input is 0, as :func:`draw_intent` gives them).
+
+    Returns:
+        ``(log_marginal, posterior, per_intent)``: log Σ_z p(z) p(a_0..a_{F-1} | history, context, z) per
+        sequence (B,) nats (the likelihood with intent 0 where no driver decides: what ``TraceEnum_ELBO``
+        gives for :func:`trajectory_model` with the ``intent`` site enumerated, tested); the posterior
+        P(stop | a_0..a_k) after each step's action (B, F) (the policy is causal: a prefix of the sequence
+        scores as the sequence would), NaN where no driver decides; and log p(a_k | ..., z) of each step
+        under ``z`` = stop, go, none (B, F, 3).
+    """
+    if not net.config.intent:
+        raise ValueError("intent_marginal needs a policy with the intent input (PolicyConfig.intent)")
+    h, ctx = teacher_forced_outputs(net, batch, dt)
+    with_intent = lambda z: torch.cat([ctx[..., :-1], torch.full_like(ctx[..., -1:], z)], -1)
+    per_intent = torch.stack(
+        [net.log_prob(h, with_intent(z), batch.actions) for z in (INTENT_STOP, INTENT_GO, 0.0)], -1
+    )
+    decides = torch.isfinite(p_stop)
+    p = torch.where(decides, p_stop, torch.full_like(p_stop, 0.5)).clamp(1e-12, 1 - 1e-12)
+    joint = per_intent[..., :2].cumsum(1) + torch.stack([torch.log(p), torch.log1p(-p)], -1)[:, None]  # (B, F, 2)
+    total = torch.logsumexp(joint, -1)
+    log_marginal = torch.where(decides, total[:, -1], per_intent[..., 2].sum(1))
+    posterior = torch.where(decides[:, None], torch.exp(joint[..., 0] - total), torch.nan)
+    return log_marginal, posterior, per_intent
 
 
 def step_squared_error(net: PolicyNet, batch: TeacherBatch, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
