@@ -16,8 +16,7 @@ from tlprob.distributed import runner
 from tlprob.errors import DataError
 from tlprob.inference import batch as fb
 from tlprob.inference.forecaster import Forecaster
-from tlprob.inference.history import requests_from_tracks
-from tlprob.inference.request import ForecastRequest
+from tlprob.inference.request import ForecastRequest, requests_from_tracks
 
 ROOT = Path(__file__).resolve().parents[1]
 

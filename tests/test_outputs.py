@@ -19,7 +19,7 @@ import xarray as xr
 
 from tlprob import Forecaster, ForecastRequest
 from tlprob.data.schema import Phase
-from tlprob.inference.history import requests_from_tracks
+from tlprob.inference.request import requests_from_tracks
 
 #: Trip 29 at its 101st sample (not at a yellow light) and trip 12000071 at 302.5 s (deciding at a yellow):
 #: the forecaster rolls them out apart and puts them back together in this order.

@@ -396,7 +396,7 @@ def test_a_vehicle_standing_with_exact_zero_speed_stays_where_it_stands(t0):
     """Sensors and smoothed tracks that read an exact 0 at rest: d(t0) of the request within 0.1 m of
     the measured 5.000 m, from the batch filter and from the online tracker alike."""
     from tlprob.config import DEFAULT_GRID
-    from tlprob.inference.history import requests_from_tracks
+    from tlprob.inference.request import requests_from_tracks
 
     t = np.arange(0, 14.0, 0.1)
     tracks = pd.DataFrame(
@@ -416,7 +416,7 @@ def test_standing_under_clipped_speed_noise_stays_unbiased():
     """A standing vehicle whose speed reads max(0, v + e) (the corpus's sensor model): the censored
     updates and the zero-velocity updates of runs of zeros leave d(t0) unbiased."""
     from tlprob.config import DEFAULT_GRID
-    from tlprob.inference.history import requests_from_tracks
+    from tlprob.inference.request import requests_from_tracks
 
     rng = np.random.default_rng(0)
     t = np.arange(0, 14.0, 0.1)

@@ -212,7 +212,7 @@ def _forecast_batch(args: argparse.Namespace) -> int:
     from tlprob.data.io import atomic_write
     from tlprob.inference.batch import forecast_batch, read_origins, requests_frame
     from tlprob.inference.forecaster import Forecaster
-    from tlprob.inference.history import requests_in_chunks
+    from tlprob.inference.request import requests_in_chunks
 
     signals = load_signals(args.signals) if args.signals else None
     forecaster = Forecaster(models_dir=args.models, variant=args.variant, fallback=args.fallback)

@@ -35,7 +35,6 @@ from tlprob.evaluation.evaluate import (
     run_evaluation,
     worst_coverage_deviation,
 )
-from tlprob.evaluation.inputs import causal_requests
 from tlprob.evaluation.metrics import (
     METRICS,
     adn,
@@ -53,6 +52,7 @@ from tlprob.evaluation.metrics import (
 )
 from tlprob.evaluation.report import write_report
 from tlprob.inference.calibration import LEVELS, Recalibrator, apply_platt, fit_platt
+from tlprob.inference.request import causal_requests
 
 __all__ = [
     "ConstantAcceleration",

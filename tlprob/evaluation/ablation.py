@@ -20,10 +20,8 @@ import pandas as pd
 
 from tlprob.data.windows import SCENARIOS, Windows
 from tlprob.distributed import Runner
-from tlprob.evaluation.inputs import with_window_signal
 from tlprob.evaluation.metrics import METRICS
-from tlprob.inference.history import submit_requests
-from tlprob.inference.request import ForecastRequest
+from tlprob.inference.request import ForecastRequest, submit_requests, with_window_signal
 from tlprob.tracking import TrackerParams
 
 
@@ -118,7 +116,7 @@ def evaluation_sets(
 ) -> dict[str, EvaluationSet]:
     """One :class:`EvaluationSet` per scenario of ``split``: every ``stride``-th window (5 = one per second of
     each trip), at most ``max_per_scenario`` (a seeded subset); the requests tracked causally
-    (:mod:`~tlprob.evaluation.inputs`) with ``tracker`` (default: the defaults), in chunks run by ``runner``
+    (:mod:`~tlprob.inference.request`) with ``tracker`` (default: the defaults), in chunks run by ``runner``
     (default: serially)."""
     pending = submit_evaluation_sets(tracks, short, long, split, stride, max_per_scenario, seed, tracker, runner)
     return gather_evaluation_sets(pending, runner)

@@ -49,8 +49,7 @@ from tlprob.inference.calibration import (
     quantile_bounds,
 )
 from tlprob.inference.forecaster import Forecaster
-from tlprob.inference.history import REQUEST_CHUNK, submit_requests
-from tlprob.inference.request import ForecastRequest
+from tlprob.inference.request import REQUEST_CHUNK, ForecastRequest, submit_requests
 from tlprob.policy.features import VARIANTS
 from tlprob.policy.ood import OOD_THRESHOLD
 
@@ -262,7 +261,7 @@ def run_evaluation(
     in the coverage, probabilistic and pass/stop tables).
 
     The work runs in chunks on ``runner`` (default: serially in this process; see :mod:`tlprob.distributed`):
-    the tracked histories :data:`~tlprob.inference.history.REQUEST_CHUNK` windows at a time, the point
+    the tracked histories :data:`~tlprob.inference.request.REQUEST_CHUNK` windows at a time, the point
     forecasts :data:`~tlprob.evaluation.ablation.POINT_CHUNK` per model, the particle forecasts and their
     scores and the pass/stop forecasts :data:`PARTICLE_CHUNK` at a time, each chunk with its own seed, so
     the tables do not depend on where or in which order chunks run.
@@ -623,7 +622,7 @@ def event_probabilities(
     history needs to be recorded: an event's outcome is known once the vehicle has stopped or passed,
     however soon its record ends after that. The events left out are counted per split and reason
     (:data:`DROP_REASONS`) in ``attrs["dropped"]``. The histories are tracked in chunks
-    (:func:`~tlprob.inference.history.submit_requests`) and the events forecast :data:`PARTICLE_CHUNK` at a
+    (:func:`~tlprob.inference.request.submit_requests`) and the events forecast :data:`PARTICLE_CHUNK` at a
     time (seed ``config.seed`` plus the chunk's first event), each from its tracked chunk, on ``runner``
     (default: serially, no progress bar).
     """

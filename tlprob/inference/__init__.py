@@ -29,10 +29,9 @@ from tlprob.inference.batch import (
 )
 from tlprob.inference.forecast import Forecast
 from tlprob.inference.forecaster import MAX_PARTICLES, Forecaster
-from tlprob.inference.history import requests_from_tracks, requests_in_chunks
 from tlprob.inference.live import LiveIntersection, LiveTick
 from tlprob.inference.model import RolloutInputs, trajectory_model
-from tlprob.inference.request import ForecastRequest
+from tlprob.inference.request import ForecastRequest, requests_from_tracks, requests_in_chunks
 from tlprob.inference.scoring import dilemma_mixtures, one_step_scores, one_step_table, scenario_windows
 from tlprob.inference.signal_future import FALLBACKS, SignalFuture, signal_future
 from tlprob.inference.smc import FilterCollapse, ParticleFilter, forecast_many

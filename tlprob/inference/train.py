@@ -526,7 +526,7 @@ def fit_decision(
     from tlprob.data.events import yellow_onset_events
     from tlprob.data.windows import assign_splits
     from tlprob.inference.data import SPLIT_SEED
-    from tlprob.inference.history import requests_from_tracks
+    from tlprob.inference.request import requests_from_tracks
     from tlprob.policy.decision import StopDecisionModel, deciding, request_features
     from tlprob.tracking import TrackerParams
 
@@ -579,7 +579,7 @@ def fit_ood(corpus, out_dir: str | os.PathLike, windows: int = 20_000, seed: int
     training-split windows of ``corpus`` (a seeded sample; the histories tracked causally, as a forecast
     sees them, in chunks on ``runner``) and write ``out_dir/ood.json``. Returns what it was fitted on."""
     from tlprob.data.summary import default_windows
-    from tlprob.inference.history import requests_in_chunks
+    from tlprob.inference.request import requests_in_chunks
     from tlprob.policy.ood import OODModel, features
 
     short, _ = default_windows(corpus)
