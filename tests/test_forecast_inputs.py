@@ -127,6 +127,23 @@ def test_forecasts_leave_the_callers_torch_stream_alone(forecaster):
     assert torch.equal(torch.rand(5), expected)
 
 
+def test_a_generator_as_seed_draws_each_calls_seed_from_its_state(forecaster):
+    """Calls sharing one numpy (or torch) Generator draw apart; a Generator in the same state gives the
+    same particles, and meta["seed"] is the seed drawn (rerunning with it reproduces them)."""
+    phase, elapsed = _green()
+    req = ForecastRequest.from_arrays(
+        *_cruising(), 8.0, x0_cov=np.diag([0.04, 0.01]), tl_phase=phase, tl_elapsed=elapsed
+    )
+    rng = np.random.default_rng(5)
+    first, second = (forecaster.forecast(req, n_particles=50, seed=rng) for _ in range(2))
+    assert not np.allclose(first.d, second.d)
+    again = forecaster.forecast(req, n_particles=50, seed=np.random.default_rng(5))
+    np.testing.assert_array_equal(again.d, first.d)
+    np.testing.assert_array_equal(forecaster.forecast(req, n_particles=50, seed=first.meta["seed"]).d, first.d)
+    drawn = [forecaster.forecast(req, n_particles=50, seed=torch.Generator().manual_seed(9)) for _ in range(2)]
+    np.testing.assert_array_equal(drawn[0].d, drawn[1].d)
+
+
 def test_threads_forecasting_at_once_get_the_serial_particles(forecaster):
     phase, elapsed = _green()
     req = ForecastRequest.from_arrays(

@@ -38,9 +38,8 @@ from tlprob.errors import DataError
 from tlprob.inference.calibration import Calibration
 from tlprob.inference.fast import compiled_rollout, thread_pools
 from tlprob.inference.forecast import Forecast, decision_meta
-from tlprob.inference.history import requests_from_tracks
 from tlprob.inference.model import RolloutInputs, TeacherBatch, intent_marginal, trajectory_model
-from tlprob.inference.request import ForecastRequest
+from tlprob.inference.request import ForecastRequest, requests_from_tracks
 from tlprob.inference.signal_future import FALLBACKS, signal_future
 from tlprob.policy.decision import StopDecisionModel, deciding, request_features, yellow_remaining
 from tlprob.policy.features import VARIANTS, Variant
@@ -216,7 +215,7 @@ class Forecaster:
         signals: SignalTimeline | None = None,
         horizon: float = 5.0,
         n_particles: int = 1000,
-        seed: int = 0,
+        seed: int | np.random.Generator | torch.Generator = 0,
         compiled: bool | None = None,
         calibrated: bool | None = None,
     ) -> Forecast:
@@ -229,7 +228,8 @@ class Forecaster:
         ``calibrated=False`` gives the rollout's raw particles; ``True`` raises
         :class:`~tlprob.errors.DataError` (``bad_model_file``) where there is no calibration to apply.
 
-        Same ``seed``, same particles. Where a driver is deciding at a yellow light
+        Same ``seed``, same particles; a numpy or torch ``Generator`` as ``seed`` draws the seed from it (calls
+        sharing one draw apart; ``meta["seed"]`` says which was used). Where a driver is deciding at a yellow light
         (:func:`tlprob.policy.decision.deciding`) and the policy reads an intent, each particle draws its
         pass/stop intent once, at t0, from the decision model's P(stop) (Platt-scaled where calibrated), and
         keeps it over the horizon (:func:`~tlprob.inference.model.draw_intent`); the forecast's
@@ -239,7 +239,7 @@ class Forecaster:
         2x faster), ``False`` runs the Pyro model itself; by default the kernel, unless the FV policy reads
         a front vehicle of its own (which the kernel does not roll out).
         """
-        _check_count(n_particles, seed)
+        seed = _check_count(n_particles, seed)
         if calibrated and self._calibration is None:
             raise DataError(
                 "bad_model_file",
@@ -254,7 +254,7 @@ class Forecaster:
             horizon,
             "mdn",
             int(n_particles),
-            int(seed),
+            seed,
             compiled=self._compiled(compiled),
             calibration=calibration,
         )
@@ -490,7 +490,7 @@ class Forecaster:
         signals: SignalTimeline | None = None,
         horizon: float = 5.0,
         n_particles: int = 1000,
-        seed: int = 0,
+        seed: int | np.random.Generator | torch.Generator = 0,
     ) -> tuple[Forecast, np.ndarray]:
         """Forecast again given noisy measurements of ``[d, v]`` made after t0.
 
@@ -518,7 +518,7 @@ class Forecaster:
         from tlprob.inference.smc import ParticleFilter
 
         steps = self.grid.steps_for(horizon)
-        _check_count(n_particles, seed)
+        seed = _check_count(n_particles, seed)
         obs = np.asarray(observations, float)
         if obs.shape != (request.batch, steps, 2):
             raise ValueError(f"observations must be (B, F, 2) = ({request.batch}, {steps}, 2); got {obs.shape}")
@@ -543,7 +543,7 @@ class Forecaster:
         (default: each trip's last sample).
 
         The trip's measurements up to t0 are filtered and smoothed by the tracker (only the past: what
-        is known at t0; see :mod:`tlprob.inference.history`); the history is read on the model grid and
+        is known at t0; see :mod:`tlprob.inference.request`); the history is read on the model grid and
         the covariance of ``[d, v]`` at t0 is the filter's. ``signals`` is not read here: pass it to
         :meth:`forecast`.
         """
@@ -611,12 +611,21 @@ def _threads(n: int | None):
         torch.set_num_threads(before)
 
 
-def _check_count(n_particles, seed) -> None:
-    """Raise ValueError unless ``n_particles`` is an int in [1, MAX_PARTICLES] and ``seed`` one in [0, 2**63)."""
+def _check_count(n_particles, seed) -> int:
+    """The seed of a forecast: ``seed`` itself where it is an int in [0, 2**63), or one drawn from it where it
+    is a numpy or torch ``Generator`` (so that calls sharing one Generator draw apart, reproducibly from its
+    state). Raise ValueError unless ``n_particles`` is an int in [1, MAX_PARTICLES] and ``seed`` one of these."""
     is_int = lambda x: isinstance(x, (int, np.integer)) and not isinstance(x, bool)
     if not (is_int(n_particles) and 1 <= n_particles <= MAX_PARTICLES):
         raise ValueError(
             f"The 'n_particles' parameter must be an int in [1, {MAX_PARTICLES}]. Got {n_particles!r} instead."
         )
+    if isinstance(seed, np.random.Generator):
+        return int(seed.integers(2**63))
+    if isinstance(seed, torch.Generator):
+        return int(torch.randint(2**62, (1,), generator=seed))
     if not (is_int(seed) and 0 <= seed < 2**63):
-        raise ValueError(f"The 'seed' parameter must be an int in [0, 2**63). Got {seed!r} instead.")
+        raise ValueError(
+            f"The 'seed' parameter must be an int in [0, 2**63) or a numpy or torch Generator. Got {seed!r} instead."
+        )
+    return int(seed)

@@ -70,7 +70,8 @@ class ParticleFilter:
         forecaster: whose policies, decision model, grid and tracker (measurement sigmas) to use.
         n_particles: particles per vehicle.
         seed: seeds the filter's own random stream (a numpy ``Generator``; torch's is read once, at
-            :meth:`init`, under this seed, as a forecast would, and given back untouched).
+            :meth:`init`, under this seed, as a forecast would, and given back untouched); a numpy or
+            torch ``Generator`` gives the seed instead (as for :meth:`Forecaster.forecast`).
         resample_below: resample a vehicle's particles (systematically) when its effective sample size
             falls below this share of ``n_particles``.
         min_ess: a vehicle whose effective sample size falls below this has collapsed: ``on_collapse``
@@ -86,7 +87,7 @@ class ParticleFilter:
         self,
         forecaster,
         n_particles: int = 1000,
-        seed: int = 0,
+        seed: int | np.random.Generator | torch.Generator = 0,
         resample_below: float = 0.5,
         min_ess: float = 1.5,
         roughen: float = 0.1,
@@ -95,7 +96,7 @@ class ParticleFilter:
     ):
         from tlprob.inference.forecaster import _check_count
 
-        _check_count(n_particles, seed)
+        seed = _check_count(n_particles, seed)
         if not 0 < resample_below <= 1:
             raise ValueError(f"The 'resample_below' parameter must be in (0, 1]. Got {resample_below!r} instead.")
         if not 1 <= min_ess <= n_particles:
