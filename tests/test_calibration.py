@@ -165,3 +165,25 @@ def test_calibration_refuses_a_corpus_without_windows(corpus):
     with pytest.raises(DataError, match="no forecast windows in the val split") as err:
         fit_calibration(Corpus(first, corpus.signals), splits=("val",), source="five rows")
     assert err.value.rule == "too_short" and "five rows" in str(err.value)
+
+
+def test_platt_fitted_for_the_stop_bound_share_it_feeds_recovers_the_map():
+    """Events whose intents are drawn from expit(1.5·logit(p) + 0.5) and whose rollouts keep a stop intent
+    in a share s and end stop-bound under a go intent in a share g: given s and g, the fit finds the map
+    (1.5, 0.5); fitted on the outcomes alone it does not (the leaks compress what the map must undo)."""
+    from scipy.special import expit, logit
+
+    from tlprob.inference.calibration import apply_platt, fit_platt
+
+    rng = np.random.default_rng(0)
+    p = rng.uniform(0.02, 0.98, 40_000)
+    s, g = rng.uniform(0.6, 1.0, p.size), rng.uniform(0.0, 0.3, p.size)
+    c = expit(1.5 * logit(p) + 0.5)
+    stop = rng.random(p.size) < c * s + (1 - c) * g
+    a, b = fit_platt(p, stop, if_stop=s, if_go=g)
+    assert a == pytest.approx(1.5, abs=0.1) and b == pytest.approx(0.5, abs=0.1)
+    plain = fit_platt(p, stop)
+    assert abs(plain[0] - 1.5) > 0.3
+    mapped = apply_platt(p, (a, b))
+    calibration = Calibration("All", "NoFV", 0.2, None, None, platt=(a, b))
+    np.testing.assert_allclose(calibration.stop_bound(p, s, g), mapped * s + (1 - mapped) * g)

@@ -166,6 +166,9 @@ def test_a_deciding_driver_stops_with_the_decision_models_probability():
     # each particle drew its intent from P(stop) once (1000 draws: within 4 standard deviations) ...
     assert modes.p_stop_intent == pytest.approx(p, abs=4 * np.sqrt(p * (1 - p) / 1000))
     assert modes.p_stop_intent == pytest.approx(decision["p_stop_intent"][0])
+    # the stop-bound share is each intent's share of it, weighed by the intents drawn
+    mixed = modes.p_stop_intent * modes.p_stop_bound_if_stop + (1 - modes.p_stop_intent) * modes.p_stop_bound_if_go
+    assert modes.p_stop_bound == pytest.approx(mixed) and modes.p_stop_bound_if_stop > modes.p_stop_bound_if_go
     # ... and keeps it: the particles that intend to stop stop, the others pass
     outcome, red = result.outcomes()
     stop_intent = result.intent[0] == 1

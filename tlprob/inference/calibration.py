@@ -105,8 +105,19 @@ class Recalibrator:
 PLATT_MIN_EVENTS, PLATT_MIN_PER_OUTCOME = 30, 5
 
 
-def fit_platt(prob: np.ndarray, outcome: np.ndarray, source: str = "pass/stop events") -> tuple[float, float]:
+def fit_platt(
+    prob: np.ndarray,
+    outcome: np.ndarray,
+    source: str = "pass/stop events",
+    if_stop: np.ndarray | None = None,
+    if_go: np.ndarray | None = None,
+) -> tuple[float, float]:
     """Platt scaling ``p' = expit(a·logit(p) + b)``, fitted by maximum likelihood.
+
+    With ``if_stop`` and ``if_go`` (per event, the shares of the particles of either intent that end
+    stop-bound: how well the rollouts keep their intent) the map is fitted for what it feeds: a forecast
+    whose intents are drawn from ``p'`` is stop-bound with probability ``p'·if_stop + (1 - p')·if_go``,
+    and that is what is made to match ``outcome`` (missing shares count as kept: 1 and 0).
 
     Raises:
         DataError: (rule ``too_short``) fewer than :data:`PLATT_MIN_EVENTS` events, or fewer than
@@ -122,9 +133,13 @@ def fit_platt(prob: np.ndarray, outcome: np.ndarray, source: str = "pass/stop ev
             source=source,
         )
     z = logit(np.clip(prob, 1e-4, 1 - 1e-4))
+    kept = if_stop is None
+    s = np.ones_like(z) if kept else np.nan_to_num(np.asarray(if_stop, float), nan=1.0)
+    g = np.zeros_like(z) if kept else np.nan_to_num(np.asarray(if_go, float), nan=0.0)
 
     def nll(ab):
-        p = np.clip(expit(ab[0] * z + ab[1]), 1e-9, 1 - 1e-9)
+        c = expit(ab[0] * z + ab[1])
+        p = np.clip(c * s + (1 - c) * g, 1e-9, 1 - 1e-9)
         return -np.mean(y * np.log(p) + (1 - y) * np.log(1 - p))
 
     a, b = minimize(nll, [1.0, 0.0], method="Nelder-Mead").x
@@ -190,6 +205,14 @@ class Calibration:
     def p_stop(self, p: np.ndarray) -> np.ndarray:
         """Platt-scaled P(stop) of deciding drivers (unchanged without a Platt fit)."""
         return np.asarray(p, float) if self.platt is None else apply_platt(p, self.platt)
+
+    def stop_bound(self, p: np.ndarray, if_stop: np.ndarray, if_go: np.ndarray) -> np.ndarray:
+        """The stop-bound share of a forecast whose intents are drawn from ``p_stop(p)``, from the shares of
+        either intent's particles that end stop-bound (:func:`fit_platt`; missing ones count as kept)."""
+        c = self.p_stop(p)
+        return c * np.nan_to_num(np.asarray(if_stop, float), nan=1.0) + (1 - c) * np.nan_to_num(
+            np.asarray(if_go, float), nan=0.0
+        )
 
     def summary(self) -> dict:
         """What a forecast's ``meta["calibration"]`` records: the variants, steps and what it was fitted on."""

@@ -52,6 +52,8 @@ _MODE_VARS = {
     "red_violation_rate": "share of particles that pass and cross the line in red",
     "decision_applied": "the particles' pass/stop intents were drawn from the decision model's P(stop)",
     "p_stop_intent": "share of particles that intend to stop (NaN: no intent drawn)",
+    "p_stop_bound_if_stop": "share of the stop-intent particles that are stop-bound (NaN: none)",
+    "p_stop_bound_if_go": "share of the go-intent particles that are stop-bound (NaN: none)",
     "ood_score": "how far the inputs at t0 lie from the training data, 0-1 (tlprob.policy.ood; NaN: not scored)",
     "out_of_distribution": "ood_score at or above tlprob.policy.ood.OOD_THRESHOLD",
 }
@@ -402,7 +404,9 @@ class Forecast:
         share of :meth:`stop_bound` particles, ``p_stop + p_undecided``. ``decision_applied`` says where the
         particles' intents were drawn from the decision model's P(stop) (``meta["decision"]``), and
         ``p_stop_intent`` is there the share of particles that intend to stop (NaN elsewhere): the model's
-        P(stop), which ``p_stop_bound`` follows as far as the drivers keep their intent. ``ood_score`` is
+        P(stop), which ``p_stop_bound`` follows as far as the drivers keep their intent:
+        ``p_stop_bound_if_stop`` and ``p_stop_bound_if_go`` are the stop-bound shares of the particles of
+        either intent (1 and 0 where every particle keeps it; NaN where none has it). ``ood_score`` is
         :attr:`ood_score` (NaN where not scored) and ``out_of_distribution`` flags the vehicles at or above
         :data:`tlprob.policy.ood.OOD_THRESHOLD`.
         """
@@ -411,9 +415,15 @@ class Forecast:
         outcome, red = self.outcomes()
         p_stop_bound = self._stop_bound(outcome).mean(1)
         applied = np.asarray(self.meta.get("decision", {}).get("applied", np.zeros(self.n_vehicles, bool)), bool)
-        p_stop_intent = np.full(self.n_vehicles, np.nan)
+        p_stop_intent, if_stop, if_go = (np.full(self.n_vehicles, np.nan) for _ in range(3))
         if self.intent is not None:
             p_stop_intent = np.where(applied, (self.intent == 1).mean(1), np.nan)
+            bound = self._stop_bound(outcome)
+            with np.errstate(invalid="ignore"):
+                share = lambda z: np.where(
+                    applied, (bound & (self.intent == z)).sum(1) / (self.intent == z).sum(1), np.nan
+                )
+                if_stop, if_go = share(1), share(-1)
         ood = np.full(self.n_vehicles, np.nan) if self.ood_score is None else np.asarray(self.ood_score, float)
         return pd.DataFrame(
             {
@@ -425,6 +435,8 @@ class Forecast:
                 "red_violation_rate": red.mean(1),
                 "decision_applied": applied,
                 "p_stop_intent": p_stop_intent,
+                "p_stop_bound_if_stop": if_stop,
+                "p_stop_bound_if_go": if_go,
                 "ood_score": ood,
                 "out_of_distribution": ood >= OOD_THRESHOLD,
             }
