@@ -120,7 +120,8 @@ def test_the_same_seed_gives_the_same_stream_and_missing_measurements_leave_the_
 
 def test_a_spat_message_that_repeats_the_held_signal_changes_nothing_and_a_new_one_applies(forecaster):
     """Stepped with the signal it holds as a SPaT message each step, the filter is the one stepped without
-    messages; a message that moves the red 2 s earlier changes its forecast."""
+    messages; a message that moves the red 2 s earlier changes its forecast; one that announces further
+    than the filter holds extends what its forecasts read."""
     request = _request(45.0, 15.0, [(Y, 0, 0.0), (R, 18, 0.0)], F=60)
     t = 0.2 * np.arange(1, 6)
     truth = np.stack([45.0 - 15.0 * t, np.full(5, 15.0)], -1)
@@ -137,6 +138,14 @@ def test_a_spat_message_that_repeats_the_held_signal_changes_nothing_and_a_new_o
     np.testing.assert_array_equal(earlier.forecast(5.0).tl_phase, red_sooner.tl_phase[:, 5:30])
     np.testing.assert_array_equal(plain.forecast(5.0).tl_phase, request.tl_phase[:, 5:30])
     assert not np.allclose(earlier.forecast(5.0).d, plain.forecast(5.0).d)
+    # a message that repeats 6 s of what the filter holds and announces 6 s more, green from 10 s on
+    longer = _request(45.0, 15.0, [(Y, 0, 0.0), (R, 18, 0.0), (G, 50, 0.0)], F=65)
+    extended = ParticleFilter(forecaster, n_particles=300, seed=2)
+    extended.init(_request(45.0, 15.0, [(Y, 0, 0.0), (R, 18, 0.0)], F=35))
+    for k in range(5):
+        extended.step(truth[None, k], tl_phase=longer.tl_phase[:, k:], tl_elapsed=longer.tl_elapsed[:, k:])
+    np.testing.assert_array_equal(extended.weights(), plain.weights())
+    np.testing.assert_array_equal(extended.forecast(10.0).tl_phase, longer.tl_phase[:, 5:55])
 
 
 def test_a_driver_who_comes_to_a_yellow_after_t0_draws_an_intent_then(forecaster):

@@ -124,6 +124,7 @@ class ParticleFilter:
         self._phase, self._elapsed, self.signal_status = phase, inputs.tl_elapsed.numpy(), status
         self._phase0 = phase  # the signal from t0, for paths since t0
         self._shares = None
+        self._announced: tuple | None = None  # (step, phase, elapsed) of the last SPaT message
         hv, fv = f._net("mdn", f.variant), f._net("mdn", f.fv_variant)
         if hv.config.intent:
             inputs = replace(inputs, p_stop=f._prior(request, phase, inputs, f.calibration))
@@ -327,16 +328,22 @@ class ParticleFilter:
     def _signal_shares(self, steps: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """The kernel's projected signal (:meth:`KernelState.shares`) from the current step over ``steps``,
         projected once per signal the filter holds."""
+        if self._phase.shape[1] < steps and self._announced is not None:  # the last SPaT message, from now on
+            k, phase, elapsed = self._announced
+            if phase.shape[1] - (self.k - k) > self._phase.shape[1]:
+                self._phase, self._elapsed, self._shares = phase[:, self.k - k :], elapsed[:, self.k - k :], None
         if self._phase.shape[1] < steps:
             self._extend_signal(steps)
         if self._shares is None:
             self._shares = self._kernel.shares(self._signal_inputs(), self._phase.shape[1])
         return tuple([x[:steps] for x in agent] for agent in self._shares)
 
-    def _signal_inputs(self):
-        """The rollout inputs with the signal the filter holds, from the current step on."""
+    def _signal_inputs(self, phase: np.ndarray | None = None, elapsed: np.ndarray | None = None):
+        """The rollout inputs with the signal ``phase``/``elapsed`` (default: the one the filter holds, from
+        the current step on)."""
+        phase, elapsed = (self._phase, self._elapsed) if phase is None else (phase, elapsed)
         t = lambda x, dtype=torch.float32: torch.as_tensor(np.ascontiguousarray(x), dtype=dtype)
-        return replace(self.inputs, tl_phase=t(self._phase, torch.long), tl_elapsed=t(np.nan_to_num(self._elapsed)))
+        return replace(self.inputs, tl_phase=t(phase, torch.long), tl_elapsed=t(np.nan_to_num(elapsed)))
 
     def _extend_signal(self, steps: int) -> None:
         request, dt = self.request, self.forecaster.grid.dt
@@ -369,21 +376,23 @@ class ParticleFilter:
     def _set_signal(self, phase: np.ndarray, elapsed: np.ndarray, status: np.ndarray | None = None) -> None:
         """Hold the signal ``phase``/``elapsed`` (B, F') from the current step on. Where the one held already
         starts as it does and covers at least half of it (a SPaT message that repeats what was announced),
-        the held one and its projection stay: a filter stepped with every message projects once per half span."""
+        the held one and its projection stay, and the message is kept for a forecast that reaches past the
+        held one: a filter stepped with every message projects its signal once per half span."""
         B = self.request.batch
         if phase.ndim != 2 or phase.shape[0] != B or elapsed.shape != phase.shape or phase.shape[1] < 1:
             raise ValueError(f"tl_phase and tl_elapsed must both be (B, F') = ({B}, >= 1); got {phase.shape}")
+        phase, elapsed = phase.astype(np.int64), elapsed.astype(float)
         self.signal_status = np.full(B, "given", dtype=object) if status is None else status
+        self._announced = (self.k, phase, elapsed)
         held = self._phase.shape[1]
         if (
             self._shares is not None
-            and 2 * held >= phase.shape[1]
+            and held <= phase.shape[1] <= 2 * held
             and np.array_equal(phase[:, :held], self._phase)
             and np.allclose(elapsed[:, :held], self._elapsed, rtol=0, atol=1e-6, equal_nan=True)
         ):
             return
-        self._phase, self._elapsed = phase.astype(np.int64), elapsed.astype(float)
-        self._shares = None
+        self._phase, self._elapsed, self._shares = phase, elapsed, None
 
     def _noise(self, steps: int) -> list[tuple[np.ndarray, np.ndarray]]:
         """The random numbers of ``steps`` steps of every agent's mixture draws, from the filter's stream, in
