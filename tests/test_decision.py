@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -152,6 +153,29 @@ def _request(d0, v0, phases, F=40, n=10, dt=0.2):
     return ForecastRequest.from_arrays(
         d, np.full(n, v0), 17.0, x0_cov=np.diag([0.02, 0.003]), tl_phase=phase, tl_elapsed=elapsed
     )
+
+
+def test_the_prior_of_a_deciding_driver_does_not_depend_on_the_horizon():
+    """A 4 s yellow at onset, 50 m at 14 m/s: the decision model's P(stop) reads the yellow's end from the
+    whole signal given, or from the timeline, so a 1 s forecast draws from the 8 s one's prior (a 1 s
+    horizon used to see the yellow outlast it: 0.862 against 0.823)."""
+    import pandas as pd
+
+    from tlprob.data import SignalTimeline
+
+    forecaster = Forecaster()
+    spat = _request(50.0, 14.0, [(Y, 0, 0.0), (R, 20, 0.0)], F=60)
+    timeline = SignalTimeline.from_frame(
+        pd.DataFrame([("main", -60.0, 0.0, "G"), ("main", 0.0, 4.0, "Y"), ("main", 4.0, 90.0, "R")],
+                     columns=["signal_group", "start", "end", "phase"])
+    )  # fmt: skip
+    from_timeline = replace(spat, tl_phase=None, tl_elapsed=None, t0=np.array([0.0]))
+    for request, signals in ((spat, None), (from_timeline, timeline)):
+        priors = [
+            forecaster.forecast(request, signals, horizon=h, n_particles=20).meta["decision"]["p_stop"][0]
+            for h in (1.0, 8.0)
+        ]
+        assert priors[0] == pytest.approx(priors[1], abs=1e-6) and 0.7 < priors[1] < 0.9
 
 
 def test_a_deciding_driver_stops_with_the_decision_models_probability():

@@ -287,7 +287,9 @@ class Forecaster:
         """The forecast of ``request``: its inputs, the rollout, its OOD score, and the calibration applied."""
         steps = self.grid.steps_for(horizon)
         inputs, phase, status = self._inputs(request, signals, steps, particles, np.random.default_rng(seed))
-        result = self._rollout(request, inputs, phase, status, horizon, head, particles, seed, compiled, calibration)
+        result = self._rollout(
+            request, signals, inputs, phase, status, horizon, head, particles, seed, compiled, calibration
+        )
         result = replace(result, ood_score=self._ood_score(request, inputs))
         result.meta["calibrated"] = calibration is not None
         if (held := held_line_shift(request, phase) != 0).any():
@@ -302,14 +304,14 @@ class Forecaster:
         result.meta["calibration"] = calibration.summary()
         return replace(result, d=d, v=v, margins=calibration.margins(steps), rollout_outcomes=result.outcomes())
 
-    def _rollout(self, request, inputs, phase, status, horizon, head, particles, seed, compiled, calibration):
+    def _rollout(self, request, signals, inputs, phase, status, horizon, head, particles, seed, compiled, calibration):
         """The rollout of ``inputs`` (the request's, from :meth:`_inputs`) as a :class:`Forecast`."""
         steps = self.grid.steps_for(horizon)
         hv, fv = self._net(head, self.variant), self._net(head, self.fv_variant)
         if head == "det":
             inputs = replace(inputs, x0_cov=None)
         elif inputs.p_stop is None and hv.config.intent:
-            inputs = replace(inputs, p_stop=self._prior(request, phase, inputs, calibration))
+            inputs = replace(inputs, p_stop=self._prior(request, signals, phase, status, inputs, calibration))
         threads = self.kernel_threads if compiled else self.threads
         with _seeded(seed), _threads(threads), torch.inference_mode(), pyro.validation_enabled(False):
             if compiled:
@@ -375,9 +377,28 @@ class Forecaster:
         return self._ood.score(x)
 
     def _prior(
-        self, request: ForecastRequest, phase: np.ndarray, inputs: RolloutInputs, calibration: Calibration | None
+        self,
+        request: ForecastRequest,
+        signals: SignalTimeline | None,
+        phase: np.ndarray,
+        status: np.ndarray,
+        inputs: RolloutInputs,
+        calibration: Calibration | None,
     ) -> torch.Tensor | None:
-        """The intent prior of :meth:`intent_prior` for ``request`` at its t0, as a tensor."""
+        """The intent prior of :meth:`intent_prior` for ``request`` at its t0, as a tensor, given the signal
+        ``phase``/``status`` a forecast read (:meth:`_inputs`). The prior reads the yellow's end from as far
+        ahead as the signal is known, whatever the horizon: the request's whole signal where it gave one,
+        60 s of the timeline where V2I covers the forecast's (held beyond the timeline, as the filter reads
+        it); sampled futures (no V2I) are the forecast's own."""
+        from tlprob.inference.smc import SIGNAL_SPAN_S
+
+        span = phase.shape[-1]
+        if phase.ndim == 2 and (status == "given").all() and request.tl_phase is not None:
+            span = max(span, request.tl_phase.shape[-1])
+        elif phase.ndim == 2 and (status == "v2i").all():
+            span = max(span, self.grid.steps_for(SIGNAL_SPAN_S))
+        if span > phase.shape[-1]:
+            inputs, phase, _ = self._inputs(request, signals, span, None, np.random.default_rng(0))
         p_stop = self.intent_prior(request.d_hist, request.v_hist, phase, inputs.tl_elapsed.numpy(), calibration)
         return None if p_stop is None else torch.as_tensor(p_stop, dtype=torch.float32)
 
@@ -433,8 +454,7 @@ class Forecaster:
                 (a_k = (v_{k+1} - v_k)/dt, from the request's last speed) and its positions follow.
             fv: (B, K, 2) its front vehicle's ``[d, v]`` (m to the HV's line, m/s) at the same times, NaN
                 where it has none; needed where the request has a front vehicle (None: none at any step).
-            signals: as for :meth:`forecast`; the prior reads the signal as the filter does (the request's,
-                or 60 s of the timeline's).
+            signals: as for :meth:`forecast` (the prior reads as far ahead as it is known, as a forecast's).
 
         Returns:
             (B, K + 1) P(stop) at t0 (the prior) and after each step, NaN for the drivers not deciding at
@@ -453,13 +473,9 @@ class Forecaster:
         fv = np.full((B, K, 2), np.nan) if fv is None else np.asarray(fv, float)
         if fv.shape != (B, K, 2):
             raise ValueError(f"fv must be (B, K, 2) = ({B}, {K}, 2); got {fv.shape}")
-        from tlprob.inference.smc import SIGNAL_SPAN_S
-
         net = self._net("mdn", self.variant)
-        given = None if request.tl_phase is None else request.tl_phase.shape[-1]
-        span = max(K, given or self.grid.steps_for(SIGNAL_SPAN_S))  # the prior reads the yellow's end: as the filter
-        inputs, phase, _ = self._inputs(request, signals, span, None, np.random.default_rng(0))
-        prior = self._prior(request, phase, inputs, self._calibration if calibrated else None)
+        inputs, phase, status = self._inputs(request, signals, K, None, np.random.default_rng(0))
+        prior = self._prior(request, signals, phase, status, inputs, self._calibration if calibrated else None)
         if not net.config.intent or prior is None:
             return None
         t = lambda x: torch.as_tensor(x, dtype=torch.float32)
@@ -473,8 +489,8 @@ class Forecaster:
             torch.as_tensor(present),
             t(np.where(present, fv[..., 0] + shift, 0.0)),
             t(np.where(present, fv[..., 1], 0.0)),
-            inputs.tl_phase[:, :K],
-            inputs.tl_elapsed[:, :K],
+            inputs.tl_phase,
+            inputs.tl_elapsed,
             inputs.tod,
             torch.zeros(B),
         )

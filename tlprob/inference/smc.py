@@ -127,7 +127,7 @@ class ParticleFilter:
         self._announced: tuple | None = None  # (step, phase, elapsed) of the last SPaT message
         hv, fv = f._net("mdn", f.variant), f._net("mdn", f.fv_variant)
         if hv.config.intent:
-            inputs = replace(inputs, p_stop=f._prior(request, phase, inputs, f.calibration))
+            inputs = replace(inputs, p_stop=f._prior(request, signals, phase, status, inputs, f.calibration))
         self.inputs = inputs
         with _seeded(self.seed), _threads(f.kernel_threads):
             self._kernel, intent = KernelState.start(hv, inputs, fv, self.n_particles, f._packed)
