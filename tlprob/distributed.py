@@ -38,6 +38,10 @@ DEFAULT_SCHEDULER = "local"
 #: How long :func:`runner` waits for a remote scheduler before giving up, s.
 CONNECT_TIMEOUT_S = 10.0
 
+#: How long, s, a gather that saw a chunk fail waits for the other failures of the same moment before it
+#: names the earliest chunk that failed.
+FAILURE_GRACE_S = 1.0
+
 
 def cores() -> int:
     """The cores this process may run on (its CPU affinity where the platform tells it)."""
@@ -174,7 +178,7 @@ class Runner:
             order = {h.key: i for i, h in enumerate(handles)}
             for done in as_completed(list(handles)):
                 if done.status == "error":
-                    self._raise(done, desc)
+                    self._raise(self._first_failed(handles, order), desc)
                 bar.update(sizes[order[done.key]])
             return [self._result(h, desc) for h in handles]
         finally:
@@ -196,6 +200,19 @@ class Runner:
             return self.gather(handles, desc, sizes, unit)
         finally:
             self.release(handles)
+
+    @staticmethod
+    def _first_failed(handles: Sequence, order: dict):
+        """The first of ``handles`` in their order that failed, once the failures of the same moment have
+        arrived (up to :data:`FAILURE_GRACE_S`): a worker that dies takes every chunk it held with it, and
+        the chunk to name is the earliest, not whichever failure the client heard of first."""
+        from distributed import wait
+
+        try:
+            wait(list(handles), timeout=FAILURE_GRACE_S)
+        except TimeoutError:
+            pass  # chunks still running: they did not fail at that moment
+        return min((h for h in handles if h.status == "error"), key=lambda h: order[h.key])
 
     def _raise(self, future, desc: str):
         exc = future.exception()
