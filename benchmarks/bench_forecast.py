@@ -39,10 +39,11 @@ import numpy as np
 import torch
 
 import tlprob
+from tlprob.distributed import cores
 from tlprob.inference import Forecaster, ForecastRequest, LiveIntersection, ParticleFilter, kinematics
 
 #: The cores this process may use: the live API's default forecaster runs its kernel on all of them.
-CORES = len(os.sched_getaffinity(0))
+CORES = cores()
 
 
 def median_ms(fn, repeats: int) -> float:

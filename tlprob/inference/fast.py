@@ -648,21 +648,12 @@ class KernelState:
             return self._rollout(shares, noise, fixed)
         N = int(np.prod(self.shape))
         flat = [(lo * B, hi * B) for lo, hi in chunks]
-        cut = lambda x, lo, hi: np.ascontiguousarray(x[..., lo:hi])
-        per_particle = lambda x, lo, hi: cut(x, lo, hi) if x.shape[-1] == N and N != B else x  # (F, M, S): S = N
+        per_particle = lambda x, lo, hi: np.ascontiguousarray(x[..., lo:hi]) if x.shape[-1] == N != B else x  # S = N
         pieces = []
         for lo, hi in flat:
-            piece = KernelState(
-                self.hv,
-                self.fv,
-                self.packed,
-                tuple(cut(x, lo, hi) for x in self.state),
-                tuple(cut(x, lo, hi) for x in self.fv_state),
-                cut(self.intent, lo, hi) if self.intent.size else self.intent,
-                self.present,
-                self.fv_length,
-                ((hi - lo) // B, B),
-            )
+            piece = self.copy()
+            piece.take(np.arange(lo, hi))
+            piece.shape = ((hi - lo) // B, B)
             part_shares = tuple([per_particle(x, lo, hi) for x in agent] for agent in shares)
             part_noise = [tuple(np.ascontiguousarray(x[:, lo:hi]) for x in agent) for agent in noise]
             pieces.append((piece, part_shares, part_noise))
@@ -741,7 +732,8 @@ class KernelState:
         return KernelState(**vars(self))
 
     def take(self, index: np.ndarray) -> None:
-        """Replace the particles by ``index`` (N,) of them (each entry a flat particle index), in place."""
+        """Replace the particles by ``index`` of them (each entry a flat particle index), in place; a shorter
+        ``index`` keeps those alone (then set :attr:`shape` to match)."""
         pick = lambda x: np.ascontiguousarray(x[..., index])
         self.state = tuple(pick(x) for x in self.state)
         self.fv_state = tuple(pick(x) for x in self.fv_state)

@@ -11,7 +11,6 @@ per vehicle from its filtered particles: nothing is re-filtered from the start.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -19,6 +18,7 @@ import pandas as pd
 
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
 from tlprob.data.signals import SignalTimeline
+from tlprob.distributed import cores
 from tlprob.errors import DataError
 from tlprob.inference.forecast import Forecast
 from tlprob.inference.request import ForecastRequest
@@ -82,7 +82,7 @@ class LiveIntersection:
     def __init__(self, forecaster=None, n_particles: int = 200, horizon: float = 5.0, seed: int = 0, run_id: int = 0):
         from tlprob.inference.forecaster import Forecaster
 
-        self.forecaster = forecaster or Forecaster(threads=len(os.sched_getaffinity(0)))
+        self.forecaster = forecaster or Forecaster(threads=cores())
         self.n_particles, self.horizon, self.seed, self.run_id = n_particles, horizon, seed, run_id
         self.forecaster.grid.steps_for(horizon)  # a horizon off the grid is refused now
         self._vehicles: dict = {}
