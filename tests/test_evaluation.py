@@ -51,6 +51,17 @@ def test_crps_and_energy_score_of_gaussian_ensembles():
     )
 
 
+def test_energy_score_is_scoringrules_estimator_and_crps_in_one_dimension():
+    import scoringrules as sr
+
+    rng = np.random.default_rng(2)
+    samples, truth = rng.standard_normal((5, 60, 7)), rng.standard_normal((5, 7))
+    np.testing.assert_allclose(
+        energy_score(samples, truth), sr.es_ensemble(truth, samples, backend="numba"), rtol=1e-10
+    )
+    np.testing.assert_allclose(energy_score(samples[..., :1], truth[:, :1]), crps(samples[..., :1], truth[:, :1])[:, 0])
+
+
 def test_coverage_and_pit_of_a_calibrated_forecast():
     rng = np.random.default_rng(1)
     samples, truth = rng.standard_normal((3000, 400, 2)), rng.standard_normal((3000, 2))

@@ -172,6 +172,12 @@ class SignalTimeline:
             t = float(g.end[i])
             i += 1
 
+    def intervals(self, run_id: int, group: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The (merged) intervals of one group in time order: starts and ends, s, and int8 :class:`Phase`
+        codes (gaps are ``NO_DATA`` intervals)."""
+        g = self._group(run_id, group)
+        return g.start.copy(), g.end.copy(), g.phase.copy()
+
     def onsets(self, run_id: int, group: str, phase: Phase) -> np.ndarray:
         """Start times, s, of every interval of ``phase`` (after merging)."""
         g = self._group(run_id, group)

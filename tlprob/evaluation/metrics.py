@@ -10,6 +10,7 @@ Shapes: ``pred`` (B, F) point forecasts or ``samples`` (B, P, F) particles; ``tr
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 
@@ -40,21 +41,40 @@ def crps(samples: np.ndarray, truth: np.ndarray) -> np.ndarray:
 
 
 def energy_score(samples: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    """Energy score of whole trajectories per window (B,) (scoringrules, numba; the multivariate CRPS)."""
-    import scoringrules as sr
+    """Energy score of whole trajectories per window (B,), the multivariate CRPS:
+    ``mean_i ||x_i - y|| - 1/(2 P²) Σ_ij ||x_i - x_j||`` over the P particles ``x_i`` (B, P, F) and the
+    truth ``y`` (B, F): the estimator of scoringrules' ``es_ensemble``, without its allocation per pair of
+    particles, and summed in a fixed order, so that a window's score does not depend on where its
+    arrays lie in memory."""
+    return _energy_score(np.asarray(samples, np.float64), np.asarray(truth, np.float64))
 
-    return np.asarray(sr.es_ensemble(truth, samples, backend="numba"))
+
+@numba.njit(cache=True)
+def _energy_score(samples, truth):
+    B, P, F = samples.shape
+    out = np.empty(B)
+    for b in range(B):
+        to_truth, spread = 0.0, 0.0  # Σ_i ||x_i - y||, Σ_{i<j} ||x_i - x_j||
+        for i in range(P):
+            s = 0.0
+            for k in range(F):
+                s += (samples[b, i, k] - truth[b, k]) ** 2
+            to_truth += np.sqrt(s)
+            for j in range(i + 1, P):
+                s = 0.0
+                for k in range(F):
+                    s += (samples[b, i, k] - samples[b, j, k]) ** 2
+                spread += np.sqrt(s)
+        out[b] = to_truth / P - spread / P**2
+    return out
 
 
 def central_interval_coverage(
     samples: np.ndarray, truth: np.ndarray, levels=(0.5, 0.8, 0.9, 0.95)
 ) -> dict[float, np.ndarray]:
     """Whether the truth lies in each central interval of the particles, per window and step: {level: (B, F) bool}."""
-    out = {}
-    for level in levels:
-        lo, hi = np.quantile(samples, [(1 - level) / 2, (1 + level) / 2], axis=1)
-        out[level] = (truth >= lo) & (truth <= hi)
-    return out
+    bounds = np.quantile(samples, [q for level in levels for q in ((1 - level) / 2, (1 + level) / 2)], axis=1)
+    return {level: (truth >= bounds[2 * i]) & (truth <= bounds[2 * i + 1]) for i, level in enumerate(levels)}
 
 
 def pit(samples: np.ndarray, truth: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:

@@ -45,12 +45,11 @@ class SignalFuture:
 
 
 def _durations(timeline: SignalTimeline, run: int, group: str, before: float) -> dict[int, np.ndarray]:
-    frame = timeline.to_frame()
-    frame = frame[(frame.run_id == run) & (frame.signal_group == group) & (frame.end <= before)]
-    if len(frame):
-        frame = frame.iloc[1:]  # the first interval may have started before the record did
-    codes = frame["phase"].map({p.name: int(p) for p in Phase}).to_numpy()
-    dur = (frame["end"] - frame["start"]).to_numpy()
+    """Durations, s, of each known phase's intervals of one group that ended by ``before``, less the first
+    (it may have started before the record did)."""
+    start, end, phase = timeline.intervals(run, group)
+    ended = np.flatnonzero(end <= before)[1:]
+    dur, codes = end[ended] - start[ended], phase[ended]
     return {int(p): dur[codes == int(p)] for p in Phase.known()}
 
 
