@@ -27,6 +27,10 @@ def _fails_at_three(x):
     return x
 
 
+def _malloc_trim_threshold(_):
+    return os.environ.get("MALLOC_TRIM_THRESHOLD_")
+
+
 def _dies_at_two(x):
     if x == 2:
         os._exit(1)  # the worker process dies, as one killed for memory would
@@ -63,6 +67,8 @@ def test_local_cluster_gives_the_serial_results_and_names_failed_chunks():
         with pytest.raises(ClusterError, match=r"^numbers 3/4: its worker died each of the 4 times it ran"):
             r.map(_dies_at_two, [0, 1, 2, 3], "numbers")
         assert r.map(_square, [4], "after the deaths") == [16]  # the cluster carries on
+        # glibc's allocator at its default on the workers, restarted ones too (LOCAL_WORKER_CONFIG)
+        assert r.map(_malloc_trim_threshold, [0, 1], "allocator") == [os.environ.get("MALLOC_TRIM_THRESHOLD_")] * 2
 
 
 def test_scheduler_names_are_checked():

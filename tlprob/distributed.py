@@ -30,13 +30,28 @@ from tqdm.auto import tqdm
 
 from tlprob.errors import ClusterError, one_line
 
-__all__ = ["CONNECT_TIMEOUT_S", "DEFAULT_SCHEDULER", "Runner", "check_scheduler", "cores", "runner"]
+__all__ = [
+    "CONNECT_TIMEOUT_S",
+    "DEFAULT_SCHEDULER",
+    "LOCAL_WORKER_CONFIG",
+    "Runner",
+    "check_scheduler",
+    "cores",
+    "runner",
+]
 
 #: The scheduler :func:`runner` uses when none is named: a local cluster of this machine's cores.
 DEFAULT_SCHEDULER = "local"
 
 #: How long :func:`runner` waits for a remote scheduler before giving up, s.
 CONNECT_TIMEOUT_S = 10.0
+
+#: Dask settings of the local cluster's workers. Dask starts its workers with glibc's
+#: ``MALLOC_TRIM_THRESHOLD_`` at 64 KiB, to hand freed memory back to the system at once; that turns off
+#: glibc's adaptive mmap threshold, so each of the forecast kernel's megabyte-sized arrays is mapped and
+#: zeroed afresh, and the evaluation's chunks run longer (``benchmarks/bench_distributed.py`` measures it).
+#: None leaves glibc's default (a variable set in this process's environment still reaches the workers).
+LOCAL_WORKER_CONFIG = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 
 #: How long, s, a gather that saw a chunk fail waits for the other failures of the same moment before it
 #: names the earliest chunk that failed.
@@ -256,6 +271,7 @@ def runner(
         return
     import logging
 
+    import dask
     from distributed import Client, LocalCluster
 
     if scheduler == "local":
@@ -263,6 +279,7 @@ def runner(
         # dask logs the scheduler's life at INFO through its own handler; say it only when asked (--verbose)
         logging.getLogger("distributed").setLevel(logging.getLogger().getEffectiveLevel())
         with (
+            dask.config.set(LOCAL_WORKER_CONFIG),
             LocalCluster(
                 n_workers=n,
                 threads_per_worker=1,
