@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tlprob import Forecaster, load_corpus
+from tlprob import Forecaster, load_corpus, shipped_fingerprints
 from tlprob.data import default_windows
 from tlprob.distributed import runner
 from tlprob.evaluation import (
@@ -157,6 +157,7 @@ def main() -> None:
             print(f"mdn_{variant} {horizon} ({e['windows']} windows): {line}")
     print(json.dumps(result["passstop"], indent=1))
     out = Path(__file__).parent / "results" / "calibration.json"
+    result["shipped"] = shipped_fingerprints()
     out.write_text(json.dumps(result, indent=1))
     print(f"wrote {out} in {result['seconds']:.0f} s")
 

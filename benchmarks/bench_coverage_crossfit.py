@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from tlprob import shipped_fingerprints
 from tlprob.data import Phase, default_windows, load_corpus
 from tlprob.evaluation import LEVELS, Recalibrator, causal_requests
 from tlprob.inference import Forecaster
@@ -113,6 +114,7 @@ def main() -> None:
     )
     out["seconds"] = round(time.perf_counter() - started, 1)
     path = Path(__file__).parent / "results" / "coverage_crossfit.json"
+    out["shipped"] = shipped_fingerprints()
     path.write_text(json.dumps(out, indent=2))
     print(json.dumps(out, indent=2))
 

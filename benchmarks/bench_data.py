@@ -11,6 +11,7 @@ import platform
 import time
 from pathlib import Path
 
+from tlprob import shipped_fingerprints
 from tlprob.data import WindowSpec, build_grid, default_corpus, extract_windows
 from tlprob.data.sumo import CorpusSpec, plan_runs, simulate_run
 
@@ -69,6 +70,7 @@ def main() -> None:
     }
     path = Path(__file__).parent / "results" / "data.json"
     path.parent.mkdir(parents=True, exist_ok=True)
+    out["shipped"] = shipped_fingerprints("corpus")
     path.write_text(json.dumps(out, indent=2))
     print(json.dumps(out, indent=2))
 

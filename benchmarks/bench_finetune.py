@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tlprob import Corpus, DataError, Forecaster, load_corpus
+from tlprob import Corpus, DataError, Forecaster, load_corpus, shipped_fingerprints
 from tlprob.data import SPLIT_SEED, assign_splits, default_windows
 from tlprob.distributed import runner
 from tlprob.evaluation import ParticleMedian, ablation_tables, evaluation_sets, point_errors
@@ -140,6 +140,7 @@ def main() -> None:
                 }
     result["seconds"] = time.perf_counter() - started
     out = Path(__file__).parent / "results" / "finetune.json"
+    result["shipped"] = shipped_fingerprints()
     out.write_text(json.dumps(result, indent=1, default=str))
     print(f"wrote {out} in {result['seconds']:.0f} s")
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tlprob import Forecaster
+from tlprob import Forecaster, shipped_fingerprints
 from tlprob.data import (
     SCENARIOS,
     SPLIT_SEED,
@@ -89,6 +89,7 @@ def main() -> None:
     }
     print(result["embedded corpus (no bias), default tracker"])
     out = Path(__file__).parent / "results" / "gps_bias.json"
+    result["shipped"] = shipped_fingerprints()
     out.write_text(json.dumps(result, indent=2))
     print(f"wrote {out}")
 

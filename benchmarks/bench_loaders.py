@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from tlprob import shipped_fingerprints
 from tlprob.data import default_corpus, save_tracks
 
 _PROBE = """
@@ -76,6 +77,7 @@ def main() -> None:
         result["csv_seconds_per_mib"] = [round(x, 4) for x in per_mib]
         result["csv_time_ratio_100_to_50_mib"] = round(scaling[2]["seconds"] / scaling[1]["seconds"], 2)
     out = Path(__file__).parent / "results" / "loaders.json"
+    result["shipped"] = shipped_fingerprints("corpus")
     out.write_text(json.dumps(result, indent=2))
     print(json.dumps(result, indent=1))
 

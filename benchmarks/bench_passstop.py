@@ -18,6 +18,7 @@ import json
 import time
 from pathlib import Path
 
+from tlprob import shipped_fingerprints
 from tlprob.data import default_corpus, default_windows, load_corpus
 from tlprob.evaluation import EvaluationConfig, pass_stop, passstop_counts, passstop_scores
 
@@ -44,6 +45,7 @@ def main() -> None:
         }
         print(f"\n{split}:\n{scores.round(4).to_string()}\n{result['splits'][split]['counts']}")
     out = Path(__file__).parent / "results" / "passstop.json"
+    result["shipped"] = shipped_fingerprints()
     out.write_text(json.dumps(result, indent=2))
     print(f"wrote {out}")
 

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import torch
 
+from tlprob import shipped_fingerprints
 from tlprob.data import WindowSpec, default_corpus, default_windows
 from tlprob.inference import dilemma_mixtures, one_step_table
 from tlprob.policy import VARIANTS, default_models_dir, load_policy
@@ -64,6 +65,7 @@ def main() -> None:
     }
     out["training_seconds_total_single_process"] = round(sum(out["training_seconds"].values()), 1)
     path = Path(__file__).parent / "results" / "policy.json"
+    out["shipped"] = shipped_fingerprints()
     path.write_text(json.dumps(out, indent=2))
     print("one-step NLL (MDN, nats):\n", nll.round(3).to_string())
     print("one-step MSE (deterministic, (m/s²)²):\n", mse.round(4).to_string())

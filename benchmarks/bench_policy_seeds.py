@@ -27,6 +27,7 @@ import pandas as pd
 import torch
 from bench_policy import tl_aware_wins  # a sibling script: benchmarks/ is on the path when run as one
 
+from tlprob import shipped_fingerprints
 from tlprob.data import WindowSpec, default_corpus, default_windows, load_corpus
 from tlprob.evaluation import cluster_bootstrap_ci
 from tlprob.inference import one_step_scores, scenario_windows
@@ -86,6 +87,7 @@ def main() -> None:
         },
     }
     name = f"policy_seeds_{Path(args.corpus).name}.json" if args.corpus else "policy_seeds.json"
+    out["shipped"] = shipped_fingerprints("corpus")
     (Path(__file__).parent / "results" / name).write_text(json.dumps(out, indent=2))
     print("mean over seeds\n", mean.round(4).to_string(), "\nsd\n", sd.round(4).to_string())
     print(json.dumps({"tl_aware_minus_non_tl": gaps, **out["both_tl_aware_beat_both_non_tl"]}, indent=1))

@@ -17,6 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from tlprob import shipped_fingerprints
 from tlprob.data import FIELD_TARGETS, default_corpus, load_corpus, validate_realism
 
 RESULTS = Path(__file__).parent / "results" / "realism.json"
@@ -63,6 +64,7 @@ def main() -> None:
         reports[name] = report.to_dict()
     out = {"before": args.before_name if args.before else None, "corpora": reports}
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    out["shipped"] = shipped_fingerprints("corpus")
     RESULTS.write_text(json.dumps(out, indent=2))
     plot(reports, FIGURE)
     print(f"wrote {RESULTS} and {FIGURE}")

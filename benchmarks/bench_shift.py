@@ -30,7 +30,7 @@ import numpy as np
 from bench_calibration import _scores, submit_chunks
 from scipy.stats import spearmanr
 
-from tlprob import Forecaster, default_corpus, load_corpus
+from tlprob import Forecaster, default_corpus, load_corpus, shipped_fingerprints
 from tlprob.data import default_windows
 from tlprob.distributed import runner
 from tlprob.evaluation import (
@@ -160,6 +160,7 @@ def main() -> None:
     result["seconds"] = time.perf_counter() - started
     print(json.dumps({k: result[k] for k in ("ood", "coverage")}, indent=1))
     out = Path(__file__).parent / "results" / "shift.json"
+    result["shipped"] = shipped_fingerprints()
     out.write_text(json.dumps(result, indent=1))
     print(f"wrote {out} in {result['seconds']:.0f} s")
 

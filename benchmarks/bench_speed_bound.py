@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tlprob import Forecaster, ForecastRequest
+from tlprob import Forecaster, ForecastRequest, shipped_fingerprints
 from tlprob.data import default_corpus, default_windows
 from tlprob.evaluation import ablation_tables, evaluation_sets, point_errors
 from tlprob.policy import VARIANTS
@@ -70,6 +70,7 @@ def main() -> None:
         "free_road_speed_after_15_s_m_s": free,
     }
     out = Path(__file__).parent / "results" / "speed_bound.json"
+    result["shipped"] = shipped_fingerprints()
     out.write_text(json.dumps(result, indent=2))
     print(adn.round(3).to_string())
     print(json.dumps(free, indent=1))

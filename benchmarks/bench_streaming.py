@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from tlprob import DEFAULT_GRID as GRID
+from tlprob import shipped_fingerprints
 from tlprob.data import SPLIT_SEED, assign_splits, fit_logistic, load_corpus, yellow_onset_events
 from tlprob.evaluation import LogisticStopModel, brier, cluster_bootstrap_ci, expected_calibration_error, reliability
 from tlprob.inference import Forecaster, ParticleFilter, requests_from_tracks
@@ -233,6 +234,7 @@ def main() -> None:
         result["persistence"]["before"] = persistence(Forecaster(args.before), corpus, test)
     result["seconds"] = time.perf_counter() - started
     out = Path(__file__).parent / "results" / "streaming.json"
+    result["shipped"] = shipped_fingerprints()
     out.write_text(json.dumps(result, indent=2))
     plot(result, Path(__file__).parents[1] / "docs" / "results" / "streaming.png")
     print(json.dumps({k: v for k, v in result.items() if k != "delays"}, indent=2))

@@ -18,6 +18,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from tlprob import shipped_fingerprints
+
 _WORKER = """
 import sys, time
 import numpy as np
@@ -59,6 +61,7 @@ def main() -> None:
             sum(default["two_processes_at_once"]) / sum(one["two_processes_at_once"]), 1
         )
     out = Path(__file__).parent / "results" / "threads.json"
+    result["shipped"] = shipped_fingerprints()
     out.write_text(json.dumps(result, indent=2))
     print(json.dumps(result, indent=1))
 

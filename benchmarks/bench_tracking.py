@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tlprob import shipped_fingerprints
 from tlprob.data import SPLIT_SEED, assign_splits, default_corpus
 from tlprob.tracking import (
     TrackerParams,
@@ -99,6 +100,7 @@ def main() -> None:
         "params": params.to_dict(),
     }
     path = Path(__file__).parent / "results" / "tracking.json"
+    out["shipped"] = shipped_fingerprints("corpus")
     path.write_text(json.dumps(out, indent=2))
     print(table.round(4).to_string())
     print(consistency.round(3).to_string())

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 from bench_calibration import _scores, submit_chunks
 
-from tlprob import Forecaster, default_corpus, load_corpus
+from tlprob import Forecaster, default_corpus, load_corpus, shipped_fingerprints
 from tlprob.data import assign_splits, default_windows, queues_at_green
 from tlprob.distributed import runner
 from tlprob.evaluation import (
@@ -191,6 +191,7 @@ def main() -> None:
     result["targets"] = targets(result)
     result["seconds"] = time.perf_counter() - started
     out = Path(__file__).parent / "results" / "transfer.json"
+    result["shipped"] = shipped_fingerprints()
     out.write_text(json.dumps(result, indent=1))
     print(f"wrote {out} in {result['seconds']:.0f} s")
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -380,13 +381,19 @@ def cli_reference() -> str:
 
 
 def results_index(data) -> str:
-    """The results pages, the JSON each renders and the command that writes it."""
+    """The results pages, the JSON each renders, the command that writes it and whether it was measured on
+    the corpus and models the package ships (:func:`provenance`)."""
+    from tlprob import shipped_fingerprints
+
+    shipped = shipped_fingerprints()
     rows = []
     for page, stems, command in RESULT_PAGES:
         title = page.rsplit("/", 1)[-1][:-3]
         files = ", ".join(f"`benchmarks/results/{s}.json`" for s in stems)
-        rows.append([f"[{title}]({title}.md)", files, f"`{command}`"])
-    return table(["page", "rendered from", "written by"], rows)
+        unrecorded, other = provenance(stems, data, shipped)
+        current = "not recorded" if unrecorded else ("no" if other else "yes")
+        rows.append([f"[{title}]({title}.md)", files, f"`{command}`", current])
+    return table(["page", "rendered from", "written by", "on the shipped corpus and models"], rows)
 
 
 # --------------------------------------------------------------------------- rendering
@@ -446,7 +453,51 @@ def on_config(config):
     return config
 
 
+def provenance(stems: tuple[str, ...], data: Data, shipped: dict[str, str]) -> tuple[bool, list[str]]:
+    """Whether a JSON of ``stems`` lacks its ``shipped`` record, and the fingerprints recorded that are not
+    the ``shipped`` ones (:func:`tlprob.shipped_fingerprints`), as ``the <part> `<recorded>` (now `<shipped>`)``."""
+    records = [data[stem].get("shipped") for stem in stems]
+    other = [
+        f"the {part} `{fp}` (now `{shipped[part]}`)"
+        for recorded in records
+        if recorded
+        for part, fp in recorded.items()
+        if fp != shipped[part]
+    ]
+    return None in records, other
+
+
+def provenance_note(stems: tuple[str, ...], command: str, data: Data, shipped: dict[str, str]) -> str:
+    """A warning for a results page whose JSON (``stems``) was measured on a corpus or models other than
+    the ``shipped`` ones, or does not say which (:func:`provenance`): empty where every JSON records the
+    fingerprints the package ships now."""
+    unrecorded, other = provenance(stems, data, shipped)
+    files = ", ".join(f"`benchmarks/results/{s}.json`" for s in stems)
+    if unrecorded:
+        return (
+            '!!! warning "Measured on an unrecorded corpus and models"\n'
+            f"    {files} does not record the corpus and models its numbers were measured on: they may\n"
+            f"    predate those the package ships now. `{command}` measures them again.\n"
+        )
+    if other:
+        return (
+            '!!! warning "Measured on another corpus or other models"\n'
+            f"    These numbers were measured on {' and '.join(other)}. `{command}` measures them again.\n"
+        )
+    return ""
+
+
 def on_page_markdown(markdown: str, page, config, files) -> str:
     if not needs_render(page.file.src_uri, page.meta):
         return markdown
-    return render(markdown)
+    markdown = render(markdown)
+    for src, stems, command in RESULT_PAGES:
+        if page.file.src_uri == src:
+            from tlprob import shipped_fingerprints
+
+            note = provenance_note(stems, command, load_results(), shipped_fingerprints())
+            title = re.search(r"^# .*$", markdown, re.M)
+            at = title.end() if title else 0
+            if note:  # under the page's title
+                markdown = f"{markdown[:at]}\n\n{note}\n{markdown[at:]}"
+    return markdown

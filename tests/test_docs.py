@@ -230,6 +230,37 @@ def test_every_result_has_a_page():
         assert (ROOT / command.split()[1]).exists(), command
 
 
+def test_a_results_page_says_when_its_numbers_are_not_of_the_shipped_corpus_and_models():
+    h = hooks()
+    shipped = {"corpus": "c1", "models": "m1"}
+    data = h._wrap(
+        {
+            "current": {"shipped": dict(shipped)},
+            "corpus_only": {"shipped": {"corpus": "c1"}},
+            "unrecorded": {"n": 1},
+            "old_models": {"shipped": {"corpus": "c1", "models": "m0"}},
+        }
+    )
+    assert h.provenance_note(("current", "corpus_only"), "cmd", data, shipped) == ""
+    assert "unrecorded corpus and models" in h.provenance_note(("current", "unrecorded"), "cmd", data, shipped)
+    note = h.provenance_note(("old_models",), "python benchmarks/bench_x.py", data, shipped)
+    assert "the models `m0` (now `m1`)" in note and "corpus `" not in note and "bench_x.py" in note
+
+
+def test_a_results_page_warns_under_its_title_when_measured_on_other_models(monkeypatch):
+    from types import SimpleNamespace
+
+    h = hooks()
+    data = json.loads(json.dumps(h.load_results()))
+    data["forecast"]["shipped"] = {"corpus": "c0", "models": "m0"}
+    monkeypatch.setattr(h, "load_results", lambda: h._wrap(data))
+    page = SimpleNamespace(file=SimpleNamespace(src_uri="results/forecast.md"), meta={})
+    out = h.on_page_markdown((DOCS / "results" / "forecast.md").read_text(encoding="utf-8"), page, None, None)
+    warning = out.index('!!! warning "Measured on another corpus or other models"')
+    assert out.index("# Forecast speed") < warning < out.index("`benchmarks/bench_forecast.py` times")
+    assert "the corpus `c0`" in out and "the models `m0`" in out
+
+
 def _perturbed(value, scale: float, shift: float, step: int):
     """Every number of a JSON value moved (booleans, strings and keys kept)."""
     if isinstance(value, dict):

@@ -38,6 +38,7 @@ _EXPORTS = {
     "Forecaster": "tlprob.inference",
     "LiveIntersection": "tlprob.inference",
     "ParticleFilter": "tlprob.inference",
+    "shipped_fingerprints": "tlprob.provenance",
 }
 
 
@@ -90,4 +91,5 @@ __all__ = [
     "load_corpus",
     "load_signals",
     "load_tracks",
+    "shipped_fingerprints",
 ]
