@@ -5,9 +5,11 @@ Run: ``make runs/calibration/meta.json`` once, then ``.venv/bin/python benchmark
 (or ``make bench``); writes ``benchmarks/results/distributed.json``.
 
 1. *Ratio*: ``run_evaluation`` of the embedded corpus with the calibration corpus at a tenth of the
-   calibrated report's windows (``--max-windows 300 --prob-windows 150``), serially and on a local
-   cluster of 2 single-threaded workers, one after the other on this machine; the tables are checked
-   identical.
+   calibrated report's windows (``--max-windows 300 --prob-windows 150``), one run after the other on
+   this machine: serially (``--scheduler none``) in a fresh process pinned to one core with one thread,
+   as each Dask worker runs; on a local cluster of 2 single-threaded workers; and on one whose workers have
+   glibc's ``MALLOC_TRIM_THRESHOLD_`` at 64 KiB, as Dask starts them by default (tlprob's local cluster
+   leaves it out). The tables are checked identical.
 2. *Whole*: the calibrated report's evaluation (``make calibrated-report``: ``--prob-windows 1500``) on
    the 2-worker cluster, with Dask's task stream: every chunk's function, worker, start and end.
 3. *Scaling*: from that task stream, the wall time on N workers is estimated as the client's own time
@@ -29,12 +31,14 @@ import numpy as np
 import pandas as pd
 from distributed.utils import key_split
 
+from tlprob import shipped_fingerprints
 from tlprob.data import default_corpus, default_windows, load_corpus
 from tlprob.distributed import cores, runner
 from tlprob.evaluation import EvaluationConfig, causal_requests, run_evaluation
 from tlprob.inference import forecast_batch, requests_frame
 
 RESULTS = Path(__file__).parent / "results" / "distributed.json"
+CALIBRATION = "runs/calibration"
 RATIO_CONFIG = EvaluationConfig(max_point_windows=300, prob_windows=150)
 WHOLE_CONFIG = EvaluationConfig(prob_windows=1500)
 BATCH_VEHICLES, BATCH_PARTICLES = 100_000, 100
@@ -56,6 +60,47 @@ def _evaluate(scheduler: str, workers, config, corpus, calibration, stream: bool
         else:
             ev, tasks = run_evaluation(corpus, config=config, progress=False, calibration=calibration, runner=r), []
     return ev, time.perf_counter() - started, tasks
+
+
+def _one_core() -> None:
+    """Pin this process to one core with one thread for torch, BLAS and OpenMP, as a Dask worker of
+    ``--nthreads 1`` runs."""
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    torch.set_num_threads(1)
+    _one_core.limits = threadpool_limits(1)  # kept: the limits hold while the object lives
+
+
+def _evaluate_on_one_core(config, calibration_path: str):
+    """``_evaluate`` serially in a fresh process pinned to one core (:func:`_one_core`): its tables and
+    wall time, s."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(1, multiprocessing.get_context("spawn"), initializer=_one_core) as pool:
+        return pool.submit(_evaluate_in_process, config, calibration_path).result()
+
+
+def _evaluate_in_process(config, calibration_path: str):
+    ev, seconds, _ = _evaluate("none", None, config, default_corpus(), load_corpus(calibration_path))
+    return _tables(ev), seconds
+
+
+def _evaluate_with_dask_allocator_setting(config, corpus, calibration):
+    """``_evaluate`` on 2 workers started as Dask starts them, with ``MALLOC_TRIM_THRESHOLD_`` at 64 KiB
+    (which :data:`~tlprob.distributed.LOCAL_WORKER_CONFIG` leaves out)."""
+    before = os.environ.get("MALLOC_TRIM_THRESHOLD_")
+    os.environ["MALLOC_TRIM_THRESHOLD_"] = "65536"  # the workers inherit this process's environment
+    try:
+        ev, seconds, _ = _evaluate("local", 2, config, corpus, calibration)
+    finally:
+        if before is None:
+            del os.environ["MALLOC_TRIM_THRESHOLD_"]
+        else:
+            os.environ["MALLOC_TRIM_THRESHOLD_"] = before
+    return ev, seconds
 
 
 def _stages(tasks: list[dict], wall: float) -> tuple[dict, float]:
@@ -101,18 +146,25 @@ def _peak_rss_mb() -> float:
 
 
 def main() -> None:
-    corpus, calibration = default_corpus(), load_corpus("runs/calibration")
+    corpus, calibration = default_corpus(), load_corpus(CALIBRATION)
     result = {"cores": cores(), "workers": 2, "threads_per_worker": 1}
 
-    serial, serial_s, _ = _evaluate("none", None, RATIO_CONFIG, corpus, calibration)
+    serial, serial_s = _evaluate_on_one_core(RATIO_CONFIG, CALIBRATION)
+    print("serial on one core", round(serial_s, 1), flush=True)
     local, local_s, _ = _evaluate("local", 2, RATIO_CONFIG, corpus, calibration)
-    for a, b in zip(_tables(serial), _tables(local)):
-        pd.testing.assert_frame_equal(a, b, check_exact=True)
+    print("2 workers", round(local_s, 1), flush=True)
+    trimming, trimming_s = _evaluate_with_dask_allocator_setting(RATIO_CONFIG, corpus, calibration)
+    print("2 workers, Dask's allocator setting", round(trimming_s, 1), flush=True)
+    for other in (local, trimming):
+        for a, b in zip(serial, _tables(other)):
+            pd.testing.assert_frame_equal(a, b, check_exact=True)
     result["ratio"] = {
         "config": RATIO_CONFIG.to_dict(),
         "serial_s": round(serial_s, 1),
         "two_workers_s": round(local_s, 1),
         "speedup": round(serial_s / local_s, 2),
+        "two_workers_dask_malloc_trim_s": round(trimming_s, 1),
+        "speedup_dask_malloc_trim": round(serial_s / trimming_s, 2),
         "tables_identical": True,
     }
     print(result["ratio"], flush=True)
@@ -152,6 +204,7 @@ def main() -> None:
         "output_mb": round(size_mb, 1),
     }
     print(result["forecast_batch"], flush=True)
+    result["shipped"] = shipped_fingerprints()
     RESULTS.write_text(json.dumps(result, indent=2))
     print(f"wrote {RESULTS}")
 
