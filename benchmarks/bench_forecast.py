@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 import tlprob
+from tlprob import shipped_fingerprints
 from tlprob.distributed import cores
 from tlprob.inference import Forecaster, ForecastRequest, LiveIntersection, ParticleFilter, kinematics
 
@@ -123,7 +124,8 @@ def filter_timings(f: Forecaster, request: ForecastRequest) -> dict:
 
 def live_tick_timings(f: Forecaster, key: str, vehicles: int = 16) -> dict:
     """Ticks of the live API over the busiest run of the embedded corpus, kept to the ``vehicles`` nearest
-    their line: 2.5 s to fill their histories, then 10 ticks (0.1 s apart) timed; results named ``key``."""
+        their line: 2.5 s to fill their histories, then 10 ticks (0.1 s apart) timed, the 5 at grid times (filter
+    steps and forecasts) apart from the 5 between them; results named ``key``."""
     corpus = tlprob.default_corpus()
     tracks = corpus.tracks[(corpus.tracks.d > 0) & (corpus.tracks.d < 150)]
     run, busiest = tracks.groupby(["run_id", "time"]).size().idxmax()
@@ -133,16 +135,18 @@ def live_tick_timings(f: Forecaster, key: str, vehicles: int = 16) -> dict:
     times = np.sort(kept.time.unique())
     times = times[(times >= busiest - 2.5) & (times < busiest + 1.0 - 1e-9)]
     live = LiveIntersection(f, n_particles=200, run_id=int(run))
-    timed = []
+    dt = f.grid.dt
+    timed: dict[bool, list[float]] = {True: [], False: []}  # on a grid time or between two
     for t in times:
         rows = kept[np.isclose(kept.time, t)][[*LiveIntersection.COLUMNS, "fv_range", "fv_range_rate"]]
         started = time.perf_counter()
         tick = live.tick(float(t), rows, corpus.signals)
         if t >= busiest - 1e-9:
-            timed.append((time.perf_counter() - started) * 1000)
+            timed[abs(t / dt - round(t / dt)) < 1e-6].append((time.perf_counter() - started) * 1000)
     return {
-        f"{key}_ms": float(np.median(timed)),
-        f"{key}_max_ms": float(np.max(timed)),
+        f"{key}_ms": float(np.median(timed[True])),
+        f"{key}_max_ms": float(np.max(timed[True])),
+        f"{key}_between_grid_times_ms": float(np.median(timed[False])),
         f"{key}_vehicles_ready": int(tick.vehicles.ready.sum()),
     }
 
@@ -227,6 +231,7 @@ def main() -> None:
         "results": {k: round(v, 3) for k, v in results.items()},
     }
     path = Path(__file__).parent / "results" / "forecast.json"
+    out["shipped"] = shipped_fingerprints()
     path.write_text(json.dumps(out, indent=2))
     print(json.dumps(out, indent=2))
 

@@ -50,6 +50,12 @@ def test_ticks_keep_each_vehicle_and_forecast_it_once_its_history_is_full(corpus
             assert fc.times.size == 25 and fc.n_particles == 64 and 0 <= row.p_pass <= 1 and row.ess > 1
             assert fc.t0[0] == pytest.approx(last.time)
     assert set(last.forecasts) == set(table.index[table.ready])
+    # between grid times the filters stand still: a tick hands back the last grid time's forecasts
+    dt = live.forecaster.grid.dt
+    for before, now in zip(results, results[1:]):
+        on_grid = abs(now.time / dt - round(now.time / dt)) < 1e-6
+        for vid in set(before.forecasts) & set(now.forecasts):
+            assert (now.forecasts[vid] is before.forecasts[vid]) != on_grid
 
 
 def test_a_driver_at_a_yellow_gets_p_stop_and_one_at_green_none(corpus):

@@ -5,8 +5,9 @@ sees and the signal timeline as SPaT announces it, and returns each vehicle's fo
 Per vehicle it keeps an :class:`~tlprob.tracking.OnlineTracker` (filterpy) fed at every tick, the 2 s
 history of the tracker's estimates on the model grid, and, once that history is full, a
 :class:`~tlprob.inference.smc.ParticleFilter` stepped with the measurements at each grid time. A tick
-therefore costs a tracker update per vehicle, a filter step per vehicle at grid times, and one forecast
-per vehicle from its filtered particles: nothing is re-filtered from the start.
+therefore costs a tracker update per vehicle, and at grid times a filter step and one forecast per
+vehicle from its filtered particles: nothing is re-filtered from the start. Between grid times the
+filters do not move, so a tick returns the forecasts of the last grid time (they start there).
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ class _Vehicle:
     fv_d: list[float] = field(default_factory=list)  # NaN where no front vehicle
     fv_v: list[float] = field(default_factory=list)
     filter: ParticleFilter | None = None
+    forecast: Forecast | None = None  # of the filter as it stands; None once it is stepped or started
     last_seen: float = -np.inf
     last_grid: float | None = None  # the grid time of the newest history entry, s
 
@@ -55,7 +57,8 @@ class LiveTick:
             forecast), ``p_stop`` (the filter's P(stop | measurements so far), NaN where no intent is drawn),
             ``p_pass``, ``p_stop_bound`` and ``red_violation_rate`` of its forecast, ``ess`` (the filter's
             effective sample size), ``d_median_end`` (m, the median distance to the line at the horizon's end).
-        forecasts: the forecast of each ready vehicle, by id.
+        forecasts: the forecast of each ready vehicle, by id, from its filter's last grid time (between grid
+            times, the same forecast as at the last one).
     """
 
     time: float
@@ -142,8 +145,11 @@ class LiveIntersection:
                 self._on_grid_step(row, vehicle, futures[vehicle.signal_group], time, signals)
             seen.append(row.vehicle_id)
         ready = [vid for vid in seen if self._vehicles[vid].filter is not None]
-        filters = [self._vehicles[vid].filter for vid in ready]
-        forecasts = dict(zip(ready, forecast_many(filters, self.horizon))) if filters else {}
+        stale = [self._vehicles[vid] for vid in ready if self._vehicles[vid].forecast is None]
+        if stale:
+            for vehicle, forecast in zip(stale, forecast_many([v.filter for v in stale], self.horizon)):
+                vehicle.forecast = forecast
+        forecasts = {vid: self._vehicles[vid].forecast for vid in ready}
         rows = [_summary(vid, self._vehicles[vid], forecasts.get(vid)) for vid in seen]
         for vid in [v for v, kept in self._vehicles.items() if time - kept.last_seen > FORGET_AFTER_S]:
             del self._vehicles[vid]
@@ -188,6 +194,7 @@ class LiveIntersection:
             buffer.append(x)
             del buffer[:-H]
         vehicle.last_grid = time
+        vehicle.forecast = None
         if vehicle.filter is not None and had_fv == bool(np.isfinite(fv_d)):
             fv_z = np.array([[fv_d, fv_v]]) if np.isfinite(fv_d) else None
             try:
