@@ -25,14 +25,26 @@ from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 
-from tlprob.data.events import EventSpec, fit_logistic, yellow_onset_events
+from tlprob import _lazy_exports
 from tlprob.data.io import Corpus, load_corpus, load_signals, load_tracks, save_signals, save_tracks
 from tlprob.data.noise import SensorNoise, add_sensor_noise
-from tlprob.data.realism import FIELD_TARGETS, RealismReport, measure_realism, queues_at_green, validate_realism
 from tlprob.data.schema import TRACK_COLUMNS, LoadReport, Phase, validate_tracks
 from tlprob.data.signals import SignalTimeline
-from tlprob.data.summary import SPLIT_SEED, CorpusSummary, default_windows, plot_dilemma, summarize
 from tlprob.data.windows import SCENARIOS, Windows, WindowSpec, assign_splits, build_grid, extract_windows
+
+#: Names imported on first use: their modules read the pass/stop outcome rule of :mod:`tlprob.dynamics`,
+#: which imports torch, and loading a tracks table should not.
+_LAZY = {
+    **dict.fromkeys(("EventSpec", "fit_logistic", "yellow_onset_events"), "tlprob.data.events"),
+    **dict.fromkeys(
+        ("FIELD_TARGETS", "RealismReport", "measure_realism", "queues_at_green", "validate_realism"),
+        "tlprob.data.realism",
+    ),
+    **dict.fromkeys(
+        ("SPLIT_SEED", "CorpusSummary", "default_windows", "plot_dilemma", "summarize"), "tlprob.data.summary"
+    ),
+}
+__getattr__, __dir__ = _lazy_exports(__name__, _LAZY)
 
 
 def default_corpus_path() -> Path:
