@@ -164,6 +164,14 @@ def code_facts() -> Data:
     )
 
 
+@lru_cache(maxsize=1)
+def shipped_fingerprints() -> dict[str, str]:
+    """:func:`tlprob.shipped_fingerprints`, hashed once per build (the corpus alone is 60 MB)."""
+    from tlprob import shipped_fingerprints as fingerprints
+
+    return fingerprints()
+
+
 def const(name: str):
     """A module-level constant of tlprob's source, read without importing it: ``const("tlprob.dynamics.A_MIN")``,
     or a class attribute: ``const("tlprob.inference.live.LiveIntersection.COLUMNS")``.
@@ -383,8 +391,6 @@ def cli_reference() -> str:
 def results_index(data) -> str:
     """The results pages, the JSON each renders, the command that writes it and whether it was measured on
     the corpus and models the package ships (:func:`provenance`)."""
-    from tlprob import shipped_fingerprints
-
     shipped = shipped_fingerprints()
     rows = []
     for page, stems, command in RESULT_PAGES:
@@ -450,6 +456,7 @@ def needs_render(src_uri: str, meta: dict) -> bool:
 
 def on_config(config):
     code_facts.cache_clear()  # `mkdocs serve` rebuilds in one process: read the code again
+    shipped_fingerprints.cache_clear()
     return config
 
 
@@ -490,14 +497,12 @@ def provenance_note(stems: tuple[str, ...], command: str, data: Data, shipped: d
 def on_page_markdown(markdown: str, page, config, files) -> str:
     if not needs_render(page.file.src_uri, page.meta):
         return markdown
-    markdown = render(markdown)
+    data = load_results()
+    markdown = render(markdown, data)
     for src, stems, command in RESULT_PAGES:
-        if page.file.src_uri == src:
-            from tlprob import shipped_fingerprints
-
-            note = provenance_note(stems, command, load_results(), shipped_fingerprints())
+        note = provenance_note(stems, command, data, shipped_fingerprints()) if page.file.src_uri == src else ""
+        if note:  # under the page's title
             title = re.search(r"^# .*$", markdown, re.M)
             at = title.end() if title else 0
-            if note:  # under the page's title
-                markdown = f"{markdown[:at]}\n\n{note}\n{markdown[at:]}"
+            markdown = f"{markdown[:at]}\n\n{note}\n{markdown[at:]}"
     return markdown
