@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tests.conftest import synthetic_tracks
@@ -114,3 +114,40 @@ def test_fast_labels_equal_the_plain_definition(codes, steps):
         return
     plain = scenario_labels(phase[origin[:, None] + np.arange(steps + 1)[None, :]])
     assert _window_labels(phase, origin, steps).tolist() == plain.tolist()
+
+
+@settings(deadline=None)  # the first example loads the compiled resampling
+@given(
+    gaps=st.lists(
+        st.lists(st.sampled_from([0.05, 0.1, 0.2, 0.3, 0.7, 1.3]), min_size=2, max_size=40), min_size=1, max_size=4
+    ),
+    starts=st.lists(st.floats(0.0, 5.0), min_size=4, max_size=4),
+    interleave=st.booleans(),
+)
+def test_grid_resamples_each_trip_by_its_bracketing_samples(gaps, starts, interleave):
+    """Every grid time of a trip from its first sample to its last is kept where a sample falls on it or
+    the samples around it are at most max_gap apart, with d interpolated linearly between them; the kept
+    times of a trip form one segment per unbroken run; trips whose rows interleave resample alike."""
+    frames = []
+    for k, steps in enumerate(gaps):
+        t = np.round(starts[k] + np.concatenate([[0.0], np.cumsum(steps)]), 6)
+        moving = {"time": t, "d": 120.0 - 10.0 * (t - t[0]) + np.sin(t), "v": 10.0 - np.cos(t), "a": np.sin(t)}
+        frames.append(synthetic_tracks(n_trips=1, steps=len(t)).assign(trip_id=100 + k, vehicle_id=7 + k, **moving))
+    corpus = _corpus(pd.concat(frames, ignore_index=True))
+    if interleave:  # rows of the trips mixed, each trip's still in time order
+        corpus = Corpus(tracks=corpus.tracks.sort_values("time", kind="stable"), signals=corpus.signals)
+    spec = WindowSpec()
+    grid = build_grid(corpus, spec)
+    dt = spec.grid.dt
+    for trip_id, raw in corpus.tracks.groupby("trip_id", sort=False):
+        t, d = raw["time"].to_numpy(), raw["d"].to_numpy()
+        g = np.arange(np.ceil(t[0] / dt - 1e-6), np.floor(t[-1] / dt + 1e-6) + 1) * dt
+        hi = np.clip(np.searchsorted(t, g - 1e-6), 0, len(t) - 1)
+        exact = np.abs(t[hi] - g) < 1e-6
+        kept = exact | (t[hi] - t[np.maximum(hi - 1, 0)] <= spec.max_gap + 1e-9)
+        rows = grid.trips[grid.trips.trip_id == trip_id]
+        got = np.concatenate([np.arange(a, b) for a, b in zip(rows["first"], rows["stop"])] or [np.zeros(0, int)])
+        np.testing.assert_allclose(grid.columns["time"][got], g[kept], atol=1e-9)
+        np.testing.assert_allclose(grid.columns["d"][got], np.interp(g[kept], t, d), atol=1e-3)
+        runs = np.count_nonzero(np.diff(np.concatenate([[0], kept.astype(int)])) == 1)
+        assert len(rows) == runs

@@ -67,15 +67,18 @@ def yellow_onset_events(
     suffix = "_true" if use_truth and "d_true" in tr else ""
     d_all, v_all = tr[f"d{suffix}"].to_numpy(), tr[f"v{suffix}"].to_numpy()
     t_all, fv_all = tr["time"].to_numpy(), tr["fv_present"].to_numpy()
-    signals = corpus.signals.to_frame()
+    trip_all = tr["trip_id"].to_numpy()
+    timed = set(corpus.signals.keys)
     rows, undecided = [], 0
     for (run, group), idx in tr.groupby(["run_id", "signal_group"], sort=True).indices.items():
-        s = signals[(signals.run_id == run) & (signals.signal_group == group)]
-        yellow = s[s.phase == Phase.Y.name]
-        onsets, durations = yellow["start"].to_numpy(), (yellow["end"] - yellow["start"]).to_numpy()
-        sub = tr.iloc[idx]
-        for trip_id, tidx in sub.groupby("trip_id", sort=False).indices.items():
-            rows_i = idx[tidx]
+        if (int(run), str(group)) not in timed:
+            continue
+        start, end, phase = corpus.signals.intervals(run, group)
+        yellow = phase == int(Phase.Y)
+        onsets, durations = start[yellow], (end - start)[yellow]
+        codes, trip_ids = pd.factorize(trip_all[idx])  # the group's trips in order of appearance
+        by_trip = idx[np.argsort(codes, kind="stable")]
+        for trip_id, rows_i in zip(trip_ids, np.split(by_trip, np.cumsum(np.bincount(codes))[:-1])):
             t = t_all[rows_i]
             inside = np.flatnonzero((onsets >= t[0]) & (onsets <= t[-1]))
             for j in inside:

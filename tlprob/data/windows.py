@@ -103,6 +103,8 @@ def build_grid(corpus: Corpus, spec: WindowSpec = WindowSpec()) -> Grid:
     """Resample every trip of ``corpus`` onto the Δt grid (linear interpolation; exact where samples
     fall on the grid), split trips at dropouts longer than ``spec.max_gap`` and read the signal
     phase and elapsed time at every grid time from the signal timeline."""
+    from tlprob.data.resampling import grid_neighbours
+
     tr = corpus.tracks
     dt = spec.grid.dt
     floats = [
@@ -127,42 +129,40 @@ def build_grid(corpus: Corpus, spec: WindowSpec = WindowSpec()) -> Grid:
     present = tr["fv_present"].to_numpy(bool)
     fv_id = tr["fv_id"].to_numpy(np.int64) if "fv_id" in tr else np.where(present, 0, -1)
 
-    out: dict[str, list[np.ndarray]] = {c: [] for c in ["time", *floats, "fv_present", "fv_id"]}
-    seg_rows = []
-    bounds = tr.groupby("trip_id", sort=False).indices
-    n_rows = 0
-    for trip_id, idx in bounds.items():
-        t = time[idx]
-        g = np.arange(np.ceil(t[0] / dt - 1e-6), np.floor(t[-1] / dt + 1e-6) + 1) * dt
-        if len(g) == 0:
-            continue
-        hi = np.clip(np.searchsorted(t, g - 1e-6), 0, len(t) - 1)  # first sample at or after g
-        lo = np.clip(hi - 1, 0, None)
-        exact = np.abs(t[hi] - g) < 1e-6
-        lo = np.where(exact, hi, lo)
-        ok = exact | ((t[hi] - t[lo]) <= spec.max_gap + 1e-9)
-        w = np.where(exact, 0.0, (g - t[lo]) / np.where(t[hi] > t[lo], t[hi] - t[lo], 1.0))
-        pres = present[idx][lo] & present[idx][hi] & (fv_id[idx][lo] == fv_id[idx][hi])
-        keep = np.flatnonzero(ok)
-        if keep.size == 0:
-            continue
-        # contiguous runs of kept grid points form segments
-        breaks = np.flatnonzero(np.diff(keep) > 1) + 1
-        for part in np.split(keep, breaks):
-            seg_rows.append((trip_id, n_rows, n_rows + len(part)))
-            n_rows += len(part)
-        out["time"].append(g[keep])
-        for c in floats:
-            x = values[c][idx]
-            xi = x[lo] + w * (x[hi] - x[lo])
-            if c.startswith("fv_"):
-                xi = np.where(pres, xi, np.nan)
-            out[c].append(xi[keep])
-        out["fv_present"].append(pres[keep])
-        out["fv_id"].append(np.where(pres, fv_id[idx][lo], -1)[keep])
-
-    cols = {c: np.concatenate(v) if v else np.empty(0) for c, v in out.items()}
-    trips = pd.DataFrame(seg_rows, columns=["trip_id", "first", "stop"])
+    # each trip's rows together, trips in order of appearance (as they are in a validated table)
+    codes, trip_ids = pd.factorize(tr["trip_id"])
+    order = None if (np.diff(codes) >= 0).all() else np.argsort(codes, kind="stable")
+    ordered = lambda x: x if order is None else x[order]
+    stop = np.cumsum(np.bincount(codes))
+    first = stop - np.bincount(codes)
+    time = ordered(time)
+    trip, g, hi = grid_neighbours(time, first, stop, dt)
+    lo = np.maximum(hi - 1, first[trip])
+    exact = np.abs(time[hi] - g) < 1e-6
+    lo = np.where(exact, hi, lo)
+    ok = exact | ((time[hi] - time[lo]) <= spec.max_gap + 1e-9)
+    w = np.where(exact, 0.0, (g - time[lo]) / np.where(time[hi] > time[lo], time[hi] - time[lo], 1.0))
+    present, fv_id = ordered(present), ordered(fv_id)
+    pres = present[lo] & present[hi] & (fv_id[lo] == fv_id[hi])
+    keep = np.flatnonzero(ok)
+    # contiguous runs of kept grid times of one trip form segments
+    new_segment = np.ones(len(keep), bool)
+    new_segment[1:] = (np.diff(keep) > 1) | (trip[keep[1:]] != trip[keep[:-1]])
+    starts = np.flatnonzero(new_segment)
+    cols = {"time": g[keep]}
+    for c in floats:
+        x = ordered(values[c])
+        xi = x[lo] + w * (x[hi] - x[lo])
+        cols[c] = (np.where(pres, xi, np.nan) if c.startswith("fv_") else xi)[keep]
+    cols["fv_present"] = pres[keep]
+    cols["fv_id"] = np.where(pres, fv_id[lo], -1)[keep]
+    trips = pd.DataFrame(
+        {
+            "trip_id": trip_ids[trip[keep[starts]]].tolist(),  # the dtype pandas infers for the ids
+            "first": starts,
+            "stop": np.append(starts[1:], len(keep))[: len(starts)],
+        }
+    )
     info = tr.groupby("trip_id", sort=False)[["run_id", "vehicle_id", "signal_group"]].first()
     trips = trips.join(info, on="trip_id")
     segment = np.repeat(np.arange(len(trips)), (trips["stop"] - trips["first"]).to_numpy())
