@@ -111,6 +111,9 @@ class Evaluation:
 
 #: Windows per chunk of the particle forecasts, and events per chunk of the pass/stop forecasts.
 PARTICLE_CHUNK = 40
+#: The splits whose yellow-onset events are forecast: of the corpus (Platt is fitted on val without a
+#: calibration corpus) and of the calibration corpus (fitted on train, scored on test).
+PASSSTOP_SPLITS, CALIBRATION_PASSSTOP_SPLITS = ("val", "test"), ("train", "test")
 
 
 def _particle_chunk(forecaster: Forecaster, request, horizon: float, particles: int, seed: int):
@@ -276,10 +279,6 @@ def run_evaluation(
     if config.score_all:
         for windows in (short, long):
             windows.meta["split"] = "test"
-    cal_short, cal_long = (None, None) if calibration is None else default_windows(calibration)
-    # the pass/stop forecasts (stage 5) need nothing of stages 1-4: submitted first at a low priority, they
-    # fill the time the workers would wait while this process builds windows, fits and assembles tables
-    passstop = submit_pass_stop(corpus, short, models_dir, config, calibration, cal_short, runner, priority=-1)
     sets = lambda tracks, short_w, long_w, split, n, seed: submit_evaluation_sets(
         tracks, short_w, long_w, split, config.stride, n, seed, runner=runner
     )
@@ -288,7 +287,13 @@ def run_evaluation(
         "val": sets(corpus.tracks, short, long, "val", config.prob_windows, config.seed + 1),
         "train": sets(corpus.tracks, short, long, "train", config.idm_windows // 5, config.seed + 2),
     }
-    if calibration is not None:
+    # the pass/stop forecasts (stage 5) need nothing of stages 1-4: submitted at a low priority, they fill
+    # the time the workers would wait while this process builds windows, fits and assembles tables
+    passstop_models = Forecaster(models_dir)
+    own_events = _submit_events(corpus, short, passstop_models, config, PASSSTOP_SPLITS, runner, priority=-1)
+    calibration_events = None
+    if calibration is not None:  # windowed while the workers track the corpus's histories
+        cal_short, cal_long = default_windows(calibration)
         pending |= {
             "calibration train": sets(
                 calibration.tracks, cal_short, cal_long, "train", config.prob_windows, config.seed + 3
@@ -297,6 +302,10 @@ def run_evaluation(
                 calibration.tracks, cal_short, cal_long, "test", config.prob_windows, config.seed + 4
             ),
         }
+        calibration_events = _submit_events(
+            calibration, cal_short, passstop_models, config, CALIBRATION_PASSSTOP_SPLITS, runner, priority=-1
+        )
+    passstop = (own_events, calibration_events, passstop_models.calibration)
 
     # 1. evaluation windows (causal histories) of the test and validation splits
     test, val = (gather_evaluation_sets(pending[k], runner, f"tracking {k} histories") for k in ("test", "val"))
@@ -496,12 +505,19 @@ DROP_REASONS = {
 
 
 def _modes_chunk(
-    forecaster: Forecaster, tracked, span: slice, signals, horizon: float, particles: int, seed: int
+    forecaster: Forecaster,
+    tracked,
+    span: slice,
+    signals,
+    horizon: float,
+    particles: int,
+    seed: int,
+    calibrated: bool = False,
 ) -> pd.DataFrame:
-    """:meth:`Forecast.modes` of ``forecaster``'s raw forecast of the requests ``span`` of the tracked chunk
-    ``tracked`` under the timeline ``signals``."""
+    """:meth:`Forecast.modes` of ``forecaster``'s forecast (raw, or ``calibrated``) of the requests ``span`` of
+    the tracked chunk ``tracked`` under the timeline ``signals``."""
     request = tracked.take(span)
-    fc = forecaster.forecast(request, signals, horizon=horizon, n_particles=particles, seed=seed, calibrated=False)
+    fc = forecaster.forecast(request, signals, horizon=horizon, n_particles=particles, seed=seed, calibrated=calibrated)
     return fc.modes()
 
 
@@ -514,11 +530,13 @@ def _submit_events(
     runner: Runner,
     priority: int = 0,
     max_events: int | None = None,
+    calibrated: bool = False,
 ) -> tuple:
     """Submit the tracking and forecasts of :func:`event_probabilities` at ``priority``
     (:meth:`~tlprob.distributed.Runner.submit`); returns the events kept and dropped per split and the
     chunks' handles, for :func:`_event_table`. ``max_events``: forecast at most this many events per
-    split (a random subset, seeded by ``config.seed``, in the events' order)."""
+    split (a random subset, seeded by ``config.seed``, in the events' order); ``calibrated``: the
+    forecaster's calibrated forecasts instead of its raw ones."""
     events, _ = yellow_onset_events(corpus, with_undecided=True)
     split_of = short.meta.drop_duplicates("trip_id").set_index("trip_id")["split"]
     events = events.assign(split=events["trip_id"].map(split_of).to_numpy())
@@ -567,6 +585,7 @@ def _submit_events(
                     config.passstop_horizon,
                     config.particles,
                     config.seed + lo,
+                    calibrated,
                     label=f"pass/stop forecasts, {name} events {lo}+",
                     priority=priority,
                 )
@@ -613,9 +632,12 @@ def event_probabilities(
     config: EvaluationConfig,
     forecast_splits,
     runner: Runner | None = None,
+    calibrated: bool = False,
 ) -> pd.DataFrame:
     """The yellow-onset events of ``corpus`` within ``max_tts`` of the line, one row each with ``split,
-    tts, v, stop`` (observed) and ``p_model``, P(stop) of the MDN forecast (NaN outside ``forecast_splits``).
+    tts, v, stop`` (observed) and ``p_model``, P(stop) of the MDN forecast (NaN outside ``forecast_splits``):
+    the raw forecast, or with ``calibrated`` the forecaster's calibrated one (its intents drawn from the
+    Platt-scaled decision prior), as :meth:`~tlprob.inference.forecaster.Forecaster.forecast` gives it.
 
     The forecast starts at the first grid time at or after onset, from the causal history (the tracker on
     the measurements up to then), with the signal over ``passstop_horizon`` seconds read from the corpus's
@@ -632,7 +654,8 @@ def event_probabilities(
     (default: serially, no progress bar).
     """
     runner = runner or Runner(progress=False)
-    return _event_table(_submit_events(corpus, short, forecaster, config, forecast_splits, runner), runner)
+    submitted = _submit_events(corpus, short, forecaster, config, forecast_splits, runner, calibrated=calibrated)
+    return _event_table(submitted, runner)
 
 
 def pass_stop(
@@ -657,36 +680,20 @@ def pass_stop(
     which assign the splits; ``runner``: where the forecasts run (:func:`event_probabilities`).
     """
     runner = runner or Runner(progress=False)
-    submitted = submit_pass_stop(corpus, short, models_dir, config, calibration, calibration_short, runner)
-    return finish_pass_stop(submitted, runner)
-
-
-def submit_pass_stop(
-    corpus: Corpus,
-    short,
-    models_dir,
-    config: EvaluationConfig,
-    calibration: Corpus | None = None,
-    calibration_short=None,
-    runner: Runner | None = None,
-    priority: int = 0,
-) -> tuple:
-    """Submit the forecasts of :func:`pass_stop` on ``runner`` at ``priority``, for
-    :func:`finish_pass_stop`: work that can run while the caller does other things (at a low priority,
-    in the time its other chunks leave the workers)."""
-    runner = runner or Runner(progress=False)
     forecaster = Forecaster(models_dir)
-    own = _submit_events(corpus, short, forecaster, config, ("val", "test"), runner, priority)
+    own = _submit_events(corpus, short, forecaster, config, PASSSTOP_SPLITS, runner)
     cal = (
         None
         if calibration is None
-        else _submit_events(calibration, calibration_short, forecaster, config, ("train", "test"), runner, priority)
+        else _submit_events(calibration, calibration_short, forecaster, config, CALIBRATION_PASSSTOP_SPLITS, runner)
     )
-    return own, cal, forecaster.calibration
+    return finish_pass_stop((own, cal, forecaster.calibration), runner)
 
 
 def finish_pass_stop(submitted: tuple, runner: Runner | None = None) -> pd.DataFrame:
-    """The table of :func:`pass_stop` from what :func:`submit_pass_stop` submitted."""
+    """The table of :func:`pass_stop` from what was submitted: ``(own, calibration, models_calibration)``,
+    the :func:`_submit_events` of the corpus and of the calibration corpus (None: none) and the models'
+    own calibration."""
     runner = runner or Runner(progress=False)
     own, calibration, models_calibration = submitted
     table = _event_table(own, runner)
