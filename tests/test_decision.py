@@ -190,9 +190,13 @@ def test_a_deciding_driver_stops_with_the_decision_models_probability():
     # each particle drew its intent from P(stop) once (1000 draws: within 4 standard deviations) ...
     assert modes.p_stop_intent == pytest.approx(p, abs=4 * np.sqrt(p * (1 - p) / 1000))
     assert modes.p_stop_intent == pytest.approx(decision["p_stop_intent"][0])
-    # the stop-bound share is each intent's share of it, weighed by the intents drawn
-    mixed = modes.p_stop_intent * modes.p_stop_bound_if_stop + (1 - modes.p_stop_intent) * modes.p_stop_bound_if_go
+    # P(stop-bound) is each intent's share of it, weighed by the P(stop) the intents were drawn from (not by
+    # the share of particles that drew each): the plain share plus the noise of the intent draws
+    mixed = p * modes.p_stop_bound_if_stop + (1 - p) * modes.p_stop_bound_if_go
     assert modes.p_stop_bound == pytest.approx(mixed) and modes.p_stop_bound_if_stop > modes.p_stop_bound_if_go
+    drawn = modes.p_stop_intent * modes.p_stop_bound_if_stop + (1 - modes.p_stop_intent) * modes.p_stop_bound_if_go
+    assert drawn == pytest.approx(result.stop_bound()[0].mean())
+    assert modes.p_pass + modes.p_stop + modes.p_undecided == pytest.approx(1.0)
     # ... and keeps it: the particles that intend to stop stop, the others pass
     outcome, red = result.outcomes()
     stop_intent = result.intent[0] == 1

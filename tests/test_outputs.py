@@ -90,7 +90,10 @@ def test_dataset_says_what_it_forecasts(forecast):
         "go": -1,
         "none": 0,
     }
-    np.testing.assert_allclose((ds.outcome == flags["pass"]).mean("particle"), ds.p_pass)
+    passes, intent = (ds.outcome == flags["pass"]).values, ds.intent.values
+    assert ds.p_pass.values[0] == pytest.approx(passes[0].mean())  # no intents drawn: the share that passes
+    given = lambda z: passes[1][intent[1] == z].mean()  # else each intent's share, weighed by P(stop)
+    assert ds.p_pass.values[1] == pytest.approx(p_stop * given(1) + (1 - p_stop) * given(-1))
     phases = dict(zip(ds.tl_phase.attrs["flag_meanings"].split(), ds.tl_phase.attrs["flag_values"].tolist()))
     assert phases == {p.name: int(p) for p in Phase}
     np.testing.assert_array_equal(ds.tl_phase, forecast.tl_phase)

@@ -607,7 +607,14 @@ def _event_table(submitted: tuple, runner: Runner) -> pd.DataFrame:
     for name, (ev, _) in scored.items():
         if name not in pending:
             rows.append(
-                ev.assign(p_model=np.nan, p_intent=np.nan, p_if_stop=np.nan, p_if_go=np.nan, decision_applied=False)
+                ev.assign(
+                    p_model=np.nan,
+                    p_intent=np.nan,
+                    p_decision=np.nan,
+                    p_if_stop=np.nan,
+                    p_if_go=np.nan,
+                    decision_applied=False,
+                )
             )
             continue
         m = pd.concat([next(modes) for _ in pending[name][0]], ignore_index=True)
@@ -615,6 +622,7 @@ def _event_table(submitted: tuple, runner: Runner) -> pd.DataFrame:
             ev.assign(
                 p_model=m["p_stop_bound"].to_numpy(),
                 p_intent=m["p_stop_intent"].to_numpy(),
+                p_decision=m["p_stop_decision"].to_numpy(),
                 p_if_stop=m["p_stop_bound_if_stop"].to_numpy(),
                 p_if_go=m["p_stop_bound_if_go"].to_numpy(),
                 decision_applied=m["decision_applied"].to_numpy(bool),
@@ -644,7 +652,8 @@ def event_probabilities(
     timeline; P(stop) is the share of particles that have not passed the line by then
     (:meth:`tlprob.inference.forecast.Forecast.stop_bound`; any driver within ``max_tts`` of the line who
     goes has passed it by then), with the particles' intents drawn from the forecaster's decision model;
-    ``p_intent`` is the share of particles that intend to stop (NaN where no intent was drawn), and
+    ``p_intent`` is the share of particles that intend to stop and ``p_decision`` the P(stop) their intents
+    were drawn from (NaN where no intent was drawn), and
     ``p_if_stop``/``p_if_go`` the stop-bound shares of the particles of either intent. Only the
     history needs to be recorded: an event's outcome is known once the vehicle has stopped or passed,
     however soon its record ends after that. The events left out are counted per split and reason
@@ -727,7 +736,7 @@ def finish_pass_stop(submitted: tuple, runner: Runner | None = None) -> pd.DataF
         table["p_model_calibrated"] = np.nan
     else:  # as the forecaster applies it: to the drawn intents' prior, each intent's particles as they end
         p = table["p_model"].to_numpy(float)
-        shifted = models_calibration.stop_bound(table["p_intent"], table["p_if_stop"], table["p_if_go"])
+        shifted = models_calibration.stop_bound(table["p_decision"], table["p_if_stop"], table["p_if_go"])
         calibrated = np.where(table["decision_applied"].to_numpy(bool), shifted, p)
         table["p_model_calibrated"] = np.where(np.isfinite(p), calibrated, np.nan)
     table.attrs |= {

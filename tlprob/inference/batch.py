@@ -67,6 +67,7 @@ VEHICLE_COLUMNS = (
     "p_stop_bound",
     "red_violation_rate",
     "decision_applied",
+    "p_stop_decision",
     "p_stop_intent",
     "ood_score",
     "out_of_distribution",

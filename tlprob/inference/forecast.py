@@ -45,12 +45,13 @@ _PARTICLE_VARS = {
 #: The columns of :meth:`Forecast.modes` in :meth:`Forecast.dataset`, with their long names.
 _MODE_VARS = {
     "approaching": "short of the stop line at t0 (one past it trivially passes)",
-    "p_pass": "share of particles that pass",
-    "p_stop": "share of particles that stop",
-    "p_undecided": "share of particles undecided at the end of the horizon",
-    "p_stop_bound": "share of particles not past the line at the end of the horizon (p_stop + p_undecided)",
-    "red_violation_rate": "share of particles that pass and cross the line in red",
+    "p_pass": "probability of passing (share of particles, weighed by intent where drawn)",
+    "p_stop": "probability of stopping (share of particles, weighed by intent where drawn)",
+    "p_undecided": "probability of being undecided at the end of the horizon",
+    "p_stop_bound": "probability of not being past the line at the end of the horizon (p_stop + p_undecided)",
+    "red_violation_rate": "probability of passing and crossing the line in red",
     "decision_applied": "the particles' pass/stop intents were drawn from the decision model's P(stop)",
+    "p_stop_decision": "the P(stop) the particles' intents were drawn from (NaN: no intent drawn)",
     "p_stop_intent": "share of particles that intend to stop (NaN: no intent drawn)",
     "p_stop_bound_if_stop": "share of the stop-intent particles that are stop-bound (NaN: none)",
     "p_stop_bound_if_go": "share of the go-intent particles that are stop-bound (NaN: none)",
@@ -168,8 +169,7 @@ class Forecast:
         Coordinates: ``vehicle`` (:attr:`vehicle`, the trip ids), ``particle`` and ``time`` (s after t0,
         rounded to 1e-9 s, so that ``sel(time=0.6)`` finds the grid's 0.6000000000000001). Variables,
         with ``units`` (``1``: a share) and ``long_name``: the particles ``d``, ``v``, ``a`` (and ``fv_d``,
-        ``fv_v``); per vehicle ``t0``, ``d0``, ``v0``, ``signal_status``, the columns of :meth:`modes` and
-        ``p_stop_decision`` (the decision model's P(stop), NaN where it did not apply); per particle
+        ``fv_v``); per vehicle ``t0``, ``d0``, ``v0``, ``signal_status``, the columns of :meth:`modes`; per particle
         ``outcome`` (the codes of :meth:`outcomes`, named by CF ``flag_values``/``flag_meanings``),
         ``red_violation`` and, where drawn, ``intent``; ``tl_phase``, the signal phase the step to ``time``
         was driven under (the phase at ``time - dt``; per particle where the future was sampled).
@@ -204,12 +204,6 @@ class Forecast:
             )
             for name, long_name in _MODE_VARS.items()
         }
-        p_stop = self.meta.get("decision", {}).get("p_stop", [None] * self.n_vehicles)
-        data["p_stop_decision"] = (
-            vehicles,
-            np.array(p_stop, float),
-            described("1", "the decision model's P(stop) (NaN: not applied)"),
-        )
         outcome, red = self.outcomes()
         data["outcome"] = (
             ("vehicle", "particle"),
@@ -401,39 +395,55 @@ class Forecast:
         """Per vehicle: probabilities of pass, stop, undecided and the red-light-violation rate.
 
         Vehicles already past the line at t0 (``approaching`` False) trivially pass. ``p_stop_bound`` is the
-        share of :meth:`stop_bound` particles, ``p_stop + p_undecided``. ``decision_applied`` says where the
-        particles' intents were drawn from the decision model's P(stop) (``meta["decision"]``), and
-        ``p_stop_intent`` is there the share of particles that intend to stop (NaN elsewhere): the model's
-        P(stop), which ``p_stop_bound`` follows as far as the drivers keep their intent:
+        probability of :meth:`stop_bound`, ``p_stop + p_undecided``. ``decision_applied`` says where the
+        particles' intents were drawn from the decision model's P(stop) (``meta["decision"]``), there
+        ``p_stop_decision`` (the prior, or a filter's posterior; NaN elsewhere), and ``p_stop_intent`` the
+        share of particles that intend to stop (NaN elsewhere), which ``p_stop_bound`` follows as far as the
+        drivers keep their intent:
         ``p_stop_bound_if_stop`` and ``p_stop_bound_if_go`` are the stop-bound shares of the particles of
         either intent (1 and 0 where every particle keeps it; NaN where none has it). ``ood_score`` is
         :attr:`ood_score` (NaN where not scored) and ``out_of_distribution`` flags the vehicles at or above
         :data:`tlprob.policy.ood.OOD_THRESHOLD`.
+
+        Each probability is the share of particles with that outcome; where intents were drawn and both
+        intents have particles, it is instead each intent's share weighed by the P(stop) the intents were
+        drawn from (``meta["decision"]["p_stop"]``), ``p·share|stop + (1 - p)·share|go``: the same expectation
+        without the noise of how many particles happened to draw each intent.
         """
         from tlprob.policy.ood import OOD_THRESHOLD
 
         outcome, red = self.outcomes()
-        p_stop_bound = self._stop_bound(outcome).mean(1)
-        applied = np.asarray(self.meta.get("decision", {}).get("applied", np.zeros(self.n_vehicles, bool)), bool)
+        events = {
+            "p_pass": outcome == 1,
+            "p_stop": outcome == 0,
+            "p_undecided": outcome == -1,
+            "p_stop_bound": self._stop_bound(outcome),
+            "red_violation_rate": red,
+        }
+        p = {name: x.mean(1) for name, x in events.items()}
+        decision = self.meta.get("decision", {})
+        applied = np.asarray(decision.get("applied", np.zeros(self.n_vehicles, bool)), bool)
+        drawn_from = np.array(
+            [np.nan if q is None else q for q in decision.get("p_stop", [None] * len(applied))], float
+        )
         p_stop_intent, if_stop, if_go = (np.full(self.n_vehicles, np.nan) for _ in range(3))
         if self.intent is not None:
             p_stop_intent = np.where(applied, (self.intent == 1).mean(1), np.nan)
-            bound = self._stop_bound(outcome)
+            stop, go = self.intent == 1, self.intent == -1
+            weighed = applied & stop.any(1) & go.any(1) & np.isfinite(drawn_from)
             with np.errstate(invalid="ignore"):
-                share = lambda z: np.where(
-                    applied, (bound & (self.intent == z)).sum(1) / (self.intent == z).sum(1), np.nan
-                )
-                if_stop, if_go = share(1), share(-1)
+                given = lambda x, z: np.where(applied, (x & z).sum(1) / z.sum(1), np.nan)
+                for name, x in events.items():
+                    mixed = drawn_from * given(x, stop) + (1 - drawn_from) * given(x, go)
+                    p[name] = np.where(weighed, mixed, p[name])
+                if_stop, if_go = given(events["p_stop_bound"], stop), given(events["p_stop_bound"], go)
         ood = np.full(self.n_vehicles, np.nan) if self.ood_score is None else np.asarray(self.ood_score, float)
         return pd.DataFrame(
             {
                 "approaching": self.d0 > 0,
-                "p_pass": (outcome == 1).mean(1),
-                "p_stop": (outcome == 0).mean(1),
-                "p_undecided": (outcome == -1).mean(1),
-                "p_stop_bound": p_stop_bound,
-                "red_violation_rate": red.mean(1),
+                **p,
                 "decision_applied": applied,
+                "p_stop_decision": np.where(applied, drawn_from, np.nan),
                 "p_stop_intent": p_stop_intent,
                 "p_stop_bound_if_stop": if_stop,
                 "p_stop_bound_if_go": if_go,

@@ -237,14 +237,14 @@ def _summary(vehicle_id, vehicle: _Vehicle, forecast: Forecast | None) -> list:
     """One row of :attr:`LiveTick.vehicles`."""
     if forecast is None:
         return [vehicle_id, False] + [np.nan] * (len(_SUMMARY) - 2)
-    outcome, red = forecast.outcomes()
+    modes = forecast.modes().iloc[0]
     return [
         vehicle_id,
         True,
         float(vehicle.filter.p_stop()[0]),
-        float((outcome == 1).mean()),
-        float((outcome != 1).mean()),
-        float(red.mean()),
+        float(modes.p_pass),
+        float(modes.p_stop_bound),
+        float(modes.red_violation_rate),
         float(vehicle.filter.ess[0]),
         float(np.median(forecast.d[0, :, -1])),
     ]
