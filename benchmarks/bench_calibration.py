@@ -10,7 +10,8 @@ windows per scenario are forecast through :meth:`tlprob.Forecaster.forecast` twi
 ``calibrated=False`` (raw) and the default (calibrated). Scored per horizon step: the hits of
 :meth:`tlprob.inference.forecast.Forecast.interval` at 50/80/90/95 % for ``d`` and ``v``, pooled over
 the 5 s scenarios and for GYR (15 s), and the CRPS. Then P(stop) at the test split's yellow-onset
-events (within 6 s of the line): Brier and ECE of the raw and the calibrated forecast.
+events (within 6 s of the line): Brier and ECE of the share of stop-bound particles of the raw and of the
+calibrated forecast (whose intents are drawn from the Platt-scaled decision prior), with the same seed.
 """
 
 from __future__ import annotations
@@ -108,6 +109,7 @@ def main() -> None:
         done = iter(r.gather(flat, "raw and calibrated forecasts", sizes, "window"))
         chunks = {k: [next(done) for _ in handles[k]] for k in keys}
         table = event_probabilities(corpus, short, Forecaster(), config, ("test",), r)
+        calibrated = event_probabilities(corpus, short, Forecaster(), config, ("test",), r, calibrated=True)
     for variant in VARIANTS:
         per_horizon = {}
         for group, horizon in zip(RECALIBRATION_GROUPS, ("5 s", "15 s")):
@@ -135,10 +137,9 @@ def main() -> None:
             per_horizon[horizon] = entry
         result["variants"][variant] = per_horizon
     test = table[table.split == "test"]
-    own = Forecaster().calibration
     applied = test["decision_applied"].to_numpy(bool)
     p_raw = test["p_model"].to_numpy(float)
-    p_cal = np.where(applied, own.p_stop(p_raw), p_raw)
+    p_cal = calibrated.loc[calibrated.split == "test", "p_model"].to_numpy(float)
     y = test["stop"].to_numpy(float)
     result["passstop"] = {
         "events": len(test),
