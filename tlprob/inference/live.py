@@ -43,6 +43,7 @@ class _Vehicle:
     fv_v: list[float] = field(default_factory=list)
     filter: ParticleFilter | None = None
     forecast: Forecast | None = None  # of the filter as it stands; None once it is stepped or started
+    modes: pd.Series | None = None  # the forecast's Forecast.modes row
     last_seen: float = -np.inf
     last_grid: float | None = None  # the grid time of the newest history entry, s
 
@@ -148,7 +149,7 @@ class LiveIntersection:
         stale = [self._vehicles[vid] for vid in ready if self._vehicles[vid].forecast is None]
         if stale:
             for vehicle, forecast in zip(stale, forecast_many([v.filter for v in stale], self.horizon)):
-                vehicle.forecast = forecast
+                vehicle.forecast, vehicle.modes = forecast, forecast.modes().iloc[0]
         forecasts = {vid: self._vehicles[vid].forecast for vid in ready}
         rows = [_summary(vid, self._vehicles[vid], forecasts.get(vid)) for vid in seen]
         for vid in [v for v, kept in self._vehicles.items() if time - kept.last_seen > FORGET_AFTER_S]:
@@ -237,7 +238,7 @@ def _summary(vehicle_id, vehicle: _Vehicle, forecast: Forecast | None) -> list:
     """One row of :attr:`LiveTick.vehicles`."""
     if forecast is None:
         return [vehicle_id, False] + [np.nan] * (len(_SUMMARY) - 2)
-    modes = forecast.modes().iloc[0]
+    modes = vehicle.modes
     return [
         vehicle_id,
         True,
