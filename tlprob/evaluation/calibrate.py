@@ -100,13 +100,13 @@ def fit_calibration(
         for variant in variants
     }
     events = _event_table(passstop, runner)
-    # Platt scaling maps the intent prior: it is fitted on the share of stop intents (the prior, drawn), as
-    # the forecaster applies it to the prior before the draw, so that the stop-bound share of the forecast
-    # it feeds (each intent's particles keeping their intent as they did) matches the observed stops
-    fit_on = events[events["decision_applied"].to_numpy(bool) & events["p_intent"].notna().to_numpy()]
+    # Platt scaling maps the intent prior: it is fitted on the prior the intents were drawn from, as the
+    # forecaster applies it to the prior before the draw, so that the stop-bound probability of the
+    # forecast it feeds (each intent's particles keeping their intent as they did) matches the observed stops
+    fit_on = events[events["decision_applied"].to_numpy(bool) & events["p_decision"].notna().to_numpy()]
     try:
         platt = fit_platt(
-            fit_on["p_intent"].to_numpy(),
+            fit_on["p_decision"].to_numpy(),
             fit_on["stop"].to_numpy(),
             source or "corpus",
             fit_on["p_if_stop"].to_numpy(),
