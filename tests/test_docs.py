@@ -132,6 +132,15 @@ def test_blocks_are_all_understood(page):
                 assert argv[0] in SHELL_COMMANDS, f"{name(page)}: a shell line that no test runs: {shlex.join(argv)}"
 
 
+def test_no_page_holds_a_control_character():
+    """A LaTeX macro written through a non-raw Python string (``\\text``, ``\\big``) turns into a tab or a
+    backspace, which the site renders as broken math."""
+    for page in PAGES:
+        text = page.read_text(encoding="utf-8")
+        bad = sorted({f"U+{ord(c):04X}" for c in text if ord(c) < 32 and c != "\n"})
+        assert not bad, f"{name(page)} holds control characters {bad}"
+
+
 def test_every_promise_is_of_a_page_that_runs():
     assert sum(lang == "python" for lang, _, _ in blocks(ROOT / "README.md")) == 1  # the README keeps one example
     assert set(PROMISES) <= {name(p) for p in RUNNABLE}
