@@ -133,8 +133,9 @@ def build_grid(corpus: Corpus, spec: WindowSpec = WindowSpec()) -> Grid:
     codes, trip_ids = pd.factorize(tr["trip_id"])
     order = None if (np.diff(codes) >= 0).all() else np.argsort(codes, kind="stable")
     ordered = lambda x: x if order is None else x[order]
-    stop = np.cumsum(np.bincount(codes))
-    first = stop - np.bincount(codes)
+    rows = np.bincount(codes)
+    stop = np.cumsum(rows)
+    first = stop - rows
     time = ordered(time)
     trip, g, hi = grid_neighbours(time, first, stop, dt)
     lo = np.maximum(hi - 1, first[trip])
