@@ -17,6 +17,7 @@ import pandas as pd
 
 from tlprob.data.io import Corpus
 from tlprob.data.schema import Phase
+from tlprob.data.windows import rows_by_trip
 from tlprob.dynamics import OVERSHOOT, STOP, STOP_SPEED, UNDECIDED, outcomes
 
 #: Time-to-stop-line bins, s, of the dilemma-zone table.
@@ -76,9 +77,10 @@ def yellow_onset_events(
         start, end, phase = corpus.signals.intervals(run, group)
         yellow = phase == int(Phase.Y)
         onsets, durations = start[yellow], (end - start)[yellow]
-        codes, trip_ids = pd.factorize(trip_all[idx])  # the group's trips in order of appearance
-        by_trip = idx[np.argsort(codes, kind="stable")]
-        for trip_id, rows_i in zip(trip_ids, np.split(by_trip, np.cumsum(np.bincount(codes))[:-1])):
+        trip_ids, order, first, stop = rows_by_trip(trip_all[idx])
+        by_trip = idx if order is None else idx[order]
+        for trip_id, lo, hi in zip(trip_ids, first, stop):
+            rows_i = by_trip[lo:hi]
             t = t_all[rows_i]
             inside = np.flatnonzero((onsets >= t[0]) & (onsets <= t[-1]))
             for j in inside:

@@ -99,6 +99,17 @@ class Grid:
         return len(self.segment)
 
 
+def rows_by_trip(trip_id) -> tuple:
+    """Each trip's rows together, trips in order of appearance: ``(ids, order, first, stop)``, the trips'
+    ids, the row order that groups them (None where the rows already are, as in a validated table) and
+    each trip's rows ``first:stop`` of that order."""
+    codes, ids = pd.factorize(trip_id)
+    order = None if (np.diff(codes) >= 0).all() else np.argsort(codes, kind="stable")
+    rows = np.bincount(codes)
+    stop = np.cumsum(rows)
+    return ids, order, stop - rows, stop
+
+
 def build_grid(corpus: Corpus, spec: WindowSpec = WindowSpec()) -> Grid:
     """Resample every trip of ``corpus`` onto the Δt grid (linear interpolation; exact where samples
     fall on the grid), split trips at dropouts longer than ``spec.max_gap`` and read the signal
@@ -129,13 +140,8 @@ def build_grid(corpus: Corpus, spec: WindowSpec = WindowSpec()) -> Grid:
     present = tr["fv_present"].to_numpy(bool)
     fv_id = tr["fv_id"].to_numpy(np.int64) if "fv_id" in tr else np.where(present, 0, -1)
 
-    # each trip's rows together, trips in order of appearance (as they are in a validated table)
-    codes, trip_ids = pd.factorize(tr["trip_id"])
-    order = None if (np.diff(codes) >= 0).all() else np.argsort(codes, kind="stable")
+    trip_ids, order, first, stop = rows_by_trip(tr["trip_id"])
     ordered = lambda x: x if order is None else x[order]
-    rows = np.bincount(codes)
-    stop = np.cumsum(rows)
-    first = stop - rows
     time = ordered(time)
     trip, g, hi = grid_neighbours(time, first, stop, dt)
     lo = np.maximum(hi - 1, first[trip])
