@@ -10,8 +10,8 @@ windows per scenario are forecast through :meth:`tlprob.Forecaster.forecast` twi
 ``calibrated=False`` (raw) and the default (calibrated). Scored per horizon step: the hits of
 :meth:`tlprob.inference.forecast.Forecast.interval` at 50/80/90/95 % for ``d`` and ``v``, pooled over
 the 5 s scenarios and for GYR (15 s), and the CRPS. Then P(stop) at the test split's yellow-onset
-events (within 6 s of the line): Brier and ECE of the share of stop-bound particles of the raw and of the
-calibrated forecast (whose intents are drawn from the Platt-scaled decision prior), with the same seed.
+events (within 6 s of the line): Brier and ECE of ``Forecast.modes``' ``p_stop_bound`` of the raw and of
+the calibrated forecast (whose intents are drawn from the Platt-scaled decision prior), with the same seed.
 """
 
 from __future__ import annotations

@@ -433,10 +433,10 @@ class Forecast:
             weighed = applied & stop.any(1) & go.any(1) & np.isfinite(drawn_from)
             with np.errstate(invalid="ignore"):
                 given = lambda x, z: np.where(applied, (x & z).sum(1) / z.sum(1), np.nan)
-                for name, x in events.items():
-                    mixed = drawn_from * given(x, stop) + (1 - drawn_from) * given(x, go)
-                    p[name] = np.where(weighed, mixed, p[name])
-                if_stop, if_go = given(events["p_stop_bound"], stop), given(events["p_stop_bound"], go)
+                by_intent = {name: (given(x, stop), given(x, go)) for name, x in events.items()}
+                for name, (of_stop, of_go) in by_intent.items():
+                    p[name] = np.where(weighed, drawn_from * of_stop + (1 - drawn_from) * of_go, p[name])
+                if_stop, if_go = by_intent["p_stop_bound"]
         ood = np.full(self.n_vehicles, np.nan) if self.ood_score is None else np.asarray(self.ood_score, float)
         return pd.DataFrame(
             {
