@@ -95,6 +95,17 @@ def test_compiled_particles_are_the_pyro_models_for_the_same_seed(case):
     assert not torch.allclose(other["d"], fast["d"])
 
 
+def test_front_vehicles_are_rolled_out_only_where_the_hv_reads_them_and_has_one():
+    """An HV policy without an FV block rolls out no front vehicle; one with it rolls the FVs out where there
+    are some (NaN elsewhere), in the model and in the kernel alike, which rolls those vehicles out apart."""
+    for variant, fv_out in (("NoFV", False), ("All", True)):
+        hv, fv = _net(variant, head="mdn", seed=0), _net("NoFV", head="mdn", seed=1)
+        ref, fast = _both(hv, fv, _inputs(), particles=16)
+        assert ("fv_d" in fast) == fv_out
+        _assert_same(ref, fast)
+    assert torch.isnan(fast["fv_d"][:, ~FV_PRESENT]).all() and torch.isfinite(fast["fv_d"][:, FV_PRESENT]).all()
+
+
 def test_compiled_particles_draw_the_pyro_models_intents():
     """Drivers deciding at t0 (a finite prior P(stop)) draw an intent per particle, the others none: the
     kernel draws the same intents as the model, in its order, and gives the same particles."""

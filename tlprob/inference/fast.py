@@ -29,7 +29,15 @@ from threadpoolctl import ThreadpoolController
 
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
 from tlprob.dynamics import advance_nb, behind_line_nb, stop_line_need_nb
-from tlprob.inference.model import RolloutInputs, draw_intent, lstm_start, rollout_plates, start_state, static_shares
+from tlprob.inference.model import (
+    RolloutInputs,
+    draw_intent,
+    lstm_start,
+    rollout_plates,
+    rolls_fv,
+    start_state,
+    static_shares,
+)
 from tlprob.policy.distributions import GaussianMixture
 from tlprob.policy.features import Variant, context_size, dynamic_size
 from tlprob.policy.networks import PolicyNet
@@ -559,7 +567,7 @@ class KernelState:
         """
         if inputs.fv_future is not None:
             raise ValueError("the compiled rollout rolls the FV out; with a known FV future use trajectory_model")
-        roll_fv = fv is not None and bool(inputs.fv_present.any())
+        roll_fv = rolls_fv(hv, fv, inputs)
         if roll_fv and Variant(fv.config.variant).reads_fv:
             raise ValueError(
                 "the compiled rollout rolls the FV out with a policy that has no FV block (NoFV or NoFVTL)"
@@ -626,11 +634,15 @@ class KernelState:
         and the measurement sigmas (m, m/s): the actions are then drawn given them (:func:`_adapted_action`).
         ``workers``: threads that each roll out a contiguous share of the particles (:func:`worker_chunks`;
         BLAS on one thread each meanwhile); the particles are independent, so the result is the serial one.
+        Where only some vehicles have a front vehicle, those with one and those without are rolled out
+        apart (:meth:`_run_by_fv`), so that no FV is stepped for a vehicle that has none.
 
         Returns:
             ``d, v, a, fv_d, fv_v`` stacked, ``(5, N, F)``, and the log-weights the measurements give each
             particle, ``(N,)`` (0 without measurements).
         """
+        if self.roll_fv and not self.present.all():
+            return self._run_by_fv(shares, steps, dt, noise, measured, workers)
         hv, fv = self.hv, self.fv or self.hv
         n = hv.normaliser
         empty = np.zeros((steps, 0, 2))
@@ -662,6 +674,46 @@ class KernelState:
         self.state = tuple(np.concatenate([p[0].state[i] for p in pieces], -1) for i in range(len(self.state)))
         self.fv_state = tuple(np.concatenate([p[0].fv_state[i] for p in pieces], -1) for i in range(len(self.fv_state)))
         return np.concatenate([r[0] for r in results], 1), np.concatenate([r[1] for r in results])
+
+    def _run_by_fv(self, shares, steps, dt, noise, measured, workers):
+        """:meth:`run` of the vehicles with a front vehicle and, apart, of those without (no FV rolled out):
+        the same particles as one pass, whose FV steps for a vehicle without one are never read. The states
+        and the outputs are put back in the vehicles' places; ``fv_d, fv_v`` are NaN where there is no FV."""
+        B = self.shape[-1]
+        P = self.shape[0] if len(self.shape) == 2 else 1
+        N = P * B
+        out, loglik = np.full((5, N, steps), np.nan, np.float32), np.zeros(N)
+        state, fv_state = [x.copy() for x in self.state], [x.copy() for x in self.fv_state]
+        for with_fv in (True, False):
+            vehicles = np.flatnonzero(self.present == with_fv)
+            flat = (np.arange(P)[:, None] * B + vehicles).reshape(-1)  # their particles, particle-major
+            part = self.copy()
+            part.take(flat)
+            part.shape = self.shape[:-1] + (vehicles.size,)
+            part.present, part.fv_length = self.present[vehicles], self.fv_length[vehicles]
+            if not with_fv:
+                part.fv, part.fv_state = None, tuple(x.copy() for x in part.state)  # as start() has it
+            # a signal projection (F, M, S) is one for all (S = 1), per vehicle (S = B) or per particle (S = N)
+            columns = lambda x: (
+                x if x.shape[-1] == 1 else np.ascontiguousarray(x[..., flat if x.shape[-1] == N else vehicles])
+            )
+            part_shares = tuple([columns(x) for x in agent] for agent in shares)
+            part_noise = [tuple(np.ascontiguousarray(x[:, flat]) for x in agent) for agent in noise[: len(part.agents)]]
+            part_measured = None
+            if measured is not None:
+                z, z_fv, sigma = measured
+                z_fv = z_fv[:, vehicles] if with_fv and z_fv.shape[1] else z_fv[:, :0]
+                part_measured = (z[:, vehicles], z_fv, sigma)
+            res, part_loglik = part.run(part_shares, steps, dt, part_noise, part_measured, workers)
+            rows = slice(None) if with_fv else slice(0, 3)
+            out[rows, flat], loglik[flat] = res[rows], part_loglik
+            for whole, x in zip(state, part.state):
+                whole[..., flat] = x
+            if with_fv:
+                for whole, x in zip(fv_state, part.fv_state):
+                    whole[..., flat] = x
+        self.state, self.fv_state = tuple(state), tuple(fv_state)
+        return out, loglik
 
     def _rollout(self, shares, noise, fixed):
         """:meth:`run` on this thread: the kernel's :func:`_rollout` over all of this state's particles."""

@@ -139,6 +139,18 @@ def static_shares(net: PolicyNet, inputs: RolloutInputs) -> tuple[torch.Tensor, 
     return ahead, behind
 
 
+def rolls_fv(hv: PolicyNet, fv: PolicyNet | None, inputs: RolloutInputs) -> bool:
+    """Whether :func:`trajectory_model` rolls a front vehicle out alongside the HV: a policy ``fv`` is given,
+    some vehicle of ``inputs`` has a front vehicle whose future is not known (``inputs.fv_future`` None), and
+    the HV's policy reads a front vehicle (NoFV and NoFVTL HVs forecast without one)."""
+    return (
+        inputs.fv_future is None
+        and fv is not None
+        and Variant(hv.config.variant).reads_fv
+        and bool(inputs.fv_present.any())
+    )
+
+
 def trajectory_model(
     hv: PolicyNet,
     inputs: RolloutInputs,
@@ -157,7 +169,8 @@ def trajectory_model(
         inputs: starting histories and the signal over the horizon.
         steps: forecast steps F.
         dt: step, s.
-        fv: policy rolling the FV out (needed when an FV is present and ``inputs.fv_future`` is None).
+        fv: policy rolling the FV out (:func:`rolls_fv`: where an FV is present, ``inputs.fv_future`` is
+            None and ``hv`` reads a front vehicle; an FV that the HV's policy does not read is not rolled out).
         actions: (B, F) observed HV actions, m/s² (training / scoring); None to sample.
         observations: (B, F, 2) measured ``[d, v]`` at t0 + (k+1)·dt, NaN where not measured.
         obs_sigma: measurement standard deviations of d (m) and v (m/s).
@@ -165,8 +178,8 @@ def trajectory_model(
 
     Returns:
         ``d``, ``v`` (…, F) states at t0 + (k+1)·dt, ``a`` (…, F) applied actions, with an FV rolled
-        out ``fv_d``, ``fv_v``, and where intents were drawn (:func:`draw_intent`) ``intent`` (…);
-        ``…`` is (P, B) with particles, else (B,).
+        out ``fv_d``, ``fv_v`` (NaN for vehicles without a front vehicle), and where intents were drawn
+        (:func:`draw_intent`) ``intent`` (…); ``…`` is (P, B) with particles, else (B,).
     """
     B = inputs.batch
     shape = (particles, B) if particles else (B,)
@@ -182,7 +195,7 @@ def trajectory_model(
         ahead, behind = static_shares(hv, inputs)
         intent_share = None if intent is None else hv.intent_share(intent, weights)  # the same at every step
 
-        rolled_fv = inputs.fv_future is None and fv is not None and bool(inputs.fv_present.any())
+        rolled_fv = rolls_fv(hv, fv, inputs)
         if rolled_fv:
             f_fused = fv.fused_lstm(raw_state=True)
             f_d, f_v = inputs.fv_d_hist[:, -1].expand(shape), inputs.fv_v_hist[:, -1].expand(shape)
@@ -237,6 +250,8 @@ def trajectory_model(
             out["d"].append(d)
             out["v"].append(v)
     result = {k: torch.stack(x, -1) for k, x in out.items() if x}
+    for k in ("fv_d", "fv_v") if rolled_fv else ():  # no FV, no FV trajectory
+        result[k] = torch.where(inputs.fv_present[:, None], result[k], torch.nan)
     if intent is not None:
         result["intent"] = intent
     # the actions applied, (v' - v) / dt of every step (kinematics' a_eff), all at once
