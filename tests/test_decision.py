@@ -6,6 +6,7 @@ import json
 from dataclasses import replace
 
 import numpy as np
+import pandas as pd
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -197,6 +198,8 @@ def test_a_deciding_driver_stops_with_the_decision_models_probability():
     drawn = modes.p_stop_intent * modes.p_stop_bound_if_stop + (1 - modes.p_stop_intent) * modes.p_stop_bound_if_go
     assert drawn == pytest.approx(result.stop_bound()[0].mean())
     assert modes.p_pass + modes.p_stop + modes.p_undecided == pytest.approx(1.0)
+    columns = result.modes(frame=False)  # the same table as arrays
+    pd.testing.assert_frame_equal(pd.DataFrame(columns), result.modes())
     # ... and keeps it: the particles that intend to stop stop, the others pass
     outcome, red = result.outcomes()
     stop_intent = result.intent[0] == 1

@@ -391,8 +391,9 @@ class Forecast:
     def _stop_bound(outcome: np.ndarray) -> np.ndarray:
         return outcome != 1
 
-    def modes(self) -> pd.DataFrame:
-        """Per vehicle: probabilities of pass, stop, undecided and the red-light-violation rate.
+    def modes(self, frame: bool = True) -> pd.DataFrame | dict[str, np.ndarray]:
+        """Per vehicle: probabilities of pass, stop, undecided and the red-light-violation rate (a table, or
+        with ``frame=False`` its columns as a dict of (B,) arrays, without the cost of building a table).
 
         Vehicles already past the line at t0 (``approaching`` False) trivially pass. ``p_stop_bound`` is the
         probability of :meth:`stop_bound`, ``p_stop + p_undecided``. ``decision_applied`` says where the
@@ -438,19 +439,18 @@ class Forecast:
                     p[name] = np.where(weighed, drawn_from * of_stop + (1 - drawn_from) * of_go, p[name])
                 if_stop, if_go = by_intent["p_stop_bound"]
         ood = np.full(self.n_vehicles, np.nan) if self.ood_score is None else np.asarray(self.ood_score, float)
-        return pd.DataFrame(
-            {
-                "approaching": self.d0 > 0,
-                **p,
-                "decision_applied": applied,
-                "p_stop_decision": np.where(applied, drawn_from, np.nan),
-                "p_stop_intent": p_stop_intent,
-                "p_stop_bound_if_stop": if_stop,
-                "p_stop_bound_if_go": if_go,
-                "ood_score": ood,
-                "out_of_distribution": ood >= OOD_THRESHOLD,
-            }
-        )
+        columns = {
+            "approaching": self.d0 > 0,
+            **p,
+            "decision_applied": applied,
+            "p_stop_decision": np.where(applied, drawn_from, np.nan),
+            "p_stop_intent": p_stop_intent,
+            "p_stop_bound_if_stop": if_stop,
+            "p_stop_bound_if_go": if_go,
+            "ood_score": ood,
+            "out_of_distribution": ood >= OOD_THRESHOLD,
+        }
+        return pd.DataFrame(columns) if frame else columns
 
     def mode_mean(self, mode: str, var: str = "d") -> np.ndarray:
         """Mean trajectory (B, F) of the particles in ``mode`` (``pass``, ``stop``, ``undecided``); NaN if none."""

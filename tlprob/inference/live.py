@@ -43,7 +43,7 @@ class _Vehicle:
     fv_v: list[float] = field(default_factory=list)
     filter: ParticleFilter | None = None
     forecast: Forecast | None = None  # of the filter as it stands; None once it is stepped or started
-    modes: pd.Series | None = None  # the forecast's Forecast.modes row
+    modes: dict | None = None  # the forecast's Forecast.modes, {column: value}
     last_seen: float = -np.inf
     last_grid: float | None = None  # the grid time of the newest history entry, s
 
@@ -149,7 +149,8 @@ class LiveIntersection:
         stale = [self._vehicles[vid] for vid in ready if self._vehicles[vid].forecast is None]
         if stale:
             for vehicle, forecast in zip(stale, forecast_many([v.filter for v in stale], self.horizon)):
-                vehicle.forecast, vehicle.modes = forecast, forecast.modes().iloc[0]
+                vehicle.forecast = forecast
+                vehicle.modes = {name: x[0] for name, x in forecast.modes(frame=False).items()}
         forecasts = {vid: self._vehicles[vid].forecast for vid in ready}
         rows = [_summary(vid, self._vehicles[vid], forecasts.get(vid)) for vid in seen]
         for vid in [v for v, kept in self._vehicles.items() if time - kept.last_seen > FORGET_AFTER_S]:
@@ -243,9 +244,9 @@ def _summary(vehicle_id, vehicle: _Vehicle, forecast: Forecast | None) -> list:
         vehicle_id,
         True,
         float(vehicle.filter.p_stop()[0]),
-        float(modes.p_pass),
-        float(modes.p_stop_bound),
-        float(modes.red_violation_rate),
+        float(modes["p_pass"]),
+        float(modes["p_stop_bound"]),
+        float(modes["red_violation_rate"]),
         float(vehicle.filter.ess[0]),
         float(np.median(forecast.d[0, :, -1])),
     ]
