@@ -80,7 +80,7 @@ def default_windows(corpus: Corpus, spec: WindowSpec = WindowSpec()) -> tuple[Wi
     short = extract_windows(grid, spec)
     long = extract_windows(grid, spec, horizon_steps=spec.grid.long_horizon_steps, scenarios=("GYR",))
     for w in (short, long):
-        w.meta["split"] = w.meta["trip_id"].map(splits).to_numpy()
+        w.meta["split"] = w.meta["trip_id"].map(splits).array  # by position, strings kept as they are
     return short, long
 
 

@@ -204,8 +204,9 @@ def scenario_labels(phase: np.ndarray) -> np.ndarray:
     return np.array(["".join(row[m]) for row, m in zip(letters, change)], dtype=object)
 
 
-def _window_labels(phase: np.ndarray, origin: np.ndarray, steps: int) -> np.ndarray:
-    """Scenario labels of the windows ``phase[origin : origin + steps + 1]``, without materialising them.
+def _window_labels(phase: np.ndarray, origin: np.ndarray, steps: int):
+    """Scenario labels (a pandas string array) of the windows ``phase[origin : origin + steps + 1]``, without
+    materialising them.
 
     Equivalent to :func:`scenario_labels` on the stacked windows, in time linear in the number of
     phase changes: walk from change point to change point through a next-change index.
@@ -226,7 +227,7 @@ def _window_labels(phase: np.ndarray, origin: np.ndarray, steps: int) -> np.ndar
             break
         code = np.where(inside, code * 8 + phase[np.minimum(cursor, n - 1)] + 1, code)
         cursor = np.where(inside, cursor, n)
-    uniq, inverse = np.unique(code, return_inverse=True)
+    inverse, uniq = pd.factorize(code)
     names = []
     for c in uniq:
         digits = []
@@ -234,7 +235,7 @@ def _window_labels(phase: np.ndarray, origin: np.ndarray, steps: int) -> np.ndar
             digits.append(_PHASE_LETTER[int(c % 8) - 1])
             c //= 8
         names.append("".join(reversed(digits)))
-    return np.asarray(names, dtype=object)[inverse]
+    return pd.array(names, dtype="str").take(inverse)  # a string per label, not one per window
 
 
 @dataclass
@@ -315,6 +316,14 @@ class Windows:
         return table.loc[order]
 
 
+def _as_str(column: pd.Series):
+    """The values of ``column`` as the table of :func:`extract_windows` holds them: a categorical of
+    strings taken from its categories as strings (without a string per row), anything else as its array."""
+    if isinstance(column.dtype, pd.CategoricalDtype) and column.cat.categories.dtype == "str":
+        return pd.array(column.cat.categories, dtype="str").take(column.cat.codes.to_numpy(), allow_fill=True)
+    return column.to_numpy()
+
+
 def extract_windows(
     grid: Grid,
     spec: WindowSpec = WindowSpec(),
@@ -340,23 +349,26 @@ def extract_windows(
 
     origin = start + H - 1
     label = _window_labels(grid.columns["tl_phase"], origin, F)
-    keep = np.ones(len(start), dtype=bool) if scenarios is None else np.isin(label, list(scenarios))
+    keep = np.ones(len(start), dtype=bool) if scenarios is None else label.isin(list(scenarios))
     start, seg, origin, label = start[keep], seg[keep], origin[keep], label[keep]
 
-    v_name = "v_true" if "v_true" in grid.columns else f"v{SOURCES[spec.source]}"
-    v0 = grid.columns[v_name][origin]
-    future_v = grid.columns[v_name][origin[:, None] + np.arange(1, F + 1)[None, :]]
+    v = grid.columns["v_true" if "v_true" in grid.columns else f"v{SOURCES[spec.source]}"]
+    v0 = v[origin]
+    ahead, after = np.lib.stride_tricks.sliding_window_view(v, F), origin + 1  # row i: the F speeds from row i on
+    if 4 * len(origin) < len(v):  # few windows (one scenario): copy theirs out rather than reduce every row
+        ahead, after = ahead[after], slice(None)
+    fastest, slowest = ahead.max(axis=1)[after], ahead.min(axis=1)[after]  # over the horizon
     trips = grid.trips.iloc[seg]
     meta = pd.DataFrame(
         {
             "trip_id": trips["trip_id"].to_numpy(),
             "run_id": trips["run_id"].to_numpy(),
             "vehicle_id": trips["vehicle_id"].to_numpy(),
-            "signal_group": trips["signal_group"].to_numpy(),
+            "signal_group": _as_str(trips["signal_group"]),
             "t0": grid.columns["time"][origin],
             "scenario": label,
-            "d0": (v0 < spec.stop_speed) & (future_v.max(axis=1) >= spec.move_speed),
-            "a0": (v0 >= spec.move_speed) & (future_v.min(axis=1) < spec.stop_speed),
+            "d0": (v0 < spec.stop_speed) & (fastest >= spec.move_speed),
+            "a0": (v0 >= spec.move_speed) & (slowest < spec.stop_speed),
         }
     )
     return Windows(grid=grid, start=start.astype(np.int64), horizon_steps=F, spec=spec, meta=meta)
