@@ -170,17 +170,17 @@ def build_grid(corpus: Corpus, spec: WindowSpec = WindowSpec()) -> Grid:
             "stop": np.append(starts[1:], len(keep))[: len(starts)],
         }
     )
-    info = tr.groupby("trip_id", sort=False)[["run_id", "vehicle_id", "signal_group"]].first()
-    trips = trips.join(info, on="trip_id")
-    segment = np.repeat(np.arange(len(trips)), (trips["stop"] - trips["first"]).to_numpy())
+    info = tr[["run_id", "vehicle_id", "signal_group"]].iloc[first if order is None else order[first]]
+    trips = trips.join(info.set_axis(pd.Index(trip_ids, name="trip_id")), on="trip_id")  # each trip's first row
+    seg_first, seg_stop = trips["first"].to_numpy(), trips["stop"].to_numpy()
+    segment = np.repeat(np.arange(len(trips)), seg_stop - seg_first)
 
     # Signal state at every grid time, from the timeline (what V2I would tell, future included).
     phase = np.full(len(segment), np.int8(Phase.NO_DATA), dtype=np.int8)
     elapsed = np.full(len(segment), np.nan)
-    row_run = trips["run_id"].to_numpy()[segment]
-    row_group = trips["signal_group"].to_numpy()[segment]
-    keys = pd.DataFrame({"run": row_run, "group": row_group})
-    for (run, group), idx in keys.groupby(["run", "group"]).indices.items():
+    by_signal = trips.groupby(["run_id", "signal_group"], observed=True, sort=False).indices
+    for (run, group), segs in by_signal.items():
+        idx = np.concatenate([np.arange(a, b) for a, b in zip(seg_first[segs], seg_stop[segs])])
         phase[idx], elapsed[idx] = corpus.signals.state_at(run, group, cols["time"][idx])
     cols["tl_phase"] = phase
     cols["tl_elapsed"] = elapsed
