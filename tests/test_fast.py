@@ -11,7 +11,14 @@ from hypothesis import strategies as st
 
 from tests.test_policy import _batch, _net
 from tlprob.dynamics import BEHIND_LINE
-from tlprob.inference.fast import MIN_PARTICLES_PER_WORKER, _tanh, compiled_rollout, worker_chunks
+from tlprob.inference.fast import (
+    MIN_PARTICLES_PER_WORKER,
+    KernelState,
+    _draw_noise,
+    _tanh,
+    compiled_rollout,
+    worker_chunks,
+)
 from tlprob.inference.forecaster import Forecaster, ForecastRequest
 from tlprob.inference.model import RolloutInputs, trajectory_model
 
@@ -104,6 +111,36 @@ def test_front_vehicles_are_rolled_out_only_where_the_hv_reads_them_and_has_one(
         assert ("fv_d" in fast) == fv_out
         _assert_same(ref, fast)
     assert torch.isnan(fast["fv_d"][:, ~FV_PRESENT]).all() and torch.isfinite(fast["fv_d"][:, FV_PRESENT]).all()
+
+
+def test_vehicles_with_and_without_a_front_vehicle_rolled_apart_are_one_pass_of_the_kernel():
+    """A filter's step over vehicles with and without an FV, measured: rolled out apart, the same particles,
+    log-weights and states as one pass that steps (and masks) an FV for every vehicle."""
+    hv, fv = _net("All", head="mdn", seed=0), _net("NoFV", head="mdn", seed=1)
+    inputs, steps = _inputs(), 30
+    torch.manual_seed(0)
+    start, _ = KernelState.start(hv, inputs, fv, particles=32)
+    with torch.inference_mode():
+        shares, noise = start.shares(inputs, steps), _draw_noise(start.agents, start.shape, steps)
+    free, _ = start.copy()._run_all(shares, steps, 0.2, noise, None, 1)
+    by_vehicle = lambda x: x.reshape(x.shape[0], 32, -1, steps).mean(1).transpose(2, 1, 0)  # (F, B, 2)
+    z, z_fv = by_vehicle(free[:2]) + 0.3, by_vehicle(free[3:]) - 0.3
+    z[::3] = np.nan  # some steps not measured
+    measured = (z, np.where(FV_PRESENT.numpy()[None, :, None], z_fv, np.nan), np.array([1.0, 0.1]))
+    apart, together = start.copy(), start.copy()
+    for k in (apart, together):
+        k.take(np.arange(32 * 5))  # arrays of its own
+    a, loglik_a = apart.run(shares, steps, 0.2, noise, measured)
+    b, loglik_b = together._run_all(shares, steps, 0.2, noise, measured, 1)
+    with_fv = np.tile(FV_PRESENT.numpy(), 32)
+    np.testing.assert_allclose(a[:3], b[:3], atol=1e-5)
+    np.testing.assert_allclose(a[3:, with_fv], b[3:, with_fv], atol=1e-5)
+    assert np.isnan(a[3:, ~with_fv]).all()
+    np.testing.assert_allclose(loglik_a, loglik_b, atol=1e-4)
+    for x, y in zip(apart.state, together.state):
+        np.testing.assert_allclose(x, y, atol=1e-5)
+    for x, y in zip(apart.fv_state, together.fv_state):
+        np.testing.assert_allclose(x[..., with_fv], y[..., with_fv], atol=1e-5)
 
 
 def test_compiled_particles_draw_the_pyro_models_intents():

@@ -643,6 +643,11 @@ class KernelState:
         """
         if self.roll_fv and not self.present.all():
             return self._run_by_fv(shares, steps, dt, noise, measured, workers)
+        return self._run_all(shares, steps, dt, noise, measured, workers)
+
+    def _run_all(self, shares, steps, dt, noise, measured, workers):
+        """:meth:`run` of every particle in one pass of the kernel (on ``workers`` threads), the FV stepped for
+        every vehicle where one is rolled out (its steps masked for a vehicle without one)."""
         hv, fv = self.hv, self.fv or self.hv
         n = hv.normaliser
         empty = np.zeros((steps, 0, 2))
