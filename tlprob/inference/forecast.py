@@ -85,7 +85,8 @@ class Forecast:
         d0, v0: (B,) the origin state (mean).
         tl_phase: (B, F) or (B, P, F) signal phases used over the horizon (int codes).
         signal_status: (B,) where the signal future came from (see :mod:`signal_future`).
-        fv_d, fv_v: (B, P, F) the rolled-out front vehicle (NaN where there is none), or None.
+        fv_d, fv_v: (B, P, F) the rolled-out front vehicle (NaN where there is none), or None where none
+            is rolled out (no vehicle has one, or the HV's policy reads none: ``NoFV``, ``NoFVTL``).
         vehicle: (B,) ids: the request's trip ids where it named them, else 0..B-1.
         t0: (B,) forecast origins, s in the run's clock; NaN where the request gave none.
         meta: models, seed, particles, whether deterministic.
