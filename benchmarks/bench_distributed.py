@@ -35,7 +35,7 @@ from tlprob import shipped_fingerprints
 from tlprob.data import default_corpus, default_windows, load_corpus
 from tlprob.distributed import cores, runner
 from tlprob.evaluation import EvaluationConfig, causal_requests, run_evaluation
-from tlprob.inference import forecast_batch, requests_frame
+from tlprob.inference import compile_ahead, forecast_batch, requests_frame
 
 RESULTS = Path(__file__).parent / "results" / "distributed.json"
 CALIBRATION = "runs/calibration"
@@ -146,6 +146,7 @@ def _peak_rss_mb() -> float:
 
 
 def main() -> None:
+    compile_ahead()  # numba's cache warm before anything is timed (an edit of a kernel's file empties it)
     corpus, calibration = default_corpus(), load_corpus(CALIBRATION)
     result = {"cores": cores(), "workers": 2, "threads_per_worker": 1}
 

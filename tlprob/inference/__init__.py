@@ -10,7 +10,8 @@
   model, :func:`forecast_many` many filters' forecasts in one pass; :class:`LiveIntersection`: per-tick
   forecasts and P(stop) of every vehicle at an intersection.
 * :func:`trajectory_model`: the Pyro model itself; :class:`RolloutInputs` its inputs and
-  :func:`kinematics` its eq. 6-7 step (m, m/s, m/s²).
+  :func:`kinematics` its eq. 6-7 step (m, m/s, m/s²); :func:`compile_ahead` compiles the kernel that
+  evaluates it into numba's cache (``make install`` does; a worker on a fresh machine would on first use).
 * :class:`SignalFuture` / :func:`signal_future`: the signal over the horizon, from the SPaT timeline or
   by a fallback of :data:`FALLBACKS`.
 * :func:`train_all` / :class:`TrainConfig`, :func:`fit_decision`, :func:`fit_ood`: behaviour cloning of
@@ -27,6 +28,7 @@ from tlprob.inference.batch import (
     request_from_frame,
     requests_frame,
 )
+from tlprob.inference.fast import compile_ahead
 from tlprob.inference.forecast import Forecast
 from tlprob.inference.forecaster import MAX_PARTICLES, Forecaster
 from tlprob.inference.live import LiveIntersection, LiveTick
@@ -51,6 +53,7 @@ __all__ = [
     "RolloutInputs",
     "SignalFuture",
     "TrainConfig",
+    "compile_ahead",
     "dilemma_mixtures",
     "fit_decision",
     "fit_ood",
