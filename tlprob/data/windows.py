@@ -354,9 +354,10 @@ def extract_windows(
 
     v = grid.columns["v_true" if "v_true" in grid.columns else f"v{SOURCES[spec.source]}"]
     v0 = v[origin]
-    ahead, after = np.lib.stride_tricks.sliding_window_view(v, F), origin + 1  # row i: the F speeds from row i on
-    if 4 * len(origin) < len(v):  # few windows (one scenario): copy theirs out rather than reduce every row
-        ahead, after = ahead[after], slice(None)
+    if 4 * len(origin) < len(v) or len(origin) == 0:  # few windows (one scenario): copy theirs out
+        ahead, after = v[origin[:, None] + np.arange(1, F + 1)], slice(None)
+    else:  # reduce every row of a sliding view (row i: the F speeds from row i on), no copy
+        ahead, after = np.lib.stride_tricks.sliding_window_view(v, F), origin + 1
     fastest, slowest = ahead.max(axis=1)[after], ahead.min(axis=1)[after]  # over the horizon
     trips = grid.trips.iloc[seg]
     meta = pd.DataFrame(
