@@ -663,17 +663,7 @@ class KernelState:
         chunks = worker_chunks(self.shape[0], B, workers) if len(self.shape) == 2 else [(0, 1)]
         if len(chunks) == 1:
             return self._rollout(shares, noise, fixed)
-        N = int(np.prod(self.shape))
-        flat = [(lo * B, hi * B) for lo, hi in chunks]
-        per_particle = lambda x, lo, hi: np.ascontiguousarray(x[..., lo:hi]) if x.shape[-1] == N != B else x  # S = N
-        pieces = []
-        for lo, hi in flat:
-            piece = self.copy()
-            piece.take(np.arange(lo, hi))
-            piece.shape = ((hi - lo) // B, B)
-            part_shares = tuple([per_particle(x, lo, hi) for x in agent] for agent in shares)
-            part_noise = [tuple(np.ascontiguousarray(x[:, lo:hi]) for x in agent) for agent in noise]
-            pieces.append((piece, part_shares, part_noise))
+        pieces = [self._part(np.arange(lo * B, hi * B), shares, noise) for lo, hi in chunks]
         with thread_pools().limit(limits=1):
             results = list(_pool(len(pieces)).map(lambda p: p[0]._rollout(p[1], p[2], fixed), pieces))
         self.state = tuple(np.concatenate([p[0].state[i] for p in pieces], -1) for i in range(len(self.state)))
@@ -692,18 +682,7 @@ class KernelState:
         for with_fv in (True, False):
             vehicles = np.flatnonzero(self.present == with_fv)
             flat = (np.arange(P)[:, None] * B + vehicles).reshape(-1)  # their particles, particle-major
-            part = self.copy()
-            part.take(flat)
-            part.shape = self.shape[:-1] + (vehicles.size,)
-            part.present, part.fv_length = self.present[vehicles], self.fv_length[vehicles]
-            if not with_fv:
-                part.fv, part.fv_state = None, tuple(x.copy() for x in part.state)  # as start() has it
-            # a signal projection (F, M, S) is one for all (S = 1), per vehicle (S = B) or per particle (S = N)
-            columns = lambda x: (
-                x if x.shape[-1] == 1 else np.ascontiguousarray(x[..., flat if x.shape[-1] == N else vehicles])
-            )
-            part_shares = tuple([columns(x) for x in agent] for agent in shares)
-            part_noise = [tuple(np.ascontiguousarray(x[:, flat]) for x in agent) for agent in noise[: len(part.agents)]]
+            part, part_shares, part_noise = self._part(flat, shares, noise, vehicles, with_fv)
             part_measured = None
             if measured is not None:
                 z, z_fv, sigma = measured
@@ -719,6 +698,32 @@ class KernelState:
                     whole[..., flat] = x
         self.state, self.fv_state = tuple(state), tuple(fv_state)
         return out, loglik
+
+    def _part(self, flat, shares, noise, vehicles=None, roll_fv=True):
+        """Particles ``flat`` (flat indices, the same particles of each vehicle kept) as a state of their own,
+        with their columns of the signal's projection ``shares`` and of ``noise``: a :meth:`run` of theirs is
+        what the whole state's run gives them. ``vehicles``: the vehicles kept (None: all); ``roll_fv``
+        False: no FV rolled out for them."""
+        N, B = int(np.prod(self.shape)), self.shape[-1]
+        part = self.copy()
+        part.take(flat)
+        if vehicles is not None:
+            part.present, part.fv_length = self.present[vehicles], self.fv_length[vehicles]
+        kept = B if vehicles is None else vehicles.size
+        part.shape = (flat.size // kept, kept) if len(self.shape) == 2 else (kept,)
+        if not roll_fv:
+            part.fv, part.fv_state = None, tuple(x.copy() for x in part.state)  # as start() has it
+
+        def columns(x):  # a signal projection (F, M, S): one for all (S = 1), per vehicle (B) or particle (N)
+            if x.shape[-1] == N != B:
+                return np.ascontiguousarray(x[..., flat])
+            if x.shape[-1] == B != 1 and vehicles is not None:
+                return np.ascontiguousarray(x[..., vehicles])
+            return x
+
+        part_shares = tuple([columns(x) for x in agent] for agent in shares)
+        part_noise = [tuple(np.ascontiguousarray(x[:, flat]) for x in agent) for agent in noise[: len(part.agents)]]
+        return part, part_shares, part_noise
 
     def _rollout(self, shares, noise, fixed):
         """:meth:`run` on this thread: the kernel's :func:`_rollout` over all of this state's particles."""
