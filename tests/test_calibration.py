@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from tlprob import DataError, Forecaster
 from tlprob.cli import main
-from tlprob.inference.calibration import FILE_NAME, FLOORS, LEVELS, Calibration, Recalibrator
+from tlprob.inference.calibration import FILE_NAME, FLOORS, LEVELS, Calibration, Recalibrator, particle_quantiles
 from tlprob.policy import default_models_dir
 
 
@@ -77,6 +77,28 @@ def test_apply_keeps_each_steps_median_and_ranks_and_speeds_nonnegative(scale, s
     assert (np.argsort(d2, 1, kind="stable") == np.argsort(d, 1, kind="stable")).all()  # a monotone map per step
     spread = lambda x: np.subtract(*np.quantile(x, [0.9, 0.1], axis=1))
     np.testing.assert_allclose(spread(d2), scale * spread(d), rtol=1e-4, atol=1e-3)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    shape=st.tuples(st.integers(1, 4), st.integers(1, 60), st.integers(1, 5)),
+    q=st.lists(st.floats(0.0, 1.0), min_size=1, max_size=9),
+    dtype=st.sampled_from([np.float32, np.float64]),
+    ties=st.booleans(),
+    nan=st.booleans(),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_particle_quantiles_are_numpys_bit_for_bit(shape, q, dtype, ties, nan, seed):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(20, 5, shape).astype(dtype)
+    if ties:  # standing vehicles: many particles at one value
+        x = np.round(x / 5) * 5
+    if nan:
+        x[0, rng.integers(shape[1]), 0] = np.nan
+    expected = np.quantile(x, q, axis=1)
+    got = particle_quantiles(x, q)
+    assert got.dtype == expected.dtype and got.shape == expected.shape
+    np.testing.assert_array_equal(got, expected)
 
 
 def test_forecasts_are_calibrated_by_default_and_raw_on_request(corpus, tmp_path):

@@ -13,6 +13,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from tlprob.inference.calibration import particle_quantiles
+
 
 def mae(pred: np.ndarray, truth: np.ndarray, times: np.ndarray | None = None) -> np.ndarray:
     """Mean absolute error over the horizon (eq. 10), per window (B,)."""
@@ -73,7 +75,7 @@ def central_interval_coverage(
     samples: np.ndarray, truth: np.ndarray, levels=(0.5, 0.8, 0.9, 0.95)
 ) -> dict[float, np.ndarray]:
     """Whether the truth lies in each central interval of the particles, per window and step: {level: (B, F) bool}."""
-    bounds = np.quantile(samples, [q for level in levels for q in ((1 - level) / 2, (1 + level) / 2)], axis=1)
+    bounds = particle_quantiles(samples, [q for level in levels for q in ((1 - level) / 2, (1 + level) / 2)])
     return {level: (truth >= bounds[2 * i]) & (truth <= bounds[2 * i + 1]) for i, level in enumerate(levels)}
 
 

@@ -214,7 +214,7 @@ def summarise(forecast, request: ForecastRequest, quantiles=QUANTILES) -> tuple[
     steps = pd.DataFrame({k: np.repeat(v, F) for k, v in ids.items()})
     steps["time"] = np.tile(forecast.times, B)
     for var in ("d", "v"):
-        q = np.quantile(getattr(forecast, var), quantiles, axis=1)  # (Q, B, F)
+        q = forecast.quantiles(quantiles, var)  # (Q, B, F)
         for level, values in zip(quantiles, q):
             steps[f"{var}_q{round(level * 100):02d}"] = values.reshape(-1)
     return vehicles, steps

@@ -37,10 +37,38 @@ SCALES = np.exp(np.linspace(np.log(0.3), np.log(5.0), 57))
 FLOORS = {"d": -np.inf, "v": 0.0}
 
 
+def particle_quantiles(samples: np.ndarray, q, axis: int = 1) -> np.ndarray:
+    """``np.quantile(samples, q, axis=axis)`` (its default, linear interpolation; float64 out, NaN where a
+    slice holds a NaN), bit for bit, from one sort of the particles: numpy selects each quantile's order
+    statistics anew, which for many quantiles of (B, P, F) particles costs several sorts.
+
+    Args:
+        samples: particles, e.g. (B, P, F) with the particles along ``axis``.
+        q: probabilities in [0, 1], a sequence (Q,).
+
+    Returns:
+        (Q, ...) the quantiles, ``samples``' shape without ``axis``.
+    """
+    q = np.atleast_1d(np.asarray(q, float))
+    x = np.moveaxis(np.sort(samples, axis=axis), axis, 0)
+    n = x.shape[0]
+    virtual = (n - 1) * q
+    below, above = np.floor(virtual), np.floor(virtual) + 1
+    below[virtual >= n - 1], above[virtual >= n - 1] = -1, -1
+    below[virtual < 0], above[virtual < 0] = 0, 0
+    gamma = (virtual - below).reshape(q.shape + (1,) * (x.ndim - 1))
+    lo, hi = x[below.astype(np.intp)], x[above.astype(np.intp)]
+    diff = hi - lo
+    out = np.add(lo, diff * gamma)
+    np.subtract(hi, diff * (1 - gamma), out=out, where=gamma >= 0.5, casting="unsafe")
+    last = x[-1]
+    return np.where(np.isnan(last), last, out) if np.issubdtype(x.dtype, np.inexact) else out
+
+
 def quantile_bounds(samples: np.ndarray, levels=LEVELS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Median (B, F) and the central intervals' lower and upper quantiles (L, B, F) of the particles
     (B, P, F), per window: what :meth:`Recalibrator.fit_bounds` is fitted on."""
-    q = np.quantile(samples, [0.5] + [(1 - p) / 2 for p in levels] + [(1 + p) / 2 for p in levels], axis=1)
+    q = particle_quantiles(samples, [0.5] + [(1 - p) / 2 for p in levels] + [(1 + p) / 2 for p in levels])
     n = len(levels)
     return q[0], q[1 : 1 + n], q[1 + n :]
 

@@ -29,6 +29,7 @@ import pandas as pd
 from tlprob import dynamics
 from tlprob.data.io import atomic_write, save_figure
 from tlprob.data.schema import Phase
+from tlprob.inference.calibration import particle_quantiles
 
 #: The file types :meth:`Forecast.save` writes: netCDF and parquet.
 FILE_SUFFIXES = (".nc", ".parquet")
@@ -326,7 +327,7 @@ class Forecast:
 
     def quantiles(self, q, var: str = "d") -> np.ndarray:
         """Quantiles ``(len(q), B, F)`` of ``var`` (``d`` m, ``v`` m/s, ``a`` m/s²) over particles; ``q`` in [0, 1]."""
-        return np.quantile(getattr(self, var), np.atleast_1d(q), axis=1)
+        return particle_quantiles(getattr(self, var), q)
 
     def interval(self, level: float = 0.9, var: str = "d") -> np.ndarray:
         """Central interval (B, F, 2) of ``level`` of ``var`` (``d`` m, ``v`` m/s): the particles'
@@ -355,7 +356,7 @@ class Forecast:
         """Gaussian-kernel bandwidths (B, F): Silverman's rule, floored (stopped vehicles are not delta peaks)."""
         x = getattr(self, var)
         sd = x.std(axis=1)
-        iqr = np.subtract(*np.quantile(x, [0.75, 0.25], axis=1))
+        iqr = np.subtract(*particle_quantiles(x, [0.75, 0.25]))
         h = 0.9 * np.minimum(sd, iqr / 1.34 + 1e-12) * self.n_particles ** (-0.2)
         return np.maximum(np.where(h > 0, h, sd), BANDWIDTH_FLOOR[var])
 
