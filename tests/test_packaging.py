@@ -189,20 +189,31 @@ raise SystemExit(main(["simulate", "--out", {str(tmp_path / "corpus")!r}]))
     assert not (tmp_path / "corpus").exists()
 
 
-def test_the_kernel_says_once_that_it_compiles_and_nothing_when_cached(tmp_path):
-    """On an empty numba cache (``NUMBA_CACHE_DIR``) the first kernel compiled logs the notice, once; the
-    next process, on the cache it left, says nothing."""
-    from tlprob.inference.fast import COMPILING
-
-    code = """
+ROLLOUT_KERNEL = """
 import numpy as np
 from tlprob.inference import fast
 z = lambda: np.zeros(4, np.float32)
 for _ in range(2):
     fast._advance(z(), z(), z(), np.float32(0.2), np.float32(20.0), z())
 """
+TRACKING_KERNEL = """
+from tlprob.tracking.models import censored_pseudo_measurement
+for _ in range(2):
+    censored_pseudo_measurement(0.2, 0.01, 0.005, 0.1)
+"""
+
+
+@pytest.mark.parametrize(
+    "code, notice",
+    [(ROLLOUT_KERNEL, "tlprob.inference.fast"), (TRACKING_KERNEL, "tlprob.tracking.models")],
+    ids=["rollout", "tracking"],
+)
+def test_the_kernel_says_once_that_it_compiles_and_nothing_when_cached(tmp_path, code, notice):
+    """On an empty numba cache (``NUMBA_CACHE_DIR``) the first kernel compiled logs the notice, once; the
+    next process, on the cache it left, says nothing."""
+    compiling = importlib.import_module(notice).COMPILING
     env = {"NUMBA_CACHE_DIR": str(tmp_path / "numba")}
     cold = python(code, tmp_path, env)
-    assert cold.returncode == 0 and cold.stderr == COMPILING + "\n", cold.stderr
+    assert cold.returncode == 0 and cold.stderr == compiling + "\n", cold.stderr
     warm = python(code, tmp_path, env)
     assert warm.returncode == 0 and warm.stderr == "", warm.stderr

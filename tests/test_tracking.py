@@ -66,7 +66,7 @@ def test_censored_update_matches_numerical_posterior(mean, var, sigma):
     Z = np.trapezoid(post, v)
     m1 = np.trapezoid(v * post, v) / Z
     m2 = np.trapezoid(v * v * post, v) / Z
-    z, R, informative = censored_pseudo_measurement(np.array(mean), np.array(var), c, sigma)
+    z, R, informative = censored_pseudo_measurement(mean, var, c, sigma)
     if informative:  # a Kalman update with (z, R) reproduces the exact posterior moments
         k = var / (var + R)
         assert mean + k * (z - mean) == pytest.approx(m1, abs=1e-6 + 1e-4 * np.sqrt(var))

@@ -24,9 +24,9 @@ from concurrent.futures import ThreadPoolExecutor
 import numba
 import numpy as np
 import torch
-from numba.core import event as numba_event
 from threadpoolctl import ThreadpoolController
 
+from tlprob.compiled import announce_compilation
 from tlprob.data.schema import NOMINAL_VEHICLE_LENGTH
 from tlprob.dynamics import advance_nb, behind_line_nb, stop_line_need_nb
 from tlprob.inference.model import (
@@ -82,36 +82,20 @@ log = logging.getLogger(__name__)
 COMPILING = "compiling the rollout kernel (first use only, up to a minute; cached afterwards)"
 
 
-class _CompileNotice(numba_event.Listener):
-    """Logs :data:`COMPILING` once per process, when numba starts compiling a kernel of this module.
-
-    numba compiles only where its cache has no entry (``cache=True``: ``__pycache__`` beside this file,
-    or ``NUMBA_CACHE_DIR``) for the kernel, its argument types and this CPU: a warm cache loads in
-    milliseconds and says nothing.
-    """
-
-    said = False
-
-    def on_start(self, event) -> None:
-        function = getattr(event.data.get("dispatcher"), "py_func", None)
-        if not self.said and getattr(function, "__module__", None) == __name__:
-            self.said = True
-            log.warning(COMPILING)
-
-    def on_end(self, event) -> None:
-        pass
-
-
-numba_event.register("numba:compile", _CompileNotice())
+announce_compilation((__name__,), COMPILING, log)
 
 
 def compile_ahead() -> None:
     """Compile the kernels into numba's cache now (``make install`` does), by forecasting one vehicle
-    with and without a front vehicle through each head, so that no later forecast waits for them."""
+    with and without a front vehicle through each head, and tracking one, so that no later forecast or
+    tracking waits for them."""
     from tlprob.inference.forecaster import Forecaster
     from tlprob.inference.request import ForecastRequest
+    from tlprob.tracking import TrackerParams
+    from tlprob.tracking.batch import run_tracks
 
     d, v = 45.0 + 3.0 * np.arange(9, -1, -1), np.full(10, 15.0)
+    run_tracks(TrackerParams().ego(), [0.2 * np.arange(10)], [np.column_stack([d, v, np.zeros(10)])])
     signal = {"tl_phase": np.zeros((1, 25), np.int64), "tl_elapsed": 20.0 + 0.2 * np.arange(25)[None]}
     forecaster = Forecaster()
     for fv in (None, (d + 30.0, v)):

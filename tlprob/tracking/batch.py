@@ -1,131 +1,185 @@
 """The same filter and smoother as :func:`tlprob.tracking.kalman.run_track`, for many tracks at once.
 
 filterpy steps one track at a time (~90 µs a step here); the corpus has millions of steps. This
-module runs the identical equations on a batch of tracks padded to a common length, one
-vectorised numpy step per time index, and is tested against the filterpy reference to 1e-9.
-Tracks are grouped by length so padding costs little.
+module runs the identical equations compiled (numba), track by track over a batch padded to a common
+length, with each step's transition computed once per distinct step length, and is tested against the
+filterpy reference to 1e-9. Tracks are grouped by length so padding costs little.
 """
 
 from __future__ import annotations
 
+import numba
 import numpy as np
-from scipy.special import log_ndtr
 
 from tlprob.tracking.kalman import TrackResult, check_measurements, project
-from tlprob.tracking.models import StateSpace, censored_pseudo_measurement
+from tlprob.tracking.models import StateSpace, censored_pseudo_measurement, initial_state, log_ndtr
 
 
 def _transitions(model: StateSpace, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``F, Q`` (B, dim, dim) for a vector of step lengths (cached per distinct step)."""
+    """``F, Q`` (..., dim, dim) for an array of step lengths (one :meth:`StateSpace.transition` per distinct
+    step, rounded to 1 µs; identity and zero for a step of 0)."""
     uniq, inverse = np.unique(np.round(dt, 6), return_inverse=True)
     m = model.dim
     mats = [model.transition(u) if u > 0 else (np.eye(m), np.zeros((m, m))) for u in uniq]
-    F = np.stack([m[0] for m in mats])[inverse]
-    Q = np.stack([m[1] for m in mats])[inverse]
+    F = np.stack([m[0] for m in mats])[inverse.reshape(dt.shape)]
+    Q = np.stack([m[1] for m in mats])[inverse.reshape(dt.shape)]
     return F, Q
 
 
 def _filter_batch(model: StateSpace, t: np.ndarray, z: np.ndarray, valid: np.ndarray):
-    """Forward pass over B padded tracks: t (B, L), z (B, L, 3), valid (B, L) (left-aligned)."""
-    B, L = valid.shape
-    m, H = model.dim, model.H
-    eye = np.eye(m)
-    xs, Ps = np.zeros((B, L, m)), np.zeros((B, L, m, m))
-    Fs, Qs = np.tile(eye, (B, L, 1, 1)), np.zeros((B, L, m, m))
-    rejected = np.zeros((B, L, 3), dtype=bool)
-    start = np.zeros((B, L), dtype=bool)
-    loglik = np.zeros(B)
-    x, P = _initial(model, z[:, 0])
-    start[:, 0] = True
-    streak = np.zeros((B, 3), dtype=int)
-    still = np.zeros(B, dtype=int)  # censored speed readings in a row
-    sig2 = np.asarray(model.sigmas, float) ** 2
-    for k in range(L):
-        if k > 0:
-            act = valid[:, k]
-            dt = np.where(act, t[:, k] - t[:, k - 1], 0.0)
-            F, Q = _transitions(model, dt)
-            Fs[:, k], Qs[:, k] = F, Q
-            x = np.where(act[:, None], np.einsum("bij,bj->bi", F, x), x)  # x = Fx
-            P = np.where(act[:, None, None], F @ P @ F.transpose(0, 2, 1) + Q, P)  # P = FPF' + Q
-            for j in range(3):
-                if not np.isfinite(sig2[j]):
-                    continue
-                zj = z[:, k, j]
-                has = act & np.isfinite(zj)
-                if not has.any():
-                    continue
-                r = np.full(B, sig2[j])
-                value = np.where(has, zj, 0.0)
-                use = has.copy()
-                if j == 1 and model.censor is not None:
-                    cens = has & (zj <= model.censor)
-                    still = np.where(has, np.where(cens, still + 1, 0), still)
-                    if cens.any():
-                        zc, rc, informative = censored_pseudo_measurement(
-                            x[:, 1], P[:, 1, 1], model.censor, model.sigmas[1]
-                        )
-                        loglik += np.where(
-                            cens, log_ndtr((model.censor - x[:, 1]) / np.sqrt(P[:, 1, 1] + sig2[1])), 0.0
-                        )
-                        rest = cens & (still > model.standstill_after)  # at rest: a zero-velocity update
-                        value = np.where(rest, 0.0, np.where(cens, zc, value))
-                        r = np.where(rest, sig2[1], np.where(cens, np.where(informative, rc, 1.0), r))
-                        use = np.where(rest, True, np.where(cens, informative, use))
-                    plain = has & ~cens
-                else:
-                    plain = has
-                h = H[j]
-                y = value - x @ h  # y = z - Hx
-                PH = P @ h  # PH' (B, m)
-                S = PH @ h + r  # S = HPH' + R
-                outlier = plain & (y * y > model.gate**2 * S) & ((streak[:, j] == 0) if j > 0 else True)
-                rejected[:, k, j] = outlier
-                streak[:, j] = np.where(
-                    has & ~cens if j == 1 and model.censor is not None else has,
-                    np.where(outlier, streak[:, j] + 1, 0),
-                    streak[:, j],
-                )
-                use &= ~outlier
-                loglik += np.where(plain & use, -0.5 * (np.log(2 * np.pi * S) + y * y / S), 0.0)
-                K = PH / S[:, None]  # K = PH'/S
-                x = np.where(use[:, None], x + K * y[:, None], x)
-                IKH = eye - K[:, :, None] * h[None, None, :]  # I - KH
-                P_new = (
-                    IKH @ P @ IKH.transpose(0, 2, 1) + r[:, None, None] * K[:, :, None] * K[:, None, :]
-                )  # Joseph form
-                P = np.where(use[:, None, None], P_new, P)
-            restart = act & (streak[:, 0] >= model.reinit_after)
-            if restart.any():
-                x0, P0 = _initial(model, z[:, k])
-                x = np.where(restart[:, None], x0, x)
-                P = np.where(restart[:, None, None], P0, P)
-                start[:, k] = restart
-                streak[restart], still[restart] = 0, 0
-        xs[:, k], Ps[:, k] = x, P
+    """Forward pass over B padded tracks: t (B, L), z (B, L, 3), valid (B, L) (left-aligned). Returns the
+    filtered means (B, L, dim) and covariances (B, L, dim, dim), the steps' ``F, Q`` (B, L, dim, dim),
+    the rejected components (B, L, 3), the (re)starts (B, L) and each track's log-likelihood (B,)."""
+    dt = np.zeros(valid.shape)
+    dt[:, 1:] = np.where(valid[:, 1:], t[:, 1:] - t[:, :-1], 0.0)
+    Fs, Qs = _transitions(model, dt)
+    censor = -np.inf if model.censor is None else float(model.censor)
+    xs, Ps, rejected, start, loglik = _filter_kernel(
+        Fs,
+        Qs,
+        np.ascontiguousarray(z, float),
+        valid,
+        np.ascontiguousarray(model.H),
+        np.asarray(model.sigmas, float),
+        float(model.gate),
+        int(model.reinit_after),
+        model.censor is not None,
+        censor,
+        int(model.standstill_after),
+        float(model.init_accel_sigma),
+        float(model.bias_sigma),
+    )
     return xs, Ps, Fs, Qs, rejected, start, loglik
 
 
-def _initial(model: StateSpace, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    x, P = zip(*(model.initial(row) for row in z))
-    return np.stack(x), np.stack(P)
+@numba.njit(cache=True)
+def _sandwich(A, P, plus, AP, out):
+    """``out = A P A' + plus`` of small square matrices (``AP`` scratch), summed in a fixed order."""
+    m = A.shape[0]
+    for i in range(m):
+        for j in range(m):
+            acc = 0.0
+            for n in range(m):
+                acc += A[i, n] * P[n, j]
+            AP[i, j] = acc
+    for i in range(m):
+        for j in range(m):
+            acc = plus[i, j]
+            for n in range(m):
+                acc += AP[i, n] * A[j, n]
+            out[i, j] = acc
 
 
-def _smooth_batch(model: StateSpace, xs, Ps, Fs, Qs, valid, start):
-    """Backward RTS pass (filterpy's rts_smoother, stretch by stretch between restarts)."""
-    B, L = valid.shape
-    eye = np.eye(model.dim)
+@numba.njit(cache=True)
+def _filter_kernel(
+    Fs, Qs, z, valid, H, sigmas, gate, reinit_after, censors, censor, standstill_after, init_accel_sigma, bias_sigma
+):
+    """:func:`tlprob.tracking.kalman.run_track`'s filter (predict, then each measured component in turn:
+    censored speeds, the outlier gate and its streaks, Joseph-form updates, restarts), track by track."""
+    B, L, m = Fs.shape[0], Fs.shape[1], Fs.shape[2]
+    xs, Ps = np.zeros((B, L, m)), np.zeros((B, L, m, m))
+    rejected = np.zeros((B, L, 3), dtype=np.bool_)
+    start = np.zeros((B, L), dtype=np.bool_)
+    loglik = np.zeros(B)
+    sig2 = sigmas**2
+    x, x_prev, K, PH = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    P, P_prev, IKH, rKK, AP = np.empty((m, m)), np.empty((m, m)), np.empty((m, m)), np.empty((m, m)), np.empty((m, m))
+    for b in range(B):
+        x[:], P[:] = initial_state(z[b, 0], sigmas, init_accel_sigma, bias_sigma)
+        start[b, 0] = True
+        streak = np.zeros(3, dtype=np.int64)
+        still = 0  # censored speed readings in a row
+        for k in range(L):
+            if k > 0 and valid[b, k]:
+                F = Fs[b, k]
+                x_prev[:], P_prev[:] = x, P
+                for i in range(m):  # x = Fx
+                    acc = 0.0
+                    for j in range(m):
+                        acc += F[i, j] * x_prev[j]
+                    x[i] = acc
+                _sandwich(F, P_prev, Qs[b, k], AP, P)  # P = FPF' + Q
+                for c in range(3):
+                    zc = z[b, k, c]
+                    if not (np.isfinite(sig2[c]) and np.isfinite(zc)):
+                        continue
+                    r, value, use, plain, cens = sig2[c], zc, True, True, False
+                    if c == 1 and censors:
+                        cens = zc <= censor
+                        still = still + 1 if cens else 0
+                        if cens:
+                            loglik[b] += log_ndtr((censor - x[1]) / np.sqrt(P[1, 1] + sig2[1]))
+                            plain = False
+                            if still > standstill_after:  # at rest: a zero-velocity update
+                                value, r = 0.0, sig2[1]
+                            else:
+                                value, r, use = censored_pseudo_measurement(x[1], P[1, 1], censor, sigmas[1])
+                                if not use:
+                                    r = 1.0
+                    h = H[c]
+                    y, S = value, r  # y = z - Hx, S = HPH' + R
+                    for i in range(m):
+                        y -= h[i] * x[i]
+                        acc = 0.0
+                        for j in range(m):
+                            acc += P[i, j] * h[j]
+                        PH[i] = acc
+                    for i in range(m):
+                        S += PH[i] * h[i]
+                    outlier = plain and y * y > gate**2 * S and (c == 0 or streak[c] == 0)
+                    rejected[b, k, c] = outlier
+                    if not cens:
+                        streak[c] = streak[c] + 1 if outlier else 0
+                    if outlier or not use:
+                        continue
+                    if plain:
+                        loglik[b] += -0.5 * (np.log(2 * np.pi * S) + y * y / S)
+                    for i in range(m):  # K = PH'/S, x = x + Ky
+                        K[i] = PH[i] / S
+                        x[i] += K[i] * y
+                    for i in range(m):
+                        for j in range(m):
+                            IKH[i, j] = (1.0 if i == j else 0.0) - K[i] * h[j]
+                            rKK[i, j] = r * K[i] * K[j]
+                    P_prev[:] = P
+                    _sandwich(IKH, P_prev, rKK, AP, P)  # P = (I - KH) P (I - KH)' + r KK' (Joseph form)
+                if streak[0] >= reinit_after:
+                    x[:], P[:] = initial_state(z[b, k], sigmas, init_accel_sigma, bias_sigma)
+                    start[b, k] = True
+                    streak[:] = 0
+                    still = 0
+            xs[b, k], Ps[b, k] = x, P
+    return xs, Ps, rejected, start, loglik
+
+
+@numba.njit(cache=True)
+def _smooth_batch(xs, Ps, Fs, Qs, valid, start):
+    """Backward RTS pass over the filtered means ``xs`` (B, L, m) and covariances ``Ps`` of
+    :func:`_filter_batch` (filterpy's rts_smoother, stretch by stretch between restarts), track by track."""
+    B, L, m = xs.shape
     x_s, P_s = xs.copy(), Ps.copy()
-    for k in range(L - 2, -1, -1):
-        link = valid[:, k + 1] & ~start[:, k + 1]
-        if not link.any():
-            continue
-        F, Q = Fs[:, k + 1], Qs[:, k + 1]
-        Pp = F @ Ps[:, k] @ F.transpose(0, 2, 1) + Q  # Pp = FPF' + Q
-        G = Ps[:, k] @ F.transpose(0, 2, 1) @ np.linalg.inv(np.where(link[:, None, None], Pp, eye))
-        dx = x_s[:, k + 1] - np.einsum("bij,bj->bi", F, xs[:, k])
-        x_s[:, k] = np.where(link[:, None], xs[:, k] + np.einsum("bij,bj->bi", G, dx), xs[:, k])
-        P_s[:, k] = np.where(link[:, None, None], Ps[:, k] + G @ (P_s[:, k + 1] - Pp) @ G.transpose(0, 2, 1), Ps[:, k])
+    Pp, AP, G, GD, D = np.empty((m, m)), np.empty((m, m)), np.empty((m, m)), np.empty((m, m)), np.empty((m, m))
+    dx = np.empty(m)
+    for b in range(B):
+        for k in range(L - 2, -1, -1):
+            if not valid[b, k + 1] or start[b, k + 1]:
+                continue
+            F, P = Fs[b, k + 1], Ps[b, k]
+            _sandwich(F, P, Qs[b, k + 1], AP, Pp)  # Pp = FPF' + Q
+            G[:] = (np.linalg.solve(Pp, F @ P)).T  # G = P F' Pp^-1 (Pp symmetric)
+            for i in range(m):  # dx = x_s[k+1] - F x[k]
+                acc = 0.0
+                for j in range(m):
+                    acc += F[i, j] * xs[b, k, j]
+                dx[i] = x_s[b, k + 1, i] - acc
+            for i in range(m):
+                acc = 0.0
+                for j in range(m):
+                    acc += G[i, j] * dx[j]
+                x_s[b, k, i] = xs[b, k, i] + acc
+            D[:] = P_s[b, k + 1] - Pp
+            _sandwich(G, D, P, AP, GD)  # P_s = P + G (P_s[k+1] - Pp) G'
+            P_s[b, k] = GD
     return x_s, P_s
 
 
@@ -162,7 +216,7 @@ def run_tracks(
             t[b, :n], zz[b, :n], valid[b, :n] = times[i], z[i], True
         xs, Ps, Fs, Qs, rej, start, ll = _filter_batch(model, t, zz, valid)
         if smooth:
-            x_s, P_s = _smooth_batch(model, xs, Ps, Fs, Qs, valid, start)
+            x_s, P_s = _smooth_batch(xs, Ps, Fs, Qs, valid, start)
         else:
             x_s, P_s = xs, Ps
         for b, i in enumerate(idx):

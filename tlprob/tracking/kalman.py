@@ -20,10 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
-from scipy.special import log_ndtr
 
 from tlprob.errors import DataError
-from tlprob.tracking.models import StateSpace, TrackerParams, censored_pseudo_measurement
+from tlprob.tracking.models import StateSpace, TrackerParams, censored_pseudo_measurement, log_ndtr
 
 
 @dataclass

@@ -35,12 +35,26 @@ update. Under ``max(0, v + e)`` noise a moving vehicle almost never reads that m
 
 from __future__ import annotations
 
+import logging
+import math
 from dataclasses import asdict, dataclass, fields
 from functools import lru_cache
 
+import numba
 import numpy as np
 from scipy.linalg import expm
-from scipy.special import log_ndtr
+
+from tlprob.compiled import announce_compilation
+
+SQRT1_2 = math.sqrt(0.5)
+LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
+
+log = logging.getLogger(__name__)
+
+#: What the first compilation of the tracking kernels (here and in :mod:`tlprob.tracking.batch`) in a
+#: process logs (warning level, so that it shows by default).
+COMPILING = "compiling the tracking kernels (first use only, about 15 s; cached afterwards)"
+announce_compilation((__name__, "tlprob.tracking.batch"), COMPILING, log)
 
 
 @dataclass(frozen=True)
@@ -193,22 +207,35 @@ class StateSpace:
 
     def initial(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """State mean (dim,) and covariance (dim, dim) of a new track from a measurement ``z`` (3,) (NaN:
-        missing). With the bias, a measured position ``z_p`` gives ``p = z_p - b`` with ``b`` at its
-        stationary prior: ``var p = sigma_p² + bias_sigma²``, ``cov(p, b) = -bias_sigma²``."""
-        x = np.where(np.isfinite(z), z, 0.0)
-        var = np.array([self.sigmas[0] ** 2, self.sigmas[1] ** 2, self.init_accel_sigma**2])
-        if np.isfinite(self.sigmas[2]) and np.isfinite(z[2]):
-            var[2] = self.sigmas[2] ** 2
-        if not np.isfinite(z[1]):
-            var[1] = 10.0**2
-        if self.dim == 3:
-            return x, np.diag(var)
-        b2 = self.bias_sigma**2
-        P = np.diag(np.r_[var, b2])
+        missing): :func:`initial_state`."""
+        sigmas = np.asarray(self.sigmas, float)
+        return initial_state(np.asarray(z, float), sigmas, self.init_accel_sigma, self.bias_sigma)
+
+
+@numba.njit(cache=True)
+def initial_state(z: np.ndarray, sigmas: np.ndarray, init_accel_sigma: float, bias_sigma: float):
+    """State mean (dim,) and covariance (dim, dim) of a new track from a measurement ``z`` (3,) (NaN:
+    missing) of a :class:`StateSpace` with measurement stds ``sigmas`` (3,): the measured components,
+    0 elsewhere; variances from the sensors (10² (m/s)² for an unmeasured speed, ``init_accel_sigma²``
+    for an unmeasured acceleration). With a bias (``bias_sigma > 0``, dim 4), a measured position
+    ``z_p`` gives ``p = z_p - b`` with ``b`` at its stationary prior: ``var p = sigma_p² + bias_sigma²``,
+    ``cov(p, b) = -bias_sigma²``."""
+    dim = 4 if bias_sigma > 0 else 3
+    x, P = np.zeros(dim), np.zeros((dim, dim))
+    for i in range(3):
+        x[i] = z[i] if np.isfinite(z[i]) else 0.0
+    P[0, 0], P[1, 1], P[2, 2] = sigmas[0] ** 2, sigmas[1] ** 2, init_accel_sigma**2
+    if np.isfinite(sigmas[2]) and np.isfinite(z[2]):
+        P[2, 2] = sigmas[2] ** 2
+    if not np.isfinite(z[1]):
+        P[1, 1] = 10.0**2
+    if dim == 4:
+        b2 = bias_sigma**2
+        P[3, 3] = b2
         if np.isfinite(z[0]):
             P[0, 0] += b2
             P[0, 3] = P[3, 0] = -b2
-        return np.r_[x, 0.0], P
+    return x, P
 
 
 @lru_cache(maxsize=2)
@@ -281,9 +308,22 @@ def _singer_closed_form(h, s, tau, sigma, rate_noise):
     return F, Q
 
 
-def censored_pseudo_measurement(
-    mean: np.ndarray, var: np.ndarray, threshold: float, sigma: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+@numba.njit(cache=True)
+def log_ndtr(x: float) -> float:
+    """``log Φ(x)``, the log of the standard normal CDF, accurate in both tails (scipy's
+    ``special.log_ndtr``, to a few ulps): ``log1p(-erfc(x/√2)/2)`` from -1 up, ``log(erfc(-x/√2)/2)``
+    below, and below -37, where ``erfc`` underflows, the asymptotic series of Mills' ratio."""
+    if x >= -1.0:
+        return math.log1p(-0.5 * math.erfc(x * SQRT1_2))
+    if x > -37.0:
+        return math.log(0.5 * math.erfc(-x * SQRT1_2))
+    u = 1.0 / (x * x)  # Φ(x) = φ(x) / -x · (1 - u + 3u² - 15u³ + 105u⁴ - 945u⁵ ...)
+    series = 1.0 - u * (1.0 - u * (3.0 - u * (15.0 - u * (105.0 - u * 945.0))))
+    return -0.5 * x * x - math.log(-x) - LOG_SQRT_2PI + math.log(series)
+
+
+@numba.njit(cache=True)
+def censored_pseudo_measurement(mean: float, var: float, threshold: float, sigma: float) -> tuple[float, float, bool]:
     """Equivalent Gaussian measurement of a censored reading ``v + e <= threshold``.
 
     Moment matching of the posterior ``N(v; mean, var) · Φ((threshold - v) / sigma)`` (the probit
@@ -291,23 +331,22 @@ def censored_pseudo_measurement(
     produce the same posterior mean and variance of ``v``.
 
     Args:
-        mean, var: prior mean (m/s) and variance ((m/s)²) of the speed, any shape.
+        mean, var: prior mean (m/s) and variance ((m/s)²) of the speed.
         threshold: censoring threshold, m/s.
         sigma: speed measurement std, m/s.
 
     Returns:
-        ``(z, R, informative)``: pseudo-measurement and its variance, and whether it carries
-        information (``False`` where the reading is no surprise and the update is skipped).
+        ``(z, R, informative)``: pseudo-measurement and its variance (``inf`` where not informative),
+        and whether it carries information (``False`` where the reading is no surprise and the update
+        is skipped).
     """
-    mean, var = np.asarray(mean, float), np.asarray(var, float)
-    scale = np.sqrt(var + sigma**2)
+    scale = math.sqrt(var + sigma**2)
     alpha = (threshold - mean) / scale
-    lam = np.exp(-0.5 * alpha**2 - 0.5 * np.log(2 * np.pi) - log_ndtr(alpha))  # φ(α) / Φ(α)
+    lam = math.exp(-0.5 * alpha**2 - LOG_SQRT_2PI - log_ndtr(alpha))  # φ(α) / Φ(α)
     post_mean = mean - var * lam / scale
-    post_var = var - var**2 / scale**2 * lam * (alpha + lam)
-    post_var = np.maximum(post_var, 1e-12)
+    post_var = max(var - var**2 / scale**2 * lam * (alpha + lam), 1e-12)
     gain = 1.0 / post_var - 1.0 / var
-    informative = gain > 1e-9
-    R_finite = 1.0 / np.where(informative, gain, 1.0)
-    z = np.where(informative, R_finite * (post_mean / post_var - mean / var), 0.0)
-    return z, np.where(informative, R_finite, np.inf), informative
+    if gain > 1e-9:
+        R = 1.0 / gain
+        return R * (post_mean / post_var - mean / var), R, True
+    return 0.0, math.inf, False
