@@ -1,18 +1,19 @@
 """A slowly varying GPS bias: tracker consistency and forecast coverage, with and without its state.
 
-Run: ``.venv/bin/python benchmarks/bench_gps_bias.py`` (or ``make bench``; about 15 min on 2 cores,
-most of it the noise fit); writes ``benchmarks/results/gps_bias.json``.
+Run: ``.venv/bin/python benchmarks/bench_gps_bias.py`` (or ``make bench``; a few minutes on 2 cores);
+writes ``benchmarks/results/gps_bias.json``.
 
-The embedded corpus's truth is measured again with its own sensor noise plus a GPS position bias,
-a Gauss-Markov process of sigma 1.2 m and tau 20 s per trip (``SensorNoise.d_bias_sigma``, seeded).
-The tracker with the default parameters (no bias state) is compared with the one that
-``estimate_params`` fits on 100 training trips of that corpus (with the bias state), on its test split:
+The embedded corpus's truth is measured again with its own sensor noise but a larger GPS position bias,
+a Gauss-Markov process of sigma 1.2 m and tau 20 s per trip (``SensorNoise.d_bias_sigma``, seeded; the
+embedded corpus's own is 0.5 m). Three trackers are compared on its test split: one without the bias
+state, the default (a bias state fitted to the embedded corpus's sensors), and the one that
+``estimate_params`` fits on 100 training trips of the biased corpus:
 
 * NEES of the online filter's [d, v] and [d, v, a], one random step per trip, against the 95 % band
   (``tlprob.tracking.assess.nees_test``), and RMSE against the truth;
 * coverage of the raw (not recalibrated) 90 % intervals of ``mdn_All``'s particle forecasts at 5 s,
   pooled over the 5 s scenarios, from requests tracked with each parameter set; beside it the same on
-  the embedded corpus itself (no bias, default tracker).
+  the embedded corpus itself (its own sensors, default tracker).
 """
 
 from __future__ import annotations
@@ -62,6 +63,11 @@ def coverage_at_5s(corpus, tracker: TrackerParams, forecaster: Forecaster) -> di
     }
 
 
+def noise_sigma(corpus) -> float:
+    """The GPS bias sigma (m) of the corpus's own sensors."""
+    return float(SensorNoise.from_dict(corpus.meta["spec"]["noise"]).d_bias_sigma)
+
+
 def main() -> None:
     corpus = default_corpus()
     noise = SensorNoise.from_dict(corpus.meta["spec"]["noise"] | BIAS)
@@ -74,8 +80,20 @@ def main() -> None:
     print(f"fitted in {fit_s:.0f} s: {fitted}")
     test = tr[split == "test"].reset_index(drop=True)
     forecaster = Forecaster()
-    result = {"bias": BIAS, "fit_trips": 100, "fit_seconds": fit_s, "fitted_params": fitted.to_dict(), "trackers": {}}
-    for name, params in (("default (no bias state)", TrackerParams()), ("fitted (bias state)", fitted)):
+    result = {
+        "bias": BIAS,
+        "default_params": TrackerParams().to_dict(),
+        "fit_trips": 100,
+        "fit_seconds": fit_s,
+        "fitted_params": fitted.to_dict(),
+        "trackers": {},
+    }
+    trackers = {
+        "no bias state": TrackerParams(gps_bias_sigma=0.0),
+        "default (bias state)": TrackerParams(),
+        "fitted (bias state)": fitted,
+    }
+    for name, params in trackers.items():
         tracked, _ = track_corpus(test, params, progress=False)
         nees = nees_test(tracked)
         result["trackers"][name] = {
@@ -84,10 +102,11 @@ def main() -> None:
             "coverage_90_at_5s": coverage_at_5s(biased, params, forecaster),
         }
         print(name, nees.round(3).to_string(), result["trackers"][name]["coverage_90_at_5s"], sep="\n")
-    result["embedded corpus (no bias), default tracker"] = {
-        "coverage_90_at_5s": coverage_at_5s(corpus, TrackerParams(), forecaster)
+    result["embedded corpus, default tracker"] = {
+        "gps_bias_sigma": noise_sigma(corpus),
+        "coverage_90_at_5s": coverage_at_5s(corpus, TrackerParams(), forecaster),
     }
-    print(result["embedded corpus (no bias), default tracker"])
+    print(result["embedded corpus, default tracker"])
     out = Path(__file__).parent / "results" / "gps_bias.json"
     result["shipped"] = shipped_fingerprints()
     out.write_text(json.dumps(result, indent=2))

@@ -9,7 +9,7 @@ train split (how the shipped defaults were made).
   filter (online) and the RTS smoother (offline).
 * NEES of the online filter, one sample per trip (see ``tlprob.tracking.assess.nees_test``).
 * Throughput of offline filtering + smoothing, ego and lead, in vehicle-steps per second: the
-  vectorised engine and the filterpy reference it is tested against, measured in one run.
+  compiled batch engine and the filterpy reference it is tested against, measured in one run.
 """
 
 from __future__ import annotations
@@ -93,7 +93,7 @@ def main() -> None:
         "nees": consistency.round(4).to_dict(orient="index"),
         "report": str(report),
         "throughput": {
-            "vectorised_steps_per_s": round(samples / batch_s),
+            "batch_steps_per_s": round(samples / batch_s),
             "filterpy_steps_per_s": round(ref_rows / ref_s),
             "speed_ratio": round((samples / batch_s) / (ref_rows / ref_s), 1),
         },
