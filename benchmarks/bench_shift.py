@@ -1,10 +1,10 @@
 """The shipped models at an intersection of other settings: the out-of-distribution score, and calibration.
 
 Run: ``.venv/bin/python benchmarks/bench_shift.py`` (or ``make bench``); writes
-``benchmarks/results/shift.json``. It simulates the shifted corpus into ``runs/shifted`` once: a
-faster road with longer signals than the training corpus's (speed limit 70 km/h against 56 km/h,
-cycles of 130-160 s against 90-110 s, yellows of 4.5-5 s against 3-4 s), ``--runs`` runs of
-their own seed.
+``benchmarks/results/shift.json``. It simulates the shifted corpus into ``runs/shifted`` once: ``--runs``
+runs of their own seed at four sites of the family's fast, long-signal corner (:func:`shifted_spec`:
+every site at 70 km/h, the family's fastest limit, cycles of 130-160 s and yellows timed for the
+85th-percentile speed), where the embedded corpus has few windows.
 
 1. **Out-of-distribution score.** On causal 5 s windows of the embedded corpus's test split (the
    training distribution) and of the shifted corpus: the distribution of :attr:`Forecast.ood_score`,
@@ -31,7 +31,7 @@ from bench_calibration import _scores, submit_chunks
 from scipy.stats import spearmanr
 
 from tlprob import Forecaster, default_corpus, load_corpus, shipped_fingerprints
-from tlprob.data import default_windows
+from tlprob.data import SPLIT_SEED, assign_splits, default_windows
 from tlprob.distributed import runner
 from tlprob.evaluation import (
     LEVELS,
@@ -97,9 +97,15 @@ def main() -> None:
 
             generate_corpus(shifted_spec(args.runs, args.seed), r).save(path)
         shifted = load_corpus(path)
+        split = shifted.tracks["trip_id"].map(assign_splits(shifted.tracks, seed=SPLIT_SEED))
         result = {
             "corpus": args.corpus,
             "spec": shifted.meta["spec"],
+            "sites": shifted.meta["sites"],
+            "splits": {  # what the recalibration is fitted on (train) and scored on (test)
+                name: {"runs": int(rows["run_id"].nunique()), "mean_speed": float(rows["v"].mean())}
+                for name, rows in shifted.tracks.groupby(split.to_numpy())
+            },
             "windows_per_scenario": args.windows,
             "particles": args.particles,
             "ood_threshold": OOD_THRESHOLD,
