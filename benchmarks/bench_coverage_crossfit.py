@@ -12,7 +12,7 @@ fold is the same. (The coverage pooled over all folds is close to nominal by con
 window is scored against margins from the others -- so it is reported but proves little.)
 
 Run: ``.venv/bin/python benchmarks/bench_coverage_crossfit.py [--corpus runs/calibration]``
-(``make runs/calibration/meta.json`` simulates the corpus; about 10 min on 2 cores). Writes
+(``make runs/calibration/meta.json`` simulates the corpus; about 4 min on 2 cores). Writes
 ``benchmarks/results/coverage_crossfit.json``.
 """
 
