@@ -63,14 +63,10 @@ def coverage_at_5s(corpus, tracker: TrackerParams, forecaster: Forecaster) -> di
     }
 
 
-def noise_sigma(corpus) -> float:
-    """The GPS bias sigma (m) of the corpus's own sensors."""
-    return float(SensorNoise.from_dict(corpus.meta["spec"]["noise"]).d_bias_sigma)
-
-
 def main() -> None:
     corpus = default_corpus()
-    noise = SensorNoise.from_dict(corpus.meta["spec"]["noise"] | BIAS)
+    own = SensorNoise.from_dict(corpus.meta["spec"]["noise"])  # the embedded corpus's sensors
+    noise = replace(own, **BIAS)
     biased = replace(corpus, tracks=add_sensor_noise(corpus.tracks, noise, np.random.default_rng(7)))
     tr = biased.tracks
     split = tr["trip_id"].map(assign_splits(tr, seed=SPLIT_SEED)).to_numpy()
@@ -103,7 +99,7 @@ def main() -> None:
         }
         print(name, nees.round(3).to_string(), result["trackers"][name]["coverage_90_at_5s"], sep="\n")
     result["embedded corpus, default tracker"] = {
-        "gps_bias_sigma": noise_sigma(corpus),
+        "gps_bias_sigma": own.d_bias_sigma,
         "coverage_90_at_5s": coverage_at_5s(corpus, TrackerParams(), forecaster),
     }
     print(result["embedded corpus, default tracker"])

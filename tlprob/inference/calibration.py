@@ -53,7 +53,8 @@ def particle_quantiles(samples: np.ndarray, q, axis: int = 1) -> np.ndarray:
     x = np.moveaxis(np.sort(samples, axis=axis), axis, 0)
     n = x.shape[0]
     virtual = (n - 1) * q
-    below, above = np.floor(virtual), np.floor(virtual) + 1
+    below = np.floor(virtual)
+    above = below + 1
     below[virtual >= n - 1], above[virtual >= n - 1] = -1, -1
     below[virtual < 0], above[virtual < 0] = 0, 0
     gamma = (virtual - below).reshape(q.shape + (1,) * (x.ndim - 1))

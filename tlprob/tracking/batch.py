@@ -19,11 +19,10 @@ def _transitions(model: StateSpace, dt: np.ndarray) -> tuple[np.ndarray, np.ndar
     """``F, Q`` (..., dim, dim) for an array of step lengths (one :meth:`StateSpace.transition` per distinct
     step, rounded to 1 µs; identity and zero for a step of 0)."""
     uniq, inverse = np.unique(np.round(dt, 6), return_inverse=True)
+    inverse = inverse.reshape(dt.shape)
     m = model.dim
     mats = [model.transition(u) if u > 0 else (np.eye(m), np.zeros((m, m))) for u in uniq]
-    F = np.stack([m[0] for m in mats])[inverse.reshape(dt.shape)]
-    Q = np.stack([m[1] for m in mats])[inverse.reshape(dt.shape)]
-    return F, Q
+    return np.stack([m[0] for m in mats])[inverse], np.stack([m[1] for m in mats])[inverse]
 
 
 def _filter_batch(model: StateSpace, t: np.ndarray, z: np.ndarray, valid: np.ndarray):
@@ -33,7 +32,7 @@ def _filter_batch(model: StateSpace, t: np.ndarray, z: np.ndarray, valid: np.nda
     dt = np.zeros(valid.shape)
     dt[:, 1:] = np.where(valid[:, 1:], t[:, 1:] - t[:, :-1], 0.0)
     Fs, Qs = _transitions(model, dt)
-    censor = -np.inf if model.censor is None else float(model.censor)
+    censor = -np.inf if model.censor is None else float(model.censor)  # -inf: no reading is censored
     xs, Ps, rejected, start, loglik = _filter_kernel(
         Fs,
         Qs,
@@ -43,7 +42,6 @@ def _filter_batch(model: StateSpace, t: np.ndarray, z: np.ndarray, valid: np.nda
         np.asarray(model.sigmas, float),
         float(model.gate),
         int(model.reinit_after),
-        model.censor is not None,
         censor,
         int(model.standstill_after),
         float(model.init_accel_sigma),
@@ -72,7 +70,7 @@ def _sandwich(A, P, plus, AP, out):
 
 @numba.njit(cache=True)
 def _filter_kernel(
-    Fs, Qs, z, valid, H, sigmas, gate, reinit_after, censors, censor, standstill_after, init_accel_sigma, bias_sigma
+    Fs, Qs, z, valid, H, sigmas, gate, reinit_after, censor, standstill_after, init_accel_sigma, bias_sigma
 ):
     """:func:`tlprob.tracking.kalman.run_track`'s filter (predict, then each measured component in turn:
     censored speeds, the outlier gate and its streaks, Joseph-form updates, restarts), track by track."""
@@ -104,7 +102,7 @@ def _filter_kernel(
                     if not (np.isfinite(sig2[c]) and np.isfinite(zc)):
                         continue
                     r, value, use, plain, cens = sig2[c], zc, True, True, False
-                    if c == 1 and censors:
+                    if c == 1:
                         cens = zc <= censor
                         still = still + 1 if cens else 0
                         if cens:
