@@ -191,11 +191,13 @@ def _lstm_step(net, d, v, h1, c1, h2, c2, h12):
 def _static_share(ahead, behind, uses_tl, d, share):
     """Into ``share`` (M, N): column ``n % S`` of the step's projected TL/TOD context ``(M, S)``, the
     behind-the-line one where the vehicle has crossed (:func:`~tlprob.dynamics.behind_line_nb`) and the
-    variant reads the signal. (S is 1 for
-    one vehicle and N for a signal future per particle: loops without an index modulo, which would not
-    vectorise.)"""
+    variant reads the signal. S is 1 for one signal, B for one per vehicle (N = P·B, particle-major) and N
+    for one per particle; the loops index without a modulo, an integer division per element that would
+    cost more than the copy itself."""
     M, N = share.shape
     S = ahead.shape[1]
+    if N % S:
+        raise ValueError("the particles are not particle-major over the signal's columns")
     crossed = np.empty(N, np.bool_)
     for n in range(N):
         crossed[n] = uses_tl and behind_line_nb(d[n])
@@ -204,12 +206,11 @@ def _static_share(ahead, behind, uses_tl, d, share):
             a, b = ahead[m, 0], behind[m, 0]
             for n in range(N):
                 share[m, n] = b if crossed[n] else a
-        elif S == N:
-            for n in range(N):
-                share[m, n] = behind[m, n] if crossed[n] else ahead[m, n]
         else:
-            for n in range(N):
-                share[m, n] = behind[m, n % S] if crossed[n] else ahead[m, n % S]
+            for start in range(0, N, S):
+                for s in range(S):
+                    n = start + s
+                    share[m, n] = behind[m, s] if crossed[n] else ahead[m, s]
 
 
 @_jit
@@ -227,12 +228,17 @@ def _add_dynamic_share(share, cols, d, v, fv_seen, fd, fvv, fv_length, norm):
         np.zeros(N, np.float32),
         np.empty(N, np.float32),
     )
-    for n in range(N):
-        need[n] = stop_line_need_nb(d[n], v[n])
-        if with_fv and fv_seen[n]:
-            flag[n] = _ONE
-            r[n] = (d[n] - fd[n] - fv_length[n % fv_length.shape[0]] - norm[0]) / norm[1]
-            rr[n] = (fvv[n] - v[n] - norm[2]) / norm[3]
+    B = fv_length.shape[0]
+    if N % B:
+        raise ValueError("the particles are not particle-major over the vehicles' FV lengths")
+    for start in range(0, N, B):  # n = start + b: no modulo per particle
+        for b in range(B):
+            n = start + b
+            need[n] = stop_line_need_nb(d[n], v[n])
+            if with_fv and fv_seen[n]:
+                flag[n] = _ONE
+                r[n] = (d[n] - fd[n] - fv_length[b] - norm[0]) / norm[1]
+                rr[n] = (fvv[n] - v[n] - norm[2]) / norm[3]
     for m in range(M):
         w_sl = cols[m, sl]
         for n in range(N):
