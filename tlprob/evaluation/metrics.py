@@ -55,18 +55,27 @@ def energy_score(samples: np.ndarray, truth: np.ndarray) -> np.ndarray:
 def _energy_score(samples, truth):
     B, P, F = samples.shape
     out = np.empty(B)
+    to_later = np.empty(P)  # ||x_i - x_j|| of the particle i at hand to each later one, j = i + 1 + index
     for b in range(B):
+        x = np.ascontiguousarray(samples[b].T)  # (F, P): the loops over j run along rows and vectorise
         to_truth, spread = 0.0, 0.0  # Σ_i ||x_i - y||, Σ_{i<j} ||x_i - x_j||
         for i in range(P):
             s = 0.0
             for k in range(F):
                 s += (samples[b, i, k] - truth[b, k]) ** 2
             to_truth += np.sqrt(s)
-            for j in range(i + 1, P):
-                s = 0.0
-                for k in range(F):
-                    s += (samples[b, i, k] - samples[b, j, k]) ** 2
-                spread += np.sqrt(s)
+            n = P - i - 1
+            to_later[:n] = 0.0
+            for k in range(F):  # each pair's squares summed in the order k = 0..F-1
+                xi, later = x[k, i], x[k, i + 1 :]
+                # j from 0: a loop from i + 1 keeps numba's negative-index wraparound and does not vectorise
+                for j in range(n):
+                    step = xi - later[j]
+                    to_later[j] += step * step
+            for j in range(n):
+                to_later[j] = np.sqrt(to_later[j])
+            for j in range(n):
+                spread += to_later[j]
         out[b] = to_truth / P - spread / P**2
     return out
 
