@@ -10,8 +10,9 @@ Run: ``make runs/calibration/meta.json`` once, then ``.venv/bin/python benchmark
    as each Dask worker runs; on a local cluster of 2 single-threaded workers; and on one whose workers have
    glibc's ``MALLOC_TRIM_THRESHOLD_`` at 64 KiB, as Dask starts them by default (tlprob's local cluster
    leaves it out). The tables are checked identical.
-2. *Whole*: the calibrated report's evaluation (``make calibrated-report``: ``--prob-windows 1500``) on
-   the 2-worker cluster, with Dask's task stream: every chunk's function, worker, start and end.
+2. *Whole*: the calibrated report's evaluation (``make calibrated-report``: ``--prob-windows 1500``),
+   serially on one core as in 1 and on the 2-worker cluster, with Dask's task stream: every chunk's
+   function, worker, start and end. The tables are checked identical.
 3. *Scaling*: from that task stream, the wall time on N workers is estimated as the client's own time
    (the wall time when no chunk ran) plus, per stage (a function whose chunks are gathered together),
    the larger of its chunks' total time over N and its longest chunk.
@@ -170,11 +171,18 @@ def main() -> None:
     }
     print(result["ratio"], flush=True)
 
-    _, whole_s, tasks = _evaluate("local", 2, WHOLE_CONFIG, corpus, calibration, stream=True)
+    whole_serial, whole_serial_s = _evaluate_on_one_core(WHOLE_CONFIG, CALIBRATION)
+    print("whole, serial on one core", round(whole_serial_s, 1), flush=True)
+    whole, whole_s, tasks = _evaluate("local", 2, WHOLE_CONFIG, corpus, calibration, stream=True)
+    for a, b in zip(whole_serial, _tables(whole)):
+        pd.testing.assert_frame_equal(a, b, check_exact=True)
     stages, client_s = _stages(tasks, whole_s)
     result["whole"] = {
         "config": WHOLE_CONFIG.to_dict(),
+        "serial_s": round(whole_serial_s, 1),
         "two_workers_s": round(whole_s, 1),
+        "speedup": round(whole_serial_s / whole_s, 2),
+        "tables_identical": True,
         "client_s": round(client_s, 1),
         "stages": stages,
         "estimated_s_on_n_workers": _scaling(stages, client_s),
