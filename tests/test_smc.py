@@ -11,7 +11,7 @@ from scipy.stats import multivariate_normal
 from tests.test_decision import G, R, Y, _request
 from tlprob import Forecaster
 from tlprob.inference.fast import _adapted_action
-from tlprob.inference.smc import FilterCollapse, ParticleFilter, forecast_many
+from tlprob.inference.smc import FilterCollapse, ParticleFilter, forecast_many, step_many
 from tlprob.tracking import TrackerParams
 
 
@@ -182,9 +182,8 @@ def test_bad_use_of_the_filter_is_refused(forecaster):
         pf.step(np.zeros((1, 2)) + np.nan, tl_phase=np.zeros((2, 5)), tl_elapsed=np.zeros((2, 5)))
 
 
-def test_forecasts_of_many_filters_in_one_pass_are_each_filters_own(forecaster):
-    """forecast_many stacks the filters (with and without a front vehicle apart) into one kernel pass per
-    group: each forecast equals the one its filter gives alone."""
+def _four_requests():
+    """Requests of a driver at yellow, two alone at green and red, and one behind a front vehicle."""
     requests = [
         _request(45.0, 15.0, [(Y, 0, 0.0), (R, 18, 0.0)], F=60),
         _request(80.0, 14.0, [(G, 0, 5.0)], F=60),
@@ -192,6 +191,53 @@ def test_forecasts_of_many_filters_in_one_pass_are_each_filters_own(forecaster):
     ]
     ahead = _request(55.0, 12.0, [(G, 0, 5.0)], F=60)
     requests.append(replace(ahead, fv_present=np.array([True]), fv_d_hist=ahead.d_hist - 20.0, fv_v_hist=ahead.v_hist))
+    return requests
+
+
+def test_steps_of_many_filters_in_one_pass_are_each_filters_own(forecaster):
+    """step_many stacks the filters (with and without a front vehicle apart) into one kernel pass per group:
+    each filter's weights, ESS, P(stop) and particles after each step equal its own step's, and a filter
+    whose measurement is implausible reports its collapse without stopping the others."""
+    requests = _four_requests()
+
+    def started():
+        out = []
+        for i, request in enumerate(requests):
+            pf = ParticleFilter(forecaster, n_particles=64, seed=i)
+            pf.init(request)
+            out.append(pf)
+        return out
+
+    def measured(k):  # each vehicle keeps its speed; at step 3 the second one jumps 60 m
+        z = [np.array([[r.d_hist[0, -1] - (k + 1) * 0.2 * r.v_hist[0, -1], r.v_hist[0, -1]]]) for r in requests]
+        if k == 2:
+            z[1] = z[1] + np.array([[-60.0, 0.0]])
+        return z, [None, None, None, np.array([[z[3][0, 0] - 20.0, z[3][0, 1]]])]
+
+    together, alone = started(), started()
+    for k in range(3):
+        z, z_fv = measured(k)
+        results = step_many(together, z, z_fv)
+        for i, (pf, result) in enumerate(zip(alone, results)):
+            if isinstance(result, FilterCollapse):
+                assert (k, i) == (2, 1)
+                with pytest.raises(FilterCollapse):
+                    pf.step(z[i], z_fv[i])
+                continue
+            np.testing.assert_allclose(result, pf.step(z[i], z_fv[i]), rtol=1e-6)
+            np.testing.assert_allclose(together[i].weights(), pf.weights(), rtol=1e-5, atol=1e-9)
+            np.testing.assert_allclose(together[i]._kernel.state[0], pf._kernel.state[0], atol=1e-4)
+            np.testing.assert_allclose(together[i].p_stop(), pf.p_stop(), atol=1e-6)
+    assert isinstance(results[1], FilterCollapse) and not isinstance(results[0], FilterCollapse)
+    assert np.isfinite(together[0].p_stop()).all() and together[3]._kernel.roll_fv  # a decider; two groups
+    with pytest.raises(ValueError, match="one measurement"):
+        step_many(together, z[:2])
+
+
+def test_forecasts_of_many_filters_in_one_pass_are_each_filters_own(forecaster):
+    """forecast_many stacks the filters (with and without a front vehicle apart) into one kernel pass per
+    group: each forecast equals the one its filter gives alone."""
+    requests = _four_requests()
 
     def filters():
         out = []

@@ -7,8 +7,8 @@
 * :func:`forecast_batch`: a requests table (:func:`requests_frame`, :func:`request_from_frame`) in,
   partitioned parquet of quantiles and mode probabilities out.
 * :class:`ParticleFilter`: the streaming filter (``init``/``step``/``forecast``/``p_stop``) over the
-  model, :func:`forecast_many` many filters' forecasts in one pass; :class:`LiveIntersection`: per-tick
-  forecasts and P(stop) of every vehicle at an intersection.
+  model, :func:`step_many` and :func:`forecast_many` many filters' steps and forecasts in one pass each;
+  :class:`LiveIntersection`: per-tick forecasts and P(stop) of every vehicle at an intersection.
 * :func:`trajectory_model`: the Pyro model itself; :class:`RolloutInputs` its inputs and
   :func:`kinematics` its eq. 6-7 step (m, m/s, m/s²); :func:`compile_ahead` compiles the kernel that
   evaluates it into numba's cache (``make install`` does; a worker on a fresh machine would on first use).
@@ -36,7 +36,7 @@ from tlprob.inference.model import RolloutInputs, trajectory_model
 from tlprob.inference.request import ForecastRequest, requests_from_tracks, requests_in_chunks
 from tlprob.inference.scoring import dilemma_mixtures, one_step_scores, one_step_table, scenario_windows
 from tlprob.inference.signal_future import FALLBACKS, SignalFuture, signal_future
-from tlprob.inference.smc import FilterCollapse, ParticleFilter, forecast_many
+from tlprob.inference.smc import FilterCollapse, ParticleFilter, forecast_many, step_many
 from tlprob.inference.train import TrainConfig, fit_decision, fit_ood, train_all
 
 __all__ = [
@@ -69,6 +69,7 @@ __all__ = [
     "requests_in_chunks",
     "scenario_windows",
     "signal_future",
+    "step_many",
     "train_all",
     "trajectory_model",
 ]

@@ -778,6 +778,21 @@ class KernelState:
         edges = np.cumsum([0, *sizes])
         return [by_vehicle[:, :, lo:hi].reshape(res.shape[0], -1, res.shape[-1]) for lo, hi in zip(edges, edges[1:])]
 
+    def unstack(self, sizes: list[int]) -> list[tuple[tuple, tuple]]:
+        """The ``(state, fv_state)`` of each of the states a :meth:`stack` joined (vehicles ``sizes``), cut from
+        this one's: after a :meth:`run` of the stack, each one's particles as the run left them."""
+        P = self.shape[0]
+        edges = np.cumsum([0, *sizes])
+
+        def cut(x, lo, hi):
+            by_vehicle = x.reshape(x.shape[:-1] + (P, -1))
+            return np.ascontiguousarray(by_vehicle[..., lo:hi].reshape(x.shape[:-1] + (-1,)))
+
+        return [
+            (tuple(cut(x, lo, hi) for x in self.state), tuple(cut(x, lo, hi) for x in self.fv_state))
+            for lo, hi in zip(edges, edges[1:])
+        ]
+
     def copy(self) -> KernelState:
         """Another state of the same particles; it shares their arrays until its :meth:`take` (which
         :meth:`run` writes in place: take first)."""

@@ -24,7 +24,7 @@ from tlprob.errors import DataError
 from tlprob.inference.forecast import Forecast
 from tlprob.inference.request import ForecastRequest
 from tlprob.inference.signal_future import signal_future
-from tlprob.inference.smc import FilterCollapse, ParticleFilter, forecast_many
+from tlprob.inference.smc import FilterCollapse, ParticleFilter, forecast_many, step_many
 from tlprob.tracking import OnlineTracker
 
 #: A vehicle not measured for this long, s, is forgotten.
@@ -46,6 +46,17 @@ class _Vehicle:
     modes: dict | None = None  # the forecast's Forecast.modes, {column: value}
     last_seen: float = -np.inf
     last_grid: float | None = None  # the grid time of the newest history entry, s
+
+
+@dataclass
+class _Step:
+    """A vehicle's filter step of a grid time, waiting to be taken with the other vehicles'."""
+
+    row: object  # its measurement row of the tick
+    vehicle: _Vehicle
+    future: tuple  # (phase, elapsed) (1, F) of its signal group from the last grid time on
+    z: np.ndarray  # (1, 2) measured [d, v]
+    fv_z: np.ndarray | None  # (1, 2) its front vehicle's tracked [d, v], or None
 
 
 @dataclass
@@ -125,7 +136,7 @@ class LiveIntersection:
         on_grid = abs(time / grid.dt - round(time / grid.dt)) < 1e-6
         # the signal from the last grid time on: a filter's step from it to now reads its phase first
         futures = self._signal_futures(time - grid.dt, set(measurements["signal_group"].astype(str)), signals)
-        seen = []
+        seen, steps = [], []
         for row in measurements.itertuples(index=False):
             vehicle = self._vehicles.get(row.vehicle_id)
             if vehicle is None:
@@ -143,8 +154,11 @@ class LiveIntersection:
             )
             vehicle.last_seen = time
             if on_grid:
-                self._on_grid_step(row, vehicle, futures[vehicle.signal_group], time, signals)
+                step = self._on_grid_step(row, vehicle, futures[vehicle.signal_group], time, signals)
+                if step is not None:
+                    steps.append(step)
             seen.append(row.vehicle_id)
+        self._step_filters(steps, time)
         ready = [vid for vid in seen if self._vehicles[vid].filter is not None]
         stale = [self._vehicles[vid] for vid in ready if self._vehicles[vid].forecast is None]
         if stale:
@@ -175,11 +189,12 @@ class LiveIntersection:
         )
         return {g: (future.phase[i : i + 1], future.elapsed[i : i + 1]) for i, g in enumerate(groups)}
 
-    def _on_grid_step(self, row, vehicle: _Vehicle, future, time: float, signals: SignalTimeline) -> None:
-        """At a grid time: the tracker's estimate into the history, and the filter started or stepped.
+    def _on_grid_step(self, row, vehicle: _Vehicle, future, time: float, signals: SignalTimeline) -> _Step | None:
+        """At a grid time: the tracker's estimate into the history, and the filter started, or its step to now
+        returned for :meth:`_step_filters` to take with the other vehicles'.
 
         Grid times the vehicle was not measured at (a dropout) get the history interpolated between the
-        estimates on either side, and a filter step that only propagates."""
+        estimates on either side, and filter steps that only propagate (taken here, one by one)."""
         tracker, grid = vehicle.tracker, self.forecaster.grid
         H = grid.history_steps
         d, v = (float(x) for x in tracker.ego_mean[:2])
@@ -203,12 +218,24 @@ class LiveIntersection:
                 for k in range(missed, 0, -1):  # propagate through the grid times it was not measured at
                     gone = self._signal_futures(time - (k + 1) * grid.dt, {vehicle.signal_group}, signals)
                     vehicle.filter.step(np.full((1, 2), np.nan), None, *gone[vehicle.signal_group])
-                vehicle.filter.step(np.array([[float(row.d), float(row.v)]]), fv_z, *future)
-                return
+                return _Step(row, vehicle, future, np.array([[float(row.d), float(row.v)]]), fv_z)
             except FilterCollapse:
                 pass  # started again below, from the tracker's history
         if len(vehicle.d) == H:
             vehicle.filter = self._start(row, vehicle, future, time)
+        return None
+
+    def _step_filters(self, steps: list[_Step], time: float) -> None:
+        """The filter steps of a grid time, every vehicle's in one kernel pass (:func:`step_many`); a filter
+        that collapses is started again from its vehicle's history."""
+        if not steps:
+            return
+        results = step_many(
+            [s.vehicle.filter for s in steps], [s.z for s in steps], [s.fv_z for s in steps], [s.future for s in steps]
+        )
+        for s, result in zip(steps, results):
+            if isinstance(result, FilterCollapse):
+                s.vehicle.filter = self._start(s.row, s.vehicle, s.future, time)
 
     def _start(self, row, vehicle: _Vehicle, future, time: float) -> ParticleFilter:
         """A filter for ``vehicle`` from its 2 s history (the front vehicle's where it had one throughout)."""

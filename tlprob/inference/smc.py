@@ -167,8 +167,18 @@ class ParticleFilter:
         """
         from tlprob.inference.forecaster import _threads
 
+        start = self._step_start(measurement, fv_measurement, tl_phase, tl_elapsed)
+        with _threads(self.forecaster.kernel_threads):
+            res, loglik = self._kernel.run(
+                start.shares, 1, self.forecaster.grid.dt, start.noise, start.measured, self.forecaster.kernel_workers
+            )
+        return self._step_finish(res, loglik)
+
+    def _step_start(self, measurement, fv_measurement, tl_phase, tl_elapsed) -> _StepStart:
+        """What :meth:`step` rolls out: the measurements checked and moved to the model's line, the signal set
+        and the intents of newly deciding drivers drawn, the signal's projection and the noise of one step."""
         kernel = self._require()
-        B, P = self.request.batch, self.n_particles
+        B = self.request.batch
         z = _measured(measurement, (B, 2), "measurement")
         z_fv = None if fv_measurement is None else _measured(fv_measurement, (B, 2), "fv_measurement")
         if tl_phase is not None:
@@ -177,15 +187,12 @@ class ParticleFilter:
         shifted = lambda x: np.stack([x[:, 0] + self._shift, x[:, 1]], -1)[None]  # to the model's line, (1, B, 2)
         fv_z = np.full((B, 2), np.nan) if z_fv is None else np.where(self.request.fv_present[:, None], z_fv, np.nan)
         measured = (shifted(z), shifted(fv_z) if kernel.roll_fv else np.zeros((1, 0, 2)), self.sigma)
-        with _threads(self.forecaster.kernel_threads):
-            res, loglik = kernel.run(
-                self._signal_shares(1),
-                1,
-                self.forecaster.grid.dt,
-                self._noise(1),
-                measured,
-                self.forecaster.kernel_workers,
-            )
+        return _StepStart(self._signal_shares(1), self._noise(1), measured)
+
+    def _step_finish(self, res: np.ndarray, loglik: np.ndarray) -> np.ndarray:
+        """The rest of :meth:`step` once the kernel has stepped this filter's particles (its output ``res``
+        (5, N, 1) and their log-weights ``loglik`` (N,)): weights, ESS, collapse and resampling."""
+        B, P = self.request.batch, self.n_particles
         if self.keep_paths:
             self._paths.append(res[:, :, 0].copy())
             self._ancestry.append(None)
@@ -450,6 +457,16 @@ class ParticleFilter:
 
 
 @dataclass
+class _StepStart:
+    """A step of a filter, ready to roll out: the signal's projection and the noise of one step, and the
+    measurements ``(z, z_fv, sigma)`` in the kernel's form."""
+
+    shares: tuple
+    noise: list
+    measured: tuple
+
+
+@dataclass
 class _ForecastStart:
     """A forecast of a filter, ready to roll out: the resampled particles (``flat``: their indices), the
     signal's projection and the noise over ``steps``."""
@@ -488,6 +505,67 @@ def forecast_many(filters: list[ParticleFilter], horizon: float = 5.0) -> list[F
             )
         for i, piece in zip(members, stacked.split(res, [p.state.shape[1] for p in parts])):
             results[i] = filters[i]._forecast_result(starts[i], piece)
+    return results
+
+
+def step_many(
+    filters: list[ParticleFilter],
+    measurements: list[np.ndarray],
+    fv_measurements: list[np.ndarray | None] | None = None,
+    signals: list[tuple[np.ndarray, np.ndarray] | None] | None = None,
+) -> list[np.ndarray | FilterCollapse]:
+    """:meth:`ParticleFilter.step` of each of ``filters`` (the same forecaster and particles) with its own
+    ``measurements[i]``, ``fv_measurements[i]`` and SPaT message ``signals[i]`` (``(tl_phase, tl_elapsed)``;
+    None: none), those with and those without a front vehicle each stepped in one pass of the kernel: what
+    each step would give alone, without a kernel call per filter.
+
+    Returns:
+        Per filter its ESS (B,), or the :class:`FilterCollapse` its step raised (``on_collapse="raise"``; the
+        filter is then as :meth:`~ParticleFilter.step` leaves it on a raise): one collapse does not stop the
+        others' steps.
+    """
+    from tlprob.inference.forecaster import _threads
+
+    n = len(filters)
+    fv_measurements = fv_measurements or [None] * n
+    signals = signals or [None] * n
+    if not len(measurements) == len(fv_measurements) == len(signals) == n:
+        raise ValueError(
+            f"step_many needs one measurement, FV measurement and signal per filter: {n} filters, "
+            f"{len(measurements)}, {len(fv_measurements)} and {len(signals)} given"
+        )
+    if any(f.forecaster is not filters[0].forecaster for f in filters):
+        raise ValueError("step_many steps filters of one forecaster together")
+    starts = [
+        f._step_start(z, z_fv, *(signal or (None, None)))
+        for f, z, z_fv, signal in zip(filters, measurements, fv_measurements, signals)
+    ]
+    results: list = [None] * n
+    groups: dict[bool, list[int]] = {}
+    for i, f in enumerate(filters):
+        groups.setdefault(f._kernel.roll_fv, []).append(i)
+    for members in groups.values():
+        states = [filters[i]._kernel for i in members]
+        stacked = KernelState.stack(states)
+        forecaster, P = filters[members[0]].forecaster, stacked.shape[0]
+        measured = tuple(np.concatenate([starts[i].measured[j] for i in members], 1) for j in range(2))
+        with _threads(forecaster.kernel_threads):
+            res, loglik = stacked.run(
+                stack_shares([starts[i].shares for i in members]),
+                1,
+                forecaster.grid.dt,
+                stack_noise([starts[i].noise for i in members], P),
+                (*measured, filters[members[0]].sigma),
+                forecaster.kernel_workers,
+            )
+        sizes = [s.shape[1] for s in states]
+        parts = zip(stacked.unstack(sizes), stacked.split(res, sizes), stacked.split(loglik[None, :, None], sizes))
+        for i, ((state, fv_state), piece, part_loglik) in zip(members, parts):
+            filters[i]._kernel.state, filters[i]._kernel.fv_state = state, fv_state
+            try:
+                results[i] = filters[i]._step_finish(piece, part_loglik[0, :, 0])
+            except FilterCollapse as collapse:
+                results[i] = collapse
     return results
 
 
