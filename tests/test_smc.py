@@ -194,19 +194,21 @@ def _four_requests():
     return requests
 
 
+def _started(forecaster, requests):
+    """A 64-particle filter started from each of ``requests``, seeded by its place."""
+    out = []
+    for i, request in enumerate(requests):
+        pf = ParticleFilter(forecaster, n_particles=64, seed=i)
+        pf.init(request)
+        out.append(pf)
+    return out
+
+
 def test_steps_of_many_filters_in_one_pass_are_each_filters_own(forecaster):
     """step_many stacks the filters (with and without a front vehicle apart) into one kernel pass per group:
     each filter's weights, ESS, P(stop) and particles after each step equal its own step's, and a filter
     whose measurement is implausible reports its collapse without stopping the others."""
     requests = _four_requests()
-
-    def started():
-        out = []
-        for i, request in enumerate(requests):
-            pf = ParticleFilter(forecaster, n_particles=64, seed=i)
-            pf.init(request)
-            out.append(pf)
-        return out
 
     def measured(k):  # each vehicle keeps its speed; at step 3 the second one jumps 60 m
         z = [np.array([[r.d_hist[0, -1] - (k + 1) * 0.2 * r.v_hist[0, -1], r.v_hist[0, -1]]]) for r in requests]
@@ -214,7 +216,7 @@ def test_steps_of_many_filters_in_one_pass_are_each_filters_own(forecaster):
             z[1] = z[1] + np.array([[-60.0, 0.0]])
         return z, [None, None, None, np.array([[z[3][0, 0] - 20.0, z[3][0, 1]]])]
 
-    together, alone = started(), started()
+    together, alone = _started(forecaster, requests), _started(forecaster, requests)
     for k in range(3):
         z, z_fv = measured(k)
         results = step_many(together, z, z_fv)
@@ -240,12 +242,9 @@ def test_forecasts_of_many_filters_in_one_pass_are_each_filters_own(forecaster):
     requests = _four_requests()
 
     def filters():
-        out = []
-        for i, request in enumerate(requests):
-            pf = ParticleFilter(forecaster, n_particles=64, seed=i)
-            pf.init(request)
+        out = _started(forecaster, requests)
+        for pf, request in zip(out, requests):
             pf.step(np.array([[request.d_hist[0, -1] - 2.8, request.v_hist[0, -1]]]))
-            out.append(pf)
         return out
 
     together = forecast_many(filters(), 5.0)
