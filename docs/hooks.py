@@ -61,7 +61,11 @@ RESULT_PAGES: tuple[tuple[str, tuple[str, ...], str], ...] = (
     ("results/transfer.md", ("transfer",), "python benchmarks/bench_transfer.py"),
     ("results/data.md", ("data",), "python benchmarks/bench_data.py"),
     ("results/loaders.md", ("loaders",), "python benchmarks/bench_loaders.py"),
-    ("results/distributed.md", ("distributed",), "python benchmarks/bench_distributed.py"),
+    (
+        "results/distributed.md",
+        ("distributed", "cores"),
+        "python benchmarks/bench_distributed.py && python benchmarks/bench_cores.py",
+    ),
     ("results/calibration.md", ("calibration",), "python benchmarks/bench_calibration.py"),
     ("results/shift.md", ("shift",), "python benchmarks/bench_shift.py"),
     ("results/finetune.md", ("finetune",), "python benchmarks/bench_finetune.py"),
