@@ -480,32 +480,56 @@ class _ForecastStart:
     since_t0: bool
 
 
+def _run_together(
+    forecaster, states: list[KernelState], shares: list, noises: list, steps: int, measured: list | None = None
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:meth:`KernelState.run` of each of ``states`` (of ``forecaster``'s filters, the same particles) over
+    ``steps`` with its own signal projection ``shares[i]``, noise ``noises[i]`` and, where given,
+    measurements ``measured[i]`` (``(z, z_fv, sigma)`` in the kernel's form): those with and those without a
+    front vehicle each stacked into one pass of the kernel, each state then as its own run leaves it.
+    Returns per state its output ``(5, N, F)`` and the log-weights of its particles ``(N,)``."""
+    from tlprob.inference.forecaster import _threads
+
+    results: list = [None] * len(states)
+    groups: dict[bool, list[int]] = {}
+    for i, state in enumerate(states):
+        groups.setdefault(state.roll_fv, []).append(i)
+    for members in groups.values():
+        stacked = KernelState.stack([states[i] for i in members])
+        joint = None
+        if measured is not None:
+            z, z_fv = (np.concatenate([measured[i][j] for i in members], 1) for j in range(2))
+            joint = (z, z_fv, measured[members[0]][2])
+        with _threads(forecaster.kernel_threads):
+            res, loglik = stacked.run(
+                stack_shares([shares[i] for i in members]),
+                steps,
+                forecaster.grid.dt,
+                stack_noise([noises[i] for i in members], stacked.shape[0]),
+                joint,
+                forecaster.kernel_workers,
+            )
+        sizes = [states[i].shape[1] for i in members]
+        parts = zip(stacked.unstack(sizes), stacked.split(res, sizes), stacked.split(loglik[None, :, None], sizes))
+        for i, ((state, fv_state), piece, part_loglik) in zip(members, parts):
+            states[i].state, states[i].fv_state = state, fv_state
+            results[i] = (piece, part_loglik[0, :, 0])
+    return results
+
+
 def forecast_many(filters: list[ParticleFilter], horizon: float = 5.0) -> list[Forecast]:
     """:meth:`ParticleFilter.forecast` of each of ``filters`` (the same forecaster and particles), those with
     and those without a front vehicle each rolled out in one pass of the kernel: the forecasts each would
     give alone, at a fraction of the cost for many small filters."""
-    from tlprob.inference.forecaster import _threads
-
     starts = [f._forecast_start(horizon, False) for f in filters]
-    results: list[Forecast | None] = [None] * len(filters)
-    groups: dict[bool, list[int]] = {}
-    for i, start in enumerate(starts):
-        groups.setdefault(start.state.roll_fv, []).append(i)
-    for members in groups.values():
-        parts = [starts[i] for i in members]
-        stacked = KernelState.stack([p.state for p in parts])
-        P, steps = stacked.shape[0], parts[0].steps
-        with _threads(filters[members[0]].forecaster.kernel_threads):
-            res, _ = stacked.run(
-                stack_shares([p.shares for p in parts]),
-                steps,
-                filters[members[0]].forecaster.grid.dt,
-                stack_noise([p.noise for p in parts], P),
-                workers=filters[members[0]].forecaster.kernel_workers,
-            )
-        for i, piece in zip(members, stacked.split(res, [p.state.shape[1] for p in parts])):
-            results[i] = filters[i]._forecast_result(starts[i], piece)
-    return results
+    outputs = _run_together(
+        filters[0].forecaster,
+        [start.state for start in starts],
+        [start.shares for start in starts],
+        [start.noise for start in starts],
+        starts[0].steps,
+    )
+    return [f._forecast_result(start, res) for f, start, (res, _) in zip(filters, starts, outputs)]
 
 
 def step_many(
@@ -524,8 +548,6 @@ def step_many(
         filter is then as :meth:`~ParticleFilter.step` leaves it on a raise): one collapse does not stop the
         others' steps.
     """
-    from tlprob.inference.forecaster import _threads
-
     n = len(filters)
     fv_measurements = fv_measurements or [None] * n
     signals = signals or [None] * n
@@ -540,32 +562,20 @@ def step_many(
         f._step_start(z, z_fv, *(signal or (None, None)))
         for f, z, z_fv, signal in zip(filters, measurements, fv_measurements, signals)
     ]
-    results: list = [None] * n
-    groups: dict[bool, list[int]] = {}
-    for i, f in enumerate(filters):
-        groups.setdefault(f._kernel.roll_fv, []).append(i)
-    for members in groups.values():
-        states = [filters[i]._kernel for i in members]
-        stacked = KernelState.stack(states)
-        forecaster, P = filters[members[0]].forecaster, stacked.shape[0]
-        measured = tuple(np.concatenate([starts[i].measured[j] for i in members], 1) for j in range(2))
-        with _threads(forecaster.kernel_threads):
-            res, loglik = stacked.run(
-                stack_shares([starts[i].shares for i in members]),
-                1,
-                forecaster.grid.dt,
-                stack_noise([starts[i].noise for i in members], P),
-                (*measured, filters[members[0]].sigma),
-                forecaster.kernel_workers,
-            )
-        sizes = [s.shape[1] for s in states]
-        parts = zip(stacked.unstack(sizes), stacked.split(res, sizes), stacked.split(loglik[None, :, None], sizes))
-        for i, ((state, fv_state), piece, part_loglik) in zip(members, parts):
-            filters[i]._kernel.state, filters[i]._kernel.fv_state = state, fv_state
-            try:
-                results[i] = filters[i]._step_finish(piece, part_loglik[0, :, 0])
-            except FilterCollapse as collapse:
-                results[i] = collapse
+    outputs = _run_together(
+        filters[0].forecaster,
+        [f._kernel for f in filters],
+        [start.shares for start in starts],
+        [start.noise for start in starts],
+        1,
+        [start.measured for start in starts],
+    )
+    results: list = []
+    for f, (res, loglik) in zip(filters, outputs):
+        try:
+            results.append(f._step_finish(res, loglik))
+        except FilterCollapse as collapse:
+            results.append(collapse)
     return results
 
 
