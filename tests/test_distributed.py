@@ -31,6 +31,10 @@ def _malloc_trim_threshold(_):
     return os.environ.get("MALLOC_TRIM_THRESHOLD_")
 
 
+def _affinity():
+    return sorted(os.sched_getaffinity(0))
+
+
 def _dies_at_two(x):
     if x == 2:
         os._exit(1)  # the worker process dies, as one killed for memory would
@@ -69,6 +73,14 @@ def test_local_cluster_gives_the_serial_results_and_names_failed_chunks():
         assert r.map(_square, [4], "after the deaths") == [16]  # the cluster carries on
         # glibc's allocator at its default on the workers, restarted ones too (LOCAL_WORKER_CONFIG)
         assert r.map(_malloc_trim_threshold, [0, 1], "allocator") == [os.environ.get("MALLOC_TRIM_THRESHOLD_")] * 2
+        if len(_affinity()) >= 2:  # each worker on a core of its own, restarted ones too (OneCoreEach)
+            assert sorted(r.client.run(_affinity).values()) == [[c] for c in _affinity()[:2]]
+
+
+@pytest.mark.slow
+def test_local_cluster_of_more_workers_than_cores_leaves_them_unpinned():
+    with runner("local", workers=len(_affinity()) + 1, progress=False) as r:
+        assert list(r.client.run(_affinity).values()) == [_affinity()] * r.workers
 
 
 def test_scheduler_names_are_checked():

@@ -9,7 +9,8 @@ the same result serially, on one worker or on many.
 
 - ``"none"``: in this process, one after the other;
 - ``"local"`` (the default): a :class:`distributed.LocalCluster` of single-threaded worker processes,
-  one per core unless ``workers`` says otherwise, closed at the end;
+  one per core unless ``workers`` says otherwise (each kept to a core of its own when there are no more
+  workers than cores: :class:`~tlprob.workers.OneCoreEach`), closed at the end;
 - ``"tcp://host:8786"`` (any Dask scheduler address): an existing cluster, whose workers have the same
   tlprob installed (checked on connecting).
 
@@ -59,11 +60,17 @@ FAILURE_GRACE_S = 1.0
 
 
 def cores() -> int:
-    """The cores this process may run on (its CPU affinity where the platform tells it)."""
+    """How many cores this process may run on (its CPU affinity where the platform tells it)."""
+    ids = _core_ids()
+    return len(ids) if ids else os.cpu_count() or 1
+
+
+def _core_ids() -> list[int] | None:
+    """The cores this process may run on, None where the platform does not say (not Linux)."""
     try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
+        return sorted(os.sched_getaffinity(0))
+    except AttributeError:
+        return None
 
 
 def check_scheduler(text: str) -> str:
@@ -290,9 +297,12 @@ def runner(
             ) as cluster,
             Client(cluster) as client,
         ):
-            from tlprob.workers import EndWithClient
+            from tlprob.workers import EndWithClient, OneCoreEach
 
             client.register_plugin(EndWithClient(os.getpid()))
+            ids = _core_ids()
+            if ids and n <= len(ids):
+                client.register_plugin(OneCoreEach(ids))
             yield Runner(client, n, progress)
         return
     try:

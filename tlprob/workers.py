@@ -1,7 +1,9 @@
-"""Worker processes that end with the process that started them.
+"""Worker processes that end with the process that started them, and local workers kept to a core each.
 
 :func:`die_with_parent` is the initializer of tlprob's process pools (simulation, training): a worker
-whose parent is killed (SIGKILL included) ends too, instead of running on as an orphan.
+whose parent is killed (SIGKILL included) ends too, instead of running on as an orphan. The worker plugins
+:class:`EndWithClient` and :class:`OneCoreEach` are what the local Dask cluster of
+:func:`tlprob.distributed.runner` registers.
 """
 
 from __future__ import annotations
@@ -60,3 +62,20 @@ class EndWithClient(WorkerPlugin):
 
     def setup(self, worker) -> None:
         die_with_parent(self.client_pid)
+
+
+class OneCoreEach(WorkerPlugin):
+    """Worker plugin of a local cluster with no more workers than ``cores``: the worker named ``i`` (a
+    :class:`distributed.LocalCluster` names its workers 0, 1, ...; a restarted one keeps its name) runs on
+    core ``cores[i]`` alone, so that the operating system does not move the single-threaded workers
+    between cores (``benchmarks/bench_distributed.py`` measures what that costs). A worker of another
+    name runs unpinned."""
+
+    name = "tlprob-one-core-each"
+
+    def __init__(self, cores: list[int]):
+        self.cores = list(cores)
+
+    def setup(self, worker) -> None:
+        if isinstance(worker.name, int) and 0 <= worker.name < len(self.cores):
+            os.sched_setaffinity(0, {self.cores[worker.name]})
