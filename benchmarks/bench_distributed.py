@@ -6,8 +6,10 @@ Run: ``make runs/calibration/meta.json`` once, then ``.venv/bin/python benchmark
 
 1. *Ratio*: ``run_evaluation`` of the embedded corpus with the calibration corpus at a tenth of the
    calibrated report's windows (``--max-windows 300 --prob-windows 150``), one run after the other on
-   this machine: serially (``--scheduler none``) in a fresh process pinned to one core with one thread,
-   as each Dask worker runs; on a local cluster of 2 single-threaded workers; and on one whose workers have
+   this machine, in ``ROUNDS`` rounds (this machine's speed drifts; a round's runs are close in time):
+   serially (``--scheduler none``) in a fresh process pinned to one core with one thread, as each Dask
+   worker runs; on a local cluster of 2 single-threaded workers, each on a core of its own; on one whose
+   workers the operating system may move between the cores (not pinned); and on one whose workers have
    glibc's ``MALLOC_TRIM_THRESHOLD_`` at 64 KiB, as Dask starts them by default (tlprob's local cluster
    leaves it out). The tables are checked identical.
 2. *Whole*: the calibrated report's evaluation (``make calibrated-report``: ``--prob-windows 1500``),
@@ -41,6 +43,7 @@ from tlprob.inference import compile_ahead, forecast_batch, requests_frame
 RESULTS = Path(__file__).parent / "results" / "distributed.json"
 CALIBRATION = "runs/calibration"
 RATIO_CONFIG = EvaluationConfig(max_point_windows=300, prob_windows=150)
+ROUNDS = 2
 WHOLE_CONFIG = EvaluationConfig(prob_windows=1500)
 BATCH_VEHICLES, BATCH_PARTICLES = 100_000, 100
 
@@ -49,9 +52,13 @@ def _tables(ev) -> list[pd.DataFrame]:
     return [ev.point_errors, ev.probabilistic, ev.coverage, ev.passstop]
 
 
-def _evaluate(scheduler: str, workers, config, corpus, calibration, stream: bool = False):
+def _evaluate(scheduler: str, workers, config, corpus, calibration, stream: bool = False, pinned: bool = True):
+    """``run_evaluation`` on ``scheduler``: the evaluation, its wall time (s) and, where ``stream``, Dask's
+    task stream. ``pinned`` False: the local cluster's workers may run on any core, as unpinned."""
     started = time.perf_counter()
     with runner(scheduler, workers, progress=False) as r:
+        if not pinned:
+            r.client.run(os.sched_setaffinity, 0, os.sched_getaffinity(0))
         if stream:
             from distributed import get_task_stream
 
@@ -140,6 +147,19 @@ def _scaling(stages: dict, client_s: float, workers=(1, 2, 4, 8, 16, 32, 64)) ->
     }
 
 
+def _with_ratios(result: dict) -> dict:
+    """``result`` with the ratios the results page shows: each round's speed-up, and how much longer the
+    whole run's chunks computed on the cluster than in the serial run (its wall time less the command's
+    own time)."""
+    for r in result["ratio"]["rounds"]:
+        r["speedup"] = round(r["serial_s"] / r["two_workers_s"], 2)
+    whole = result["whole"]
+    compute = sum(s["total_s"] for s in whole["stages"].values())
+    whole["chunks_compute_s"] = round(compute, 1)
+    whole["chunks_over_serial"] = round(compute / (whole["serial_s"] - whole["client_s"]), 2)
+    return result
+
+
 def _peak_rss_mb() -> float:
     """This process's peak resident memory, MB (``VmHWM``: a spawned worker's own, not its parent's)."""
     status = Path("/proc/self/status").read_text()
@@ -151,22 +171,32 @@ def main() -> None:
     corpus, calibration = default_corpus(), load_corpus(CALIBRATION)
     result = {"cores": cores(), "workers": 2, "threads_per_worker": 1}
 
-    serial, serial_s = _evaluate_on_one_core(RATIO_CONFIG, CALIBRATION)
-    print("serial on one core", round(serial_s, 1), flush=True)
-    local, local_s, _ = _evaluate("local", 2, RATIO_CONFIG, corpus, calibration)
-    print("2 workers", round(local_s, 1), flush=True)
-    trimming, trimming_s = _evaluate_with_dask_allocator_setting(RATIO_CONFIG, corpus, calibration)
-    print("2 workers, Dask's allocator setting", round(trimming_s, 1), flush=True)
-    for other in (local, trimming):
-        for a, b in zip(serial, _tables(other)):
-            pd.testing.assert_frame_equal(a, b, check_exact=True)
+    rounds = []
+    for i in range(ROUNDS):
+        serial, serial_s = _evaluate_on_one_core(RATIO_CONFIG, CALIBRATION)
+        local, local_s, _ = _evaluate("local", 2, RATIO_CONFIG, corpus, calibration)
+        unpinned, unpinned_s, _ = _evaluate("local", 2, RATIO_CONFIG, corpus, calibration, pinned=False)
+        trimming, trimming_s = _evaluate_with_dask_allocator_setting(RATIO_CONFIG, corpus, calibration)
+        for other in (local, unpinned, trimming):
+            for a, b in zip(serial, _tables(other)):
+                pd.testing.assert_frame_equal(a, b, check_exact=True)
+        rounds.append(
+            {
+                "serial_s": round(serial_s, 1),
+                "two_workers_s": round(local_s, 1),
+                "two_workers_unpinned_s": round(unpinned_s, 1),
+                "two_workers_dask_malloc_trim_s": round(trimming_s, 1),
+            }
+        )
+        print("round", i + 1, rounds[-1], flush=True)
+    mean = {k: round(float(np.mean([r[k] for r in rounds])), 1) for k in rounds[0]}
     result["ratio"] = {
         "config": RATIO_CONFIG.to_dict(),
-        "serial_s": round(serial_s, 1),
-        "two_workers_s": round(local_s, 1),
-        "speedup": round(serial_s / local_s, 2),
-        "two_workers_dask_malloc_trim_s": round(trimming_s, 1),
-        "speedup_dask_malloc_trim": round(serial_s / trimming_s, 2),
+        "rounds": rounds,
+        **mean,
+        "speedup": round(mean["serial_s"] / mean["two_workers_s"], 2),
+        "speedup_unpinned": round(mean["serial_s"] / mean["two_workers_unpinned_s"], 2),
+        "speedup_dask_malloc_trim": round(mean["serial_s"] / mean["two_workers_dask_malloc_trim_s"], 2),
         "tables_identical": True,
     }
     print(result["ratio"], flush=True)
@@ -214,7 +244,7 @@ def main() -> None:
     }
     print(result["forecast_batch"], flush=True)
     result["shipped"] = shipped_fingerprints()
-    RESULTS.write_text(json.dumps(result, indent=2))
+    RESULTS.write_text(json.dumps(_with_ratios(result), indent=2))
     print(f"wrote {RESULTS}")
 
 
