@@ -19,7 +19,10 @@ the signal from the corpus's timeline, and fed the GPS measurements of the steps
 
 each scored by Brier score and ECE, with the difference from a logistic model on time to the line and
 speed at onset (fitted on the calibration corpus's training split, true states) and a 95 % interval from
-resampling whole runs. Intent persistence is read off the forecasts at onset: the share of stop-intent
+resampling whole runs. What not braking yet tells (:func:`not_braking_evidence`): among the drivers whose
+true acceleration has stayed above ``BRAKING`` since onset, the corpus's log ratio of the shares of stoppers
+and goers still not braking, beside the log-likelihood ratio of stop against go the exact posterior gives
+them. Intent persistence is read off the forecasts at onset: the share of stop-intent
 particles that pass the line in red, and the red-light-violation rate of the particles of drivers who
 passed cleanly (on green or yellow), for the shipped models and, as before, for the models of the
 commit before the intent latent (``--before DIR``: their ``mdn_All``, no intent drawn).
@@ -45,6 +48,7 @@ PARTICLES = 200
 HORIZON_S = 8.0
 DELAYS = 5  # grid steps after onset: 0.2 .. 1.0 s
 CHUNK = 100  # events per filter
+BRAKING = -0.3  # m/s²: a driver whose true acceleration since onset stayed above it has not braked yet
 KINDS = ("intent", "forecast", "exact")  # the filter's two P(stop), and the exact posterior on true speeds
 
 
@@ -127,6 +131,32 @@ def speed_logistic(train, train_v, test, test_v) -> np.ndarray:
         mean, sd = X[seen].mean(0), X[seen].std(0) + 1e-9
         w = fit_logistic((X[seen] - mean) / sd, train.stop.to_numpy()[seen])
         out[k] = expit(w[0] + ((Xt - mean) / sd) @ w[1:])
+    return out
+
+
+def not_braking_evidence(exact: np.ndarray, events, v_true: np.ndarray) -> dict:
+    """After each delay, the drivers not braking yet (true acceleration above ``BRAKING`` at every step since
+    onset): the shares of stoppers and of goers among them, the log of their ratio (the evidence that not
+    braking is, in this corpus, nats) and the mean log-likelihood ratio of stop against go that the exact
+    posterior ``exact`` (DELAYS + 1, n) gives the stoppers and the goers among them (its log odds less the
+    prior's)."""
+    from scipy.special import logit
+
+    stop = events.stop.to_numpy().astype(bool)
+    accel = np.diff(np.column_stack([events.v.to_numpy(), v_true]), axis=1) / GRID.dt
+    ok = np.isfinite(exact).all(0)
+    llr = logit(np.clip(exact, 1e-12, 1 - 1e-12)) - logit(np.clip(exact[:1], 1e-12, 1 - 1e-12))
+    out = {}
+    for k in range(1, DELAYS + 1):
+        calm = ok & (accel[:, :k] > BRAKING).all(1)
+        share_stop, share_go = calm[ok & stop].mean(), calm[ok & ~stop].mean()
+        out[f"{k * GRID.dt:.1f}"] = {
+            "share_of_stoppers": float(share_stop),
+            "share_of_goers": float(share_go),
+            "corpus_log_ratio": float(np.log(share_stop / share_go)),
+            "model_log_ratio_stoppers": float(llr[k, calm & stop].mean()),
+            "model_log_ratio_goers": float(llr[k, calm & ~stop].mean()),
+        }
     return out
 
 
@@ -228,6 +258,8 @@ def main() -> None:
             }
             for k in range(DELAYS + 1)
         },
+        "braking_m_s2": BRAKING,
+        "not_braking": not_braking_evidence(streamed["exact"], test, observed[1]),
         "persistence": {"shipped": persistence(forecaster, corpus, test)},
     }
     if args.before:
