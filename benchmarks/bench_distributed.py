@@ -147,19 +147,6 @@ def _scaling(stages: dict, client_s: float, workers=(1, 2, 4, 8, 16, 32, 64)) ->
     }
 
 
-def _with_ratios(result: dict) -> dict:
-    """``result`` with the ratios the results page shows: each round's speed-up, and how much longer the
-    whole run's chunks computed on the cluster than in the serial run (its wall time less the command's
-    own time)."""
-    for r in result["ratio"]["rounds"]:
-        r["speedup"] = round(r["serial_s"] / r["two_workers_s"], 2)
-    whole = result["whole"]
-    compute = sum(s["total_s"] for s in whole["stages"].values())
-    whole["chunks_compute_s"] = round(compute, 1)
-    whole["chunks_over_serial"] = round(compute / (whole["serial_s"] - whole["client_s"]), 2)
-    return result
-
-
 def _peak_rss_mb() -> float:
     """This process's peak resident memory, MB (``VmHWM``: a spawned worker's own, not its parent's)."""
     status = Path("/proc/self/status").read_text()
@@ -180,16 +167,15 @@ def main() -> None:
         for other in (local, unpinned, trimming):
             for a, b in zip(serial, _tables(other)):
                 pd.testing.assert_frame_equal(a, b, check_exact=True)
-        rounds.append(
-            {
-                "serial_s": round(serial_s, 1),
-                "two_workers_s": round(local_s, 1),
-                "two_workers_unpinned_s": round(unpinned_s, 1),
-                "two_workers_dask_malloc_trim_s": round(trimming_s, 1),
-            }
-        )
+        times = {
+            "serial_s": round(serial_s, 1),
+            "two_workers_s": round(local_s, 1),
+            "two_workers_unpinned_s": round(unpinned_s, 1),
+            "two_workers_dask_malloc_trim_s": round(trimming_s, 1),
+        }
+        rounds.append(times | {"speedup": round(serial_s / local_s, 2)})
         print("round", i + 1, rounds[-1], flush=True)
-    mean = {k: round(float(np.mean([r[k] for r in rounds])), 1) for k in rounds[0]}
+    mean = {k: round(float(np.mean([r[k] for r in rounds])), 1) for k in times}
     result["ratio"] = {
         "config": RATIO_CONFIG.to_dict(),
         "rounds": rounds,
@@ -207,6 +193,7 @@ def main() -> None:
     for a, b in zip(whole_serial, _tables(whole)):
         pd.testing.assert_frame_equal(a, b, check_exact=True)
     stages, client_s = _stages(tasks, whole_s)
+    compute = sum(s["total_s"] for s in stages.values())  # the chunks' compute on the cluster
     result["whole"] = {
         "config": WHOLE_CONFIG.to_dict(),
         "serial_s": round(whole_serial_s, 1),
@@ -216,6 +203,9 @@ def main() -> None:
         "client_s": round(client_s, 1),
         "stages": stages,
         "estimated_s_on_n_workers": _scaling(stages, client_s),
+        "chunks_compute_s": round(compute, 1),
+        # against the serial run's compute: its wall time less the command's own time
+        "chunks_over_serial": round(compute / (whole_serial_s - client_s), 2),
     }
     print(result["whole"], flush=True)
 
@@ -244,7 +234,7 @@ def main() -> None:
     }
     print(result["forecast_batch"], flush=True)
     result["shipped"] = shipped_fingerprints()
-    RESULTS.write_text(json.dumps(_with_ratios(result), indent=2))
+    RESULTS.write_text(json.dumps(result, indent=2))
     print(f"wrote {RESULTS}")
 
 
