@@ -7,6 +7,7 @@ import os
 import socket
 import subprocess
 import sys
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -27,12 +28,23 @@ def _fails_at_three(x):
     return x
 
 
-def _malloc_trim_threshold(_):
+def _malloc_trim_threshold():
     return os.environ.get("MALLOC_TRIM_THRESHOLD_")
 
 
 def _affinity():
     return sorted(os.sched_getaffinity(0))
+
+
+def _settled_affinities(client, within_s=30.0):
+    """The workers' cores, sorted, once every one of them is pinned or ``within_s`` has passed: a worker
+    the nanny has just restarted may answer before its plugins have run."""
+    deadline = time.monotonic() + within_s
+    while True:
+        cores = sorted(client.run(_affinity).values())
+        if all(len(c) == 1 for c in cores) or time.monotonic() > deadline:
+            return cores
+        time.sleep(0.2)
 
 
 def _dies_at_two(x):
@@ -71,10 +83,11 @@ def test_local_cluster_gives_the_serial_results_and_names_failed_chunks():
         with pytest.raises(ClusterError, match=r"^numbers 3/4: its worker died each of the 4 times it ran"):
             r.map(_dies_at_two, [0, 1, 2, 3], "numbers")
         assert r.map(_square, [4], "after the deaths") == [16]  # the cluster carries on
+        r.client.wait_for_workers(r.workers, timeout=120)  # the nannies may still be restarting one
         # glibc's allocator at its default on the workers, restarted ones too (LOCAL_WORKER_CONFIG)
-        assert r.map(_malloc_trim_threshold, [0, 1], "allocator") == [os.environ.get("MALLOC_TRIM_THRESHOLD_")] * 2
+        assert list(r.client.run(_malloc_trim_threshold).values()) == [os.environ.get("MALLOC_TRIM_THRESHOLD_")] * 2
         if len(_affinity()) >= 2:  # each worker on a core of its own, restarted ones too (OneCoreEach)
-            assert sorted(r.client.run(_affinity).values()) == [[c] for c in _affinity()[:2]]
+            assert _settled_affinities(r.client) == [[c] for c in _affinity()[:2]]
 
 
 @pytest.mark.slow
