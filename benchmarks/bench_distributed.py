@@ -9,9 +9,10 @@ Run: ``make runs/calibration/meta.json`` once, then ``.venv/bin/python benchmark
    this machine, in ``ROUNDS`` rounds (this machine's speed drifts; a round's runs are close in time):
    serially (``--scheduler none``) in a fresh process pinned to one core with one thread, as each Dask
    worker runs; on a local cluster of 2 single-threaded workers, each on a core of its own; on one whose
-   workers the operating system may move between the cores (not pinned); and on one whose workers have
+   workers the operating system may move between the cores (not pinned); on one whose workers have
    glibc's ``MALLOC_TRIM_THRESHOLD_`` at 64 KiB, as Dask starts them by default (tlprob's local cluster
-   leaves it out). The tables are checked identical.
+   leaves it out); and on one with Dask's own monitors (``MONITORS``: the stack profile every 10 ms, the
+   event-loop check every 20 ms, resource use every 500 ms). The tables are checked identical.
 2. *Whole*: the calibrated report's evaluation (``make calibrated-report``: ``--prob-windows 1500``),
    serially on one core as in 1 and on the 2-worker cluster, with Dask's task stream: every chunk's
    function, worker, start and end. The tables are checked identical.
@@ -30,13 +31,14 @@ import tempfile
 import time
 from pathlib import Path
 
+import dask
 import numpy as np
 import pandas as pd
 from distributed.utils import key_split
 
 from tlprob import shipped_fingerprints
 from tlprob.data import default_corpus, default_windows, load_corpus
-from tlprob.distributed import cores, runner
+from tlprob.distributed import LOCAL_WORKER_CONFIG, cores, runner
 from tlprob.evaluation import EvaluationConfig, causal_requests, run_evaluation
 from tlprob.inference import compile_ahead, forecast_batch, requests_frame
 
@@ -46,6 +48,14 @@ RATIO_CONFIG = EvaluationConfig(max_point_windows=300, prob_windows=150)
 ROUNDS = 2
 WHOLE_CONFIG = EvaluationConfig(prob_windows=1500)
 BATCH_VEHICLES, BATCH_PARTICLES = 100_000, 100
+#: The settings of :data:`~tlprob.distributed.LOCAL_WORKER_CONFIG` that tlprob changes from Dask's: the
+#: workers' allocator, and the monitors that sample the workers' stacks, event loops and resource use.
+ALLOCATOR = ("distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_",)
+MONITORS = (
+    "distributed.worker.profile.enabled",
+    "distributed.admin.tick.interval",
+    "distributed.admin.system-monitor.interval",
+)
 
 
 def _tables(ev) -> list[pd.DataFrame]:
@@ -96,18 +106,15 @@ def _evaluate_in_process(config, calibration_path: str):
     return _tables(ev), seconds
 
 
-def _evaluate_with_dask_allocator_setting(config, corpus, calibration):
-    """``_evaluate`` on 2 workers started as Dask starts them, with ``MALLOC_TRIM_THRESHOLD_`` at 64 KiB
-    (which :data:`~tlprob.distributed.LOCAL_WORKER_CONFIG` leaves out)."""
-    before = os.environ.get("MALLOC_TRIM_THRESHOLD_")
-    os.environ["MALLOC_TRIM_THRESHOLD_"] = "65536"  # the workers inherit this process's environment
+def _evaluate_with_dask_defaults(keys, config, corpus, calibration):
+    """``_evaluate`` on 2 workers with Dask's own settings of ``keys`` (as this process's Dask configuration
+    has them) in place of tlprob's :data:`~tlprob.distributed.LOCAL_WORKER_CONFIG`, for this run alone."""
+    ours = {k: LOCAL_WORKER_CONFIG[k] for k in keys}
+    LOCAL_WORKER_CONFIG.update({k: dask.config.get(k) for k in keys})
     try:
         ev, seconds, _ = _evaluate("local", 2, config, corpus, calibration)
     finally:
-        if before is None:
-            del os.environ["MALLOC_TRIM_THRESHOLD_"]
-        else:
-            os.environ["MALLOC_TRIM_THRESHOLD_"] = before
+        LOCAL_WORKER_CONFIG.update(ours)
     return ev, seconds
 
 
@@ -163,8 +170,9 @@ def main() -> None:
         serial, serial_s = _evaluate_on_one_core(RATIO_CONFIG, CALIBRATION)
         local, local_s, _ = _evaluate("local", 2, RATIO_CONFIG, corpus, calibration)
         unpinned, unpinned_s, _ = _evaluate("local", 2, RATIO_CONFIG, corpus, calibration, pinned=False)
-        trimming, trimming_s = _evaluate_with_dask_allocator_setting(RATIO_CONFIG, corpus, calibration)
-        for other in (local, unpinned, trimming):
+        trimming, trimming_s = _evaluate_with_dask_defaults(ALLOCATOR, RATIO_CONFIG, corpus, calibration)
+        monitored, monitored_s = _evaluate_with_dask_defaults(MONITORS, RATIO_CONFIG, corpus, calibration)
+        for other in (local, unpinned, trimming, monitored):
             for a, b in zip(serial, _tables(other)):
                 pd.testing.assert_frame_equal(a, b, check_exact=True)
         times = {
@@ -172,6 +180,7 @@ def main() -> None:
             "two_workers_s": round(local_s, 1),
             "two_workers_unpinned_s": round(unpinned_s, 1),
             "two_workers_dask_malloc_trim_s": round(trimming_s, 1),
+            "two_workers_dask_monitors_s": round(monitored_s, 1),
         }
         rounds.append(times | {"speedup": round(serial_s / local_s, 2)})
         print("round", i + 1, rounds[-1], flush=True)
@@ -183,6 +192,7 @@ def main() -> None:
         "speedup": round(mean["serial_s"] / mean["two_workers_s"], 2),
         "speedup_unpinned": round(mean["serial_s"] / mean["two_workers_unpinned_s"], 2),
         "speedup_dask_malloc_trim": round(mean["serial_s"] / mean["two_workers_dask_malloc_trim_s"], 2),
+        "speedup_dask_monitors": round(mean["serial_s"] / mean["two_workers_dask_monitors_s"], 2),
         "tables_identical": True,
     }
     print(result["ratio"], flush=True)
