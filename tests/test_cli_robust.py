@@ -247,7 +247,8 @@ def _busy_workers(parent: int, count: int, cpu_s: float, timeout: float = 120.0)
 
 @pytest.mark.skipif(sys.platform != "linux", reason="reads /proc")
 def test_killed_simulate_takes_its_workers_along(tmp_path):
-    # two runs of 50 min of departures: each takes a worker far longer than the test waits
+    # four runs of 8 h of departures: each takes a worker far longer than the test waits (two runs of 50 min
+    # once ended on CI before both workers had used 2 s of CPU)
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -257,9 +258,9 @@ def test_killed_simulate_takes_its_workers_along(tmp_path):
             "--out",
             str(tmp_path / "sim"),
             "--runs",
-            "2",
+            "4",
             "--duration",
-            "3000",
+            "30000",
             "--workers",
             "2",
             "--quiet",
