@@ -41,24 +41,21 @@ def _work(core: int, conn) -> None:
     """In a process pinned to ``core`` with one thread for torch, BLAS and OpenMP: warm up (:func:`_kinds`),
     say so on ``conn``, then time each kind of work (seconds per chunk, the mean over its repeats) whenever
     ``conn`` asks, until it sends None."""
-    os.sched_setaffinity(0, {core})
-    import torch
-    from threadpoolctl import threadpool_limits
+    from bench_distributed import one_core  # a sibling script: benchmarks/ is on the path of its processes
 
-    torch.set_num_threads(1)
-    with threadpool_limits(1):
-        work = _kinds()
-        for fn in work.values():
-            fn()
-        conn.send("ready")
-        while conn.recv() is not None:
-            times = {}
-            for name, fn in work.items():
-                started = time.perf_counter()
-                for _ in range(REPEATS[name]):
-                    fn()
-                times[name] = (time.perf_counter() - started) / REPEATS[name]
-            conn.send(times)
+    one_core(core)
+    work = _kinds()
+    for fn in work.values():
+        fn()
+    conn.send("ready")
+    while conn.recv() is not None:
+        times = {}
+        for name, fn in work.items():
+            started = time.perf_counter()
+            for _ in range(REPEATS[name]):
+                fn()
+            times[name] = (time.perf_counter() - started) / REPEATS[name]
+        conn.send(times)
 
 
 def _kinds() -> dict:

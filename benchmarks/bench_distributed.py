@@ -80,24 +80,24 @@ def _evaluate(scheduler: str, workers, config, corpus, calibration, stream: bool
     return ev, time.perf_counter() - started, tasks
 
 
-def _one_core() -> None:
-    """Pin this process to one core with one thread for torch, BLAS and OpenMP, as a Dask worker of
-    ``--nthreads 1`` runs."""
+def one_core(core: int | None = None) -> None:
+    """Pin this process to ``core`` (default: the first it may run on) with one thread for torch, BLAS and
+    OpenMP, as a Dask worker of ``--nthreads 1`` runs (also ``bench_cores``'s timed processes)."""
     import torch
     from threadpoolctl import threadpool_limits
 
-    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0)) if core is None else core})
     torch.set_num_threads(1)
-    _one_core.limits = threadpool_limits(1)  # kept: the limits hold while the object lives
+    one_core.limits = threadpool_limits(1)  # kept: the limits hold while the object lives
 
 
 def _evaluate_on_one_core(config, calibration_path: str):
-    """``_evaluate`` serially in a fresh process pinned to one core (:func:`_one_core`): its tables and
+    """``_evaluate`` serially in a fresh process pinned to one core (:func:`one_core`): its tables and
     wall time, s."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    with ProcessPoolExecutor(1, multiprocessing.get_context("spawn"), initializer=_one_core) as pool:
+    with ProcessPoolExecutor(1, multiprocessing.get_context("spawn"), initializer=one_core) as pool:
         return pool.submit(_evaluate_in_process, config, calibration_path).result()
 
 
