@@ -177,24 +177,21 @@ def _point_chunk(model, request: ForecastRequest, truth_d, truth_v, horizon: flo
     return out
 
 
-def point_errors(models: dict, sets: dict[str, EvaluationSet], runner: Runner | None = None) -> pd.DataFrame:
-    """Per window, model and scenario: MAE, TWAE, ADN of position and velocity (long format).
-
-    Each model forecasts each scenario's windows :data:`POINT_CHUNK` at a time, a chunk each on
-    ``runner`` (default: serially, no progress bar); a :class:`ParticleMedian` forecasts a chunk with its
-    seed plus the chunk's first window.
-    """
+def submit_point_errors(models: dict, sets: dict[str, EvaluationSet], runner: Runner | None = None) -> dict:
+    """Submit the point forecasts of :func:`point_errors` on ``runner`` (default: serially); returns what
+    :func:`gather_point_errors` turns into the errors: {(scenario, model name): (chunk handles, windows per
+    chunk)}."""
     runner = runner or Runner(progress=False)
-    handles, sizes = {}, []
+    pending = {}
     for scenario, es in sets.items():
         for name, model in models.items():
             median = isinstance(model, ParticleMedian)
             shared = runner.share(model.forecaster if median else model)
-            handles[(scenario, name)] = []
+            handles, sizes = [], []
             for lo in range(0, len(es.index), POINT_CHUNK):
                 part = slice(lo, lo + POINT_CHUNK)
                 extra = {"forecaster": shared, "seed": model.seed + lo} if median else {}
-                handles[(scenario, name)].append(
+                handles.append(
                     runner.submit(
                         _point_chunk,
                         replace(model, forecaster=None) if median else shared,
@@ -207,12 +204,21 @@ def point_errors(models: dict, sets: dict[str, EvaluationSet], runner: Runner | 
                     )
                 )
                 sizes.append(len(es.truth_d[part]))
-    flat = [h for hs in handles.values() for h in hs]
-    results = iter(runner.gather(flat, "point forecasts", sizes, unit="window"))
+            pending[(scenario, name)] = (handles, sizes)
+    return pending
+
+
+def gather_point_errors(pending: dict, runner: Runner | None = None) -> pd.DataFrame:
+    """The errors of :func:`point_errors` from chunks submitted by :func:`submit_point_errors`, in the
+    order of ``pending``'s keys."""
+    runner = runner or Runner(progress=False)
+    flat = [h for handles, _ in pending.values() for h in handles]
+    sizes = [n for _, chunk_sizes in pending.values() for n in chunk_sizes]
+    results = iter(runner.gather(flat, "point forecasts", sizes, "window"))
     runner.release(flat)
     rows = []
-    for (scenario, name), hs in handles.items():
-        chunks = [next(results) for _ in hs]
+    for (scenario, name), (handles, _) in pending.items():
+        chunks = [next(results) for _ in handles]
         for var, metric in chunks[0]:
             values = np.concatenate([c[(var, metric)] for c in chunks])
             rows.append(
@@ -228,6 +234,17 @@ def point_errors(models: dict, sets: dict[str, EvaluationSet], runner: Runner | 
                 )
             )
     return pd.concat(rows, ignore_index=True)
+
+
+def point_errors(models: dict, sets: dict[str, EvaluationSet], runner: Runner | None = None) -> pd.DataFrame:
+    """Per window, model and scenario: MAE, TWAE, ADN of position and velocity (long format).
+
+    Each model forecasts each scenario's windows :data:`POINT_CHUNK` at a time, a chunk each on
+    ``runner`` (default: serially, no progress bar); a :class:`ParticleMedian` forecasts a chunk with its
+    seed plus the chunk's first window.
+    """
+    runner = runner or Runner(progress=False)
+    return gather_point_errors(submit_point_errors(models, sets, runner), runner)
 
 
 def ablation_tables(errors: pd.DataFrame) -> dict[str, pd.DataFrame]:

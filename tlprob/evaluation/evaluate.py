@@ -24,8 +24,9 @@ from tlprob.evaluation.ablation import (
     ParticleMedian,
     ablation_tables,
     gather_evaluation_sets,
-    point_errors,
+    gather_point_errors,
     submit_evaluation_sets,
+    submit_point_errors,
 )
 from tlprob.evaluation.baselines import IDM, ConstantAcceleration, ConstantVelocity, IDMParams, fit_idm
 from tlprob.evaluation.calibration import LogisticStopModel
@@ -293,8 +294,33 @@ def run_evaluation(
     # the time the workers would wait while this process builds windows, fits and assembles tables
     passstop_models = Forecaster(models_dir)
     own_events = _submit_events(corpus, short, passstop_models, config, PASSSTOP_SPLITS, runner, priority=-1)
+
+    # 1. evaluation windows (causal histories) of the test split
+    test = gather_evaluation_sets(pending["test"], runner, "tracking test histories")
+    if not test:
+        raise DataError(
+            "too_short",
+            f"nothing to score: the test split holds no forecast window (of {corpus.tracks['trip_id'].nunique()} "
+            "trips; splits keep each run's and each vehicle's trips together, or each vehicle's where runs are "
+            "few); score every window with the models as they are (tlprob evaluate --score-all)",
+            source="corpus",
+        )
+    # the point forecasts of stage 3 but the IDM's (fitted in stage 2) submitted at once: the workers forecast
+    # while this process scores the windows' novelty, windows the calibration corpus and fits the IDM
+    models = {v: Forecaster(models_dir, variant=v) for v in VARIANTS}
+    models |= {f"mdn_{v}": ParticleMedian(models[v], config.median_particles, config.seed) for v in VARIANTS}
+    models |= {"CV": ConstantVelocity(), "CA": ConstantAcceleration()}
+    point = submit_point_errors(models, test, runner)
+    scorer = Forecaster(models_dir)
+    ood = {s: scorer.ood_score(e.request) for s, e in test.items()}
+    counts = pd.DataFrame(
+        {
+            "test windows": {s: len(e.index) for s, e in test.items()},
+            "out of distribution": {s: 0 if x is None else int((x >= OOD_THRESHOLD).sum()) for s, x in ood.items()},
+        }
+    )
     calibration_events = None
-    if calibration is not None:  # windowed while the workers track the corpus's histories
+    if calibration is not None:  # windowed while the workers forecast
         cal_short, cal_long = default_windows(calibration)
         pending |= {
             "calibration train": sets(
@@ -308,25 +334,6 @@ def run_evaluation(
             calibration, cal_short, passstop_models, config, CALIBRATION_PASSSTOP_SPLITS, runner, priority=-1
         )
     passstop = (own_events, calibration_events, passstop_models.calibration)
-
-    # 1. evaluation windows (causal histories) of the test split
-    test = gather_evaluation_sets(pending["test"], runner, "tracking test histories")
-    if not test:
-        raise DataError(
-            "too_short",
-            f"nothing to score: the test split holds no forecast window (of {corpus.tracks['trip_id'].nunique()} "
-            "trips; splits keep each run's and each vehicle's trips together, or each vehicle's where runs are "
-            "few); score every window with the models as they are (tlprob evaluate --score-all)",
-            source="corpus",
-        )
-    scorer = Forecaster(models_dir)
-    ood = {s: scorer.ood_score(e.request) for s, e in test.items()}
-    counts = pd.DataFrame(
-        {
-            "test windows": {s: len(e.index) for s, e in test.items()},
-            "out of distribution": {s: 0 if x is None else int((x >= OOD_THRESHOLD).sum()) for s, x in ood.items()},
-        }
-    )
     bar.update()
 
     # 2. the IDM fitted on training windows (all scenarios, 5 s)
@@ -337,13 +344,12 @@ def run_evaluation(
         idm_params = fit_idm(fit_request, np.concatenate([e.truth_d for e in fit_set]), horizon=5.0)
     else:  # nothing to fit on (score_all)
         idm_params = IDMParams()
+    models["IDM"] = IDM(idm_params)
+    point |= submit_point_errors({"IDM": models["IDM"]}, test, runner)
     bar.update()
 
     # 3. point forecasts: the paper's four deterministic variants, the MDN medians and the baselines
-    models = {v: Forecaster(models_dir, variant=v) for v in VARIANTS}
-    models |= {f"mdn_{v}": ParticleMedian(models[v], config.median_particles, config.seed) for v in VARIANTS}
-    models |= {"CV": ConstantVelocity(), "CA": ConstantAcceleration(), "IDM": IDM(idm_params)}
-    errors = point_errors(models, test, runner)
+    errors = gather_point_errors({(s, name): point[(s, name)] for s in test for name in models}, runner)
     tables = ablation_tables(errors)
     bar.update()
 
