@@ -100,7 +100,7 @@ def _timed(conns: list) -> list[dict[str, float]]:
 
 
 def main() -> None:
-    from machine import blas_kernels
+    from machine import record
 
     from tlprob import shipped_fingerprints
 
@@ -136,7 +136,7 @@ def main() -> None:
             "ceiling_on_two_cores": round(2 / slowdown, 2),
         }
         print(name, kinds[name], flush=True)
-    result = {"cores": cores, "rounds": ROUNDS, **blas_kernels(), "kinds": kinds, "shipped": shipped_fingerprints()}
+    result = {"cores": cores, "rounds": ROUNDS, **record(), "kinds": kinds, "shipped": shipped_fingerprints()}
     RESULTS.write_text(json.dumps(result, indent=2))
     print(f"wrote {RESULTS}")
 

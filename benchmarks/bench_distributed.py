@@ -35,7 +35,7 @@ import dask
 import numpy as np
 import pandas as pd
 from distributed.utils import key_split
-from machine import blas_kernels
+from machine import record
 
 from tlprob import shipped_fingerprints
 from tlprob.data import default_corpus, default_windows, load_corpus
@@ -164,7 +164,7 @@ def _peak_rss_mb() -> float:
 def main() -> None:
     compile_ahead()  # numba's cache warm before anything is timed (an edit of a kernel's file empties it)
     corpus, calibration = default_corpus(), load_corpus(CALIBRATION)
-    result = {"cores": cores(), "workers": 2, "threads_per_worker": 1, **blas_kernels()}
+    result = {"cores": cores(), "workers": 2, "threads_per_worker": 1, **record()}
 
     rounds = []
     for i in range(ROUNDS):

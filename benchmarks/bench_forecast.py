@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from machine import blas_kernels
+from machine import record
 
 import tlprob
 from tlprob import shipped_fingerprints
@@ -218,7 +218,7 @@ def main() -> None:
         "torch_threads": 1,
         "cores": CORES,
         "blas_threads": os.environ["OPENBLAS_NUM_THREADS"],
-        **blas_kernels(),
+        **record(),
         "targets_ms": {
             "particles_1000_x_5s_with_modes_ms": 30,
             "particles_1000_x_5s_deciding_at_yellow_ms": 30,
