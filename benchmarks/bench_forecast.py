@@ -31,7 +31,6 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy loads OpenBLAS: one core
 
 import json
-import platform
 import time
 from pathlib import Path
 
@@ -214,7 +213,6 @@ def main() -> None:
         results["particles_1000_x_5s_with_modes_pyro_model_ms"] / results["particles_1000_x_5s_with_modes_ms"]
     )
     out = {
-        "machine": platform.processor() or platform.machine(),
         "torch_threads": 1,
         "cores": CORES,
         "blas_threads": os.environ["OPENBLAS_NUM_THREADS"],
