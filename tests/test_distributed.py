@@ -10,6 +10,7 @@ import sys
 import time
 from dataclasses import replace
 
+import dask
 import numpy as np
 import pandas as pd
 import pytest
@@ -73,8 +74,15 @@ def test_serial_runner_notes_the_failing_chunk():
 
 
 @pytest.mark.slow
+def _probe():
+    return os.environ.get("TLPROB_PROBE")
+
+
 def test_local_cluster_gives_the_serial_results_and_names_failed_chunks():
-    with runner("local", workers=2, progress=False) as r:
+    environ = dict(os.environ)
+    # a variable Dask's nannies set for their workers, as they set MALLOC_TRIM_THRESHOLD_ by default
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.TLPROB_PROBE": "1"}), runner("local", 2, False) as r:
+        assert list(r.client.run(_probe).values()) == ["1"] * 2
         assert not r.serial and r.workers == 2
         shared = r.share(np.arange(5.0))
         assert r.map(_square, [1, 2, 3], "squares", factor=shared)[2].tolist() == (9 * np.arange(5.0)).tolist()
@@ -95,6 +103,7 @@ def test_local_cluster_gives_the_serial_results_and_names_failed_chunks():
         assert list(r.client.run(_monitors).values()) == [(False, 1000.0, 5000.0)] * 2
         if len(_affinity()) >= 2:  # each worker on a core of its own, restarted ones too (OneCoreEach)
             assert _settled_affinities(r.client) == [[c] for c in _affinity()[:2]]
+    assert dict(os.environ) == environ  # the nannies' variables do not stay in this process's environment
 
 
 @pytest.mark.slow

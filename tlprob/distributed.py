@@ -296,6 +296,7 @@ def runner(
         # dask logs the scheduler's life at INFO through its own handler; say it only when asked (--verbose)
         logging.getLogger("distributed").setLevel(logging.getLogger().getEffectiveLevel())
         with (
+            _environ_kept(),
             dask.config.set(LOCAL_WORKER_CONFIG),
             LocalCluster(
                 n_workers=n,
@@ -325,6 +326,20 @@ def runner(
     with client:
         _check_workers(client, scheduler)
         yield Runner(client, max(1, sum(client.nthreads().values())), progress)
+
+
+@contextlib.contextmanager
+def _environ_kept() -> Iterator[None]:
+    """Put this process's environment back as it was on leaving. Each of Dask's nannies writes its
+    ``distributed.nanny.pre-spawn-environ`` variables into its own process's environment (here, this one)
+    before it starts its worker, and leaves them there; every process started later would inherit them
+    (e.g. ``MALLOC_TRIM_THRESHOLD_`` from a cluster of Dask's settings, ``PYTHONHASHSEED``)."""
+    kept = dict(os.environ)
+    try:
+        yield
+    finally:
+        os.environ.clear()
+        os.environ.update(kept)
 
 
 def _tlprob_version() -> str:
