@@ -11,11 +11,12 @@ Run: ``make runs/calibration/meta.json`` once, then ``.venv/bin/python benchmark
    worker runs; on a local cluster of 2 single-threaded workers, each on a core of its own; on one whose
    workers the operating system may move between the cores (not pinned); on one whose workers have
    glibc's ``MALLOC_TRIM_THRESHOLD_`` at 64 KiB, as Dask starts them by default (tlprob's local cluster
-   leaves it out); and on one with Dask's own monitors (``MONITORS``: the stack profile every 10 ms, the
-   event-loop check every 20 ms, resource use every 500 ms). The tables are checked identical.
+   leaves it out). The tables are checked identical.
 2. *Whole*: the calibrated report's evaluation (``make calibrated-report``: ``--prob-windows 1500``),
    serially on one core as in 1 and on the 2-worker cluster, with Dask's task stream: every chunk's
-   function, worker, start and end. The tables are checked identical.
+   function, worker, start and end; and the CPU time (user and system) of the serial process over its run,
+   of the command's own process (with the scheduler and the nannies) over the cluster's run, and of each
+   worker process over its life. The tables are checked identical.
 3. *Scaling*: from that task stream, the wall time on N workers is estimated as the client's own time
    (the wall time when no chunk ran) plus, per stage (a function whose chunks are gathered together),
    the larger of its chunks' total time over N and its longest chunk.
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -49,24 +51,24 @@ RATIO_CONFIG = EvaluationConfig(max_point_windows=300, prob_windows=150)
 ROUNDS = 2
 WHOLE_CONFIG = EvaluationConfig(prob_windows=1500)
 BATCH_VEHICLES, BATCH_PARTICLES = 100_000, 100
-#: The settings of :data:`~tlprob.distributed.LOCAL_WORKER_CONFIG` that tlprob changes from Dask's: the
-#: workers' allocator, and the monitors that sample the workers' stacks, event loops and resource use.
-ALLOCATOR = ("distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_",)
-MONITORS = (
-    "distributed.worker.profile.enabled",
-    "distributed.admin.tick.interval",
-    "distributed.admin.system-monitor.interval",
-)
 
 
 def _tables(ev) -> list[pd.DataFrame]:
     return [ev.point_errors, ev.probabilistic, ev.coverage, ev.passstop]
 
 
+def _cpu_s() -> float:
+    """This process's CPU time so far, user and system, all its threads (not its children's), s."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
 def _evaluate(scheduler: str, workers, config, corpus, calibration, stream: bool = False, pinned: bool = True):
-    """``run_evaluation`` on ``scheduler``: the evaluation, its wall time (s) and, where ``stream``, Dask's
-    task stream. ``pinned`` False: the local cluster's workers may run on any core, as unpinned."""
-    started = time.perf_counter()
+    """``run_evaluation`` on ``scheduler``: the evaluation, its wall time (s), Dask's task stream (where
+    ``stream``) and CPU times (s): ``{"client": this process's over the run, "workers": each worker's over its
+    life (where ``stream``)}``. ``pinned`` False: the local cluster's workers may run on any core, as
+    unpinned."""
+    started, cpu_started = time.perf_counter(), _cpu_s()
     with runner(scheduler, workers, progress=False) as r:
         if not pinned:
             r.client.run(os.sched_setaffinity, 0, os.sched_getaffinity(0))
@@ -75,10 +77,12 @@ def _evaluate(scheduler: str, workers, config, corpus, calibration, stream: bool
 
             with get_task_stream(r.client) as ts:
                 ev = run_evaluation(corpus, config=config, progress=False, calibration=calibration, runner=r)
-            tasks = ts.data
+            tasks, workers_cpu = ts.data, sorted(r.client.run(_cpu_s).values())
         else:
-            ev, tasks = run_evaluation(corpus, config=config, progress=False, calibration=calibration, runner=r), []
-    return ev, time.perf_counter() - started, tasks
+            ev = run_evaluation(corpus, config=config, progress=False, calibration=calibration, runner=r)
+            tasks, workers_cpu = [], []
+    cpu = {"client": _cpu_s() - cpu_started, "workers": workers_cpu}
+    return ev, time.perf_counter() - started, tasks, cpu
 
 
 def one_core(core: int | None = None) -> None:
@@ -93,8 +97,8 @@ def one_core(core: int | None = None) -> None:
 
 
 def _evaluate_on_one_core(config, calibration_path: str):
-    """``_evaluate`` serially in a fresh process pinned to one core (:func:`one_core`): its tables and
-    wall time, s."""
+    """``_evaluate`` serially in a fresh process pinned to one core (:func:`one_core`): its tables, wall
+    time and CPU time, s."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
@@ -103,20 +107,20 @@ def _evaluate_on_one_core(config, calibration_path: str):
 
 
 def _evaluate_in_process(config, calibration_path: str):
-    ev, seconds, _ = _evaluate("none", None, config, default_corpus(), load_corpus(calibration_path))
-    return _tables(ev), seconds
+    ev, seconds, _, cpu = _evaluate("none", None, config, default_corpus(), load_corpus(calibration_path))
+    return _tables(ev), seconds, cpu["client"]
 
 
-def _evaluate_with_dask_defaults(keys, config, corpus, calibration):
-    """``_evaluate`` on 2 workers with Dask's own settings of ``keys`` (as this process's Dask configuration
-    has them) in place of tlprob's :data:`~tlprob.distributed.LOCAL_WORKER_CONFIG`, for this run alone."""
-    ours = {k: LOCAL_WORKER_CONFIG[k] for k in keys}
-    LOCAL_WORKER_CONFIG.update({k: dask.config.get(k) for k in keys})
+def _evaluate_with_dask_defaults(config, corpus, calibration):
+    """``_evaluate`` on 2 workers with Dask's own settings (as this process's Dask configuration has them) in
+    place of tlprob's :data:`~tlprob.distributed.LOCAL_WORKER_CONFIG`, for this run alone."""
+    ours = dict(LOCAL_WORKER_CONFIG)
+    LOCAL_WORKER_CONFIG.update({k: dask.config.get(k) for k in ours})
     try:
-        ev, seconds, _ = _evaluate("local", 2, config, corpus, calibration)
+        ev, seconds, _, _ = _evaluate("local", 2, config, corpus, calibration)
+        return ev, seconds
     finally:
         LOCAL_WORKER_CONFIG.update(ours)
-    return ev, seconds
 
 
 def _stages(tasks: list[dict], wall: float) -> tuple[dict, float]:
@@ -168,12 +172,11 @@ def main() -> None:
 
     rounds = []
     for i in range(ROUNDS):
-        serial, serial_s = _evaluate_on_one_core(RATIO_CONFIG, CALIBRATION)
-        local, local_s, _ = _evaluate("local", 2, RATIO_CONFIG, corpus, calibration)
-        unpinned, unpinned_s, _ = _evaluate("local", 2, RATIO_CONFIG, corpus, calibration, pinned=False)
-        trimming, trimming_s = _evaluate_with_dask_defaults(ALLOCATOR, RATIO_CONFIG, corpus, calibration)
-        monitored, monitored_s = _evaluate_with_dask_defaults(MONITORS, RATIO_CONFIG, corpus, calibration)
-        for other in (local, unpinned, trimming, monitored):
+        serial, serial_s, _ = _evaluate_on_one_core(RATIO_CONFIG, CALIBRATION)
+        local, local_s, _, _ = _evaluate("local", 2, RATIO_CONFIG, corpus, calibration)
+        unpinned, unpinned_s, _, _ = _evaluate("local", 2, RATIO_CONFIG, corpus, calibration, pinned=False)
+        trimming, trimming_s = _evaluate_with_dask_defaults(RATIO_CONFIG, corpus, calibration)
+        for other in (local, unpinned, trimming):
             for a, b in zip(serial, _tables(other)):
                 pd.testing.assert_frame_equal(a, b, check_exact=True)
         times = {
@@ -181,7 +184,6 @@ def main() -> None:
             "two_workers_s": round(local_s, 1),
             "two_workers_unpinned_s": round(unpinned_s, 1),
             "two_workers_dask_malloc_trim_s": round(trimming_s, 1),
-            "two_workers_dask_monitors_s": round(monitored_s, 1),
         }
         rounds.append(times | {"speedup": round(serial_s / local_s, 2)})
         print("round", i + 1, rounds[-1], flush=True)
@@ -193,14 +195,13 @@ def main() -> None:
         "speedup": round(mean["serial_s"] / mean["two_workers_s"], 2),
         "speedup_unpinned": round(mean["serial_s"] / mean["two_workers_unpinned_s"], 2),
         "speedup_dask_malloc_trim": round(mean["serial_s"] / mean["two_workers_dask_malloc_trim_s"], 2),
-        "speedup_dask_monitors": round(mean["serial_s"] / mean["two_workers_dask_monitors_s"], 2),
         "tables_identical": True,
     }
     print(result["ratio"], flush=True)
 
-    whole_serial, whole_serial_s = _evaluate_on_one_core(WHOLE_CONFIG, CALIBRATION)
+    whole_serial, whole_serial_s, serial_cpu = _evaluate_on_one_core(WHOLE_CONFIG, CALIBRATION)
     print("whole, serial on one core", round(whole_serial_s, 1), flush=True)
-    whole, whole_s, tasks = _evaluate("local", 2, WHOLE_CONFIG, corpus, calibration, stream=True)
+    whole, whole_s, tasks, cpu = _evaluate("local", 2, WHOLE_CONFIG, corpus, calibration, stream=True)
     for a, b in zip(whole_serial, _tables(whole)):
         pd.testing.assert_frame_equal(a, b, check_exact=True)
     stages, client_s = _stages(tasks, whole_s)
@@ -217,6 +218,11 @@ def main() -> None:
         "chunks_compute_s": round(compute, 1),
         # against the serial run's compute: its wall time less the command's own time
         "chunks_over_serial": round(compute / (whole_serial_s - client_s), 2),
+        "cpu_s": {
+            "serial": round(serial_cpu, 1),
+            "client": round(cpu["client"], 1),
+            "workers": [round(c, 1) for c in cpu["workers"]],
+        },
     }
     print(result["whole"], flush=True)
 

@@ -33,11 +33,6 @@ def _malloc_trim_threshold():
     return os.environ.get("MALLOC_TRIM_THRESHOLD_")
 
 
-def _monitors(dask_worker):
-    callbacks = dask_worker.periodic_callbacks
-    return "profile" in callbacks, callbacks["tick"].callback_time, callbacks["monitor"].callback_time
-
-
 def _affinity():
     return sorted(os.sched_getaffinity(0))
 
@@ -99,8 +94,6 @@ def test_local_cluster_gives_the_serial_results_and_names_failed_chunks():
         r.client.wait_for_workers(r.workers, timeout=120)  # the nannies may still be restarting one
         # glibc's allocator at its default on the workers, restarted ones too (LOCAL_WORKER_CONFIG)
         assert list(r.client.run(_malloc_trim_threshold).values()) == [os.environ.get("MALLOC_TRIM_THRESHOLD_")] * 2
-        # no stack profile, event loop and resource use checked every 1 s and 5 s, restarted workers too
-        assert list(r.client.run(_monitors).values()) == [(False, 1000.0, 5000.0)] * 2
         if len(_affinity()) >= 2:  # each worker on a core of its own, restarted ones too (OneCoreEach)
             assert _settled_affinities(r.client) == [[c] for c in _affinity()[:2]]
     assert dict(os.environ) == environ  # the nannies' variables do not stay in this process's environment

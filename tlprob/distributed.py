@@ -47,22 +47,12 @@ DEFAULT_SCHEDULER = "local"
 #: How long :func:`runner` waits for a remote scheduler before giving up, s.
 CONNECT_TIMEOUT_S = 10.0
 
-#: Dask settings of the local cluster (``benchmarks/bench_distributed.py`` measures Dask's own against them):
-#:
-#: * Dask starts its workers with glibc's ``MALLOC_TRIM_THRESHOLD_`` at 64 KiB, to hand freed memory back to
-#:   the system at once; that turns off glibc's adaptive mmap threshold, so each of the forecast kernel's
-#:   megabyte-sized arrays is mapped and zeroed afresh, and the evaluation's chunks run longer. None leaves
-#:   glibc's default (a variable set in this process's environment still reaches the workers).
-#: * Each worker samples its threads' stacks every 10 ms for the dashboard's profile, each server checks its
-#:   event loop every 20 ms and reads its own CPU, memory, disk and network use every 500 ms. On a machine
-#:   with a worker per core these run on the cores the chunks compute on and preempt them: off, every 1 s and
-#:   every 5 s. The memory monitor that pauses and restarts a worker near its memory limit is left as it is.
-LOCAL_WORKER_CONFIG = {
-    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
-    "distributed.worker.profile.enabled": False,
-    "distributed.admin.tick.interval": "1s",
-    "distributed.admin.system-monitor.interval": "5s",
-}
+#: Dask settings of the local cluster (``benchmarks/bench_distributed.py`` measures Dask's own against them).
+#: Dask starts its workers with glibc's ``MALLOC_TRIM_THRESHOLD_`` at 64 KiB, to hand freed memory back to the
+#: system at once; that turns off glibc's adaptive mmap threshold, so each of the forecast kernel's
+#: megabyte-sized arrays is mapped and zeroed afresh, and the evaluation's chunks run longer. None leaves
+#: glibc's default (a variable set in this process's environment still reaches the workers).
+LOCAL_WORKER_CONFIG = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 
 #: How long, s, a gather that saw a chunk fail waits for the other failures of the same moment before it
 #: names the earliest chunk that failed.
