@@ -11,6 +11,7 @@ import time
 from dataclasses import replace
 
 import dask
+import distributed  # noqa: F401 (its defaults join Dask's configuration on import, before a test sets one)
 import numpy as np
 import pandas as pd
 import pytest
