@@ -30,8 +30,8 @@ def _fails_at_three(x):
     return x
 
 
-def _malloc_trim_threshold():
-    return os.environ.get("MALLOC_TRIM_THRESHOLD_")
+def _getenv(name):
+    return os.environ.get(name)
 
 
 def _affinity():
@@ -70,15 +70,11 @@ def test_serial_runner_notes_the_failing_chunk():
 
 
 @pytest.mark.slow
-def _probe():
-    return os.environ.get("TLPROB_PROBE")
-
-
 def test_local_cluster_gives_the_serial_results_and_names_failed_chunks():
     environ = dict(os.environ)
     # a variable Dask's nannies set for their workers, as they set MALLOC_TRIM_THRESHOLD_ by default
     with dask.config.set({"distributed.nanny.pre-spawn-environ.TLPROB_PROBE": "1"}), runner("local", 2, False) as r:
-        assert list(r.client.run(_probe).values()) == ["1"] * 2
+        assert list(r.client.run(_getenv, "TLPROB_PROBE").values()) == ["1"] * 2
         assert not r.serial and r.workers == 2
         shared = r.share(np.arange(5.0))
         assert r.map(_square, [1, 2, 3], "squares", factor=shared)[2].tolist() == (9 * np.arange(5.0)).tolist()
@@ -94,7 +90,8 @@ def test_local_cluster_gives_the_serial_results_and_names_failed_chunks():
         assert r.map(_square, [4], "after the deaths") == [16]  # the cluster carries on
         r.client.wait_for_workers(r.workers, timeout=120)  # the nannies may still be restarting one
         # glibc's allocator at its default on the workers, restarted ones too (LOCAL_WORKER_CONFIG)
-        assert list(r.client.run(_malloc_trim_threshold).values()) == [os.environ.get("MALLOC_TRIM_THRESHOLD_")] * 2
+        trim = "MALLOC_TRIM_THRESHOLD_"
+        assert list(r.client.run(_getenv, trim).values()) == [os.environ.get(trim)] * 2
         if len(_affinity()) >= 2:  # each worker on a core of its own, restarted ones too (OneCoreEach)
             assert _settled_affinities(r.client) == [[c] for c in _affinity()[:2]]
     assert dict(os.environ) == environ  # the nannies' variables do not stay in this process's environment
