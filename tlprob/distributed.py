@@ -178,9 +178,9 @@ class Runner:
 
         Raises:
             ClusterError: a chunk's worker died more often than Dask reruns a chunk (its
-                ``distributed.scheduler.allowed-failures``, 3), or the cluster went away; the message
-                names the chunk. Any other error of a chunk is raised as
-                it is, with a note naming the chunk.
+                ``distributed.scheduler.allowed-failures``, 3; the message names the chunk), or the
+                cluster went away (it names ``desc``). Any other error of a chunk is raised as it is,
+                with a note naming the chunk.
         """
         sizes = [1] * len(handles) if sizes is None else list(sizes)
         bar = tqdm(total=sum(sizes), desc=desc, unit=unit, leave=False, disable=not self.progress)
@@ -202,7 +202,10 @@ class Runner:
                 if done.status == "error":
                     self._raise(self._first_failed(handles, order), desc)
                 bar.update(sizes[order[done.key]])
-            return [self._result(h, desc) for h in handles]
+            try:  # one batched fetch: asking each handle for its result is a round trip to its worker apiece
+                return self.client.gather(list(handles))
+            except (OSError, TimeoutError) as exc:
+                raise ClusterError(f"{desc}: the cluster went away ({one_line(exc, 200)})") from exc
         finally:
             bar.close()
 
@@ -248,13 +251,6 @@ class Runner:
             ) from None
         exc.add_note(f"in chunk {label!r}")
         raise exc.with_traceback(future.traceback())
-
-    def _result(self, future, desc: str):
-        try:
-            return future.result()
-        except (OSError, TimeoutError) as exc:
-            label = self._labels.get(future.key, desc)
-            raise ClusterError(f"{label}: the cluster went away ({one_line(exc, 200)})") from exc
 
 
 @contextlib.contextmanager
