@@ -28,7 +28,7 @@ from tlprob.evaluation.evaluate import (
     _event_table,
     _submit_events,
     fit_recalibrators,
-    submit_particle_draws,
+    submit_particle_bounds,
 )
 from tlprob.inference.calibration import FILE_NAME, Calibration, Recalibrator, fit_platt
 from tlprob.inference.forecaster import Forecaster
@@ -88,8 +88,8 @@ def fit_calibration(
         )
     sets = gather_evaluation_sets(pending, runner, "tracking histories to calibrate on")
     picks = {s: np.arange(len(es.index)) for s, es in sets.items()}
-    draws = {
-        variant: submit_particle_draws(
+    bounds = {
+        variant: submit_particle_bounds(
             runner.share(Forecaster(models_dir, variant=variant, fv_variant=fv_variant)),
             sets,
             picks,
@@ -128,8 +128,7 @@ def fit_calibration(
     }
     out = {}
     for variant in variants:
-        groups = fit_recalibrators(draws[variant], sets, picks, runner, f"particle forecasts of mdn_{variant}")
-        runner.release([h for hs in draws[variant].values() for h in hs])
+        groups = fit_recalibrators(bounds[variant], sets, picks, runner, f"particle forecasts of mdn_{variant}")
         short_r, long_r = (groups.get(g) for g in RECALIBRATION_GROUPS)
         recal = {var: _spliced(short_r and short_r[var], long_r and long_r[var]) for var in ("d", "v")}
         out[variant] = Calibration(

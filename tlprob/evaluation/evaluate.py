@@ -8,6 +8,7 @@ figure; :mod:`tlprob.evaluation.report` renders it as HTML.
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -124,48 +125,44 @@ def _particle_chunk(forecaster: Forecaster, request, horizon: float, particles: 
     return fc.d, fc.v
 
 
-def _bounds_chunk(draw) -> tuple:
-    """The per-window quantiles a :class:`Recalibrator` is fitted on, of ``d`` and of ``v`` of ``draw``."""
-    return tuple(quantile_bounds(x) for x in draw)
+def _particle_chunks(es, idx: np.ndarray, config: EvaluationConfig) -> Iterator[tuple[int, tuple]]:
+    """``(lo, args)`` per chunk of windows ``idx`` of ``es`` (:class:`EvaluationSet`), :data:`PARTICLE_CHUNK`
+    at a time: the arguments after the forecaster of :func:`_particle_chunk` for windows
+    ``idx[lo : lo + PARTICLE_CHUNK]``, ``config.particles`` each with seed ``config.seed + lo``."""
+    for lo in range(0, len(idx), PARTICLE_CHUNK):
+        yield lo, (es.request.take(idx[lo : lo + PARTICLE_CHUNK]), es.horizon, config.particles, config.seed + lo)
+
+
+def _bounds_chunk(forecaster: Forecaster, request, horizon: float, particles: int, seed: int) -> tuple:
+    """The per-window quantiles a :class:`Recalibrator` is fitted on, of ``d`` and of ``v`` of the raw
+    particles of :func:`_particle_chunk`."""
+    return tuple(quantile_bounds(x) for x in _particle_chunk(forecaster, request, horizon, particles, seed))
 
 
 #: The horizon steps a :class:`Recalibrator` pools: the 5 s scenarios together, and GYR (15 s) alone.
 RECALIBRATION_GROUPS = (tuple(s for s in SCENARIOS if s != "GYR"), ("GYR",))
 
 
-def submit_particle_draws(forecaster, sets: dict, picks: dict, config: EvaluationConfig, runner: Runner, what: str):
-    """Submit the raw particle forecasts (``config.particles`` per window) of windows ``picks[scenario]`` of
-    ``sets[scenario]`` (:class:`EvaluationSet`), :data:`PARTICLE_CHUNK` at a time with seed ``config.seed``
-    plus the chunk's first pick; ``forecaster`` may be a shared handle. Returns {scenario: handles}."""
+def submit_particle_bounds(forecaster, sets: dict, picks: dict, config: EvaluationConfig, runner: Runner, what: str):
+    """Submit the quantiles (:func:`_bounds_chunk`) of the raw particle forecasts of windows
+    ``picks[scenario]`` of ``sets[scenario]`` (:class:`EvaluationSet`), chunked by :func:`_particle_chunks`;
+    ``forecaster`` may be a shared handle. Returns {scenario: handles}, for :func:`fit_recalibrators`."""
     return {
         scenario: [
             runner.submit(
-                _particle_chunk,
-                forecaster,
-                sets[scenario].request.take(idx[lo : lo + PARTICLE_CHUNK]),
-                sets[scenario].horizon,
-                config.particles,
-                config.seed + lo,
-                label=f"particle forecasts of {what} {scenario} windows {lo}+",
+                _bounds_chunk, forecaster, *args, label=f"particle forecasts of {what} {scenario} windows {lo}+"
             )
-            for lo in range(0, len(idx), PARTICLE_CHUNK)
+            for lo, args in _particle_chunks(sets[scenario], idx, config)
         ]
         for scenario, idx in picks.items()
     }
 
 
-def fit_recalibrators(draws: dict, sets: dict, picks: dict, runner: Runner, desc: str) -> dict:
+def fit_recalibrators(handles: dict, sets: dict, picks: dict, runner: Runner, desc: str) -> dict:
     """The :class:`Recalibrator` of ``d`` and of ``v`` {group: {"d", "v"}} of each of
-    :data:`RECALIBRATION_GROUPS` with windows, fitted on the particles ``draws`` (from
-    :func:`submit_particle_draws`) of windows ``picks[scenario]`` of ``sets[scenario]``."""
-    keys = [(g, s) for g in RECALIBRATION_GROUPS for s in g if s in draws]
-    handles = {
-        s: [
-            runner.submit(_bounds_chunk, h, label=f"quantiles of {desc}, {s} chunk {i + 1}")
-            for i, h in enumerate(draws[s])
-        ]
-        for _, s in keys
-    }
+    :data:`RECALIBRATION_GROUPS` with windows, fitted on the particle quantiles ``handles`` (from
+    :func:`submit_particle_bounds`) of windows ``picks[scenario]`` of ``sets[scenario]``."""
+    keys = [(g, s) for g in RECALIBRATION_GROUPS for s in g if s in handles]
     flat = [h for _, s in keys for h in handles[s]]
     sizes = [len(picks[s][lo : lo + PARTICLE_CHUNK]) for _, s in keys for lo in range(0, len(picks[s]), PARTICLE_CHUNK)]
     bounds = iter(runner.gather(flat, desc, sizes, "window"))
@@ -188,13 +185,24 @@ def fit_recalibrators(draws: dict, sets: dict, picks: dict, runner: Runner, desc
     }
 
 
-def _score_chunk(draw, truth_d, truth_v, recal: dict | None, calibration: Calibration | None = None) -> dict:
-    """Scores per window of the raw particles ``draw``: {stage: :func:`_prob_scores`}. Stages: ``raw``;
+def _score_chunk(
+    forecaster: Forecaster,
+    request,
+    horizon: float,
+    particles: int,
+    seed: int,
+    truth_d,
+    truth_v,
+    recal: dict | None,
+    calibration: Calibration | None = None,
+) -> dict:
+    """Scores per window of the raw particles of :func:`_particle_chunk` (its arguments first) against
+    ``truth_d``, ``truth_v`` (B, F): {stage: :func:`_prob_scores`}. Stages: ``raw``;
     given ``recal`` (per variable a :class:`Recalibrator` fitted by the evaluation), ``recalibrated``,
     rescaled by it; and, given the models' own ``calibration``, ``calibrated``, what the forecaster
     returns by default (:meth:`Calibration.apply`). The ``cover_<var>_<level>`` of the two recalibrated
     stages are the hits of their intervals with the conformal margins."""
-    d, v = draw
+    d, v = _particle_chunk(forecaster, request, horizon, particles, seed)
     truth = {"d": truth_d, "v": truth_v}
     out = {"raw": _prob_scores(d, v, truth)}
     if recal is not None:
@@ -375,27 +383,13 @@ def run_evaluation(
         for scenario, es in sets_.items()
     }
     own = {}  # variant -> the calibration its forecaster applies by default (None: the models have none)
-    draws = {}  # (variant, split, scenario) -> the handles of its chunks' particles
+    shared = {}  # variant -> its forecaster's handle
+    bounds = {}  # variant -> {scenario: the handles of its fit windows' particle quantiles}
     for variant in n_windows:
         local = Forecaster(models_dir, variant=variant)
-        own[variant] = local.calibration
-        forecaster = runner.share(local)
-        for split_name, sets_ in splits.items():
-            at = {s: picks[(variant, split_name, s)] for s in sets_}
-            for s, handles in submit_particle_draws(
-                forecaster, sets_, at, config, runner, f"mdn_{variant}, {split_name}"
-            ).items():
-                draws[(variant, split_name, s)] = handles
-    recal = {}  # (variant, group) -> {"d", "v"}: Recalibrator
-    for variant in n_windows:
-        fitted = fit_recalibrators(
-            {s: draws[(variant, "fit", s)] for s in fit_sets},
-            fit_sets,
-            {s: picks[(variant, "fit", s)] for s in fit_sets},
-            runner,
-            f"particle forecasts of mdn_{variant} to recalibrate on",
-        )
-        recal |= {(variant, group): r for group, r in fitted.items()}
+        own[variant], shared[variant] = local.calibration, runner.share(local)
+        at = {s: picks[(variant, "fit", s)] for s in fit_sets}
+        bounds[variant] = submit_particle_bounds(shared[variant], fit_sets, at, config, runner, f"mdn_{variant}, fit")
     groups = [g for g in RECALIBRATION_GROUPS if any(s in sets_ for sets_ in scored.values() for s in g)]
     score_keys = [
         (variant, group, split_name, s)
@@ -403,28 +397,40 @@ def run_evaluation(
         for group in groups
         for split_name, sets_ in scored.items()
         for s in group
-        if (variant, split_name, s) in draws
+        if s in sets_
     ]
+    # each variant's scored windows are forecast and scored in one chunk once its recalibration is fitted;
+    # meanwhile the workers forecast the next variant's fit windows
     score_handles = {}
-    for variant, group, split_name, scenario in score_keys:
-        es, idx = scored[split_name][scenario], picks[(variant, split_name, scenario)]
-        score_handles[(variant, group, split_name, scenario)] = [
-            runner.submit(
-                _score_chunk,
-                h,
-                es.truth_d[idx[lo : lo + PARTICLE_CHUNK]],
-                es.truth_v[idx[lo : lo + PARTICLE_CHUNK]],
-                recal.get((variant, group)),
-                own[variant],
-                label=f"scores of mdn_{variant}, {split_name} {scenario} windows {lo}+",
-            )
-            for lo, h in zip(range(0, len(idx), PARTICLE_CHUNK), draws[(variant, split_name, scenario)])
-        ]
+    for variant in n_windows:
+        recal = fit_recalibrators(
+            bounds[variant],
+            fit_sets,
+            {s: picks[(variant, "fit", s)] for s in fit_sets},
+            runner,
+            f"particle forecasts of mdn_{variant} to recalibrate on",
+        )
+        for key in (k for k in score_keys if k[0] == variant):
+            _, group, split_name, scenario = key
+            es, idx = scored[split_name][scenario], picks[(variant, split_name, scenario)]
+            score_handles[key] = [
+                runner.submit(
+                    _score_chunk,
+                    shared[variant],
+                    *args,
+                    es.truth_d[idx[lo : lo + PARTICLE_CHUNK]],
+                    es.truth_v[idx[lo : lo + PARTICLE_CHUNK]],
+                    recal.get(group),
+                    own[variant],
+                    label=f"particle forecasts and scores of mdn_{variant}, {split_name} {scenario} windows {lo}+",
+                )
+                for lo, args in _particle_chunks(es, idx, config)
+            ]
     chunk_sizes = lambda idx: [len(idx[lo : lo + PARTICLE_CHUNK]) for lo in range(0, len(idx), PARTICLE_CHUNK)]
     flat = [h for hs in score_handles.values() for h in hs]
     sizes = [n for (v, _, sp, s) in score_keys for n in chunk_sizes(picks[(v, sp, s)])]
     scores = iter(runner.gather(flat, "particle forecasts, scores", sizes, "window"))
-    runner.release(flat + [h for hs in draws.values() for h in hs])
+    runner.release(flat)
     prob_rows, cover_rows, pit_store = [], [], {}
     for variant, group, split_name, scenario in score_keys:
         chunks = [next(scores) for _ in score_handles[(variant, group, split_name, scenario)]]
