@@ -133,6 +133,11 @@ def _particle_chunks(es, idx: np.ndarray, config: EvaluationConfig) -> Iterator[
         yield lo, (es.request.take(idx[lo : lo + PARTICLE_CHUNK]), es.horizon, config.particles, config.seed + lo)
 
 
+def _chunk_sizes(idx: np.ndarray) -> list[int]:
+    """The number of windows in each of :func:`_particle_chunks`' chunks of windows ``idx``."""
+    return [len(idx[lo : lo + PARTICLE_CHUNK]) for lo in range(0, len(idx), PARTICLE_CHUNK)]
+
+
 def _bounds_chunk(forecaster: Forecaster, request, horizon: float, particles: int, seed: int) -> tuple:
     """The per-window quantiles a :class:`Recalibrator` is fitted on, of ``d`` and of ``v`` of the raw
     particles of :func:`_particle_chunk`."""
@@ -164,7 +169,7 @@ def fit_recalibrators(handles: dict, sets: dict, picks: dict, runner: Runner, de
     :func:`submit_particle_bounds`) of windows ``picks[scenario]`` of ``sets[scenario]``."""
     keys = [(g, s) for g in RECALIBRATION_GROUPS for s in g if s in handles]
     flat = [h for _, s in keys for h in handles[s]]
-    sizes = [len(picks[s][lo : lo + PARTICLE_CHUNK]) for _, s in keys for lo in range(0, len(picks[s]), PARTICLE_CHUNK)]
+    sizes = [n for _, s in keys for n in _chunk_sizes(picks[s])]
     bounds = iter(runner.gather(flat, desc, sizes, "window"))
     runner.release(flat)
     per_group: dict = {}
@@ -426,9 +431,8 @@ def run_evaluation(
                 )
                 for lo, args in _particle_chunks(es, idx, config)
             ]
-    chunk_sizes = lambda idx: [len(idx[lo : lo + PARTICLE_CHUNK]) for lo in range(0, len(idx), PARTICLE_CHUNK)]
     flat = [h for hs in score_handles.values() for h in hs]
-    sizes = [n for (v, _, sp, s) in score_keys for n in chunk_sizes(picks[(v, sp, s)])]
+    sizes = [n for (v, _, sp, s) in score_keys for n in _chunk_sizes(picks[(v, sp, s)])]
     scores = iter(runner.gather(flat, "particle forecasts, scores", sizes, "window"))
     runner.release(flat)
     prob_rows, cover_rows, pit_store = [], [], {}
