@@ -7,6 +7,8 @@ import subprocess
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from tlprob import DataError, Forecaster, ForecastRequest
 from tlprob.data.schema import Phase
@@ -60,6 +62,26 @@ def test_energy_score_is_scoringrules_estimator_and_crps_in_one_dimension():
         energy_score(samples, truth), sr.es_ensemble(truth, samples, backend="numba"), rtol=1e-10
     )
     np.testing.assert_allclose(energy_score(samples[..., :1], truth[:, :1]), crps(samples[..., :1], truth[:, :1])[:, 0])
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    shape=st.tuples(st.integers(1, 4), st.integers(1, 60), st.integers(1, 5)),
+    dtype=st.sampled_from([np.float32, np.float64]),
+    ties=st.booleans(),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_crps_is_scoringrules_estimator_bit_for_bit(shape, dtype, ties, seed):
+    import scoringrules as sr
+
+    rng = np.random.default_rng(seed)
+    samples, truth = rng.standard_normal(shape).astype(dtype), rng.standard_normal(shape[::2]).astype(dtype)
+    if ties:  # particles that coincide with each other and with the truth
+        samples, truth = np.round(samples), np.round(truth)
+    truth[0, 0] = np.nan
+    ours = crps(samples, truth)
+    assert ours.dtype == dtype and ours.shape == truth.shape
+    np.testing.assert_array_equal(ours, sr.crps_ensemble(truth, np.moveaxis(samples, 1, -1), backend="numba"))
 
 
 def test_coverage_and_pit_of_a_calibrated_forecast():

@@ -36,10 +36,34 @@ METRICS = {"MAE": mae, "TWAE": twae, "ADN": adn}
 
 
 def crps(samples: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    """Continuous ranked probability score per window and step (B, F), from particles (scoringrules, numba)."""
-    import scoringrules as sr
+    """Continuous ranked probability score per window and step (B, F) of the particles ``x`` (B, P, F)
+    against the truth ``y`` (B, F), in the units of ``x``: the quantile-decomposition estimator
+    ``2/P² Σ_i (x_(i) - y) (P·1{y < x_(i)} - i + 1/2)`` over the sorted particles ``x_(1) ≤ … ≤ x_(P)``,
+    scoringrules' default ``crps_ensemble``, computed as it does (float32 inputs in float32 steps, sums in
+    float64) by a kernel in numba's cache: importing scoringrules compiles its kernels afresh in every
+    process, about 4 s. NaN where the truth is NaN."""
+    dtype = np.result_type(samples, truth, np.float32)
+    return _crps(np.sort(np.asarray(samples, dtype), axis=1), np.asarray(truth, dtype))
 
-    return np.asarray(sr.crps_ensemble(truth, np.moveaxis(samples, 1, -1), backend="numba"))
+
+@numba.njit(cache=True)
+def _crps(ordered, truth):
+    B, P, F = ordered.shape
+    out = np.empty((B, F), truth.dtype)
+    for b in range(B):
+        for k in range(F):
+            y = truth[b, k]
+            if np.isnan(y):
+                out[b, k] = np.nan
+                continue
+            above, integral = 0.0, 0.0  # the truth's CDF at x_(i); the sum
+            for i in range(P):
+                x = ordered[b, i, k]
+                if y < x:
+                    above = 1.0
+                integral += (x - y) * (P * above - (i + 1) + 0.5)
+            out[b, k] = (2 / P**2) * integral
+    return out
 
 
 def energy_score(samples: np.ndarray, truth: np.ndarray) -> np.ndarray:
