@@ -138,6 +138,14 @@ def _chunk_sizes(idx: np.ndarray) -> list[int]:
     return [len(idx[lo : lo + PARTICLE_CHUNK]) for lo in range(0, len(idx), PARTICLE_CHUNK)]
 
 
+def _particle_priority(es, fit: bool) -> int:
+    """The Dask priority of a particle chunk of ``es`` (:class:`EvaluationSet`; higher runs first): a fit
+    window's chunks before a scored one's, since the recalibration the scored windows wait for is fitted
+    on them, and within each the longer horizons first, the costlier chunks, so that the last chunks to
+    run are short ones and the workers finish together."""
+    return (1000 if fit else 0) + es.truth_d.shape[1]
+
+
 def _bounds_chunk(forecaster: Forecaster, request, horizon: float, particles: int, seed: int) -> tuple:
     """The per-window quantiles a :class:`Recalibrator` is fitted on, of ``d`` and of ``v`` of the raw
     particles of :func:`_particle_chunk`."""
@@ -155,7 +163,11 @@ def submit_particle_bounds(forecaster, sets: dict, picks: dict, config: Evaluati
     return {
         scenario: [
             runner.submit(
-                _bounds_chunk, forecaster, *args, label=f"particle forecasts of {what} {scenario} windows {lo}+"
+                _bounds_chunk,
+                forecaster,
+                *args,
+                label=f"particle forecasts of {what} {scenario} windows {lo}+",
+                priority=_particle_priority(sets[scenario], fit=True),
             )
             for lo, args in _particle_chunks(sets[scenario], idx, config)
         ]
@@ -428,6 +440,7 @@ def run_evaluation(
                     recal.get(group),
                     own[variant],
                     label=f"particle forecasts and scores of mdn_{variant}, {split_name} {scenario} windows {lo}+",
+                    priority=_particle_priority(es, fit=False),
                 )
                 for lo, args in _particle_chunks(es, idx, config)
             ]
