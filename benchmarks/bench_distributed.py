@@ -13,7 +13,9 @@ Run: ``make runs/calibration/meta.json`` once, then ``.venv/bin/python benchmark
    glibc's ``MALLOC_TRIM_THRESHOLD_`` at 64 KiB, as Dask starts them by default (tlprob's local cluster
    leaves it out). The tables are checked identical.
 2. *Whole*: the calibrated report's evaluation (``make calibrated-report``: ``--prob-windows 1500``),
-   serially on one core as in 1 and on the 2-worker cluster, with Dask's task stream: every chunk's
+   serially on one core as in 1, twice on the 2-worker cluster, and serially again, in that order (a
+   drift of the machine's speed over the four runs weighs on both sides alike); the speed-up is the
+   serial runs' mean time over the cluster runs'. For the first pair, Dask's task stream: every chunk's
    function, worker, start and end; and the CPU time (user and system) of the serial process over its run,
    of the command's own process (with the scheduler and the nannies) over the cluster's run, and of each
    worker process over its life. The tables are checked identical.
@@ -199,19 +201,34 @@ def main() -> None:
     }
     print(result["ratio"], flush=True)
 
+    # serial, 2 workers, 2 workers, serial: a drift of this machine's speed that holds over the four runs
+    # weighs on both sides alike
     whole_serial, whole_serial_s, serial_cpu = _evaluate_on_one_core(WHOLE_CONFIG, CALIBRATION)
     print("whole, serial on one core", round(whole_serial_s, 1), flush=True)
     whole, whole_s, tasks, cpu = _evaluate("local", 2, WHOLE_CONFIG, corpus, calibration, stream=True)
-    for a, b in zip(whole_serial, _tables(whole)):
-        pd.testing.assert_frame_equal(a, b, check_exact=True)
+    print("whole, 2 workers", round(whole_s, 1), flush=True)
+    again, again_s, _, _ = _evaluate("local", 2, WHOLE_CONFIG, corpus, calibration)
+    print("whole, 2 workers again", round(again_s, 1), flush=True)
+    again_serial, again_serial_s, _ = _evaluate_on_one_core(WHOLE_CONFIG, CALIBRATION)
+    print("whole, serial again", round(again_serial_s, 1), flush=True)
+    for other in (_tables(whole), _tables(again), again_serial):
+        for a, b in zip(whole_serial, other):
+            pd.testing.assert_frame_equal(a, b, check_exact=True)
+    pairs = [
+        {"serial_s": round(s, 1), "two_workers_s": round(c, 1), "speedup": round(s / c, 2)}
+        for s, c in ((whole_serial_s, whole_s), (again_serial_s, again_s))
+    ]
+    serial_mean, two_workers_mean = (whole_serial_s + again_serial_s) / 2, (whole_s + again_s) / 2
     stages, client_s = _stages(tasks, whole_s)
     compute = sum(s["total_s"] for s in stages.values())  # the chunks' compute on the cluster
     result["whole"] = {
         "config": WHOLE_CONFIG.to_dict(),
-        "serial_s": round(whole_serial_s, 1),
-        "two_workers_s": round(whole_s, 1),
-        "speedup": round(whole_serial_s / whole_s, 2),
+        "pairs": pairs,
+        "serial_s": round(serial_mean, 1),
+        "two_workers_s": round(two_workers_mean, 1),
+        "speedup": round(serial_mean / two_workers_mean, 2),
         "tables_identical": True,
+        # the task stream and the CPU times below are the first pair's
         "client_s": round(client_s, 1),
         "stages": stages,
         "estimated_s_on_n_workers": _scaling(stages, client_s),
