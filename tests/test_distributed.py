@@ -7,6 +7,7 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import replace
 
@@ -95,6 +96,19 @@ def test_local_cluster_gives_the_serial_results_and_names_failed_chunks():
         if len(_affinity()) >= 2:  # each worker on a core of its own, restarted ones too (OneCoreEach)
             assert _settled_affinities(r.client) == [[c] for c in _affinity()[:2]]
     assert dict(os.environ) == environ  # the nannies' variables do not stay in this process's environment
+
+
+@pytest.mark.slow
+def test_a_cluster_that_goes_away_mid_gather_is_a_cluster_error_naming_the_chunk():
+    with runner("local", 1, progress=False) as r:
+        pending = r.submit(time.sleep, 60, label="a minute asleep")
+        threading.Timer(1.0, r.client.cluster.close).start()
+        started = time.monotonic()
+        with pytest.raises(
+            ClusterError, match=r"^sleepers: the cluster went away \(chunk 'a minute asleep' was dropped"
+        ):
+            r.gather([pending], "sleepers")
+        assert time.monotonic() - started < 50  # told, not left waiting for the chunk
 
 
 @pytest.mark.slow

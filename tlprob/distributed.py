@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import os
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import CancelledError
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -179,7 +180,8 @@ class Runner:
         Raises:
             ClusterError: a chunk's worker died more often than Dask reruns a chunk (its
                 ``distributed.scheduler.allowed-failures``, 3; the message names the chunk), or the
-                cluster went away (it names ``desc``). Any other error of a chunk is raised as it is,
+                cluster went away (it names ``desc``, and the chunk it left unfinished where it knows one).
+                Any other error of a chunk is raised as it is,
                 with a note naming the chunk.
         """
         sizes = [1] * len(handles) if sizes is None else list(sizes)
@@ -201,10 +203,13 @@ class Runner:
             for done in as_completed(list(handles)):
                 if done.status == "error":
                     self._raise(self._first_failed(handles, order), desc)
+                if done.status == "cancelled":  # what the client makes of its chunks once the scheduler is gone
+                    label = self._labels.get(done.key, desc)
+                    raise ClusterError(f"{desc}: the cluster went away (chunk {label!r} was dropped unfinished)")
                 bar.update(sizes[order[done.key]])
             try:  # one batched fetch: asking each handle for its result is a round trip to its worker apiece
                 return self.client.gather(list(handles))
-            except (OSError, TimeoutError) as exc:
+            except (OSError, TimeoutError, CancelledError) as exc:
                 raise ClusterError(f"{desc}: the cluster went away ({one_line(exc, 200)})") from exc
         finally:
             bar.close()
