@@ -181,8 +181,7 @@ class Runner:
             ClusterError: a chunk's worker died more often than Dask reruns a chunk (its
                 ``distributed.scheduler.allowed-failures``, 3; the message names the chunk), or the
                 cluster went away (it names ``desc``, and the chunk it left unfinished where it knows one).
-                Any other error of a chunk is raised as it is,
-                with a note naming the chunk.
+                Any other error of a chunk is raised as it is, with a note naming the chunk.
         """
         sizes = [1] * len(handles) if sizes is None else list(sizes)
         bar = tqdm(total=sum(sizes), desc=desc, unit=unit, leave=False, disable=not self.progress)

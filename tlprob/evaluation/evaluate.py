@@ -125,17 +125,23 @@ def _particle_chunk(forecaster: Forecaster, request, horizon: float, particles: 
     return fc.d, fc.v
 
 
-def _particle_chunks(es, idx: np.ndarray, config: EvaluationConfig) -> Iterator[tuple[int, tuple]]:
-    """``(lo, args)`` per chunk of windows ``idx`` of ``es`` (:class:`EvaluationSet`), :data:`PARTICLE_CHUNK`
-    at a time: the arguments after the forecaster of :func:`_particle_chunk` for windows
-    ``idx[lo : lo + PARTICLE_CHUNK]``, ``config.particles`` each with seed ``config.seed + lo``."""
+def _window_chunks(idx: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
+    """``(lo, idx[lo : lo + PARTICLE_CHUNK])`` for each chunk of the windows ``idx``."""
     for lo in range(0, len(idx), PARTICLE_CHUNK):
-        yield lo, (es.request.take(idx[lo : lo + PARTICLE_CHUNK]), es.horizon, config.particles, config.seed + lo)
+        yield lo, idx[lo : lo + PARTICLE_CHUNK]
+
+
+def _particle_chunks(es, idx: np.ndarray, config: EvaluationConfig) -> Iterator[tuple[int, np.ndarray, tuple]]:
+    """``(lo, at, args)`` per chunk ``at`` of windows ``idx`` of ``es`` (:class:`EvaluationSet`), from
+    :func:`_window_chunks`: ``args`` are the arguments after the forecaster of :func:`_particle_chunk` for
+    windows ``at``, ``config.particles`` each with seed ``config.seed + lo``."""
+    for lo, at in _window_chunks(idx):
+        yield lo, at, (es.request.take(at), es.horizon, config.particles, config.seed + lo)
 
 
 def _chunk_sizes(idx: np.ndarray) -> list[int]:
     """The number of windows in each of :func:`_particle_chunks`' chunks of windows ``idx``."""
-    return [len(idx[lo : lo + PARTICLE_CHUNK]) for lo in range(0, len(idx), PARTICLE_CHUNK)]
+    return [len(at) for _, at in _window_chunks(idx)]
 
 
 def _particle_priority(es, fit: bool) -> int:
@@ -169,7 +175,7 @@ def submit_particle_bounds(forecaster, sets: dict, picks: dict, config: Evaluati
                 label=f"particle forecasts of {what} {scenario} windows {lo}+",
                 priority=_particle_priority(sets[scenario], fit=True),
             )
-            for lo, args in _particle_chunks(sets[scenario], idx, config)
+            for lo, _, args in _particle_chunks(sets[scenario], idx, config)
         ]
         for scenario, idx in picks.items()
     }
@@ -435,14 +441,14 @@ def run_evaluation(
                     _score_chunk,
                     shared[variant],
                     *args,
-                    es.truth_d[idx[lo : lo + PARTICLE_CHUNK]],
-                    es.truth_v[idx[lo : lo + PARTICLE_CHUNK]],
+                    es.truth_d[at],
+                    es.truth_v[at],
                     recal.get(group),
                     own[variant],
                     label=f"particle forecasts and scores of mdn_{variant}, {split_name} {scenario} windows {lo}+",
                     priority=_particle_priority(es, fit=False),
                 )
-                for lo, args in _particle_chunks(es, idx, config)
+                for lo, at, args in _particle_chunks(es, idx, config)
             ]
     flat = [h for hs in score_handles.values() for h in hs]
     sizes = [n for (v, _, sp, s) in score_keys for n in _chunk_sizes(picks[(v, sp, s)])]
